@@ -1,0 +1,317 @@
+"""Perspective camera watching the floor plane: eq. (2), (3), (11) and (12).
+
+Frames and conventions (see ``docs/models.md``):
+
+* plane frame: the floor is ``z = 0``, ``z`` points up, the camera is at ``z > 0``;
+* camera frame (OpenCV): ``z`` along the optical axis, ``x`` to the image right, ``y`` down;
+* ``p_cam = R_plane_to_cam @ p_plane + T_plane_to_cam_m`` (eq. 3), as ``cv2.solvePnP`` returns;
+* pixels ``(u, v)``: ``u`` to the right, ``v`` down, origin at the top-left image corner.
+
+The floor-to-image map is the homography ``H = K [r1 r2 T]`` (eq. 12); its inverse gives
+the floor point seen at a pixel (eq. 13).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
+
+from flatvpc.models import homography
+
+FloatArray = NDArray[np.float64]
+
+_ORTHONORMAL_TOL = 1e-6
+#: Smallest accepted camera height above the floor and depth of a floor point (m).
+MIN_DEPTH_M = 1e-9
+
+
+def _finite(name: str, value: ArrayLike) -> FloatArray:
+    arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+    return arr
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics of eq. (2) (no skew, no distortion) and the image size.
+
+    ``alpha_u_px``, ``alpha_v_px``: focal lengths in pixels; ``u0_px``, ``v0_px``: principal
+    point; ``width_px``, ``height_px``: image size, used for the image bounds of eq. (8).
+    """
+
+    alpha_u_px: float
+    alpha_v_px: float
+    u0_px: float
+    v0_px: float
+    width_px: int = 640
+    height_px: int = 480
+
+    def __post_init__(self) -> None:
+        for name in ("alpha_u_px", "alpha_v_px", "u0_px", "v0_px"):
+            _finite(name, getattr(self, name))
+        if self.alpha_u_px <= 0 or self.alpha_v_px <= 0:
+            raise ValueError(
+                f"focal lengths must be > 0 px, got alpha_u={self.alpha_u_px}, "
+                f"alpha_v={self.alpha_v_px}"
+            )
+        if self.width_px <= 0 or self.height_px <= 0:
+            raise ValueError(
+                f"image size must be > 0 px, got {self.width_px}x{self.height_px}"
+            )
+
+    @property
+    def K(self) -> FloatArray:
+        """3x3 intrinsic matrix."""
+        return np.array(
+            [
+                [self.alpha_u_px, 0.0, self.u0_px],
+                [0.0, self.alpha_v_px, self.v0_px],
+                [0.0, 0.0, 1.0],
+            ]
+        )
+
+    @classmethod
+    def from_matrix(cls, K: ArrayLike, width_px: int, height_px: int) -> Intrinsics:
+        """From an OpenCV/ROS 3x3 camera matrix (zero skew required)."""
+        K = _finite("K", K)
+        if K.shape != (3, 3):
+            raise ValueError(f"K must be 3x3, got shape {K.shape}")
+        scale = max(abs(K[0, 0]), abs(K[1, 1]), 1.0)
+        if abs(K[0, 1]) > 1e-9 * scale:
+            raise ValueError(f"K has skew {K[0, 1]}; eq. (2) has none")
+        if np.any(np.abs(K[1:, 0]) > 1e-12) or abs(K[2, 1]) > 1e-12 or abs(K[2, 2] - 1.0) > 1e-12:
+            raise ValueError(f"K's last row and lower triangle must be [0, 0, 1], got {K.tolist()}")
+        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
+                   int(width_px), int(height_px))
+
+    def scaled(self, factor: float) -> Intrinsics:
+        """The same camera with alpha_u, alpha_v, u0, v0 all multiplied by ``factor``."""
+        return replace(
+            self,
+            alpha_u_px=self.alpha_u_px * factor,
+            alpha_v_px=self.alpha_v_px * factor,
+            u0_px=self.u0_px * factor,
+            v0_px=self.v0_px * factor,
+        )
+
+    @property
+    def corners_px(self) -> FloatArray:
+        """The four image corners (4, 2), clockwise from the top-left."""
+        w, h = float(self.width_px), float(self.height_px)
+        return np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
+
+
+def _first_false(ok: NDArray[np.bool_]) -> int | None:
+    """Flat index of the first False entry of ``ok``, or None."""
+    flat = np.reshape(ok, -1)
+    return None if bool(np.all(flat)) else int(np.argmin(flat))
+
+
+def _check_rotation(R: FloatArray) -> None:
+    if R.shape != (3, 3):
+        raise ValueError(f"R_plane_to_cam must be 3x3, got shape {R.shape}")
+    err = np.max(np.abs(R.T @ R - np.eye(3)))
+    if err > _ORTHONORMAL_TOL:
+        raise ValueError(f"R_plane_to_cam is not orthonormal (max |R^T R - I| = {err:.3g})")
+    det = np.linalg.det(R)
+    if det < 0:
+        raise ValueError(f"R_plane_to_cam has det {det:.6f}; a rotation needs det = +1")
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """A calibrated camera and the pose of the floor in its frame (eq. 3, 11).
+
+    Validated on construction: ``R_plane_to_cam`` a rotation, the camera strictly above
+    the floor, and some part of the image showing the floor.
+    """
+
+    intrinsics: Intrinsics
+    R_plane_to_cam: FloatArray
+    T_plane_to_cam_m: FloatArray
+    H: FloatArray = field(init=False, repr=False)
+    H_inv: FloatArray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        R = _finite("R_plane_to_cam", self.R_plane_to_cam).copy()
+        T = _finite("T_plane_to_cam_m", self.T_plane_to_cam_m).reshape(-1).copy()
+        if T.shape != (3,):
+            raise ValueError(f"T_plane_to_cam_m must have 3 entries, got {T.size}")
+        _check_rotation(R)
+        height = float(-(R[:, 2] @ T))
+        if height <= MIN_DEPTH_M:
+            where = "in" if abs(height) <= MIN_DEPTH_M else "below"
+            raise ValueError(
+                f"camera is {where} the floor plane (height {height:.6g} m); it must be above it"
+            )
+        H = self.intrinsics.K @ np.column_stack((R[:, 0], R[:, 1], T))
+        H_inv = np.linalg.inv(H)
+        for name, arr in (("R_plane_to_cam", R), ("T_plane_to_cam_m", T), ("H", H),
+                          ("H_inv", H_inv)):
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        scale = homography.homogeneous_image(H_inv, self.intrinsics.corners_px)[:, 2]
+        if not np.any(scale > 0):
+            raise ValueError(
+                "the camera does not see the floor: the whole image lies above the horizon"
+            )
+
+    # ---------------------------------------------------------------- constructors
+    @classmethod
+    def from_pose(cls, intrinsics: Intrinsics, R_plane_to_cam: ArrayLike,
+                  T_plane_to_cam_m: ArrayLike) -> Camera:
+        """From the rotation and translation of eq. (3)."""
+        return cls(intrinsics, np.asarray(R_plane_to_cam, float),
+                   np.asarray(T_plane_to_cam_m, float))
+
+    @classmethod
+    def from_look_at(cls, intrinsics: Intrinsics, position_m: ArrayLike,
+                     look_at_m: ArrayLike, roll_rad: float = 0.0) -> Camera:
+        """From the camera centre ``(x, y, z)`` in the plane frame, a floor point it looks
+        at ``(x, y)`` and a roll about the optical axis: positive roll turns the sensor axes
+        clockwise as seen from behind the camera, so the scene turns counter-clockwise in
+        the displayed image.
+
+        With zero roll the image's ``v`` axis points down the floor's steepest slope as
+        seen by the camera (the horizon is horizontal in the image); for a camera looking
+        straight down, the image's ``u`` axis is the floor's ``x`` axis.
+        """
+        C = _finite("position_m", position_m).reshape(-1)
+        target = _finite("look_at_m", look_at_m).reshape(-1)
+        if C.shape != (3,) or target.shape != (2,):
+            raise ValueError("position_m needs (x, y, z) and look_at_m needs (x, y)")
+        if C[2] <= MIN_DEPTH_M:
+            raise ValueError(f"camera is below or in the floor plane (z = {C[2]:.6g} m)")
+        _finite("roll_rad", roll_rad)
+        z_c = np.array([target[0], target[1], 0.0]) - C
+        z_c /= np.linalg.norm(z_c)
+        x_c = np.cross(z_c, [0.0, 0.0, 1.0])
+        if np.linalg.norm(x_c) < 1e-9:  # looking straight down
+            x_c = np.cross(z_c, [0.0, 1.0, 0.0])
+        x_c /= np.linalg.norm(x_c)
+        y_c = np.cross(z_c, x_c)
+        c, s = np.cos(roll_rad), np.sin(roll_rad)
+        x_r, y_r = c * x_c + s * y_c, -s * x_c + c * y_c
+        R = np.vstack((x_r, y_r, z_c))
+        return cls(intrinsics, R, -R @ C)
+
+    @classmethod
+    def from_opencv(cls, K: ArrayLike, rvec: ArrayLike, tvec: ArrayLike,
+                    width_px: int, height_px: int) -> Camera:
+        """From an OpenCV/ROS calibration: camera matrix ``K`` and the floor's pose as
+        ``cv2.solvePnP`` returns it (Rodrigues ``rvec``, ``tvec`` in metres)."""
+        rvec = _finite("rvec", rvec).reshape(-1)
+        if rvec.shape != (3,):
+            raise ValueError(f"rvec must have 3 entries, got {rvec.size}")
+        R = Rotation.from_rotvec(rvec).as_matrix()
+        return cls(Intrinsics.from_matrix(K, width_px, height_px), R,
+                   _finite("tvec", tvec).reshape(-1))
+
+    # ---------------------------------------------------------------- geometry
+    @property
+    def center_m(self) -> FloatArray:
+        """Camera centre in the plane frame (3,)."""
+        return -self.R_plane_to_cam.T @ self.T_plane_to_cam_m
+
+    @property
+    def height_m(self) -> float:
+        """Height of the camera centre above the floor (m)."""
+        return float(self.center_m[2])
+
+    @property
+    def horizon_line(self) -> FloatArray:
+        """Coefficients ``(a, b, c)`` of the horizon ``a u + b v + c = 0`` in the image;
+        the floor is where ``a u + b v + c > 0``."""
+        return self.H_inv[2].copy()
+
+    def with_intrinsics(self, intrinsics: Intrinsics) -> Camera:
+        """The same pose with other intrinsics (e.g. a miscalibrated model)."""
+        return Camera(intrinsics, self.R_plane_to_cam, self.T_plane_to_cam_m)
+
+    def depth_m(self, xy_m: ArrayLike) -> FloatArray:
+        """Depth ``z_c`` (eq. 11) of floor points (..., 2) in the camera frame."""
+        return homography.homogeneous_image(self.H, xy_m)[..., 2]
+
+    # ---------------------------------------------------------------- projection
+    def _check_front(self, xy_m: FloatArray, depth: FloatArray) -> None:
+        i = _first_false(depth > MIN_DEPTH_M)
+        if i is not None:
+            raise ValueError(
+                f"floor point {np.round(xy_m.reshape(-1, 2)[i], 6).tolist()} m is behind the "
+                f"camera (depth {float(np.reshape(depth, -1)[i]):.6g} m)"
+            )
+
+    def project(self, xy_m: ArrayLike, check: bool = True) -> FloatArray:
+        """Eq. (12): pixels (..., 2) of floor points ``xy_m`` (..., 2).
+
+        With ``check`` a ``ValueError`` names the first point that is not finite or lies
+        behind the camera.
+        """
+        xy = _finite("floor points", xy_m) if check else np.asarray(xy_m, dtype=float)
+        uv, depth = homography.apply(self.H, xy)
+        if check:
+            self._check_front(xy, depth)
+        return uv
+
+    def project_derivatives(self, xy_m: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Pixels, Jacobian d(u,v)/d(x,y) (..., 2, 2) in px/m, and Hessian (..., 2, 2, 2)."""
+        xy = _finite("floor points", xy_m)
+        uv, depth, J, Hq = homography.derivatives(self.H, xy)
+        self._check_front(xy, depth)
+        return uv, J, Hq
+
+    def _check_floor_pixels(self, uv: FloatArray, scale: FloatArray) -> None:
+        i = _first_false(scale > 0)
+        if i is not None:
+            raise ValueError(
+                f"pixel {np.round(uv.reshape(-1, 2)[i], 6).tolist()} is on or above the "
+                "horizon line: no floor point is seen there"
+            )
+
+    def back_project(self, uv_px: ArrayLike, check: bool = True) -> FloatArray:
+        """Eq. (13): floor points (..., 2) seen at pixels ``uv_px`` (..., 2).
+
+        With ``check`` a ``ValueError`` names the first pixel that is not finite or is on
+        or above the horizon line.
+        """
+        uv = _finite("pixels", uv_px) if check else np.asarray(uv_px, dtype=float)
+        xy, scale = homography.apply(self.H_inv, uv)
+        if check:
+            self._check_floor_pixels(uv, scale)
+        return xy
+
+    def back_project_derivatives(
+        self, uv_px: ArrayLike
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Floor points, Jacobian d(x,y)/d(u,v) (..., 2, 2) in m/px, Hessian (..., 2, 2, 2)."""
+        uv = _finite("pixels", uv_px)
+        xy, scale, J, Hq = homography.derivatives(self.H_inv, uv)
+        self._check_floor_pixels(uv, scale)
+        return xy, J, Hq
+
+    def check_workspace(self, xy_min_m: ArrayLike, xy_max_m: ArrayLike) -> None:
+        """Raise ``ValueError`` unless the whole floor rectangle is in front of the camera."""
+        lo = _finite("xy_min_m", xy_min_m).reshape(2)
+        hi = _finite("xy_max_m", xy_max_m).reshape(2)
+        if np.any(hi <= lo):
+            raise ValueError(f"empty workspace: min {lo.tolist()} max {hi.tolist()}")
+        corners = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+        depth = self.depth_m(corners)
+        if np.any(depth <= MIN_DEPTH_M):
+            raise ValueError(
+                f"workspace corner {corners[int(np.argmin(depth))].tolist()} m is behind the "
+                "camera"
+            )
+
+    def sees(self, xy_m: ArrayLike) -> NDArray[np.bool_]:
+        """Mask (...) of floor points in front of the camera and inside the image."""
+        xy = np.asarray(xy_m, dtype=float)
+        uv, depth = homography.apply(self.H, xy)
+        w, h = self.intrinsics.width_px, self.intrinsics.height_px
+        with np.errstate(invalid="ignore"):
+            return ((depth > MIN_DEPTH_M) & (uv[..., 0] >= 0) & (uv[..., 0] <= w)
+                    & (uv[..., 1] >= 0) & (uv[..., 1] <= h))

@@ -1,0 +1,46 @@
+"""Planar homographies and their first two derivatives (pure array functions).
+
+A homography ``M`` (3x3) maps a 2-D point ``p`` to ``q = (m1/m3, m2/m3)`` with
+``m = M @ (p, 1)``. Both the floor-to-image map of eq. (12) and its inverse (eq. 13)
+are homographies, so one set of derivatives serves both.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+def homogeneous_image(M: FloatArray, p: ArrayLike) -> FloatArray:
+    """``M @ (p, 1)`` for points ``p`` of shape (..., 2); returns shape (..., 3)."""
+    p = np.asarray(p, dtype=float)
+    return p @ M[:, :2].T + M[:, 2]
+
+
+def apply(M: FloatArray, p: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Image of ``p`` (..., 2) under ``M``: ``(q (..., 2), m3 (...))``; m3 is the scale."""
+    m = homogeneous_image(M, p)
+    with np.errstate(divide="ignore", invalid="ignore"):  # callers check m3 and report
+        return m[..., :2] / m[..., 2:3], m[..., 2]
+
+
+def derivatives(
+    M: FloatArray, p: ArrayLike
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Image, Jacobian and Hessian of the homography at ``p``.
+
+    Returns ``(q (...,2), m3 (...), J (...,2,2), Hq (...,2,2,2))`` with
+    ``J[i, a] = dq_i/dp_a = (M[i, a] - q_i M[2, a]) / m3`` and
+    ``Hq[i, a, b] = -(J[i, b] M[2, a] + J[i, a] M[2, b]) / m3``.
+    """
+    q, m3 = apply(M, p)
+    with np.errstate(divide="ignore"):
+        inv = 1.0 / m3
+    J = (M[None, :2, :2] - q[..., :, None] * M[None, 2:3, :2]) * inv[..., None, None]
+    J = J.reshape(*q.shape[:-1], 2, 2)
+    row3 = M[2, :2]
+    Hq = -(J[..., :, None, :] * row3[:, None] + J[..., :, :, None] * row3[None, :])
+    Hq = Hq * inv[..., None, None, None]
+    return q, m3, J, Hq

@@ -1,0 +1,120 @@
+"""Unicycle robot on the floor plane, eq. (1) of the paper.
+
+State ``x = (x_m, y_m, theta_rad)`` (shape ``(..., 3)``), input ``u = (v_mps, w_radps)``
+(shape ``(..., 2)``). All functions broadcast over leading dimensions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: Below this |a| the series of sin(a)/a and its derivative are used (error < 1e-20).
+_SINC_SERIES_BELOW = 1e-3
+
+
+def sinc(a: ArrayLike) -> FloatArray:
+    """sin(a)/a, exact to machine precision near a = 0 (unnormalised, unlike ``np.sinc``)."""
+    a = np.asarray(a, dtype=float)
+    small = np.abs(a) < _SINC_SERIES_BELOW
+    a2 = a * a
+    safe = np.where(small, 1.0, a)
+    return np.where(small, 1.0 - a2 / 6.0 + a2 * a2 / 120.0, np.sin(safe) / safe)
+
+
+def dsinc(a: ArrayLike) -> FloatArray:
+    """d/da of sin(a)/a = (a cos a - sin a)/a^2, with its series near a = 0."""
+    a = np.asarray(a, dtype=float)
+    small = np.abs(a) < _SINC_SERIES_BELOW
+    a2 = a * a
+    safe = np.where(small, 1.0, a)
+    exact = (safe * np.cos(safe) - np.sin(safe)) / (safe * safe)
+    return np.where(small, -a / 3.0 + a * a2 / 30.0 - a * a2 * a2 / 840.0, exact)
+
+
+def dynamics(x: ArrayLike, u: ArrayLike) -> FloatArray:
+    """Eq. (1)/(5): time derivative of the posture, ``(v cos th, v sin th, w)``, shape (..., 3)."""
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    v, w = u[..., 0], u[..., 1]
+    th = x[..., 2]
+    return np.stack(np.broadcast_arrays(v * np.cos(th), v * np.sin(th), w), axis=-1)
+
+
+def step_exact(x: ArrayLike, u: ArrayLike, Te_s: float) -> FloatArray:
+    """Exact discretisation of eq. (1) over ``Te_s`` with (v, w) held constant.
+
+    The robot follows a circular arc; its chord has length ``v Te sinc(w Te / 2)`` and
+    direction ``theta + w Te / 2``, which stays exact as w -> 0 (straight line).
+    """
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    v, w = u[..., 0], u[..., 1]
+    half = 0.5 * w * Te_s
+    chord = v * Te_s * sinc(half)
+    phi = x[..., 2] + half
+    return np.stack(
+        np.broadcast_arrays(
+            x[..., 0] + chord * np.cos(phi),
+            x[..., 1] + chord * np.sin(phi),
+            x[..., 2] + w * Te_s,
+        ),
+        axis=-1,
+    )
+
+
+def step_exact_jacobians(
+    x: ArrayLike, u: ArrayLike, Te_s: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Exact step and its Jacobians: ``(x_next, dx_next/dx (...,3,3), dx_next/du (...,3,2))``."""
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    v, w = np.broadcast_arrays(u[..., 0], u[..., 1])
+    shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+    half = 0.5 * w * Te_s
+    s = sinc(half)
+    ds = dsinc(half)
+    chord = v * Te_s * s
+    phi = x[..., 2] + half
+    c, sn = np.cos(phi), np.sin(phi)
+    x_next = np.stack(
+        np.broadcast_arrays(x[..., 0] + chord * c, x[..., 1] + chord * sn, x[..., 2] + w * Te_s),
+        axis=-1,
+    )
+    A = np.zeros((*shape, 3, 3))
+    A[..., 0, 0] = 1.0
+    A[..., 1, 1] = 1.0
+    A[..., 2, 2] = 1.0
+    A[..., 0, 2] = -chord * sn
+    A[..., 1, 2] = chord * c
+    B = np.zeros((*shape, 3, 2))
+    dchord_dw = v * Te_s * ds * 0.5 * Te_s
+    B[..., 0, 0] = Te_s * s * c
+    B[..., 1, 0] = Te_s * s * sn
+    B[..., 0, 1] = dchord_dw * c - chord * sn * 0.5 * Te_s
+    B[..., 1, 1] = dchord_dw * sn + chord * c * 0.5 * Te_s
+    B[..., 2, 1] = Te_s
+    return x_next, A, B
+
+
+def step_rk4(x: ArrayLike, u: ArrayLike, Te_s: float, substeps: int = 1) -> FloatArray:
+    """Classical Runge-Kutta 4 integration of eq. (1) over ``Te_s`` in ``substeps`` steps."""
+    if substeps < 1:
+        raise ValueError(f"substeps must be >= 1, got {substeps}")
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    h = Te_s / substeps
+    for _ in range(substeps):
+        k1 = dynamics(x, u)
+        k2 = dynamics(x + 0.5 * h * k1, u)
+        k3 = dynamics(x + 0.5 * h * k2, u)
+        k4 = dynamics(x + h * k3, u)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+def wrap_angle(theta_rad: ArrayLike) -> FloatArray:
+    """Angle wrapped to [-pi, pi)."""
+    return (np.asarray(theta_rad, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi

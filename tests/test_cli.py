@@ -1,0 +1,32 @@
+import subprocess
+import sys
+
+import pytest
+
+from flatvpc import __version__
+from flatvpc.cli import main
+
+
+def test_version_and_help(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert __version__ in capsys.readouterr().out
+    assert main([]) == 0
+    assert "demo" in capsys.readouterr().out
+
+
+def test_demo_prints_image_of_path_and_flatness_check(capsys):
+    assert main(["demo"]) == 0
+    out = capsys.readouterr().out
+    rows = [line.split() for line in out.splitlines() if line[:2].strip().isdigit()]
+    assert len(rows) == 8
+    assert all(0 < float(r[5]) < 640 and 0 < float(r[6]) < 480 for r in rows)
+    assert "v = 0.200000 m/s, w = 0.500000 rad/s" in out
+
+
+def test_console_script_runs_without_traceback():
+    res = subprocess.run([sys.executable, "-m", "flatvpc.cli", "nonsense"], capture_output=True,
+                         text=True)
+    assert res.returncode == 2
+    assert "Traceback" not in res.stderr
