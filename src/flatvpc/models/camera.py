@@ -257,6 +257,13 @@ class Camera:
             self._check_front(xy, depth)
         return uv
 
+    def project_jacobian(self, xy_m: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Pixels (..., 2) and Jacobian d(u,v)/d(x,y) (..., 2, 2) in px/m."""
+        xy = _finite("floor points", xy_m)
+        uv, depth, J = homography.jacobian(self.H, xy)
+        self._check_front(xy, depth)
+        return uv, J
+
     def project_derivatives(self, xy_m: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Pixels, Jacobian d(u,v)/d(x,y) (..., 2, 2) in px/m, and Hessian (..., 2, 2, 2)."""
         xy = _finite("floor points", xy_m)
@@ -283,6 +290,13 @@ class Camera:
         if check:
             self._check_floor_pixels(uv, scale)
         return xy
+
+    def back_project_jacobian(self, uv_px: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Floor points (..., 2) and Jacobian d(x,y)/d(u,v) (..., 2, 2) in m/px."""
+        uv = _finite("pixels", uv_px)
+        xy, scale, J = homography.jacobian(self.H_inv, uv)
+        self._check_floor_pixels(uv, scale)
+        return xy, J
 
     def back_project_derivatives(
         self, uv_px: ArrayLike

@@ -54,32 +54,52 @@ def rollout(camera: Camera, x0: ArrayLike, U: ArrayLike, Te_s: float,
             jacobian: bool = False) -> Rollout:
     """Predict the image trajectory for commands ``U`` (..., Np, 2) from ``x0`` (..., 3).
 
-    With ``jacobian`` the analytic sensitivities of every predicted image point to every
-    command are propagated forward: ``S_{j+1} = A_j S_j + B_j E_j`` (``S_j = dx_j/dU``)
-    with the exact-step Jacobians ``A_j``, ``B_j``; the image at sample j+1 then has
-    ``d uv_px[j] / dU = J_h(x_{j+1}) S_{j+1}``.
+    The exact arcs are summed in closed form over the horizon: with
+    ``theta_j = theta_0 + Te sum_{l<j} w_l`` and ``phi_j = theta_j + w_j Te / 2``, the chord of
+    sample j is ``c_j = v_j Te sinc(w_j Te / 2)`` along ``phi_j`` and ``p_{j+1} = p_0 + sum c_l``.
+    With ``jacobian`` the sensitivities follow from the same sums (``i <= j``):
+
+    * ``dp_{j+1}/dv_i = Te sinc(a_i) (cos phi_i, sin phi_i)``,
+    * ``dp_{j+1}/dw_i = dc_i/dw_i (cos, sin)(phi_i) + (Te/2) c_i (-sin, cos)(phi_i)
+      + Te E (p_{j+1} - p_{i+1})`` with ``E`` the rotation by +90 degrees,
+
+    and ``d uv_px[j] / dU = J_h(p_{j+1}) dp_{j+1}/dU``.
     """
     x0 = np.asarray(x0, dtype=float)
     U = np.asarray(U, dtype=float)
     _check_commands(x0, U, Te_s)
     Np = U.shape[-2]
+    v, w = U[..., 0], U[..., 1]
+    half = 0.5 * Te_s * w
+    s = unicycle.sinc(half)
+    turn = Te_s * w
+    theta_end = x0[..., 2:3] + np.cumsum(turn, axis=-1)  # theta_{j+1}
+    phi = theta_end - turn + half
+    chord = v * Te_s * s
+    c, sn = np.cos(phi), np.sin(phi)
+    dx, dy = chord * c, chord * sn
+    px = x0[..., 0:1] + np.cumsum(dx, axis=-1)  # x_{j+1}
+    py = x0[..., 1:2] + np.cumsum(dy, axis=-1)
     batch = np.broadcast_shapes(x0.shape[:-1], U.shape[:-2])
     states = np.empty((*batch, Np + 1, 3))
     states[..., 0, :] = x0
+    states[..., 1:, 0] = px
+    states[..., 1:, 1] = py
+    states[..., 1:, 2] = theta_end
     if not jacobian:
-        for j in range(Np):
-            states[..., j + 1, :] = unicycle.step_exact(states[..., j, :], U[..., j, :], Te_s)
         return Rollout(states, output(camera, states[..., 1:, :]))
-    S = np.zeros((*batch, 3, Np, 2))
-    duv = np.zeros((*batch, Np, 2, Np, 2))
-    for j in range(Np):
-        x_next, A, B = unicycle.step_exact_jacobians(states[..., j, :], U[..., j, :], Te_s)
-        states[..., j + 1, :] = x_next
-        S = np.einsum("...ab,...bic->...aic", A, S)
-        S[..., :, j, :] += B
-        _, Jh, _ = camera.project_derivatives(x_next[..., :2])
-        duv[..., j, :, :, :] = np.einsum("...ab,...bic->...aic", Jh, S[..., :2, :, :])
-    return Rollout(states, output(camera, states[..., 1:, :]), duv)
+    uv, Jh = camera.project_jacobian(states[..., 1:, :2])
+    dchord_dw = v * Te_s * unicycle.dsinc(half) * 0.5 * Te_s
+    causal = np.tril(np.ones((Np, Np)))  # [j, i] = 1 for i <= j
+    dp = np.zeros((*batch, Np, 2, Np, 2))  # d p_{j+1}[a] / d U_i[b]
+    dp[..., :, 0, :, 0] = causal * (Te_s * s * c)[..., None, :]
+    dp[..., :, 1, :, 0] = causal * (Te_s * s * sn)[..., None, :]
+    bx = dchord_dw * c - 0.5 * Te_s * dy
+    by = dchord_dw * sn + 0.5 * Te_s * dx
+    dp[..., :, 0, :, 1] = causal * (bx[..., None, :] - Te_s * (py[..., :, None] - py[..., None, :]))
+    dp[..., :, 1, :, 1] = causal * (by[..., None, :] + Te_s * (px[..., :, None] - px[..., None, :]))
+    duv = np.einsum("...jab,...jbic->...jaic", Jh, dp)
+    return Rollout(states, uv, duv)
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,15 @@ def apply(M: FloatArray, p: ArrayLike) -> tuple[FloatArray, FloatArray]:
         return m[..., :2] / m[..., 2:3], m[..., 2]
 
 
+def jacobian(M: FloatArray, p: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Image, scale and Jacobian ``J[i, a] = (M[i, a] - q_i M[2, a]) / m3`` (..., 2, 2)."""
+    q, m3 = apply(M, p)
+    with np.errstate(divide="ignore"):
+        inv = 1.0 / m3
+    J = (M[:2, :2] - q[..., :, None] * M[2, :2]) * inv[..., None, None]
+    return q, m3, J
+
+
 def derivatives(
     M: FloatArray, p: ArrayLike
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -35,11 +44,9 @@ def derivatives(
     ``J[i, a] = dq_i/dp_a = (M[i, a] - q_i M[2, a]) / m3`` and
     ``Hq[i, a, b] = -(J[i, b] M[2, a] + J[i, a] M[2, b]) / m3``.
     """
-    q, m3 = apply(M, p)
+    q, m3, J = jacobian(M, p)
     with np.errstate(divide="ignore"):
         inv = 1.0 / m3
-    J = (M[None, :2, :2] - q[..., :, None] * M[None, 2:3, :2]) * inv[..., None, None]
-    J = J.reshape(*q.shape[:-1], 2, 2)
     row3 = M[2, :2]
     Hq = -(J[..., :, None, :] * row3[:, None] + J[..., :, :, None] * row3[None, :])
     Hq = Hq * inv[..., None, None, None]

@@ -1,0 +1,19 @@
+"""Control layer: prediction models, cost and constraints, solvers, and the VPC/IMC controller."""
+
+from flatvpc.control.config import (
+    ImageBounds,
+    InputPenalty,
+    InputTransform,
+    PredictionModel,
+    SolverKind,
+    VPCConfig,
+)
+from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse, ForbiddenArea
+from flatvpc.control.solver import SolveStatus
+from flatvpc.control.vpc import StepResult, StepStatus, VisualPredictiveController
+
+__all__ = [
+    "Circle", "ConvexPolygon", "Ellipse", "ForbiddenArea", "ImageBounds", "InputPenalty",
+    "InputTransform", "PredictionModel", "SolveStatus", "SolverKind", "StepResult", "StepStatus",
+    "VPCConfig", "VisualPredictiveController",
+]

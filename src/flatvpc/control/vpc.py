@@ -1,0 +1,227 @@
+"""The visual predictive controller in its Internal Model Control loop (Fig. 4 of the paper).
+
+At each sample k, ``VisualPredictiveController.step`` takes the measured process image point
+``y_p(k)`` and the reference ``image_d(k+1 .. k+Np)`` and returns the command ``u_k``:
+
+1. the internal model (exact unicycle + the controller's camera) gives ``y_m(k)``; it runs
+   in parallel to the process, driven only by the commands applied, never reset;
+2. ``d_k = y_p(k) - y_m(k)`` (kept from the last valid sample when the measurement is NaN);
+3. the model's target is ``image_d(j) - d_k``; visibility constraints act on
+   ``y_m(j) + d_k``, the predicted process point;
+4. the optimiser (SQP over DAQP, or the SLSQP reference) runs from the previous solution
+   shifted by one sample;
+5. the first command is clipped to the actuator bounds (amplitude and rate, exactly), applied
+   to the internal model, and returned with the diagnostics in a ``StepResult``.
+
+Starting from rest with Flat-MPC: at v = 0 the flat inverse is singular (eq. 17). The flat
+state is then initialised as if the robot rolled at ``v_start_mps`` along its heading,
+towards the reference (forward if the first reference point is ahead of the robot on the
+floor, else backward); the applied command comes from arc matching, which is defined at any
+speed, so the first command is regular and within bounds.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from flatvpc.control.config import InputTransform, PredictionModel, SolverKind, VPCConfig
+from flatvpc.control.prediction import FlatContext, FlatPredictor, NonlinearPredictor
+from flatvpc.control.problem import StepProblem
+from flatvpc.control.solver import SolveOutcome, SolveStatus, solve_slsqp, solve_sqp
+from flatvpc.models import unicycle
+from flatvpc.models.camera import Camera
+
+FloatArray = NDArray[np.float64]
+
+
+class StepStatus(Enum):
+    """Outcome of one control step."""
+
+    OK = "ok"
+    NOT_CONVERGED = "not_converged"  # iteration limit or stall: best iterate applied
+    INFEASIBLE = "infeasible"  # visibility constraints could not all hold: softened
+    INVALID_MEASUREMENT = "invalid_measurement"  # NaN measurement: last disturbance kept
+    SOLVER_FAILED = "solver_failed"  # no QP solution: the shifted previous plan, clipped
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """Everything one control step produced."""
+
+    u: FloatArray  # (2,) command (v m/s, w rad/s) to apply over [k, k+1)
+    status: StepStatus
+    solver_status: SolveStatus
+    predicted_uv_px: FloatArray  # (Np, 2) predicted *process* image points y_m(j) + d_k
+    model_uv_px: FloatArray  # (2,) internal model output y_m(k)
+    disturbance_px: FloatArray  # (2,) d_k
+    cost: float  # eq. (6) (+ penalties) at the solution, px^2
+    iterations: int
+    max_violation: float  # largest constraint violation of the solution (hard or soft)
+    soft_violation_px: float  # slack used on the visibility constraints
+    solve_time_s: float  # whole step, measured around it
+    measurement_valid: bool
+
+    @property
+    def flagged(self) -> bool:
+        return self.status is not StepStatus.OK
+
+
+class VisualPredictiveController:
+    """NL-MPC or Flat-MPC in an IMC loop; build once, then call ``step`` every sample."""
+
+    def __init__(self, config: VPCConfig, camera: Camera, x0_m_rad: ArrayLike,
+                 u_prev: ArrayLike = (0.0, 0.0)) -> None:
+        self.config = config
+        self.camera = camera
+        x0 = np.asarray(x0_m_rad, dtype=float).reshape(-1)
+        if x0.shape != (3,) or not np.all(np.isfinite(x0)):
+            raise ValueError(f"initial model posture must be 3 finite numbers, got {x0.tolist()}")
+        camera.project(x0[:2])  # raises if the robot is behind the camera
+        self._x = x0
+        self._u_prev = self._clip_amplitude(np.asarray(u_prev, dtype=float).reshape(2))
+        self._d = np.zeros(2)
+        self._theta: FloatArray | None = None
+        self._chol = StepProblem.factors(config)
+        if config.model is PredictionModel.NONLINEAR:
+            tanh = ((config.u_min, config.u_max)
+                    if config.input_transform is InputTransform.TANH else None)
+            self._nl = NonlinearPredictor(camera, config.Np, config.Nc, config.Te_s, tanh)
+            self._flat = None
+        else:
+            self._nl = None
+            self._flat = FlatPredictor(camera, config.Np, config.Nc, config.Te_s, config.flat_tail)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def model_state(self) -> FloatArray:
+        """Internal model posture x_m(k) (3,)."""
+        return self._x.copy()
+
+    @property
+    def last_command(self) -> FloatArray:
+        return self._u_prev.copy()
+
+    def _clip_amplitude(self, u: FloatArray) -> FloatArray:
+        cfg = self.config
+        lo = cfg.u_min if cfg.u_min is not None else np.full(2, -np.inf)
+        hi = cfg.u_max if cfg.u_max is not None else np.full(2, np.inf)
+        return np.clip(u, lo, hi)
+
+    def _clip(self, u: FloatArray) -> FloatArray:
+        cfg = self.config
+        if cfg.du_min is not None:
+            u = np.maximum(u, self._u_prev + cfg.du_min)
+        if cfg.du_max is not None:
+            u = np.minimum(u, self._u_prev + cfg.du_max)
+        return self._clip_amplitude(u)
+
+    # ------------------------------------------------------------------ per-step set-up
+    def _flat_context(self, reference_model: FloatArray) -> FlatContext:
+        cfg = self.config
+        v0 = float(self._u_prev[0])
+        th = self._x[2]
+        heading = np.array([np.cos(th), np.sin(th)])
+        if abs(v0) < cfg.v_start_mps:
+            ahead = float((self.camera.back_project(reference_model[0]) - self._x[:2]) @ heading)
+            v0 = cfg.v_start_mps * (1.0 if ahead >= 0 else -1.0)
+        z0, J = self.camera.project_jacobian(self._x[:2])
+        return self._flat.context(z0, J @ (v0 * heading), 1.0 if v0 > 0 else -1.0,
+                                  reference_model)
+
+    def _initial_guess(self) -> FloatArray:
+        Nc = self.config.Nc
+        if self._theta is None:
+            if self._nl is not None:
+                return self._nl.theta_of(np.tile(self._u_prev, (Nc, 1)))
+            return np.zeros(2 * Nc)
+        t = self._theta.reshape(Nc, 2)
+        return np.vstack((t[1:], t[-1:])).reshape(-1)
+
+    # ------------------------------------------------------------------ the step
+    def step(self, y_measured_px: ArrayLike, reference_px: ArrayLike,
+             u_applied_prev: ArrayLike | None = None) -> StepResult:
+        """One sample of the IMC loop.
+
+        ``y_measured_px``: process image point y_p(k) (2,), NaN when not detected;
+        ``reference_px``: image_d(k+1), ..., at least Np rows (N, 2);
+        ``u_applied_prev``: the command the robot really executed over [k-1, k) if it differs
+        from the one returned (quantised, saturated): the internal model is then advanced
+        with it instead.
+        """
+        t0 = time.perf_counter()
+        cfg = self.config
+        ref = np.asarray(reference_px, dtype=float)
+        if ref.ndim != 2 or ref.shape[1] != 2 or ref.shape[0] < cfg.Np:
+            raise ValueError(f"reference must have shape (>= Np={cfg.Np}, 2), got {ref.shape}")
+        ref = ref[: cfg.Np]
+        if not np.all(np.isfinite(ref)):
+            raise ValueError("reference contains non-finite values")
+        if u_applied_prev is not None:
+            ua = np.asarray(u_applied_prev, dtype=float).reshape(2)
+            if not np.all(np.isfinite(ua)):
+                raise ValueError(f"applied command must be finite, got {ua.tolist()}")
+            self._x = unicycle.step_exact(self._x_prev, ua, cfg.Te_s)
+            self._u_prev = ua
+        y_m = self.camera.project(self._x[:2])
+        y = np.asarray(y_measured_px, dtype=float).reshape(2)
+        valid = bool(np.all(np.isfinite(y)))
+        if valid:
+            self._d = y - y_m
+        target = ref - self._d
+
+        if self._nl is not None:
+            x0 = self._x
+            nl = self._nl
+
+            def evaluate(theta: FloatArray, jacobian: bool):  # noqa: ANN202
+                return nl.evaluate(x0, theta, jacobian)
+        else:
+            ctx = self._flat_context(target)
+            flat = self._flat
+
+            def evaluate(theta: FloatArray, jacobian: bool):  # noqa: ANN202
+                return flat.evaluate(ctx, theta, jacobian)
+
+        problem = StepProblem(cfg, evaluate, target, self._d, self._u_prev, self._chol)
+        theta0 = self._initial_guess()
+        outcome: SolveOutcome | None
+        try:
+            outcome = (solve_sqp(problem, theta0) if cfg.solver is SolverKind.SQP
+                       else solve_slsqp(problem, theta0))
+        except ValueError:
+            outcome = None
+
+        if outcome is None or outcome.status is SolveStatus.QP_FAILED:
+            u_raw = self._u_prev.copy()
+            status, solver_status = StepStatus.SOLVER_FAILED, SolveStatus.QP_FAILED
+            pred = np.tile(y_m + self._d, (cfg.Np, 1))
+            cost, iters, viol, soft = float("nan"), 0 if outcome is None else outcome.iterations, \
+                float("nan"), float("nan")
+            self._theta = None
+        else:
+            lin = outcome.lin
+            u_raw = lin.evaluation.commands[0]
+            soft = lin.soft_violation
+            viol = max(lin.hard_violation, soft)
+            pred = lin.evaluation.uv_px + self._d
+            cost, iters, solver_status = lin.cost, outcome.iterations, outcome.status
+            self._theta = outcome.theta
+            if soft > max(cfg.tol_feas, 1e-6):
+                status = StepStatus.INFEASIBLE
+            elif outcome.status is not SolveStatus.CONVERGED:
+                status = StepStatus.NOT_CONVERGED
+            else:
+                status = StepStatus.OK
+        if not valid:
+            status = StepStatus.INVALID_MEASUREMENT
+        u = self._clip(np.where(np.isfinite(u_raw), u_raw, 0.0))
+        self._x_prev = self._x
+        self._x = unicycle.step_exact(self._x, u, cfg.Te_s)
+        self._u_prev = u
+        return StepResult(u, status, solver_status, pred, y_m, self._d.copy(), cost, iters, viol,
+                          soft, time.perf_counter() - t0, valid)
