@@ -41,6 +41,23 @@ def _demo(_: argparse.Namespace) -> int:
     return 0
 
 
+def _bench(args: argparse.Namespace) -> int:
+    """Per-step solve times of NL-MPC, Flat-MPC and the tanh variant (a benchmark)."""
+    from pathlib import Path
+
+    from flatvpc.report import bench
+
+    if args.steps < 10:
+        raise UserError(f"--steps must be >= 10, got {args.steps}")
+    rows = bench.run_bench(steps=args.steps)
+    print(bench.table(rows))
+    print(f"machine: {bench.machine()}")
+    if args.json:
+        bench.write_json(rows, Path(args.json))
+        print(f"wrote {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="flatvpc",
@@ -50,6 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     demo = sub.add_parser("demo", help="run the demonstration")
     demo.set_defaults(func=_demo)
+    bench = sub.add_parser("bench", help="time the controllers per step (Table 1 and beyond)")
+    bench.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
+    bench.add_argument("--steps", type=int, default=300, help="closed-loop samples per row")
+    bench.set_defaults(func=_bench)
     return parser
 
 

@@ -198,3 +198,15 @@ def test_intrinsics_scaled_and_sees():
     cam = Camera.from_look_at(INTR, [0, 0, 1.0], [0, 0])
     assert cam.sees([[0, 0], [5, 5]]).tolist() == [True, False]
     assert cam.with_intrinsics(s).intrinsics == s
+
+
+def test_homography_directional_matches_full_derivatives():
+    rng = np.random.default_rng(4)
+    M = np.eye(3) + 0.2 * rng.standard_normal((3, 3))
+    P = rng.uniform(-1, 1, (6, 2))
+    dP = rng.standard_normal((6, 2))
+    q, m3, J, Hq = homography.derivatives(M, P)
+    q2, m32, J2, Jdp, N = homography.directional(M, P, dP)
+    assert np.allclose(q2, q) and np.allclose(m32, m3) and np.allclose(J2, J)
+    assert np.allclose(Jdp, np.einsum("jab,jb->ja", J, dP))
+    assert np.allclose(N, np.einsum("jiab,jb->jia", Hq, dP))

@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from flatvpc.control.config import FlatTail
-from flatvpc.models import unicycle
+from flatvpc.models import homography, unicycle
 from flatvpc.models.camera import Camera
 from flatvpc.models.global_model import rollout
 
@@ -93,7 +93,7 @@ class NonlinearPredictor:
         """Decision vector for the free moves (Nc, 2) (inverse of the tanh transform)."""
         if self._mid is None:
             return moves.reshape(-1).copy()
-        ratio = np.clip((moves - self._mid) / self._half, -1 + 1e-9, 1 - 1e-9)
+        ratio = np.clip((moves - self._mid) / self._half, -np.tanh(5.0), np.tanh(5.0))
         return np.arctanh(ratio).reshape(-1)
 
     def evaluate(self, x0: FloatArray, theta: FloatArray, jacobian: bool = True) -> Evaluation:
@@ -150,6 +150,7 @@ class FlatPredictor:
         self._Kv_full = np.where(i < j, Te_s, 0.0)
         self._tail = np.arange(Np) >= Nc  # samples whose V is not free
         self.t_s = np.arange(Np + 1) * Te_s
+        self._tail_map = self._build_tail_map()
         eye = np.eye(2)
         self.Dz = np.einsum("jm,ab->jamb", Kp, eye).reshape(Np + 1, 2, 2 * Nc)
         self.Dzd = np.einsum("jm,ab->jamb", Kv, eye).reshape(Np + 1, 2, 2 * Nc)
@@ -158,63 +159,75 @@ class FlatPredictor:
     def context(self, z0_px: FloatArray, dz0_pxps: FloatArray, direction: float,
                 target_px: FloatArray | None = None) -> FlatContext:
         """Free response from ``(z0, z0')``. With ``target_px`` (Np, 2), the model's target at
-        samples k+1..k+Np, the held tail follows the target's own image acceleration: for
-        j >= Nc, ``V_j = V_{Nc-1} + (A_j - A_{Nc-1})`` with ``A_j`` the target's second
-        difference. Without it the tail holds ``V_{Nc-1}`` (the paper's blocking)."""
+        samples k+1..k+Np, the tail (j >= Nc) follows the target's own image acceleration
+        ``A_j`` (the mean of its second differences at j and j+1): ``V_j = A_j`` for
+        ``REFERENCE_VELOCITY`` (the image velocity error is held), ``V_j = V_{Nc-1} + A_j -
+        A_{Nc-1}`` for ``REFERENCE`` (the acceleration error is held). ``HOLD`` (or no
+        target) holds ``V_{Nc-1}``, the paper's blocking."""
         z = z0_px + self.t_s[:, None] * dz0_pxps
-        dz = np.broadcast_to(dz0_pxps, (self.Np + 1, 2)).copy()
-        if self.tail is not FlatTail.HOLD and target_px is not None and self.Np >= 3 \
-                and self._tail.any():
-            acc = np.empty((self.Np, 2))
-            acc[1:-1] = (target_px[2:] - 2.0 * target_px[1:-1] + target_px[:-2]) / self.Te_s**2
-            acc[0], acc[-1] = acc[1], acc[-2]
-            # A_j is the acceleration over [j, j+1]: the mean of the samples' second differences
-            A = np.vstack((acc[:1], 0.5 * (acc[1:] + acc[:-1])))
-            held = 0.0 if self.tail is FlatTail.REFERENCE_VELOCITY else A[self.Nc - 1]
-            off = np.where(self._tail[:, None], A - held, 0.0)
-            z = z + self._Kp_full @ off
-            dz = dz + self._Kv_full @ off
+        dz = np.broadcast_to(dz0_pxps, (self.Np + 1, 2))
+        if self._tail_map is not None and target_px is not None:
+            z = z + self._tail_map[0] @ target_px
+            dz = dz + self._tail_map[1] @ target_px
         return FlatContext(z, dz, direction)
+
+    def _build_tail_map(self) -> tuple[FloatArray, FloatArray] | None:
+        """Linear maps target (Np, 2) -> tail contributions to z and z' (Np+1, 2)."""
+        Np, Nc = self.Np, self.Nc
+        if self.tail is FlatTail.HOLD or Np < 3 or Nc >= Np:
+            return None
+        D2 = np.zeros((Np, Np))  # second differences at samples 1..Np, ends copied
+        for j in range(1, Np - 1):
+            D2[j, j - 1:j + 2] = [1.0, -2.0, 1.0]
+        D2[0], D2[-1] = D2[1], D2[-2]
+        D2 /= self.Te_s**2
+        A = np.vstack((D2[:1], 0.5 * (D2[1:] + D2[:-1])))  # A_j, j = 0..Np-1
+        held = 0.0 if self.tail is FlatTail.REFERENCE_VELOCITY else A[Nc - 1]
+        off = np.where(self._tail[:, None], A - held, 0.0)
+        return self._Kp_full @ off, self._Kv_full @ off
 
     def flat_trajectory(self, ctx: FlatContext, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Brunovsky positions and velocities at samples 0..Np, each (Np+1, 2)."""
         V = theta.reshape(self.Nc, 2)
         return ctx.z_base_px + self.Kp @ V, ctx.dz_base_pxps + self.Kv @ V
 
+    def _floor(self, z: FloatArray, dz: FloatArray, jacobian: bool):  # noqa: ANN202
+        """Floor points, velocities (and the homography's J and N) of the flat trajectory;
+        ``ValueError`` if a predicted point is on or above the horizon."""
+        q, m3, J, dp, N = homography.directional(self.camera.H_inv, z, dz)
+        if not m3.min() > 0:
+            raise ValueError("flat prediction crosses the horizon line")
+        return q, J, dp, N
+
     def evaluate(self, ctx: FlatContext, theta: FloatArray, jacobian: bool = True) -> Evaluation:
         s, Te = ctx.direction, self.Te_s
         z, dz = self.flat_trajectory(ctx, theta)
-        if not jacobian:
-            p, Jg = self.camera.back_project_jacobian(z)
-            dp = np.einsum("jab,jb->ja", Jg, dz)
-            heading = np.arctan2(s * dp[:, 1], s * dp[:, 0])
-            chord = p[1:] - p[:-1]
-            phi = np.arctan2(s * chord[:, 1], s * chord[:, 0])
-            w = 2.0 * unicycle.wrap_angle(phi - heading[:-1]) / Te
-            v = s * np.hypot(chord[:, 0], chord[:, 1]) / (Te * unicycle.sinc(0.5 * Te * w))
-            w_end = 2.0 * unicycle.wrap_angle(heading[1:] - phi) / Te
-            return Evaluation(z[1:], None, np.column_stack((v, w)), None, self.weights, w_end)
-        p, Jg, Hg = self.camera.back_project_derivatives(z)
-        dp = np.einsum("jab,jb->ja", Jg, dz)  # floor velocity p'_j
-        Dp = Jg @ self.Dz
-        Ddp = Jg @ self.Dzd + np.einsum("jiab,jb->jia", Hg, dz) @ self.Dz
-        speed2 = np.maximum(np.einsum("ja,ja->j", dp, dp), _TINY)
+        p, Jg, dp, Ng = self._floor(z, dz, jacobian)
         heading = np.arctan2(s * dp[:, 1], s * dp[:, 0])
-        Dheading = _cross(dp, Ddp) / speed2[:, None]
         chord = p[1:] - p[:-1]
-        Dchord = Dp[1:] - Dp[:-1]
-        chord2 = np.maximum(np.einsum("ja,ja->j", chord, chord), _TINY)
-        chord_len = np.sqrt(chord2)
         phi = np.arctan2(s * chord[:, 1], s * chord[:, 0])
-        Dphi = _cross(chord, Dchord) / chord2[:, None]
         w = 2.0 * unicycle.wrap_angle(phi - heading[:-1]) / Te
-        Dw = (2.0 / Te) * (Dphi - Dheading[:-1])
         half = 0.5 * Te * w
         sc = unicycle.sinc(half)
+        chord2 = np.maximum(chord[:, 0] ** 2 + chord[:, 1] ** 2, _TINY)
+        chord_len = np.sqrt(chord2)
         v = s * chord_len / (Te * sc)
-        Dlen = np.einsum("ja,jan->jn", chord, Dchord) / chord_len[:, None]
-        Dv = (s / (Te * sc))[:, None] * Dlen - (v * unicycle.dsinc(half) / sc * 0.5 * Te)[:, None] * Dw
         w_end = 2.0 * unicycle.wrap_angle(heading[1:] - phi) / Te
+        commands = np.column_stack((v, w))
+        if not jacobian:
+            return Evaluation(z[1:], None, commands, None, self.weights, w_end)
+        n = 2 * self.Nc
+        # d p_j / d V_(m,b) = J[j, :, b] Kp[j, m];  d p'_j = J Kv + N Kp (same layout)
+        Dp = (Jg[:, :, None, :] * self.Kp[:, None, :, None]).reshape(-1, 2, n)
+        Ddp = (Jg[:, :, None, :] * self.Kv[:, None, :, None]
+               + Ng[:, :, None, :] * self.Kp[:, None, :, None]).reshape(-1, 2, n)
+        speed2 = np.maximum(dp[:, 0] ** 2 + dp[:, 1] ** 2, _TINY)
+        Dheading = _cross(dp, Ddp) / speed2[:, None]
+        Dchord = Dp[1:] - Dp[:-1]
+        Dphi = _cross(chord, Dchord) / chord2[:, None]
+        Dw = (2.0 / Te) * (Dphi - Dheading[:-1])
+        Dlen = (chord[:, 0, None] * Dchord[:, 0] + chord[:, 1, None] * Dchord[:, 1]) / chord_len[:, None]
+        Dv = (s / (Te * sc))[:, None] * Dlen - (v * unicycle.dsinc(half) / sc * 0.5 * Te)[:, None] * Dw
         Dw_end = (2.0 / Te) * (Dheading[1:] - Dphi)
-        return Evaluation(z[1:], self.Dz[1:], np.column_stack((v, w)), np.stack((Dv, Dw), axis=1),
+        return Evaluation(z[1:], self.Dz[1:], commands, np.stack((Dv, Dw), axis=1),
                           self.weights, w_end, Dw_end)

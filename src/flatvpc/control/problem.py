@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from flatvpc.control.config import InputPenalty, InputTransform, VPCConfig
+from flatvpc.control.config import InputPenalty, InputTransform, PredictionModel, VPCConfig
 from flatvpc.control.prediction import Evaluation
 
 FloatArray = NDArray[np.float64]
@@ -50,21 +50,43 @@ def _chol_upper(M: FloatArray | None) -> FloatArray | None:
     return None if M is None else np.linalg.cholesky(M).T
 
 
-def _box_rows(x: FloatArray, dx: FloatArray | None, lo: FloatArray | None,
-              hi: FloatArray | None) -> tuple[list[FloatArray], list[FloatArray]]:
-    """Rows of ``x - hi <= 0`` and ``lo - x <= 0`` for x (N, 2), dx (N, 2, n), finite bounds only."""
-    vals, jacs = [], []
-    if hi is not None:
-        keep = np.isfinite(hi)
-        vals.append((x - hi)[:, keep].reshape(-1))
-        if dx is not None:
-            jacs.append(dx[:, keep, :].reshape(-1, dx.shape[-1]))
-    if lo is not None:
-        keep = np.isfinite(lo)
-        vals.append((lo - x)[:, keep].reshape(-1))
-        if dx is not None:
-            jacs.append(-dx[:, keep, :].reshape(-1, dx.shape[-1]))
-    return vals, jacs
+#: With eq. (21), |theta| <= 5 keeps u within (1 - 9e-5) of its bounds' half-range and the
+#: transform's slope above 1.8e-4: saturated moves can still be moved back.
+TANH_THETA_LIMIT = 5.0
+_BIG = 1e30  # stands for an infinite bound (DAQP and the merit want finite numbers)
+
+
+def _box(lo: FloatArray | None, hi: FloatArray | None) -> tuple[FloatArray, FloatArray] | None:
+    """(lower, upper) with infinite or missing sides replaced by -/+ _BIG; None if no side."""
+    if lo is None and hi is None:
+        return None
+    lo_ = np.full(2, -_BIG) if lo is None else np.clip(lo, -_BIG, _BIG)
+    hi_ = np.full(2, _BIG) if hi is None else np.clip(hi, -_BIG, _BIG)
+    return lo_, hi_
+
+
+@dataclass(frozen=True)
+class ProblemFactors:
+    """What every step's problem shares, computed once per controller."""
+
+    LQ: FloatArray | None  # None when Q = I
+    LR: FloatArray | None
+    LT: FloatArray | None
+    amplitude: tuple[FloatArray, FloatArray] | None
+    rate: tuple[FloatArray, FloatArray] | None
+    turn: tuple[float, float] | None
+    image: tuple[FloatArray, FloatArray] | None
+    theta_limit: float | None  # tanh transform: |theta| <= limit keeps tanh out of its tails
+
+
+def _rows(x: FloatArray, box: tuple[FloatArray, FloatArray]) -> FloatArray:
+    """Values of ``x - hi <= 0`` then ``lo - x <= 0`` for x (N, 2), flattened."""
+    return np.concatenate(((x - box[1]).reshape(-1), (box[0] - x).reshape(-1)))
+
+
+def _row_jac(dx: FloatArray) -> FloatArray:
+    flat = dx.reshape(-1, dx.shape[-1])
+    return np.concatenate((flat, -flat))
 
 
 class StepProblem:
@@ -72,69 +94,88 @@ class StepProblem:
 
     def __init__(self, config: VPCConfig, evaluate: Callable[[FloatArray, bool], Evaluation],
                  reference_model_px: FloatArray, disturbance_px: FloatArray,
-                 u_prev: FloatArray, chol: tuple[FloatArray, FloatArray | None, FloatArray | None]
-                 ) -> None:
+                 u_prev: FloatArray, factors: ProblemFactors) -> None:
         self.config = config
         self.evaluate = evaluate
         self.ref = reference_model_px  # (Np, 2): image_d - d, the model's target
         self.d = disturbance_px
         self.u_prev = u_prev
-        self.LQ, self.LR, self.LT = chol
-        self._amplitude = config.input_transform is InputTransform.NONE
+        self.f = factors
 
     @staticmethod
-    def factors(config: VPCConfig) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
-        """Cholesky factors of Q, R and Q_terminal, computed once per controller."""
-        return _chol_upper(config.Q), _chol_upper(config.R), _chol_upper(config.Q_terminal)
+    def factors(config: VPCConfig) -> ProblemFactors:
+        """Cholesky factors of the weights and the bounds in solver form, once per controller."""
+        LQ = _chol_upper(config.Q)
+        if LQ is not None and np.array_equal(LQ, np.eye(2)):
+            LQ = None
+        amplitude = (_box(config.u_min, config.u_max)
+                     if config.input_transform is InputTransform.NONE else None)
+        turn = None
+        if config.model is PredictionModel.FLAT and config.u_min is not None and config.u_max is not None:
+            turn = (float(max(config.u_min[1], -_BIG)), float(min(config.u_max[1], _BIG)))
+        image = None
+        if config.image_bounds is not None:
+            image = (config.image_bounds.lower, config.image_bounds.upper)
+        limit = TANH_THETA_LIMIT if config.input_transform is InputTransform.TANH else None
+        return ProblemFactors(LQ, _chol_upper(config.R), _chol_upper(config.Q_terminal), amplitude,
+                              _box(config.du_min, config.du_max), turn, image, limit)
 
     def linearise(self, theta: FloatArray, jacobian: bool = True) -> Linearisation:
         """Residuals and constraints at ``theta``; their Jacobians only with ``jacobian``."""
         ev = self.evaluate(theta, jacobian)
-        cfg = self.config
+        cfg, f = self.config, self.f
         n = theta.size
         jac = jacobian
         err = ev.uv_px - self.ref
-        res = [(err @ self.LQ.T).reshape(-1)]
-        rj = [np.einsum("ab,jbn->jan", self.LQ, ev.duv).reshape(-1, n)] if jac else []
-        du = np.diff(ev.commands, axis=0, prepend=self.u_prev[None, :])
-        ddu = np.diff(ev.dcommands, axis=0, prepend=np.zeros((1, 2, n))) if jac else None
-        if self.LR is not None:
+        res = [(err if f.LQ is None else err @ f.LQ.T).reshape(-1)]
+        rj = [(ev.duv if f.LQ is None else f.LQ @ ev.duv).reshape(-1, n)] if jac else []
+        cmd = ev.commands
+        du = cmd.copy()
+        du[0] -= self.u_prev
+        du[1:] -= cmd[:-1]
+        if jac:
+            ddu = ev.dcommands.copy()
+            ddu[1:] -= ev.dcommands[:-1]
+        if f.LR is not None:
             if cfg.input_penalty is InputPenalty.U:
                 sw = np.sqrt(ev.weights)[:, None]
-                res.append(((ev.commands @ self.LR.T) * sw).reshape(-1))
+                res.append(((cmd @ f.LR.T) * sw).reshape(-1))
                 if jac:
-                    rj.append((np.einsum("ab,jbn->jan", self.LR, ev.dcommands)
-                               * sw[:, :, None]).reshape(-1, n))
+                    rj.append(((f.LR @ ev.dcommands) * sw[:, :, None]).reshape(-1, n))
             else:
-                res.append((du @ self.LR.T).reshape(-1))
+                res.append((du @ f.LR.T).reshape(-1))
                 if jac:
-                    rj.append(np.einsum("ab,jbn->jan", self.LR, ddu).reshape(-1, n))
-        if self.LT is not None:
-            res.append(self.LT @ err[-1])
+                    rj.append((f.LR @ ddu).reshape(-1, n))
+        if f.LT is not None:
+            res.append(f.LT @ err[-1])
             if jac:
-                rj.append(self.LT @ ev.duv[-1])
-        r = np.concatenate(res)
+                rj.append(f.LT @ ev.duv[-1])
+        r = np.concatenate(res) if len(res) > 1 else res[0]
 
         hv, hj = [], []
-        if self._amplitude:
-            a, b = _box_rows(ev.commands, ev.dcommands, cfg.u_min, cfg.u_max)
-            hv += a
-            hj += b
-        if cfg.du_min is not None or cfg.du_max is not None:
-            a, b = _box_rows(du, ddu, cfg.du_min, cfg.du_max)
-            hv += a
-            hj += b
-        if ev.turn_end is not None and cfg.u_min is not None and cfg.u_max is not None:
-            hv += [ev.turn_end - cfg.u_max[1], cfg.u_min[1] - ev.turn_end]
+        if f.amplitude is not None:
+            hv.append(_rows(cmd, f.amplitude))
             if jac:
-                hj += [ev.dturn_end, -ev.dturn_end]
+                hj.append(_row_jac(ev.dcommands))
+        if f.theta_limit is not None:
+            hv.append(np.concatenate((theta - f.theta_limit, -f.theta_limit - theta)))
+            if jac:
+                hj.append(np.concatenate((np.eye(n), -np.eye(n))))
+        if f.rate is not None:
+            hv.append(_rows(du, f.rate))
+            if jac:
+                hj.append(_row_jac(ddu))
+        if f.turn is not None and ev.turn_end is not None:
+            hv.append(np.concatenate((ev.turn_end - f.turn[1], f.turn[0] - ev.turn_end)))
+            if jac:
+                hj.append(np.concatenate((ev.dturn_end, -ev.dturn_end)))
 
         sv, sj = [], []
         proc = ev.uv_px + self.d  # predicted process image points (IMC)
-        if cfg.image_bounds is not None:
-            a, b = _box_rows(proc, ev.duv, cfg.image_bounds.lower, cfg.image_bounds.upper)
-            sv += a
-            sj += b
+        if f.image is not None:
+            sv.append(_rows(proc, f.image))
+            if jac:
+                sj.append(_row_jac(ev.duv))
         for area in cfg.forbidden:
             g, grad = area.clearance(proc)
             sv.append(-g)
@@ -142,13 +183,14 @@ class StepProblem:
                 sj.append(-np.einsum("ja,jan->jn", grad, ev.duv))
         if cfg.terminal_tol_px is not None:
             tol = np.full(2, cfg.terminal_tol_px)
-            a, b = _box_rows(err[-1:], None if ev.duv is None else ev.duv[-1:], -tol, tol)
-            sv += a
-            sj += b
+            sv.append(_rows(err[-1:], (-tol, tol)))
+            if jac:
+                sj.append(_row_jac(ev.duv[-1:]))
         g_hard = np.concatenate(hv) if hv else np.zeros(0)
         g_soft = np.concatenate(sv) if sv else np.zeros(0)
         if not jac:
             return Linearisation(float(r @ r), r, None, g_hard, None, g_soft, None, ev)
         G_hard = np.concatenate(hj) if hj else np.zeros((0, n))
         G_soft = np.concatenate(sj) if sj else np.zeros((0, n))
-        return Linearisation(float(r @ r), r, np.concatenate(rj), g_hard, G_hard, g_soft, G_soft, ev)
+        Jr = np.concatenate(rj) if len(rj) > 1 else rj[0]
+        return Linearisation(float(r @ r), r, Jr, g_hard, G_hard, g_soft, G_soft, ev)

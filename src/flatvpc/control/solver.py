@@ -27,7 +27,7 @@ from flatvpc.control.problem import Linearisation, StepProblem
 
 FloatArray = NDArray[np.float64]
 
-_INF = 1e30
+_INF = 1e30  # same as problem._BIG
 _EPS_SLACK = 1e-6
 _LM = 1e-9  # Levenberg-Marquardt floor on the Gauss-Newton Hessian (relative)
 
@@ -69,7 +69,7 @@ def _qp(lin: Linearisation, rho: float, soften_hard: bool) -> tuple[FloatArray, 
     n = lin.Jr.shape[1]
     H = np.zeros((n + 1, n + 1))
     JtJ = lin.Jr.T @ lin.Jr
-    H[:n, :n] = 2.0 * JtJ + (_LM * max(1.0, np.trace(JtJ) / n)) * np.eye(n)
+    H[:n, :n] = 2.0 * JtJ + (_LM * max(1.0, float(JtJ.trace()) / n)) * np.eye(n)
     H[n, n] = _EPS_SLACK
     f = np.zeros(n + 1)
     f[:n] = 2.0 * (lin.r @ lin.Jr)
@@ -105,9 +105,9 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
     status = SolveStatus.MAX_ITER
     it = 0
     for it in range(1, cfg.max_iter + 1):  # noqa: B007
-        x, _, flag, lam = _qp(lin, rho, soften_hard=False)
+        x, _, flag, lam = _qp(lin, rho, False)
         if flag != 1:
-            x, _, flag, lam = _qp(lin, 10.0 * rho, soften_hard=True)
+            x, _, flag, lam = _qp(lin, 10.0 * rho, True)
             if flag != 1:
                 status = SolveStatus.QP_FAILED if it == 1 else SolveStatus.STALLED
                 break
@@ -115,13 +115,10 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
         if lam.size > n + 1:
             mu = max(mu, 2.0 * float(np.abs(lam[n + 1:n + 1 + lin.g_hard.size]).max(initial=0.0)))
         small = float(np.abs(p).max(initial=0.0)) <= cfg.tol_step * (1.0 + float(np.abs(theta).max()))
-        m0 = _merit(lin, mu, rho)
-        if small:  # converged: the last (tiny) step is taken, values only
-            final = _safe_linearise(problem, theta + p, jacobian=False)
-            if final is not None:
-                theta, lin = theta + p, final
+        if small:  # converged: theta is within tol_step of the stationary point
             status = SolveStatus.CONVERGED
             break
+        m0 = _merit(lin, mu, rho)
         # full step first, with derivatives (reused by the next iteration when accepted)
         trial = _safe_linearise(problem, theta + p)
         alpha = 1.0

@@ -133,12 +133,18 @@ class VisualPredictiveController:
         return self._flat.context(z0, J @ (v0 * heading), 1.0 if v0 > 0 else -1.0,
                                   reference_model)
 
-    def _initial_guess(self) -> FloatArray:
+    def _initial_guess(self, target: FloatArray, ctx: FlatContext | None) -> FloatArray:
+        """The previous solution shifted by one sample; cold: hold the last command (NL) or
+        match the target's image velocity in one period (flat), away from v = 0."""
         Nc = self.config.Nc
         if self._theta is None:
             if self._nl is not None:
                 return self._nl.theta_of(np.tile(self._u_prev, (Nc, 1)))
-            return np.zeros(2 * Nc)
+            theta = np.zeros((Nc, 2))
+            if ctx is not None and target.shape[0] >= 2:
+                v_target = (target[1] - target[0]) / self.config.Te_s
+                theta[0] = (v_target - ctx.dz_base_pxps[0]) / self.config.Te_s
+            return theta.reshape(-1)
         t = self._theta.reshape(Nc, 2)
         return np.vstack((t[1:], t[-1:])).reshape(-1)
 
@@ -174,6 +180,7 @@ class VisualPredictiveController:
             self._d = y - y_m
         target = ref - self._d
 
+        ctx = None
         if self._nl is not None:
             x0 = self._x
             nl = self._nl
@@ -188,7 +195,7 @@ class VisualPredictiveController:
                 return flat.evaluate(ctx, theta, jacobian)
 
         problem = StepProblem(cfg, evaluate, target, self._d, self._u_prev, self._chol)
-        theta0 = self._initial_guess()
+        theta0 = self._initial_guess(target, ctx)
         outcome: SolveOutcome | None
         try:
             outcome = (solve_sqp(problem, theta0) if cfg.solver is SolverKind.SQP

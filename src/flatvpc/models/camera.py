@@ -30,7 +30,7 @@ MIN_DEPTH_M = 1e-9
 
 def _finite(name: str, value: ArrayLike) -> FloatArray:
     arr = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{name} must be finite, got {arr.tolist()}")
     return arr
 
@@ -108,7 +108,7 @@ class Intrinsics:
 def _first_false(ok: NDArray[np.bool_]) -> int | None:
     """Flat index of the first False entry of ``ok``, or None."""
     flat = np.reshape(ok, -1)
-    return None if bool(np.all(flat)) else int(np.argmin(flat))
+    return None if flat.all() else int(np.argmin(flat))
 
 
 def _check_rotation(R: FloatArray) -> None:

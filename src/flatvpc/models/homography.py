@@ -19,18 +19,28 @@ def homogeneous_image(M: FloatArray, p: ArrayLike) -> FloatArray:
     return p @ M[:, :2].T + M[:, 2]
 
 
+def _reciprocal(m3: FloatArray) -> FloatArray:
+    """1/m3, and NaN where m3 == 0 (a point at infinity), without a floating-point warning;
+    callers check m3 and report such points."""
+    if m3.all():
+        return 1.0 / m3
+    out = np.full(np.shape(m3), np.nan)
+    return np.reciprocal(m3, out=out, where=m3 != 0)
+
+
 def apply(M: FloatArray, p: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """Image of ``p`` (..., 2) under ``M``: ``(q (..., 2), m3 (...))``; m3 is the scale."""
     m = homogeneous_image(M, p)
-    with np.errstate(divide="ignore", invalid="ignore"):  # callers check m3 and report
-        return m[..., :2] / m[..., 2:3], m[..., 2]
+    m3 = m[..., 2]
+    return m[..., :2] * _reciprocal(m3)[..., None], m3
 
 
 def jacobian(M: FloatArray, p: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Image, scale and Jacobian ``J[i, a] = (M[i, a] - q_i M[2, a]) / m3`` (..., 2, 2)."""
-    q, m3 = apply(M, p)
-    with np.errstate(divide="ignore"):
-        inv = 1.0 / m3
+    m = homogeneous_image(M, p)
+    m3 = m[..., 2]
+    inv = _reciprocal(m3)
+    q = m[..., :2] * inv[..., None]
     J = (M[:2, :2] - q[..., :, None] * M[2, :2]) * inv[..., None, None]
     return q, m3, J
 
@@ -45,9 +55,30 @@ def derivatives(
     ``Hq[i, a, b] = -(J[i, b] M[2, a] + J[i, a] M[2, b]) / m3``.
     """
     q, m3, J = jacobian(M, p)
-    with np.errstate(divide="ignore"):
-        inv = 1.0 / m3
+    inv = _reciprocal(m3)
     row3 = M[2, :2]
     Hq = -(J[..., :, None, :] * row3[:, None] + J[..., :, :, None] * row3[None, :])
     Hq = Hq * inv[..., None, None, None]
     return q, m3, J, Hq
+
+
+def directional(M: FloatArray, p: ArrayLike, dp: ArrayLike
+                ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Image, scale, Jacobian, and the first two derivatives along ``dp`` at ``p``.
+
+    Returns ``(q, m3, J, J dp, N)`` with ``N[i, a] = Hq[i, a, b] dp_b
+    = -((J dp)_i M[2, a] + J[i, a] (M[2, :2] . dp)) / m3`` (..., 2, 2): the derivative of
+    ``J(p) dp`` with respect to ``p``. Cheaper than ``derivatives`` when only these
+    contractions are needed (the velocity of an image point and its sensitivity).
+    """
+    m = homogeneous_image(M, p)
+    m3 = m[..., 2]
+    inv = _reciprocal(m3)[..., None]
+    q = m[..., :2] * inv
+    dp = np.asarray(dp, dtype=float)
+    # J dp = (M[:2, :2] dp - q (M[2, :2] . dp)) / m3, written without forming J first
+    c = (dp @ M[2, :2])[..., None]
+    Jdp = (dp @ M[:2, :2].T - q * c) * inv
+    J = (M[:2, :2] - q[..., :, None] * M[2, :2]) * inv[..., None]
+    N = -(Jdp[..., :, None] * M[2, :2] + J * c[..., None]) * inv[..., None]
+    return q, m3, J, Jdp, N

@@ -6,6 +6,8 @@ State ``x = (x_m, y_m, theta_rad)`` (shape ``(..., 3)``), input ``u = (v_mps, w_
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -16,12 +18,15 @@ _SINC_SERIES_BELOW = 1e-3
 
 
 def sinc(a: ArrayLike) -> FloatArray:
-    """sin(a)/a, exact to machine precision near a = 0 (unnormalised, unlike ``np.sinc``)."""
+    """sin(a)/a (unnormalised, unlike ``np.sinc``); 1 at a = 0.
+
+    The quotient has no cancellation, so it is accurate to machine precision for any
+    nonzero ``a``, however small; only ``a == 0`` needs its limit.
+    """
     a = np.asarray(a, dtype=float)
-    small = np.abs(a) < _SINC_SERIES_BELOW
-    a2 = a * a
-    safe = np.where(small, 1.0, a)
-    return np.where(small, 1.0 - a2 / 6.0 + a2 * a2 / 120.0, np.sin(safe) / safe)
+    zero = a == 0.0
+    safe = np.where(zero, 1.0, a)
+    return np.where(zero, 1.0, np.sin(safe) / safe)
 
 
 def dsinc(a: ArrayLike) -> FloatArray:
@@ -51,6 +56,12 @@ def step_exact(x: ArrayLike, u: ArrayLike, Te_s: float) -> FloatArray:
     """
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
+    if x.shape == (3,) and u.shape == (2,):  # one posture: scalar maths is ~10x faster
+        v_, w_ = float(u[0]), float(u[1])
+        h = 0.5 * w_ * Te_s
+        c = v_ * Te_s * (math.sin(h) / h if h != 0.0 else 1.0)
+        ph = float(x[2]) + h
+        return np.array([x[0] + c * math.cos(ph), x[1] + c * math.sin(ph), x[2] + w_ * Te_s])
     v, w = u[..., 0], u[..., 1]
     half = 0.5 * w * Te_s
     chord = v * Te_s * sinc(half)

@@ -1,0 +1,1 @@
+"""Report layer: metrics, tables, benchmarks and figures."""

@@ -1,0 +1,2 @@
+"""Simulation layer: the process (true robot and camera), references, scenarios and the
+closed loop."""
