@@ -82,11 +82,12 @@ class ConvexPolygon:
         if V.ndim != 2 or V.shape[1] != 2 or V.shape[0] < 3 or not np.all(np.isfinite(V)):
             raise ValueError(f"a polygon needs >= 3 finite vertices (M, 2), got shape {V.shape}")
         edges = np.roll(V, -1, axis=0) - V
-        cross = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
-        if not (np.all(cross > 0) or np.all(cross < 0)):
+        nxt = np.roll(edges, -1, axis=0)
+        turn = edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0]
+        if not (np.all(turn > 0) or np.all(turn < 0)):
             raise ValueError("polygon vertices must describe a strictly convex polygon")
-        if cross[0] < 0:
-            V, edges = V[::-1].copy(), None
+        if turn[0] < 0:  # make it counter-clockwise
+            V = V[::-1].copy()
             edges = np.roll(V, -1, axis=0) - V
         normals = np.column_stack((edges[:, 1], -edges[:, 0]))  # outward for counter-clockwise
         normals /= np.linalg.norm(normals, axis=1, keepdims=True)

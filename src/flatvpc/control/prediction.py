@@ -191,7 +191,7 @@ class FlatPredictor:
         V = theta.reshape(self.Nc, 2)
         return ctx.z_base_px + self.Kp @ V, ctx.dz_base_pxps + self.Kv @ V
 
-    def _floor(self, z: FloatArray, dz: FloatArray, jacobian: bool):  # noqa: ANN202
+    def _floor(self, z: FloatArray, dz: FloatArray, jacobian: bool):
         """Floor points, velocities (and the homography's J and N) of the flat trajectory;
         ``ValueError`` if a predicted point is on or above the horizon."""
         q, m3, J, dp, N = homography.directional(self.camera.H_inv, z, dz)

@@ -104,7 +104,7 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
     n = theta.size
     status = SolveStatus.MAX_ITER
     it = 0
-    for it in range(1, cfg.max_iter + 1):  # noqa: B007
+    for it in range(1, cfg.max_iter + 1):
         x, _, flag, lam = _qp(lin, rho, False)
         if flag != 1:
             x, _, flag, lam = _qp(lin, 10.0 * rho, True)

@@ -185,13 +185,13 @@ class VisualPredictiveController:
             x0 = self._x
             nl = self._nl
 
-            def evaluate(theta: FloatArray, jacobian: bool):  # noqa: ANN202
+            def evaluate(theta: FloatArray, jacobian: bool):
                 return nl.evaluate(x0, theta, jacobian)
         else:
             ctx = self._flat_context(target)
             flat = self._flat
 
-            def evaluate(theta: FloatArray, jacobian: bool):  # noqa: ANN202
+            def evaluate(theta: FloatArray, jacobian: bool):
                 return flat.evaluate(ctx, theta, jacobian)
 
         problem = StepProblem(cfg, evaluate, target, self._d, self._u_prev, self._chol)

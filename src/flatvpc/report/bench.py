@@ -15,6 +15,7 @@ from flatvpc.control.config import (
     InputPenalty,
     InputTransform,
     PredictionModel,
+    SolverKind,
     VPCConfig,
 )
 from flatvpc.control.solver import SolveStatus
@@ -59,25 +60,34 @@ def bench_scene() -> tuple[Camera, np.ndarray, FloorCircleReference]:
     return camera, np.array([0.25, 0.35, 1.0]), reference
 
 
-def run_bench(steps: int = 300, horizons: tuple[tuple[int, int], ...] = HORIZONS) -> list[BenchRow]:
+#: The general NLP reference (the analogue of the paper's fmincon), at the paper's settings.
+REFERENCE_ROWS = (("flat-slsqp", PredictionModel.FLAT), ("nonlinear-slsqp", PredictionModel.NONLINEAR))
+
+
+def run_bench(steps: int = 300, horizons: tuple[tuple[int, int], ...] = HORIZONS,
+              reference_solver: bool = True) -> list[BenchRow]:
     camera, x0, reference = bench_scene()
     rows = []
-    for Np, Nc in horizons:
-        for label, model, transform in CONTROLLERS:
-            cfg = VPCConfig(Np=Np, Nc=Nc, Te_s=0.1, model=model, input_transform=transform,
-                            u_min=np.array([-0.5, -4.0]), u_max=np.array([0.5, 4.0]),
-                            image_bounds=ImageBounds.image(640, 480),
-                            R=R_DELTA_U if Nc > 1 else None, input_penalty=InputPenalty.DELTA_U)
-            # one short warm-up run so that first-call costs are not timed
-            run_closed_loop(VisualPredictiveController(cfg, camera, x0), camera, x0, reference, 5)
-            log = run_closed_loop(VisualPredictiveController(cfg, camera, x0), camera, x0,
-                                  reference, steps)
-            ms = log.solve_ms
-            nc = sum(r.solver_status is not SolveStatus.CONVERGED for r in log.results)
-            rows.append(BenchRow(label, Np, Nc, round(log.criterion_px, 3), float(ms.mean()),
-                                 float(np.median(ms)), float(np.percentile(ms, 95)),
-                                 float(ms.max()), steps, nc,
-                                 float(np.mean([r.iterations for r in log.results]))))
+    plan = [(Np, Nc, label, model, transform, SolverKind.SQP)
+            for Np, Nc in horizons for label, model, transform in CONTROLLERS]
+    if reference_solver:
+        plan += [(10, 1, label, model, InputTransform.NONE, SolverKind.SLSQP)
+                 for label, model in REFERENCE_ROWS]
+    for Np, Nc, label, model, transform, solver in plan:
+        cfg = VPCConfig(Np=Np, Nc=Nc, Te_s=0.1, model=model, input_transform=transform,
+                        u_min=np.array([-0.5, -4.0]), u_max=np.array([0.5, 4.0]),
+                        image_bounds=ImageBounds.image(640, 480), solver=solver,
+                        R=R_DELTA_U if Nc > 1 else None, input_penalty=InputPenalty.DELTA_U)
+        # one short warm-up run so that first-call costs are not timed
+        run_closed_loop(VisualPredictiveController(cfg, camera, x0), camera, x0, reference, 5)
+        log = run_closed_loop(VisualPredictiveController(cfg, camera, x0), camera, x0,
+                              reference, steps)
+        ms = log.solve_ms
+        nc = sum(r.solver_status is not SolveStatus.CONVERGED for r in log.results)
+        rows.append(BenchRow(label, Np, Nc, round(log.criterion_px, 3), float(ms.mean()),
+                             float(np.median(ms)), float(np.percentile(ms, 95)),
+                             float(ms.max()), steps, nc,
+                             float(np.mean([r.iterations for r in log.results]))))
     return rows
 
 
