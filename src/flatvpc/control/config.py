@@ -120,6 +120,11 @@ class VPCConfig:
     Constraints (each optional): ``u_min <= u_j <= u_max`` and
     ``du_min <= u_j - u_{j-1} <= du_max`` (eq. 7, ``u_{-1}`` the command applied at k-1),
     ``image_bounds`` (eq. 8) and ``forbidden`` areas on the predicted process point.
+
+    IMC disturbance over the horizon: ``d_k`` held constant (the paper, default), or with
+    ``disturbance_rate_gain = a`` extrapolated as ``d_k + j r_k`` with the rate
+    ``r_k = (1 - a) r_{k-1} + a (d_k - d_{k-1})`` (exponential smoothing): this removes the
+    tracking lag that a constant d leaves when the model's gain is wrong.
     """
 
     Np: int = 10
@@ -145,6 +150,7 @@ class VPCConfig:
     tol_feas: float = 1e-7
     soft_penalty: float = 1e4
     v_start_mps: float = 0.01
+    disturbance_rate_gain: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.Np, int | np.integer) or self.Np < 1:
@@ -190,6 +196,8 @@ class VPCConfig:
         for name in ("tol_step", "tol_feas", "soft_penalty", "v_start_mps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.disturbance_rate_gain is not None and not 0 < self.disturbance_rate_gain <= 1:
+            raise ValueError(f"disturbance_rate_gain must be in (0, 1], got {self.disturbance_rate_gain}")
         object.__setattr__(self, "forbidden", tuple(self.forbidden))
 
     @property

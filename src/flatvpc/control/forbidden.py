@@ -35,6 +35,10 @@ class Circle:
         if not (np.isfinite(self.radius_px) and self.radius_px > 0):
             raise ValueError(f"circle radius must be > 0 px, got {self.radius_px}")
 
+    def inflated(self, margin_px: float) -> Circle:
+        """The same area grown by ``margin_px`` (a safety margin for planning)."""
+        return Circle(self.center_px, self.radius_px + margin_px)
+
     def clearance(self, uv_px: FloatArray) -> tuple[FloatArray, FloatArray]:
         d = uv_px - self.center_px
         n = np.hypot(d[..., 0], d[..., 1])
@@ -58,6 +62,10 @@ class Ellipse:
         if np.any(axes <= 0):
             raise ValueError(f"ellipse semi-axes must be > 0 px, got {axes.tolist()}")
         object.__setattr__(self, "axes_px", axes)
+
+    def inflated(self, margin_px: float) -> Ellipse:
+        """The ellipse with both semi-axes grown by ``margin_px``."""
+        return Ellipse(self.center_px, self.axes_px + margin_px, self.angle_rad)
 
     def clearance(self, uv_px: FloatArray) -> tuple[FloatArray, FloatArray]:
         c, s = np.cos(self.angle_rad), np.sin(self.angle_rad)
@@ -94,6 +102,17 @@ class ConvexPolygon:
         object.__setattr__(self, "vertices_px", V)
         object.__setattr__(self, "_normals", normals)
         object.__setattr__(self, "_offsets", np.einsum("ij,ij->i", normals, V))
+
+    def inflated(self, margin_px: float) -> ConvexPolygon:
+        """The polygon with every face moved out by ``margin_px`` (corners stay sharp)."""
+        normals: FloatArray = self._normals  # type: ignore[attr-defined]
+        offsets = self._offsets + margin_px  # type: ignore[attr-defined]
+        n = len(normals)
+        verts = []
+        for i in range(n):  # vertex i joins faces i-1 and i
+            A = np.vstack((normals[i - 1], normals[i]))
+            verts.append(np.linalg.solve(A, [offsets[i - 1], offsets[i]]))
+        return ConvexPolygon(np.array(verts))
 
     def clearance(self, uv_px: FloatArray) -> tuple[FloatArray, FloatArray]:
         normals: FloatArray = self._normals  # type: ignore[attr-defined]

@@ -85,6 +85,8 @@ class VisualPredictiveController:
         self._x = x0
         self._u_prev = self._clip_amplitude(np.asarray(u_prev, dtype=float).reshape(2))
         self._d = np.zeros(2)
+        self._d_rate = np.zeros(2)
+        self._d_seen = False
         self._theta: FloatArray | None = None
         self._chol = StepProblem.factors(config)
         if config.model is PredictionModel.NONLINEAR:
@@ -177,8 +179,14 @@ class VisualPredictiveController:
         y = np.asarray(y_measured_px, dtype=float).reshape(2)
         valid = bool(np.all(np.isfinite(y)))
         if valid:
-            self._d = y - y_m
-        target = ref - self._d
+            d_new = y - y_m
+            if self._d_seen and cfg.disturbance_rate_gain is not None:
+                a = cfg.disturbance_rate_gain
+                self._d_rate = (1.0 - a) * self._d_rate + a * (d_new - self._d)
+            self._d, self._d_seen = d_new, True
+        # disturbance over the horizon: constant (the paper), or extrapolated at its rate
+        d_h = self._d + np.arange(1, cfg.Np + 1)[:, None] * self._d_rate
+        target = ref - d_h
 
         ctx = None
         if self._nl is not None:
@@ -194,7 +202,7 @@ class VisualPredictiveController:
             def evaluate(theta: FloatArray, jacobian: bool):
                 return flat.evaluate(ctx, theta, jacobian)
 
-        problem = StepProblem(cfg, evaluate, target, self._d, self._u_prev, self._chol)
+        problem = StepProblem(cfg, evaluate, target, d_h, self._u_prev, self._chol)
         theta0 = self._initial_guess(target, ctx)
         outcome: SolveOutcome | None
         try:
@@ -206,7 +214,7 @@ class VisualPredictiveController:
         if outcome is None or outcome.status is SolveStatus.QP_FAILED:
             u_raw = self._u_prev.copy()
             status, solver_status = StepStatus.SOLVER_FAILED, SolveStatus.QP_FAILED
-            pred = np.tile(y_m + self._d, (cfg.Np, 1))
+            pred = y_m + d_h
             cost, iters, viol, soft = float("nan"), 0 if outcome is None else outcome.iterations, \
                 float("nan"), float("nan")
             self._theta = None
@@ -215,7 +223,7 @@ class VisualPredictiveController:
             u_raw = lin.evaluation.commands[0]
             soft = lin.soft_violation
             viol = max(lin.hard_violation, soft)
-            pred = lin.evaluation.uv_px + self._d
+            pred = lin.evaluation.uv_px + d_h
             cost, iters, solver_status = lin.cost, outcome.iterations, outcome.status
             self._theta = outcome.theta
             if soft > max(cfg.tol_feas, 1e-6):

@@ -22,7 +22,7 @@ from flatvpc.control.solver import SolveStatus
 from flatvpc.control.vpc import VisualPredictiveController
 from flatvpc.models.camera import Camera, Intrinsics
 from flatvpc.sim.closed_loop import run_closed_loop
-from flatvpc.sim.references import FloorCircleReference
+from flatvpc.sim.references import ImageReference, floor_circle
 
 #: (label, prediction model, input transform)
 CONTROLLERS = (
@@ -51,12 +51,12 @@ class BenchRow:
     mean_iterations: float
 
 
-def bench_scene() -> tuple[Camera, np.ndarray, FloorCircleReference]:
+def bench_scene() -> tuple[Camera, np.ndarray, ImageReference]:
     """The benchmark's camera, start posture and reference (the image of a 0.3 m circle run
     at 0.15 m/s, started off the path and at rest)."""
     camera = Camera.from_look_at(Intrinsics(800.0, 800.0, 320.0, 240.0), [0.0, -1.2, 1.5],
                                  [0.0, 0.5])
-    reference = FloorCircleReference(camera, (0.0, 0.5), 0.3, 0.5)
+    reference = floor_circle(camera, (0.0, 0.5), 0.3, 0.15)
     return camera, np.array([0.25, 0.35, 1.0]), reference
 
 

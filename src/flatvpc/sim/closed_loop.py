@@ -1,4 +1,5 @@
-"""Closed loop at sample time Te: reference -> controller -> process -> measurement."""
+"""Closed loop at sample time Te: reference -> controller (internal model, assumed camera)
+-> process (true robot and camera) -> measurement."""
 
 from __future__ import annotations
 
@@ -9,8 +10,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flatvpc.control.vpc import StepResult, VisualPredictiveController
-from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera
+from flatvpc.sim.process import Process
 
 FloatArray = NDArray[np.float64]
 
@@ -22,16 +23,22 @@ class ClosedLoopLog:
     t_s: FloatArray  # (N,)
     reference_px: FloatArray  # (N, 2) image_d(k)
     process_px: FloatArray  # (N, 2) true image point of the process
-    measured_px: FloatArray  # (N, 2) what the controller got (noise, NaN)
+    measured_px: FloatArray  # (N, 2) what the controller got (noise, outliers, NaN)
     model_px: FloatArray  # (N, 2) internal model output y_m(k)
-    state_m_rad: FloatArray  # (N, 3) true posture
+    state_m_rad: FloatArray  # (N, 3) true posture at k
     u: FloatArray  # (N, 2) command sent over [k, k+1)
+    u_executed: FloatArray  # (N, 2) what the robot executed (actuator, delay)
     results: tuple[StepResult, ...]
 
     @property
     def error_px(self) -> FloatArray:
-        """|image_d(k) - y_p(k)| (N,)."""
+        """|image_d(k) - y_p(k)| (N,) on the true process image point."""
         return np.linalg.norm(self.reference_px - self.process_px, axis=1)
+
+    @property
+    def model_error_px(self) -> FloatArray:
+        """|image_d(k) - y_m(k)| (N,): how far the internal model is from the reference."""
+        return np.linalg.norm(self.reference_px - self.model_px, axis=1)
 
     @property
     def criterion_px(self) -> float:
@@ -43,26 +50,40 @@ class ClosedLoopLog:
         return np.array([r.solve_time_s for r in self.results]) * 1e3
 
 
-def run_closed_loop(controller: VisualPredictiveController, true_camera: Camera,
-                    x0_m_rad: ArrayLike, reference: Callable[[FloatArray], FloatArray],
-                    steps: int) -> ClosedLoopLog:
-    """Simulate ``steps`` samples; the process integrates eq. (1) exactly (ZOH commands)."""
+def run_closed_loop(controller: VisualPredictiveController, process: Process | Camera,
+                    x0_m_rad: ArrayLike | None, reference: Callable[[FloatArray], FloatArray],
+                    steps: int, rng: np.random.Generator | None = None,
+                    on_step: Callable[[int], None] | None = None) -> ClosedLoopLog:
+    """Simulate ``steps`` samples.
+
+    ``process`` is a ``Process`` (or, for a perfect bench, the true ``Camera`` with the start
+    posture ``x0_m_rad``). The process integrates eq. (1) exactly with the commands held
+    over each period; the controller is told the command the robot executed.
+    """
+    if isinstance(process, Camera):
+        process = Process(process, x0_m_rad, controller.config.Te_s)
+    rng = rng if rng is not None else np.random.default_rng(0)
     Te, Np = controller.config.Te_s, controller.config.Np
-    x = np.asarray(x0_m_rad, dtype=float).copy()
-    rows: dict[str, list] = {k: [] for k in ("ref", "proc", "meas", "model", "x", "u", "res")}
+    cols: dict[str, list] = {k: [] for k in ("ref", "proc", "meas", "model", "x", "u", "ue", "res")}
+    executed = None
     for k in range(steps):
         t = k * Te
-        y = true_camera.project(x[:2])
-        ref_h = reference(t + Te * np.arange(1, Np + 1))
-        res = controller.step(y, ref_h)
-        rows["ref"].append(reference(t))
-        rows["proc"].append(y)
-        rows["meas"].append(y)
-        rows["model"].append(res.model_uv_px)
-        rows["x"].append(x.copy())
-        rows["u"].append(res.u)
-        rows["res"].append(res)
-        x = unicycle.step_exact(x, res.u, Te)
-    return ClosedLoopLog(np.arange(steps) * Te, np.array(rows["ref"]), np.array(rows["proc"]),
-                         np.array(rows["meas"]), np.array(rows["model"]), np.array(rows["x"]),
-                         np.array(rows["u"]), tuple(rows["res"]))
+        y_true = process.image_px
+        y = process.measure(rng)
+        res = controller.step(y, reference(t + Te * np.arange(1, Np + 1)), executed)
+        cols["ref"].append(reference(t))
+        cols["proc"].append(y_true)
+        cols["meas"].append(y)
+        cols["model"].append(res.model_uv_px)
+        cols["x"].append(process.x.copy())
+        cols["u"].append(res.u)
+        cols["res"].append(res)
+        ue = process.advance(res.u)
+        cols["ue"].append(ue)
+        # the internal model follows what the robot executed when it differs (actuator model)
+        executed = ue if process.actuator is not None and process.delay_steps == 0 else None
+        if on_step is not None:
+            on_step(k)
+    return ClosedLoopLog(np.arange(steps) * Te, np.array(cols["ref"]), np.array(cols["proc"]),
+                         np.array(cols["meas"]), np.array(cols["model"]), np.array(cols["x"]),
+                         np.array(cols["u"]), np.array(cols["ue"]), tuple(cols["res"]))

@@ -1,32 +1,223 @@
-"""Reference trajectories in the image: ``image_d(t)`` as a callable of time (s) -> px."""
+"""Reference trajectories in the image: ``image_d(t)`` as a callable of time (s) -> px.
+
+Shapes are sampled densely, parametrised by arc length and run at constant speed (px/s
+in the image, or m/s on the floor for floor paths); a C2 cubic spline of time (periodic
+for closed shapes) gives the reference and its derivatives. ``check_trackable`` uses the
+flatness maps to find the (v, w) the reference needs.
+"""
 
 from __future__ import annotations
 
+import csv
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.interpolate import CubicSpline
 
+from flatvpc.models import flatness
 from flatvpc.models.camera import Camera
 
 FloatArray = NDArray[np.float64]
+_DENSE = 2000
 
 
 @dataclass(frozen=True, eq=False)
-class FloorCircleReference:
-    """The image of a floor circle run at constant angular rate (trackable by construction
-    when ``radius_m * |omega_radps|`` and ``|omega_radps|`` are within the robot's limits)."""
+class ImageReference:
+    """A reference trajectory in the image: a cubic spline of time.
 
-    camera: Camera
-    center_m: tuple[float, float]
-    radius_m: float
-    omega_radps: float
-    phase_rad: float = 0.0
+    Before ``t = 0`` the reference waits at its start; after the end it waits at its end,
+    or wraps around for a closed (periodic) path.
+    """
 
-    def floor_m(self, t_s: ArrayLike) -> FloatArray:
-        a = self.phase_rad + self.omega_radps * np.asarray(t_s, dtype=float)
-        return np.stack((self.center_m[0] + self.radius_m * np.cos(a),
-                         self.center_m[1] + self.radius_m * np.sin(a)), axis=-1)
+    spline: CubicSpline
+    duration_s: float
+    periodic: bool
+    name: str = "reference"
+
+    def _t(self, t_s: ArrayLike) -> FloatArray:
+        t = np.asarray(t_s, dtype=float)
+        if self.periodic:
+            return np.mod(t, self.duration_s)
+        return np.clip(t, 0.0, self.duration_s)
 
     def __call__(self, t_s: ArrayLike) -> FloatArray:
-        return self.camera.project(self.floor_m(t_s))
+        return self.spline(self._t(t_s))
+
+    def derivative(self, t_s: ArrayLike, order: int = 1) -> FloatArray:
+        """Time derivative of the reference (px/s, px/s^2); zero where it waits."""
+        t = np.asarray(t_s, dtype=float)
+        d = self.spline(self._t(t), order)
+        if not self.periodic:
+            d = np.where(((t < 0) | (t > self.duration_s))[..., None], 0.0, d)
+        return d
+
+
+def _from_polyline(points_px: FloatArray, speed_pxps: float, closed: bool,
+                   name: str) -> ImageReference:
+    if not speed_pxps > 0:
+        raise ValueError(f"reference speed must be > 0, got {speed_pxps}")
+    pts = np.asarray(points_px, dtype=float)
+    if closed and np.allclose(pts[0], pts[-1]):
+        pts = pts[:-1]
+    loop = np.vstack((pts, pts[:1])) if closed else pts
+    seg = np.linalg.norm(np.diff(loop, axis=0), axis=1)
+    keep = np.concatenate(([True], seg > 1e-12))
+    loop, seg = loop[keep], seg[seg > 1e-12]
+    s = np.concatenate(([0.0], np.cumsum(seg)))
+    if s[-1] <= 0:
+        raise ValueError("reference path has zero length")
+    t = s / speed_pxps
+    spline = CubicSpline(t, loop, bc_type="periodic" if closed else "natural", axis=0)
+    return ImageReference(spline, float(t[-1]), closed, name)
+
+
+def _angles(n: int = _DENSE) -> FloatArray:
+    return np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+
+
+def ellipse(center_px: ArrayLike, axes_px: ArrayLike, speed_pxps: float, angle_rad: float = 0.0,
+            start_rad: float = 0.0, clockwise: bool = False) -> ImageReference:
+    """Ellipse of semi-axes ``axes_px`` (a along the direction ``angle_rad`` from u)."""
+    c = np.asarray(center_px, float)
+    a, b = np.asarray(axes_px, float)
+    if a <= 0 or b <= 0:
+        raise ValueError(f"ellipse axes must be > 0 px, got {[a, b]}")
+    th = start_rad + (-1.0 if clockwise else 1.0) * _angles()
+    local = np.column_stack((a * np.cos(th), b * np.sin(th)))
+    ca, sa = np.cos(angle_rad), np.sin(angle_rad)
+    pts = c + local @ np.array([[ca, sa], [-sa, ca]])
+    return _from_polyline(pts, speed_pxps, True, "ellipse")
+
+
+def circle(center_px: ArrayLike, radius_px: float, speed_pxps: float, start_rad: float = 0.0,
+           clockwise: bool = False) -> ImageReference:
+    ref = ellipse(center_px, [radius_px, radius_px], speed_pxps, 0.0, start_rad, clockwise)
+    return ImageReference(ref.spline, ref.duration_s, True, "circle")
+
+
+def lemniscate(center_px: ArrayLike, half_width_px: float, speed_pxps: float,
+               angle_rad: float = 0.0) -> ImageReference:
+    """Figure eight (lemniscate of Gerono) of half-width ``half_width_px``."""
+    if half_width_px <= 0:
+        raise ValueError("lemniscate half-width must be > 0 px")
+    th = _angles()
+    local = half_width_px * np.column_stack((np.sin(th), np.sin(th) * np.cos(th)))
+    ca, sa = np.cos(angle_rad), np.sin(angle_rad)
+    pts = np.asarray(center_px, float) + local @ np.array([[ca, sa], [-sa, ca]])
+    return _from_polyline(pts, speed_pxps, True, "lemniscate")
+
+
+def line(start_px: ArrayLike, end_px: ArrayLike, speed_pxps: float) -> ImageReference:
+    pts = np.linspace(np.asarray(start_px, float), np.asarray(end_px, float), 50)
+    return _from_polyline(pts, speed_pxps, False, "line")
+
+
+def rounded_rectangle(center_px: ArrayLike, size_px: ArrayLike, corner_radius_px: float,
+                      speed_pxps: float) -> ImageReference:
+    """Axis-aligned rectangle of ``size_px`` (width, height) with rounded corners."""
+    w, h = np.asarray(size_px, float)
+    r = float(corner_radius_px)
+    if not (0 < r <= min(w, h) / 2):
+        raise ValueError(f"corner radius must be in (0, min(size)/2], got {r}")
+    c = np.asarray(center_px, float)
+    pts = []
+    corners = [(w / 2 - r, h / 2 - r, 0.0), (-w / 2 + r, h / 2 - r, np.pi / 2),
+               (-w / 2 + r, -h / 2 + r, np.pi), (w / 2 - r, -h / 2 + r, 1.5 * np.pi)]
+    for cx, cy, a0 in corners:
+        a = a0 + np.linspace(0.0, np.pi / 2, 100)
+        pts.append(np.column_stack((cx + r * np.cos(a), cy + r * np.sin(a))))
+    return _from_polyline(c + np.vstack(pts), speed_pxps, True, "rounded_rectangle")
+
+
+def floor_path(camera: Camera, waypoints_m: ArrayLike, speed_mps: float,
+               closed: bool = False) -> ImageReference:
+    """The image of a floor path through ``waypoints_m`` (K, 2), run at ``speed_mps`` on the
+    floor: a smooth spline through the waypoints, mapped by the camera."""
+    wp = np.asarray(waypoints_m, dtype=float)
+    if wp.ndim != 2 or wp.shape[1] != 2 or wp.shape[0] < 2:
+        raise ValueError(f"waypoints must have shape (K >= 2, 2), got {wp.shape}")
+    if not speed_mps > 0:
+        raise ValueError(f"floor speed must be > 0, got {speed_mps}")
+    loop = np.vstack((wp, wp[:1])) if closed else wp
+    s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(loop, axis=0), axis=1))))
+    path = CubicSpline(s, loop, bc_type="periodic" if closed else "natural", axis=0)
+    ss = np.linspace(0.0, s[-1], _DENSE, endpoint=not closed)
+    dense = path(ss)
+    # re-parametrise by true floor arc length, then time = s / speed
+    seg = np.linalg.norm(np.diff(np.vstack((dense, dense[:1])) if closed else dense, axis=0), axis=1)
+    length = np.concatenate(([0.0], np.cumsum(seg)))
+    pts = np.vstack((dense, dense[:1])) if closed else dense
+    t = length / speed_mps
+    uv = camera.project(pts)
+    spline = CubicSpline(t, uv, bc_type="periodic" if closed else "natural", axis=0)
+    return ImageReference(spline, float(t[-1]), closed, "floor_path")
+
+
+def floor_circle(camera: Camera, center_m: ArrayLike, radius_m: float, speed_mps: float,
+                 start_rad: float = 0.0) -> ImageReference:
+    """The image of a floor circle run at ``speed_mps``."""
+    th = start_rad + _angles(400)
+    c = np.asarray(center_m, float)
+    wp = np.column_stack((c[0] + radius_m * np.cos(th), c[1] + radius_m * np.sin(th)))
+    ref = floor_path(camera, wp, speed_mps, closed=True)
+    return ImageReference(ref.spline, ref.duration_s, True, "floor_circle")
+
+
+def from_csv(path: str | Path) -> ImageReference:
+    """Reference from a CSV file with columns t, u_px, v_px (header optional); its own time law."""
+    path = Path(path)
+    rows = []
+    with path.open(newline="") as fh:
+        for i, row in enumerate(csv.reader(fh)):
+            if not row or row[0].strip().startswith("#"):
+                continue
+            try:
+                rows.append([float(x) for x in row[:3]])
+            except ValueError:
+                if i == 0:
+                    continue  # header
+                raise ValueError(f"{path}: line {i + 1}: expected numbers t, u_px, v_px") from None
+    data = np.asarray(rows, dtype=float)
+    if data.ndim != 2 or data.shape[0] < 2 or data.shape[1] != 3:
+        raise ValueError(f"{path}: needs at least two rows of t, u_px, v_px")
+    t = data[:, 0] - data[0, 0]
+    if np.any(np.diff(t) <= 0):
+        raise ValueError(f"{path}: times must increase strictly")
+    return ImageReference(CubicSpline(t, data[:, 1:], bc_type="natural", axis=0), float(t[-1]),
+                          False, path.stem)
+
+
+@dataclass(frozen=True)
+class Trackability:
+    """What the reference needs from the robot, sampled at ``t_s``."""
+
+    t_s: FloatArray
+    v_mps: FloatArray
+    w_radps: FloatArray
+    first_infeasible_s: float | None
+
+    @property
+    def ok(self) -> bool:
+        return self.first_infeasible_s is None
+
+
+def check_trackable(reference: ImageReference, camera: Camera, v_max_mps: float,
+                    w_max_radps: float, t_end_s: float, dt_s: float = 0.02) -> Trackability:
+    """Speeds the reference needs (flatness maps eq. 16-17 on the reference's spline
+    derivatives); the first instant that exceeds ``|v| <= v_max`` or ``|w| <= w_max``.
+    Instants where the reference stands still (v = 0, w undefined) are skipped."""
+    t = np.arange(0.0, t_end_s + 1e-12, dt_s)
+    z = reference(t)
+    dz, ddz = reference.derivative(t, 1), reference.derivative(t, 2)
+    v = np.zeros(t.size)
+    w = np.zeros(t.size)
+    moving = np.linalg.norm(dz, axis=1) > 1e-9
+    if moving.any():
+        pt = flatness.inputs_from_flat(camera, z[moving], dz[moving], ddz[moving],
+                                       v_eps_mps=1e-12)
+        v[moving], w[moving] = pt.v_mps, pt.w_radps
+    bad = (np.abs(v) > v_max_mps * (1 + 1e-9)) | (np.abs(w) > w_max_radps * (1 + 1e-9))
+    first = float(t[np.argmax(bad)]) if bad.any() else None
+    return Trackability(t, v, w, first)

@@ -1,0 +1,280 @@
+"""Solvers of one control step: the Gauss-Newton SQP over DAQP against the exact solution of
+an unconstrained quadratic case and against scipy's SLSQP on sampled constrained instances."""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from flatvpc.control import ImageBounds, PredictionModel, SolveStatus, SolverKind, VisualPredictiveController, VPCConfig
+from flatvpc.control.config import FlatTail
+from flatvpc.control.prediction import FlatPredictor, NonlinearPredictor
+from flatvpc.control.problem import StepProblem
+from flatvpc.control.solver import SolveOutcome, solve_slsqp, solve_sqp
+from flatvpc.models.camera import Camera, Intrinsics
+from tests.control.common import TE, X0, circle_reference, typical_camera
+
+NP = 10
+CAM = typical_camera()
+
+
+def _flat_problem(cfg, camera, x, v0, target, u_prev):
+    pred = FlatPredictor(camera, cfg.Np, cfg.Nc, cfg.Te_s, cfg.flat_tail)
+    z0, J = camera.project_jacobian(x[:2])
+    ctx = pred.context(z0, J @ (v0 * np.array([np.cos(x[2]), np.sin(x[2])])), float(np.sign(v0)), target)
+    return StepProblem(cfg, lambda t, j: pred.evaluate(ctx, t, j), target, np.zeros(2),
+                       np.asarray(u_prev, float), StepProblem.factors(cfg))
+
+
+def _nl_problem(cfg, camera, x, target, u_prev):
+    pred = NonlinearPredictor(camera, cfg.Np, cfg.Nc, cfg.Te_s)
+    return StepProblem(cfg, lambda t, j: pred.evaluate(x, t, j), target, np.zeros(2),
+                       np.asarray(u_prev, float), StepProblem.factors(cfg))
+
+
+# --------------------------------------------------------------------------- (a) exact QP
+@pytest.mark.parametrize("Nc", [1, 2, 3])
+def test_unconstrained_flat_problem_is_solved_exactly(Nc):
+    """Flat model, HOLD tail, no bounds: the image prediction is affine in V, so the cost is
+    exactly quadratic and its minimiser solves the normal equations."""
+    cfg = VPCConfig(Np=NP, Nc=Nc, Te_s=TE, model=PredictionModel.FLAT, Q=[[2.0, 0.3], [0.3, 1.0]],
+                    Q_terminal=4.0 * np.eye(2), u_min=None, u_max=None, flat_tail=FlatTail.HOLD,
+                    tol_step=1e-10, max_iter=50)
+    target = circle_reference(CAM, 0, NP) + np.array([15.0, -10.0])
+    problem = _flat_problem(cfg, CAM, X0, 0.3, target, (0.3, 0.0))
+    n = 2 * Nc
+    lin0 = problem.linearise(np.zeros(n))
+    assert lin0.g_hard.size == 0 and lin0.g_soft.size == 0
+    # r is affine: r(theta) = r(0) + Jr theta at any theta
+    rng = np.random.default_rng(Nc)
+    for _ in range(3):
+        theta = rng.normal(0.0, 200.0, n)
+        assert np.allclose(problem.linearise(theta, jacobian=False).r, lin0.r + lin0.Jr @ theta,
+                           rtol=0, atol=1e-9 * (1 + np.abs(lin0.r).max()))
+    exact = np.linalg.lstsq(lin0.Jr, -lin0.r, rcond=None)[0]
+    out = solve_sqp(problem, np.zeros(n))
+    assert out.status is SolveStatus.CONVERGED
+    assert np.max(np.abs(out.theta - exact)) <= 1e-8 * np.max(np.abs(exact))
+    assert out.lin.cost == pytest.approx(float(np.sum((lin0.r + lin0.Jr @ exact) ** 2)), rel=1e-12)
+
+
+# --------------------------------------------------------------------------- (b) sampled instances
+N_PER_CASE = 35
+CASES = [(m, Nc) for m in PredictionModel for Nc in (1, 2, 3)]
+REL = 1e-4
+FEAS = 1e-6
+
+
+def _random_camera(rng) -> Camera:
+    """Like tests.strategies.cameras: any yaw and roll, 0.5-3 m high, looking at a floor
+    point up to 4 heights away."""
+    h = rng.uniform(0.5, 3.0)
+    yaw, roll = rng.uniform(-np.pi, np.pi, 2)
+    reach = rng.uniform(0.0, 4.0) * h
+    cx, cy = rng.uniform(-2.0, 2.0, 2)
+    f = rng.uniform(300.0, 1500.0)
+    intr = Intrinsics(f, f * rng.uniform(0.8, 1.25), rng.uniform(200.0, 440.0), rng.uniform(150.0, 330.0))
+    return Camera.from_look_at(intr, [cx, cy, h], [cx + reach * np.cos(yaw), cy + reach * np.sin(yaw)], roll)
+
+
+def _instance(rng, model, Nc):
+    """A robot seen by a random camera (near its optical axis, or anywhere in the image 40 px
+    from its borders at least), rolling at a random speed and heading, and a target that is the image of a floor
+    arc starting next to it (it may leave the image); actuator and image bounds."""
+    while True:
+        cam = _random_camera(rng)
+        w, h = cam.intrinsics.width_px, cam.intrinsics.height_px
+        if rng.uniform() < 0.5:  # near the optical axis, as tests.strategies.camera_and_state
+            centre = cam.back_project([cam.intrinsics.u0_px, cam.intrinsics.v0_px])
+            floor = centre + rng.uniform(-0.2, 0.2, 2) * cam.height_m
+        else:  # anywhere in the image
+            pixel = rng.uniform([40.0, 40.0], [w - 40.0, h - 40.0])
+            if cam.horizon_line @ [*pixel, 1.0] <= 0:
+                continue
+            floor = cam.back_project(pixel)
+        x = np.array([*floor, rng.uniform(-np.pi, np.pi)])
+        v0 = rng.uniform(0.05, 0.4) * rng.choice([-1.0, 1.0])
+        w0 = rng.uniform(-1.0, 1.0)
+        start = x[:2] + rng.uniform(-0.03, 0.03, 2)
+        heading = x[2] + (0.0 if v0 > 0 else np.pi) + rng.uniform(-0.5, 0.5)
+        speed, rate = abs(v0) * rng.uniform(0.6, 1.5), rng.uniform(-1.0, 1.0)
+        a = heading + rate * (1 + np.arange(NP)) * TE
+        arc = start + speed / rate * np.column_stack((np.sin(a) - np.sin(heading), np.cos(heading) - np.cos(a)))
+        if cam.sees(x[:2]) and np.linalg.norm(x[:2] - cam.center_m[:2]) < 5 * cam.height_m \
+                and np.all(cam.depth_m(arc) > 0.2):
+            break
+    target = cam.project(arc)
+    bounds = ImageBounds.image(cam.intrinsics.width_px, cam.intrinsics.height_px)
+
+    def build(scale):
+        cfg = VPCConfig(Np=NP, Nc=Nc, Te_s=TE, model=model, Q=scale * np.eye(2), image_bounds=bounds,
+                        tol_step=1e-10, max_iter=100)
+        if model is PredictionModel.NONLINEAR:
+            return _nl_problem(cfg, cam, x, target, (v0, w0))
+        return _flat_problem(cfg, cam, x, v0, target, (v0, w0))
+
+    theta0 = np.tile([v0, w0], Nc) if model is PredictionModel.NONLINEAR else np.zeros(2 * Nc)
+    return build, theta0
+
+
+@dataclass
+class Record:
+    model: PredictionModel
+    Nc: int
+    index: int
+    sqp: SolveOutcome
+    slsqp_cost: float | None  # None when SLSQP raised
+    polish_cost: float | None = None  # SLSQP restarted from the SQP solution, when SQP is worse
+
+    @property
+    def rel(self) -> float:
+        return (self.sqp.lin.cost - self.slsqp_cost) / max(self.slsqp_cost, 1e-12)
+
+    @property
+    def feasible(self) -> bool:
+        return self.sqp.lin.hard_violation <= FEAS and self.sqp.lin.soft_violation <= FEAS
+
+    @property
+    def no_worse(self) -> bool:
+        return self.sqp.lin.cost <= self.slsqp_cost * (1 + REL) + 1e-9
+
+    @property
+    def local_minimum(self) -> bool:
+        """SLSQP restarted from the SQP solution does not improve it: another local minimum."""
+        return self.polish_cost is not None and self.sqp.lin.cost <= self.polish_cost * (1 + REL) + 1e-9
+
+    @property
+    def acceptable(self) -> bool:
+        return self.feasible and (self.no_worse or self.local_minimum)
+
+
+@pytest.fixture(scope="module")
+def sampled():
+    """SQP (tol_step 1e-10, 100 iterations) and SLSQP from the same initial guess on
+    N_PER_CASE instances per (model, Nc). SLSQP is given the same problem with Q divided by
+    the initial cost (same minimisers): on costs of order 1e4 px^2 and more it can stop at its
+    initial guess (see test_slsqp_leaves_a_non_stationary_initial_guess)."""
+    records = []
+    for case, (model, Nc) in enumerate(CASES):
+        rng = np.random.default_rng([2024, case])
+        for i in range(N_PER_CASE):
+            build, theta0 = _instance(rng, model, Nc)
+            problem = build(1.0)
+            sqp = solve_sqp(problem, theta0)
+            c0 = problem.linearise(theta0, jacobian=False).cost
+            scaled = build(1.0 / max(c0, 1.0))
+            try:
+                ref = solve_slsqp(scaled, theta0, maxiter=200)
+            except ValueError:
+                records.append(Record(model, Nc, i, sqp, None))
+                continue
+            rec = Record(model, Nc, i, sqp, problem.linearise(ref.theta).cost)
+            if not rec.no_worse:
+                try:
+                    rec.polish_cost = problem.linearise(solve_slsqp(scaled, sqp.theta, maxiter=200).theta).cost
+                except ValueError:
+                    pass
+            records.append(rec)
+    return records
+
+
+def _summary(records):
+    return Counter((r.model.value, r.Nc, r.sqp.status.value, "agree" if abs(r.rel) <= REL else
+                    ("sqp better" if r.rel < 0 else "sqp worse")) for r in records)
+
+
+def test_sample_is_large_and_exercises_the_constraints(sampled):
+    compared = [r for r in sampled if r.slsqp_cost is not None]
+    assert len(sampled) == len(CASES) * N_PER_CASE
+    assert len(compared) >= 200
+    # the actuator bounds (or, for Flat-MPC, the arc-end turn rate) and the image bounds bind
+    active_hard = sum(r.sqp.lin.g_hard.max() > -1e-6 for r in compared)
+    active_soft = sum(r.sqp.lin.g_soft.max() > -1e-3 for r in compared)
+    assert active_hard >= 20 and active_soft >= 5, (active_hard, active_soft)
+
+
+def _bad(recs):
+    return [(r.model.value, r.Nc, r.index, r.sqp.status.value, round(r.rel, 4), r.sqp.lin.hard_violation,
+             r.sqp.lin.soft_violation) for r in recs if not r.acceptable]
+
+
+def test_nonlinear_sqp_is_feasible_and_as_good_as_slsqp(sampled):
+    """Hard and soft constraints within 1e-6, and the cost no more than 1e-4 above SLSQP's
+    unless SLSQP restarted from the SQP solution cannot improve it (another local minimum)."""
+    recs = [r for r in sampled if r.model is PredictionModel.NONLINEAR and r.slsqp_cost is not None]
+    assert len(recs) >= 100
+    assert _bad(recs) == []
+    # two-sided agreement: the others are minima where SLSQP ends higher (4 of 105 when written)
+    agree = sum(abs(r.rel) <= REL for r in recs)
+    assert agree >= 0.93 * len(recs), _summary(recs)
+
+
+def test_flat_sqp_with_the_papers_horizon_is_feasible_and_as_good_as_slsqp(sampled):
+    """Nc = 1, the paper's choice."""
+    recs = [r for r in sampled if r.model is PredictionModel.FLAT and r.Nc == 1 and r.slsqp_cost is not None]
+    assert len(recs) >= 30
+    assert _bad(recs) == []
+
+
+def test_converged_flag_means_feasible_and_as_good_as_slsqp(sampled):
+    recs = [r for r in sampled if r.sqp.status is SolveStatus.CONVERGED and r.slsqp_cost is not None]
+    assert len(recs) >= 60
+    assert _bad(recs) == []
+
+
+def test_sqp_and_slsqp_agree_two_sided_on_most_instances(sampled):
+    recs = [r for r in sampled if r.slsqp_cost is not None]
+    agree = sum(abs(r.rel) <= REL for r in recs)
+    assert agree >= 0.9 * len(recs), _summary(recs)
+
+
+@pytest.mark.xfail(strict=True, reason="defect: for Flat-MPC with Nc >= 2 the SQP stops (STALLED, or "
+                   "MAX_ITER with hard constraints violated by up to ~1e-4) at points that are not "
+                   "local minima, up to several times the SLSQP cost, on a few % of the instances")
+def test_flat_sqp_with_longer_horizons_is_feasible_and_as_good_as_slsqp(sampled):
+    recs = [r for r in sampled if r.model is PredictionModel.FLAT and r.Nc > 1 and r.slsqp_cost is not None]
+    assert len(recs) >= 60
+    assert _bad(recs) == []
+
+
+@pytest.mark.xfail(strict=True, reason="defect: solve_slsqp lets the ValueError of a trial point whose "
+                   "flat prediction crosses the horizon escape (solve_sqp backtracks instead)")
+def test_slsqp_survives_trial_points_without_a_prediction(sampled):
+    raised = [(r.model.value, r.Nc, r.index) for r in sampled if r.slsqp_cost is None]
+    assert raised == []
+
+
+# --------------------------------------------------------------------------- SLSQP on raw costs
+def _far_target_problem():
+    """Typical camera, robot at rest at X0, NL-MPC Nc = 1, target 20 px off the circle: the
+    cost at theta = 0 is ~3.8e4 px^2 and its gradient ~1e5."""
+    cfg = VPCConfig(Np=NP, Nc=1, Te_s=TE, model=PredictionModel.NONLINEAR)
+    return _nl_problem(cfg, CAM, X0, circle_reference(CAM, 0, NP) + np.array([20.0, 0.0]), (0.0, 0.0))
+
+
+def test_sqp_leaves_the_initial_guess_on_a_far_target():
+    out = solve_sqp(_far_target_problem(), np.zeros(2))
+    assert out.status is SolveStatus.CONVERGED
+    assert out.lin.cost < 0.2 * _far_target_problem().linearise(np.zeros(2)).cost
+    assert np.linalg.norm(out.theta) > 0.3
+
+
+@pytest.mark.xfail(strict=True, reason="defect: scipy SLSQP (1.17) stops at once on this unnormalised "
+                   "cost (gradient ~1e5): solve_slsqp returns theta0 and reports CONVERGED")
+def test_slsqp_leaves_a_non_stationary_initial_guess():
+    problem = _far_target_problem()
+    out = solve_slsqp(problem, np.zeros(2))
+    best = solve_sqp(problem, np.zeros(2)).lin.cost
+    assert out.lin.cost <= best * (1 + REL)
+
+
+@pytest.mark.xfail(strict=True, reason="defect: same as above through the controller: SolverKind.SLSQP "
+                   "returns u = (0, 0) with status OK from rest")
+def test_slsqp_controller_moves_from_rest_towards_a_far_target():
+    ctrl = VisualPredictiveController(VPCConfig(model=PredictionModel.NONLINEAR, solver=SolverKind.SLSQP),
+                                      CAM, X0)
+    res = ctrl.step(CAM.project(X0[:2]), circle_reference(CAM, 0, NP) + np.array([20.0, 0.0]))
+    assert np.linalg.norm(res.u) > 0.1

@@ -1,0 +1,303 @@
+"""The visual predictive controller in closed loop (IMC, Fig. 4): constraints, tracking,
+infeasibility and recovery, start from rest, warm start, validation, invalid measurements,
+and the tanh input transform (eq. 21)."""
+
+import numpy as np
+import pytest
+
+from flatvpc.control import (
+    Circle,
+    ConvexPolygon,
+    Ellipse,
+    ImageBounds,
+    InputTransform,
+    PredictionModel,
+    StepStatus,
+    VisualPredictiveController,
+    VPCConfig,
+)
+from flatvpc.models import unicycle
+from flatvpc.models.camera import Camera
+from tests.control.common import TE, X0, circle_floor, circle_reference, closed_loop, typical_camera
+
+CAM = typical_camera()
+Y0 = CAM.project(X0[:2])
+V_MAX, W_MAX = 0.5, 4.0
+MODELS = list(PredictionModel)
+#: A penalty on the visibility slack above the constraints' multipliers in these runs (the
+#: default 1e4 is not: see test_default_soft_penalty_keeps_a_feasible_image_bound).
+RHO = 1e6
+
+
+def _assert_commands_bounded(log):
+    u = log.u
+    assert np.all(np.isfinite(u))
+    assert np.all(np.abs(u[:, 0]) <= V_MAX) and np.all(np.abs(u[:, 1]) <= W_MAX)  # no tolerance
+
+
+def _statuses(log):
+    return "".join({StepStatus.OK: "o", StepStatus.INFEASIBLE: "i", StepStatus.NOT_CONVERGED: "n",
+                    StepStatus.SOLVER_FAILED: "s", StepStatus.INVALID_MEASUREMENT: "m"}[r.status]
+                   for r in log.results)
+
+
+# --------------------------------------------------------------------------- constraints
+@pytest.mark.parametrize("model", MODELS)
+def test_amplitude_bounds_hold_exactly_and_bind(model):
+    """A reference at 0.6 m/s (the circle at 2 rad/s) saturates the speed."""
+    log = closed_loop(VPCConfig(model=model), 100, rate_radps=2.0)
+    _assert_commands_bounded(log)
+    assert np.abs(log.u[:, 0]).max() == V_MAX
+    if model is PredictionModel.FLAT:  # the first arcs turn as fast as allowed
+        assert np.abs(log.u[:, 1]).max() == W_MAX
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_rate_bounds_hold_exactly_and_bind(model):
+    du_min, du_max = np.array([-0.02, -0.3]), np.array([0.02, 0.3])
+    log = closed_loop(VPCConfig(model=model, du_min=du_min, du_max=du_max), 150)
+    _assert_commands_bounded(log)
+    prev = np.vstack(([0.0, 0.0], log.u[:-1]))  # the controller starts from u_prev = (0, 0)
+    assert np.all(log.u <= prev + du_max) and np.all(log.u >= prev + du_min)  # no tolerance
+    du = np.abs(log.u - prev)
+    assert np.any(du[:, 0] >= 0.02 - 1e-12) and np.any(du[:, 1] >= 0.3 - 1e-12)
+    # and it still tracks the circle in the end
+    assert np.linalg.norm(log.y[-30:] - log.ref_now[-30:], axis=1).max() < 1.0
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_image_bounds_hold_on_the_prediction_and_bind(model):
+    """u >= 250 px cuts the left of the reference circle (its image spans u = 214..426)."""
+    bounds = ImageBounds(250.0, 0.0, 640.0, 480.0)
+    log = closed_loop(VPCConfig(model=model, image_bounds=bounds, soft_penalty=RHO), 150)
+    _assert_commands_bounded(log)
+    pred = np.array([r.predicted_uv_px for r in log.results])
+    assert pred[..., 0].min() >= 250.0 - 1e-3
+    assert log.y[:, 0].min() >= 250.0 - 1e-3  # the process too (exact model here)
+    assert pred[..., 0].min() <= 250.0 + 1e-2  # active
+    assert log.ref_now[:, 0].min() < 240.0  # the reference does leave the bounds
+    assert "i" not in _statuses(log)
+
+
+def _area(kind):
+    c = CAM.project(circle_floor(np.array([2.5 / 0.5]))[0])  # on the reference, reached at t = 5 s
+    if kind == "circle":
+        return Circle(c, 15.0)
+    if kind == "ellipse":
+        return Ellipse(c, [25.0, 10.0], 0.7)
+    return ConvexPolygon(c + np.array([[-15.0, -12.0], [14.0, -10.0], [12.0, 13.0], [-13.0, 9.0]]))
+
+
+@pytest.mark.parametrize("model", MODELS)
+@pytest.mark.parametrize("kind", ["circle", "ellipse", "polygon"])
+def test_forbidden_area_holds_on_the_prediction_and_binds(model, kind):
+    area = _area(kind)
+    log = closed_loop(VPCConfig(model=model, forbidden=(area,), soft_penalty=RHO), 100)
+    _assert_commands_bounded(log)
+    clear_pred = np.array([area.clearance(r.predicted_uv_px)[0] for r in log.results])
+    assert clear_pred.min() >= -1e-3
+    assert area.clearance(log.y)[0].min() >= -1e-3
+    assert clear_pred.min() <= 0.5  # the robot skirts the area
+    assert area.clearance(log.ref_now)[0].min() < -5.0  # the reference crosses it
+
+
+@pytest.mark.xfail(strict=True, reason="defect: the default soft_penalty (1e4 px^2/px) is below the "
+                   "multiplier of the image bound: NL-MPC crosses a feasible bound by 0.18 px and "
+                   "reports INFEASIBLE for 17 steps (exact with soft_penalty=1e5)")
+def test_default_soft_penalty_keeps_a_feasible_image_bound():
+    bounds = ImageBounds(250.0, 0.0, 640.0, 480.0)
+    log = closed_loop(VPCConfig(model=PredictionModel.NONLINEAR, image_bounds=bounds), 80)
+    assert log.y[:, 0].min() >= 250.0 - 1e-3 and "i" not in _statuses(log)
+
+
+@pytest.mark.xfail(strict=True, reason="defect: the default soft_penalty lets Flat-MPC and NL-MPC "
+                   "enter a forbidden ellipse by 1.7 px although avoiding it is feasible")
+@pytest.mark.parametrize("model", MODELS)
+def test_default_soft_penalty_keeps_out_of_a_forbidden_ellipse(model):
+    area = _area("ellipse")
+    log = closed_loop(VPCConfig(model=model, forbidden=(area,)), 100)
+    assert area.clearance(log.y)[0].min() >= -1e-3
+
+
+# --------------------------------------------------------------------------- tracking
+def test_nl_and_flat_mpc_track_the_circle_alike():
+    """The paper's criterion sqrt(sum |error|^2) over 15 s, from the same initial posture."""
+    nl = closed_loop(VPCConfig(model=PredictionModel.NONLINEAR), 150)
+    flat = closed_loop(VPCConfig(model=PredictionModel.FLAT), 150)
+    a, b = nl.criterion_px, flat.criterion_px
+    assert abs(a - b) <= 0.2 * min(a, b), (a, b)
+    for log in (nl, flat):
+        _assert_commands_bounded(log)
+        assert set(_statuses(log)) == {"o"}
+        assert np.linalg.norm(log.y[-50:] - log.ref_now[-50:], axis=1).max() < 0.5
+        # the transient: it starts ~17 px away
+        assert np.linalg.norm(log.y[0] - log.ref_now[0]) > 10
+
+
+# --------------------------------------------------------------------------- infeasibility
+@pytest.mark.parametrize("model", MODELS)
+@pytest.mark.parametrize("kind", ["image", "forbidden"])
+def test_infeasible_start_is_flagged_bounded_and_recovers(model, kind):
+    if kind == "image":  # the start point (u = 413 px) lies 13 px outside u <= 400
+        cfg = VPCConfig(model=model, image_bounds=ImageBounds(0.0, 0.0, 400.0, 480.0))
+
+        def clearance(uv):
+            return 400.0 - uv[..., 0]
+    else:  # a forbidden disc centred on the start point
+        area = Circle(Y0, 30.0)
+        cfg = VPCConfig(model=model, forbidden=(area,))
+
+        def clearance(uv):
+            return area.clearance(uv)[0]
+    log = closed_loop(cfg, 60)
+    _assert_commands_bounded(log)
+    st = _statuses(log)
+    assert st[0] == "i"
+    assert log.results[0].soft_violation_px > 1.0
+    # it gets out within a second and is never flagged again
+    first_ok = st.index("o")
+    assert first_ok <= 10
+    assert set(st[first_ok:]) == {"o"}, st
+    assert clearance(log.y[first_ok + 1:]).min() >= -1e-3
+    assert clearance(log.y[0]) < -10.0
+
+
+@pytest.mark.xfail(strict=True, reason="defect: with the robot stopped on the edge of a forbidden "
+                   "area (w has no effect at v = 0, J'J singular up to the 1e-9 floor) DAQP fails "
+                   "(exit -4/-2): SOLVER_FAILED and the previous command is repeated for 3 steps")
+def test_robot_stopped_on_the_edge_of_a_forbidden_area_keeps_getting_solutions():
+    log = closed_loop(VPCConfig(model=PredictionModel.NONLINEAR, forbidden=(Circle(Y0, 30.0),),
+                                soft_penalty=RHO), 10)
+    assert "s" not in _statuses(log)
+
+
+# --------------------------------------------------------------------------- start, warm start
+def test_flat_mpc_starts_from_rest():
+    log = closed_loop(VPCConfig(model=PredictionModel.FLAT), 20, u_prev=(0.0, 0.0))
+    _assert_commands_bounded(log)
+    assert abs(log.u[0, 0]) > 0.005  # it moves at once
+    assert np.linalg.norm(log.x[-1, :2] - X0[:2]) > 0.1  # 2 s later it has gone 10 cm at least
+    assert np.all([np.all(np.isfinite(r.predicted_uv_px)) for r in log.results])
+    # towards the reference
+    assert np.linalg.norm(log.y[-1] - log.ref_now[-1]) < np.linalg.norm(log.y[0] - log.ref_now[0])
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_warm_start_needs_fewer_iterations(model):
+    log = closed_loop(VPCConfig(model=model), 10)
+    it = [r.iterations for r in log.results]
+    assert it[1] <= it[0], it
+    assert max(it[2:]) <= it[0], it
+
+
+# --------------------------------------------------------------------------- validation
+@pytest.mark.parametrize("kwargs", [
+    dict(Np=3, Nc=4),
+    dict(Np=0, Nc=1),
+    dict(Np=-2),
+    dict(Np=10, Nc=0),
+    dict(Q=[[1.0, 2.0], [2.0, 1.0]]),  # symmetric, indefinite
+    dict(Q=[[1.0, 0.0], [0.0, 0.0]]),  # semi-definite
+    dict(Q=[[1.0, 0.5], [0.0, 1.0]]),  # not symmetric
+    dict(R=-np.eye(2)),
+    dict(u_min=(0.1, -4.0), u_max=(0.0, 4.0)),
+    dict(u_min=(-0.5, 5.0), u_max=(0.5, 4.0)),
+    dict(Te_s=0.0),
+    dict(input_transform=InputTransform.TANH, model=PredictionModel.FLAT),
+])
+def test_degenerate_configurations_are_rejected(kwargs):
+    with pytest.raises(ValueError):
+        VPCConfig(**kwargs)
+
+
+def test_short_or_bad_references_are_rejected():
+    ctrl = VisualPredictiveController(VPCConfig(Np=10), CAM, X0)
+    with pytest.raises(ValueError):
+        ctrl.step(Y0, circle_reference(CAM, 0, 9))
+    bad = circle_reference(CAM, 0, 10)
+    bad[3, 0] = np.nan
+    with pytest.raises(ValueError):
+        ctrl.step(Y0, bad)
+    with pytest.raises(ValueError):
+        ctrl.step(Y0, circle_reference(CAM, 0, 10)[:, :1])
+    # nothing was consumed by the rejected calls: the model has not moved
+    assert np.array_equal(ctrl.model_state, X0)
+    # a longer reference is fine (only its first Np rows are used)
+    assert np.all(np.isfinite(ctrl.step(Y0, circle_reference(CAM, 0, 25)).u))
+
+
+def test_posture_behind_the_camera_is_rejected():
+    with pytest.raises(ValueError):
+        VisualPredictiveController(VPCConfig(), CAM, [0.0, -5.0, 0.0])
+    with pytest.raises(ValueError):
+        VisualPredictiveController(VPCConfig(), CAM, [0.0, np.nan, 0.0])
+
+
+# --------------------------------------------------------------------------- measurements
+@pytest.mark.parametrize("model", MODELS)
+def test_nan_measurement_keeps_the_disturbance_and_runs_the_model(model):
+    """Model camera 5 % off (so the IMC disturbance d is not zero); one lost detection."""
+    model_cam = CAM.with_intrinsics(CAM.intrinsics.scaled(1.05))
+    ctrl = VisualPredictiveController(VPCConfig(model=model), model_cam, X0)
+    x = X0.copy()
+    for k in range(20):
+        res = ctrl.step(CAM.project(x[:2]), circle_reference(CAM, k, 10))
+        x = unicycle.step_exact(x, res.u, TE)
+    d_before, xm_before = res.disturbance_px, ctrl.model_state
+    assert np.linalg.norm(d_before) > 1.0
+    lost = ctrl.step([np.nan, np.nan], circle_reference(CAM, 20, 10))
+    assert lost.status is StepStatus.INVALID_MEASUREMENT and not lost.measurement_valid
+    assert np.all(np.isfinite(lost.u)) and abs(lost.u[0]) <= V_MAX and abs(lost.u[1]) <= W_MAX
+    assert np.array_equal(lost.disturbance_px, d_before)
+    assert np.allclose(ctrl.model_state, unicycle.step_exact(xm_before, lost.u, TE), rtol=0, atol=1e-15)
+    assert np.allclose(lost.model_uv_px, model_cam.project(xm_before[:2]), atol=1e-9)
+    x = unicycle.step_exact(x, lost.u, TE)
+    back = ctrl.step(CAM.project(x[:2]), circle_reference(CAM, 21, 10))
+    assert back.status is StepStatus.OK and back.measurement_valid
+    assert np.allclose(back.disturbance_px, CAM.project(x[:2]) - back.model_uv_px, atol=1e-9)
+    # a half-NaN measurement is invalid too
+    half = ctrl.step([float(CAM.project(x[:2])[0]), np.nan], circle_reference(CAM, 22, 10))
+    assert half.status is StepStatus.INVALID_MEASUREMENT
+
+
+def test_applied_command_advances_the_internal_model():
+    ctrl = VisualPredictiveController(VPCConfig(model=PredictionModel.NONLINEAR), CAM, X0)
+    first = ctrl.step(Y0, circle_reference(CAM, 0, 10))
+    applied = 0.5 * first.u
+    ctrl.step(CAM.project(unicycle.step_exact(X0, applied, TE)[:2]), circle_reference(CAM, 1, 10),
+              u_applied_prev=applied)
+    # the model went X0 -> (applied) -> (second command)
+    x1 = unicycle.step_exact(X0, applied, TE)
+    assert np.allclose(ctrl.model_state, unicycle.step_exact(x1, ctrl.last_command, TE), atol=1e-15)
+
+
+@pytest.mark.xfail(strict=True, reason="defect: u_applied_prev on the first step raises AttributeError "
+                   "('_x_prev' is only set by a previous step)")
+def test_applied_command_on_the_first_step_is_handled():
+    ctrl = VisualPredictiveController(VPCConfig(), CAM, X0)
+    try:
+        res = ctrl.step(Y0, circle_reference(CAM, 0, 10), u_applied_prev=(0.1, 0.0))
+    except ValueError:
+        return
+    assert np.all(np.isfinite(res.u))
+
+
+# --------------------------------------------------------------------------- tanh transform
+def test_tanh_transform_keeps_commands_strictly_inside_and_tracks():
+    cfg = VPCConfig(model=PredictionModel.NONLINEAR, input_transform=InputTransform.TANH)
+    fast = closed_loop(cfg, 60, rate_radps=2.0)  # the speed bound would bind here
+    assert np.all(np.isfinite(fast.u))
+    assert np.all(np.abs(fast.u[:, 0]) < V_MAX) and np.all(np.abs(fast.u[:, 1]) < W_MAX)
+    assert np.abs(fast.u[:, 0]).max() > 0.49  # pushed against the bound, not beyond
+    log = closed_loop(cfg, 150)
+    plain = closed_loop(VPCConfig(model=PredictionModel.NONLINEAR), 150)
+    assert np.all(np.abs(log.u[:, 0]) < V_MAX) and np.all(np.abs(log.u[:, 1]) < W_MAX)
+    assert np.linalg.norm(log.y[-50:] - log.ref_now[-50:], axis=1).max() < 0.5
+    assert abs(log.criterion_px - plain.criterion_px) <= 0.2 * plain.criterion_px
+
+
+def test_controller_camera_must_see_the_robot():
+    """A camera the robot is behind cannot be used for the internal model."""
+    cam = Camera.from_look_at(CAM.intrinsics, [0.0, 2.0, 1.5], [0.0, 3.0])
+    with pytest.raises(ValueError):
+        VisualPredictiveController(VPCConfig(), cam, X0)
