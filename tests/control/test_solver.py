@@ -3,13 +3,21 @@ an unconstrained quadratic case and against scipy's SLSQP on sampled constrained
 
 from __future__ import annotations
 
+import contextlib
 from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
-from flatvpc.control import ImageBounds, PredictionModel, SolveStatus, SolverKind, VisualPredictiveController, VPCConfig
+from flatvpc.control import (
+    ImageBounds,
+    PredictionModel,
+    SolverKind,
+    SolveStatus,
+    VisualPredictiveController,
+    VPCConfig,
+)
 from flatvpc.control.config import FlatTail
 from flatvpc.control.prediction import FlatPredictor, NonlinearPredictor
 from flatvpc.control.problem import StepProblem
@@ -82,8 +90,9 @@ def _random_camera(rng) -> Camera:
 
 def _instance(rng, model, Nc):
     """A robot seen by a random camera (near its optical axis, or anywhere in the image 40 px
-    from its borders at least), rolling at a random speed and heading, and a target that is the image of a floor
-    arc starting next to it (it may leave the image); actuator and image bounds."""
+    from its borders at least), rolling at a random speed and heading, and a target that is
+    the image of a floor arc starting next to it (it may leave the image); actuator and image
+    bounds."""
     while True:
         cam = _random_camera(rng)
         w, h = cam.intrinsics.width_px, cam.intrinsics.height_px
@@ -102,7 +111,8 @@ def _instance(rng, model, Nc):
         heading = x[2] + (0.0 if v0 > 0 else np.pi) + rng.uniform(-0.5, 0.5)
         speed, rate = abs(v0) * rng.uniform(0.6, 1.5), rng.uniform(-1.0, 1.0)
         a = heading + rate * (1 + np.arange(NP)) * TE
-        arc = start + speed / rate * np.column_stack((np.sin(a) - np.sin(heading), np.cos(heading) - np.cos(a)))
+        arc = start + speed / rate * np.column_stack((np.sin(a) - np.sin(heading),
+                                                      np.cos(heading) - np.cos(a)))
         if cam.sees(x[:2]) and np.linalg.norm(x[:2] - cam.center_m[:2]) < 5 * cam.height_m \
                 and np.all(cam.depth_m(arc) > 0.2):
             break
@@ -173,10 +183,9 @@ def sampled():
                 continue
             rec = Record(model, Nc, i, sqp, problem.linearise(ref.theta).cost)
             if not rec.no_worse:
-                try:
-                    rec.polish_cost = problem.linearise(solve_slsqp(scaled, sqp.theta, maxiter=200).theta).cost
-                except ValueError:
-                    pass
+                with contextlib.suppress(ValueError):
+                    polished = solve_slsqp(scaled, sqp.theta, maxiter=200)
+                    rec.polish_cost = problem.linearise(polished.theta).cost
             records.append(rec)
     return records
 
@@ -231,7 +240,8 @@ def test_sqp_and_slsqp_agree_two_sided_on_most_instances(sampled):
     assert agree >= 0.9 * len(recs), _summary(recs)
 
 
-@pytest.mark.xfail(strict=True, reason="defect: for Flat-MPC with Nc >= 2 the SQP stops (STALLED, or "
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="defect: for Flat-MPC with Nc >= 2 the SQP stops (STALLED, or "
                    "MAX_ITER with hard constraints violated by up to ~1e-4) at points that are not "
                    "local minima, up to several times the SLSQP cost, on a few % of the instances")
 def test_flat_sqp_with_longer_horizons_is_feasible_and_as_good_as_slsqp(sampled):
@@ -240,7 +250,8 @@ def test_flat_sqp_with_longer_horizons_is_feasible_and_as_good_as_slsqp(sampled)
     assert _bad(recs) == []
 
 
-@pytest.mark.xfail(strict=True, reason="defect: solve_slsqp lets the ValueError of a trial point whose "
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="defect: solve_slsqp lets the ValueError of a trial point whose "
                    "flat prediction crosses the horizon escape (solve_sqp backtracks instead)")
 def test_slsqp_survives_trial_points_without_a_prediction(sampled):
     raised = [(r.model.value, r.Nc, r.index) for r in sampled if r.slsqp_cost is None]
@@ -262,7 +273,8 @@ def test_sqp_leaves_the_initial_guess_on_a_far_target():
     assert np.linalg.norm(out.theta) > 0.3
 
 
-@pytest.mark.xfail(strict=True, reason="defect: scipy SLSQP (1.17) stops at once on this unnormalised "
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="defect: scipy SLSQP (1.17) stops at once on this unnormalised "
                    "cost (gradient ~1e5): solve_slsqp returns theta0 and reports CONVERGED")
 def test_slsqp_leaves_a_non_stationary_initial_guess():
     problem = _far_target_problem()
@@ -271,7 +283,8 @@ def test_slsqp_leaves_a_non_stationary_initial_guess():
     assert out.lin.cost <= best * (1 + REL)
 
 
-@pytest.mark.xfail(strict=True, reason="defect: same as above through the controller: SolverKind.SLSQP "
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="defect: same as above through the controller: SolverKind.SLSQP "
                    "returns u = (0, 0) with status OK from rest")
 def test_slsqp_controller_moves_from_rest_towards_a_far_target():
     ctrl = VisualPredictiveController(VPCConfig(model=PredictionModel.NONLINEAR, solver=SolverKind.SLSQP),

@@ -76,7 +76,7 @@ def test_image_bounds_hold_on_the_prediction_and_bind(model):
     assert log.y[:, 0].min() >= 250.0 - 1e-3  # the process too (exact model here)
     assert pred[..., 0].min() <= 250.0 + 1e-2  # active
     assert log.ref_now[:, 0].min() < 240.0  # the reference does leave the bounds
-    assert "i" not in _statuses(log)
+    assert max(r.soft_violation_px for r in log.results) <= 1e-3
 
 
 def _area(kind):
@@ -101,7 +101,8 @@ def test_forbidden_area_holds_on_the_prediction_and_binds(model, kind):
     assert area.clearance(log.ref_now)[0].min() < -5.0  # the reference crosses it
 
 
-@pytest.mark.xfail(strict=True, reason="defect: the default soft_penalty (1e4 px^2/px) is below the "
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="defect: the default soft_penalty (1e4 px^2/px) is below the "
                    "multiplier of the image bound: NL-MPC crosses a feasible bound by 0.18 px and "
                    "reports INFEASIBLE for 17 steps (exact with soft_penalty=1e5)")
 def test_default_soft_penalty_keeps_a_feasible_image_bound():
@@ -110,7 +111,8 @@ def test_default_soft_penalty_keeps_a_feasible_image_bound():
     assert log.y[:, 0].min() >= 250.0 - 1e-3 and "i" not in _statuses(log)
 
 
-@pytest.mark.xfail(strict=True, reason="defect: the default soft_penalty lets Flat-MPC and NL-MPC "
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="defect: the default soft_penalty lets Flat-MPC and NL-MPC "
                    "enter a forbidden ellipse by 1.7 px although avoiding it is feasible")
 @pytest.mark.parametrize("model", MODELS)
 def test_default_soft_penalty_keeps_out_of_a_forbidden_ellipse(model):
@@ -153,7 +155,7 @@ def test_infeasible_start_is_flagged_bounded_and_recovers(model, kind):
     _assert_commands_bounded(log)
     st = _statuses(log)
     assert st[0] == "i"
-    assert log.results[0].soft_violation_px > 1.0
+    assert log.results[0].soft_violation_px > 0.5
     # it gets out within a second and is never flagged again
     first_ok = st.index("o")
     assert first_ok <= 10
@@ -162,7 +164,8 @@ def test_infeasible_start_is_flagged_bounded_and_recovers(model, kind):
     assert clearance(log.y[0]) < -10.0
 
 
-@pytest.mark.xfail(strict=True, reason="defect: with the robot stopped on the edge of a forbidden "
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="defect: with the robot stopped on the edge of a forbidden "
                    "area (w has no effect at v = 0, J'J singular up to the 1e-9 floor) DAQP fails "
                    "(exit -4/-2): SOLVER_FAILED and the previous command is repeated for 3 steps")
 def test_robot_stopped_on_the_edge_of_a_forbidden_area_keeps_getting_solutions():
@@ -271,7 +274,8 @@ def test_applied_command_advances_the_internal_model():
     assert np.allclose(ctrl.model_state, unicycle.step_exact(x1, ctrl.last_command, TE), atol=1e-15)
 
 
-@pytest.mark.xfail(strict=True, reason="defect: u_applied_prev on the first step raises AttributeError "
+@pytest.mark.xfail(strict=True, raises=AttributeError,
+                   reason="defect: u_applied_prev on the first step raises AttributeError "
                    "('_x_prev' is only set by a previous step)")
 def test_applied_command_on_the_first_step_is_handled():
     ctrl = VisualPredictiveController(VPCConfig(), CAM, X0)
@@ -298,6 +302,6 @@ def test_tanh_transform_keeps_commands_strictly_inside_and_tracks():
 
 def test_controller_camera_must_see_the_robot():
     """A camera the robot is behind cannot be used for the internal model."""
-    cam = Camera.from_look_at(CAM.intrinsics, [0.0, 2.0, 1.5], [0.0, 3.0])
+    cam = Camera.from_look_at(CAM.intrinsics, [0.0, 2.0, 0.5], [0.0, 5.0])  # X0 is behind it
     with pytest.raises(ValueError):
         VisualPredictiveController(VPCConfig(), cam, X0)

@@ -150,6 +150,7 @@ class VPCConfig:
     tol_feas: float = 1e-7
     soft_penalty: float = 1e4
     v_start_mps: float = 0.01
+    rest_tolerance_px: float = 1.0
     disturbance_rate_gain: float | None = None
 
     def __post_init__(self) -> None:
@@ -193,7 +194,7 @@ class VPCConfig:
         for name in ("max_iter",):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
-        for name in ("tol_step", "tol_feas", "soft_penalty", "v_start_mps"):
+        for name in ("tol_step", "tol_feas", "soft_penalty", "v_start_mps", "rest_tolerance_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.disturbance_rate_gain is not None and not 0 < self.disturbance_rate_gain <= 1:

@@ -87,6 +87,7 @@ class VisualPredictiveController:
         self._d = np.zeros(2)
         self._d_rate = np.zeros(2)
         self._d_seen = False
+        self._direction = 1.0  # flat model: the direction of motion (+1 forward)
         self._theta: FloatArray | None = None
         self._chol = StepProblem.factors(config)
         if config.model is PredictionModel.NONLINEAR:
@@ -129,8 +130,14 @@ class VisualPredictiveController:
         th = self._x[2]
         heading = np.array([np.cos(th), np.sin(th)])
         if abs(v0) < cfg.v_start_mps:
+            # towards the target; keep the last direction unless the target is clearly
+            # behind (more than one period of creeping), so noise cannot flip it back and forth
             ahead = float((self.camera.back_project(reference_model[0]) - self._x[:2]) @ heading)
-            v0 = cfg.v_start_mps * (1.0 if ahead >= 0 else -1.0)
+            if ahead * self._direction < -cfg.v_start_mps * cfg.Te_s:
+                self._direction = -self._direction
+            v0 = cfg.v_start_mps * self._direction
+        else:
+            self._direction = 1.0 if v0 > 0 else -1.0
         z0, J = self.camera.project_jacobian(self._x[:2])
         return self._flat.context(z0, J @ (v0 * heading), 1.0 if v0 > 0 else -1.0,
                                   reference_model)
@@ -149,6 +156,25 @@ class VisualPredictiveController:
             return theta.reshape(-1)
         t = self._theta.reshape(Nc, 2)
         return np.vstack((t[1:], t[-1:])).reshape(-1)
+
+    def _at_rest_on_target(self, target: FloatArray, y_m: FloatArray) -> bool:
+        cfg = self.config
+        if abs(self._u_prev[0]) >= cfg.v_start_mps:
+            return False
+        return bool(np.abs(target - y_m).max() <= cfg.rest_tolerance_px)
+
+    def _hold(self, t0: float, target: FloatArray, y_m: FloatArray, d_h: FloatArray,
+              valid: bool) -> StepResult:
+        u = self._clip(np.zeros(2))
+        self._x_prev = self._x
+        self._x = unicycle.step_exact(self._x, u, self.config.Te_s)
+        self._u_prev = u
+        self._theta = None
+        e = target - y_m
+        cost = float(np.einsum("ja,ab,jb->", e, self.config.Q, e))
+        status = StepStatus.OK if valid else StepStatus.INVALID_MEASUREMENT
+        return StepResult(u, status, SolveStatus.CONVERGED, y_m + d_h, y_m, self._d.copy(), cost, 0,
+                          0.0, 0.0, time.perf_counter() - t0, valid)
 
     # ------------------------------------------------------------------ the step
     def step(self, y_measured_px: ArrayLike, reference_px: ArrayLike,
@@ -205,6 +231,10 @@ class VisualPredictiveController:
         problem = StepProblem(cfg, evaluate, target, d_h, self._u_prev, self._chol)
         theta0 = self._initial_guess(target, ctx)
         outcome: SolveOutcome | None
+        if ctx is not None and self._at_rest_on_target(target, y_m):
+            # Flat-MPC at v = 0 with the target reached: stay at rest (the flat inverse is
+            # singular there and a tiny chord has no direction)
+            return self._hold(t0, target, y_m, d_h, valid)
         try:
             outcome = (solve_sqp(problem, theta0) if cfg.solver is SolverKind.SQP
                        else solve_slsqp(problem, theta0))

@@ -1,0 +1,103 @@
+"""What ``flatvpc run``, ``flatvpc table1`` and ``flatvpc demo`` write."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+from flatvpc.control.config import PredictionModel
+from flatvpc.report.figures import write_figures
+from flatvpc.report.metrics import metrics, write_log, write_metrics
+from flatvpc.sim.closed_loop import ClosedLoopLog
+from flatvpc.sim.runner import simulate
+from flatvpc.sim.scenario import Scenario, load
+
+
+@contextmanager
+def _progress(total: int, label: str, enabled: bool):  # noqa: ANN202
+    """A rich progress bar that only appears once the run has taken more than a second."""
+    state: dict[str, Any] = {"t0": time.monotonic(), "bar": None, "task": None}
+
+    def on_step(k: int) -> None:
+        if not enabled:
+            return
+        if state["bar"] is None and time.monotonic() - state["t0"] > 1.0:
+            bar = Progress(TextColumn(label), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                           TimeRemainingColumn(), transient=True)
+            bar.start()
+            state["bar"], state["task"] = bar, bar.add_task(label, total=total)
+        if state["bar"] is not None:
+            state["bar"].update(state["task"], completed=k + 1)
+
+    try:
+        yield on_step
+    finally:
+        if state["bar"] is not None:
+            state["bar"].stop()
+
+
+def run_scenario(scenario: Scenario, controller: PredictionModel | None = None,
+                 seed: int | None = None, progress: bool = True) -> tuple[Scenario, ClosedLoopLog]:
+    if controller is not None:
+        scenario = scenario.with_model(controller)
+    with _progress(scenario.steps, f"{scenario.spec.name} ({scenario.config.model.value})",
+                   progress) as on_step:
+        log = simulate(scenario, seed, on_step)
+    return scenario, log
+
+
+def report(scenario: Scenario, log: ClosedLoopLog, out: Path, pdf: bool = False,
+           figures: bool = True) -> dict[str, Any]:
+    """Write metrics.json, log.csv and the figures of a run into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    m = metrics(log, scenario.config, scenario.spec.name, scenario.config.model.value,
+                scenario.spec.transient_s, scenario.spec.measurement.noise_px, scenario.forbidden)
+    write_metrics(m, out / "metrics.json")
+    write_log(log, out / "log.csv")
+    if figures:
+        write_figures(log, scenario.config, scenario.true_camera, scenario.forbidden,
+                      scenario.spec.transient_s, out,
+                      f"{scenario.spec.name} ({scenario.config.model.value})", pdf)
+    return m
+
+
+TABLE1 = ("table1-sim1", "table1-sim2", "table1-sim3")
+
+
+def table1(out: Path, progress: bool = True,
+           echo: Callable[[str], None] = print) -> list[dict[str, Any]]:
+    """The three Table 1 simulations with both controllers and the same solver."""
+    rows = []
+    for name in TABLE1:
+        sc = load(name)
+        for model in (PredictionModel.NONLINEAR, PredictionModel.FLAT):
+            s2, log = run_scenario(sc, model, progress=progress)
+            m = report(s2, log, out / name / model.value, figures=False)
+            rows.append({"simulation": name, "controller": model.value,
+                         "criterion_px": m["criterion_px"], "mean_ms": m["solve_ms"]["mean"],
+                         "median_ms": m["solve_ms"]["median"], "p95_ms": m["solve_ms"]["p95"],
+                         "max_ms": m["solve_ms"]["max"],
+                         "not_converged_steps": m["not_converged_steps"]})
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table1.json").write_text(json.dumps({"rows": rows}, indent=2) + "\n")
+    (out / "table1.md").write_text(table1_markdown(rows) + "\n")
+    return rows
+
+
+def table1_markdown(rows: list[dict[str, Any]]) -> str:
+    by = {(r["simulation"], r["controller"]): r for r in rows}
+    lines = ["| Comparison | NL-MPC | Flat-MPC | Flat/NL criterion | NL/Flat time |",
+             "|---|---|---|---|---|"]
+    for name in dict.fromkeys(r["simulation"] for r in rows):
+        nl, fl = by[(name, "nonlinear")], by[(name, "flat")]
+        lines.append(f"| {name} | {nl['criterion_px']:.1f} px / {nl['mean_ms']:.2f} ms | "
+                     f"{fl['criterion_px']:.1f} px / {fl['mean_ms']:.2f} ms | "
+                     f"{fl['criterion_px'] / nl['criterion_px']:.2f} | "
+                     f"{nl['mean_ms'] / fl['mean_ms']:.2f} |")
+    return "\n".join(lines)
