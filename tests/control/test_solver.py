@@ -241,9 +241,10 @@ def test_sqp_and_slsqp_agree_two_sided_on_most_instances(sampled):
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="defect: for Flat-MPC with Nc >= 2 the SQP stops (STALLED, or "
-                   "MAX_ITER with hard constraints violated by up to ~1e-4) at points that are not "
-                   "local minima, up to several times the SLSQP cost, on a few % of the instances")
+                   reason="defect: Flat-MPC with Nc >= 2: SQP ends short of an optimum on 4 of 62 "
+                   "instances: 2 MAX_ITER (100 iterations) with the arc-end turn rate still 2e-5 and "
+                   "1e-4 rad/s over its bound, 2 STALLED 0.7 % and 5x above SLSQP (the latter against "
+                   "a sample where the flat velocity vanishes and the heading flips by pi)")
 def test_flat_sqp_with_longer_horizons_is_feasible_and_as_good_as_slsqp(sampled):
     recs = [r for r in sampled if r.model is PredictionModel.FLAT and r.Nc > 1 and r.slsqp_cost is not None]
     assert len(recs) >= 60
