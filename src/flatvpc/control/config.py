@@ -116,6 +116,8 @@ class VPCConfig:
     Cost (eq. 6 + remarks): ``sum_{j=1}^{Np} e_j' Q e_j`` with ``e_j = r_j - y_m(j)``, plus
     ``sum_{j=0}^{Np-1} u_j' R u_j`` (or ``du_j' R du_j``), plus ``e_Np' Q_terminal e_Np``.
     ``terminal_tol_px``: optional terminal constraint ``|e_Np|_inf <= tol``.
+    ``RV`` (Flat-MPC): weight on ``|V_j - V_{j-1}|^2`` between free moves (px^2 per
+    (px/s^2)^2): a smoothing term that keeps the flat cost exactly quadratic.
 
     Constraints (each optional): ``u_min <= u_j <= u_max`` and
     ``du_min <= u_j - u_{j-1} <= du_max`` (eq. 7, ``u_{-1}`` the command applied at k-1),
@@ -135,6 +137,7 @@ class VPCConfig:
     R: FloatArray | None = None
     input_penalty: InputPenalty = InputPenalty.U
     Q_terminal: FloatArray | None = None
+    RV: float | None = None
     terminal_tol_px: float | None = None
     u_min: FloatArray | None = field(default_factory=lambda: np.array([-0.5, -4.0]))
     u_max: FloatArray | None = field(default_factory=lambda: np.array([0.5, 4.0]))
@@ -197,6 +200,10 @@ class VPCConfig:
         for name in ("tol_step", "tol_feas", "soft_penalty", "v_start_mps", "rest_tolerance_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.RV is not None and not (np.isfinite(self.RV) and self.RV > 0):
+            raise ValueError(f"RV must be > 0, got {self.RV}")
+        if self.RV is not None and self.model is not PredictionModel.FLAT:
+            raise ValueError("RV weighs the flat input V: use it with the flat prediction model")
         if self.disturbance_rate_gain is not None and not 0 < self.disturbance_rate_gain <= 1:
             raise ValueError(f"disturbance_rate_gain must be in (0, 1], got {self.disturbance_rate_gain}")
         object.__setattr__(self, "forbidden", tuple(self.forbidden))

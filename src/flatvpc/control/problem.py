@@ -76,6 +76,7 @@ class ProblemFactors:
     rate: tuple[FloatArray, FloatArray] | None
     turn: tuple[float, float] | None
     image: tuple[FloatArray, FloatArray] | None
+    sqrt_RV: float | None  # flat smoothing weight on V_j - V_{j-1}
     theta_limit: float | None  # tanh transform: |theta| <= limit keeps tanh out of its tails
 
 
@@ -117,8 +118,9 @@ class StepProblem:
         if config.image_bounds is not None:
             image = (config.image_bounds.lower, config.image_bounds.upper)
         limit = TANH_THETA_LIMIT if config.input_transform is InputTransform.TANH else None
+        sqrt_rv = None if config.RV is None else float(np.sqrt(config.RV))
         return ProblemFactors(LQ, _chol_upper(config.R), _chol_upper(config.Q_terminal), amplitude,
-                              _box(config.du_min, config.du_max), turn, image, limit)
+                              _box(config.du_min, config.du_max), turn, image, sqrt_rv, limit)
 
     def linearise(self, theta: FloatArray, jacobian: bool = True) -> Linearisation:
         """Residuals and constraints at ``theta``; their Jacobians only with ``jacobian``."""
@@ -146,6 +148,14 @@ class StepProblem:
                 res.append((du @ f.LR.T).reshape(-1))
                 if jac:
                     rj.append((f.LR @ ddu).reshape(-1, n))
+        if f.sqrt_RV is not None and n > 2:
+            V = theta.reshape(-1, 2)
+            res.append(f.sqrt_RV * (V[1:] - V[:-1]).reshape(-1))
+            if jac:
+                D = np.zeros((n - 2, n))
+                idx = np.arange(n - 2)
+                D[idx, idx], D[idx, idx + 2] = -f.sqrt_RV, f.sqrt_RV
+                rj.append(D)
         if f.LT is not None:
             res.append(f.LT @ err[-1])
             if jac:

@@ -1,28 +1,24 @@
 """``flatvpc bench``: per-step solve time of NL-MPC, Flat-MPC and the tanh variant on one
-closed-loop scenario, at the paper's settings and at longer control horizons (Table 1)."""
+closed-loop scenario (``exp1``), at the paper's settings and at longer control horizons."""
 
 from __future__ import annotations
 
 import json
 import platform
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from flatvpc.control.config import (
-    ImageBounds,
     InputPenalty,
     InputTransform,
     PredictionModel,
     SolverKind,
-    VPCConfig,
 )
 from flatvpc.control.solver import SolveStatus
-from flatvpc.control.vpc import VisualPredictiveController
-from flatvpc.models.camera import Camera, Intrinsics
-from flatvpc.sim.closed_loop import run_closed_loop
-from flatvpc.sim.references import ImageReference, floor_circle
+from flatvpc.sim.runner import simulate
+from flatvpc.sim.scenario import load_shipped
 
 #: (label, prediction model, input transform)
 CONTROLLERS = (
@@ -31,9 +27,14 @@ CONTROLLERS = (
     ("nonlinear-tanh", PredictionModel.NONLINEAR, InputTransform.TANH),
 )
 HORIZONS = ((10, 1), (10, 10), (20, 5))
-#: Weight on du for Nc > 1 (px^2 per (m/s)^2 and per (rad/s)^2): without it, heading
-#: wiggles that leave the sampled image points unchanged are free, and the moves zigzag.
+#: The general NLP reference (the analogue of the paper's fmincon), at the paper's settings.
+REFERENCE_ROWS = (("flat-slsqp", PredictionModel.FLAT), ("nonlinear-slsqp", PredictionModel.NONLINEAR))
+#: Smoothing for Nc > 1, each model with its own natural form. Without it, heading wiggles
+#: that leave the sampled image points unchanged are free, and the moves zigzag.
+#: NL-MPC: weight on du (px^2 per (m/s)^2 and per (rad/s)^2);
+#: Flat-MPC: weight on dV (px^2 per (px/s^2)^2), which keeps its cost exactly quadratic.
 R_DELTA_U = np.diag([10.0, 0.1])
+RV_FLAT = 1e-3
 
 
 @dataclass(frozen=True)
@@ -51,42 +52,35 @@ class BenchRow:
     mean_iterations: float
 
 
-def bench_scene() -> tuple[Camera, np.ndarray, ImageReference]:
-    """The benchmark's camera, start posture and reference (the image of a 0.3 m circle run
-    at 0.15 m/s, started off the path and at rest)."""
-    camera = Camera.from_look_at(Intrinsics(800.0, 800.0, 320.0, 240.0), [0.0, -1.2, 1.5],
-                                 [0.0, 0.5])
-    reference = floor_circle(camera, (0.0, 0.5), 0.3, 0.15)
-    return camera, np.array([0.25, 0.35, 1.0]), reference
-
-
-#: The general NLP reference (the analogue of the paper's fmincon), at the paper's settings.
-REFERENCE_ROWS = (("flat-slsqp", PredictionModel.FLAT), ("nonlinear-slsqp", PredictionModel.NONLINEAR))
+BENCH_SCENARIO = "exp1"
 
 
 def run_bench(steps: int = 300, horizons: tuple[tuple[int, int], ...] = HORIZONS,
               reference_solver: bool = True) -> list[BenchRow]:
-    camera, x0, reference = bench_scene()
-    rows = []
+    """Time every row on the same closed loop: the shipped ``exp1`` scenario (an ellipse
+    drawn in the image, Khepera actuator, 0.3 px noise, paper settings), cut to ``steps``."""
+    base = load_shipped(BENCH_SCENARIO)
     plan = [(Np, Nc, label, model, transform, SolverKind.SQP)
             for Np, Nc in horizons for label, model, transform in CONTROLLERS]
     if reference_solver:
         plan += [(10, 1, label, model, InputTransform.NONE, SolverKind.SLSQP)
                  for label, model in REFERENCE_ROWS]
+    rows = []
     for Np, Nc, label, model, transform, solver in plan:
-        cfg = VPCConfig(Np=Np, Nc=Nc, Te_s=0.1, model=model, input_transform=transform,
-                        u_min=np.array([-0.5, -4.0]), u_max=np.array([0.5, 4.0]),
-                        image_bounds=ImageBounds.image(640, 480), solver=solver,
-                        R=R_DELTA_U if Nc > 1 else None, input_penalty=InputPenalty.DELTA_U)
-        # one short warm-up run so that first-call costs are not timed
-        run_closed_loop(VisualPredictiveController(cfg, camera, x0), camera, x0, reference, 5)
-        log = run_closed_loop(VisualPredictiveController(cfg, camera, x0), camera, x0,
-                              reference, steps)
+        smooth = Nc > 1
+        flat = model is PredictionModel.FLAT
+        cfg = replace(base.config, Np=Np, Nc=Nc, model=model, input_transform=transform,
+                      solver=solver, R=R_DELTA_U if smooth and not flat else None,
+                      RV=RV_FLAT if smooth and flat else None, input_penalty=InputPenalty.DELTA_U)
+        sc = replace(base, config=cfg, spec=base.spec.model_copy(
+            update={"duration_s": steps * cfg.Te_s}))
+        simulate(replace(sc, spec=sc.spec.model_copy(update={"duration_s": 5 * cfg.Te_s})))  # warm-up
+        log = simulate(sc)
         ms = log.solve_ms
         nc = sum(r.solver_status is not SolveStatus.CONVERGED for r in log.results)
         rows.append(BenchRow(label, Np, Nc, round(log.criterion_px, 3), float(ms.mean()),
                              float(np.median(ms)), float(np.percentile(ms, 95)),
-                             float(ms.max()), steps, nc,
+                             float(ms.max()), len(ms), nc,
                              float(np.mean([r.iterations for r in log.results]))))
     return rows
 
