@@ -45,7 +45,7 @@ def _print_model_demo() -> None:
           f"w = {float(back.w_radps):.6f} rad/s from the image point alone")
 
 
-def _controller(name: str | None):  # noqa: ANN202
+def _controller(name: str | None):
     from flatvpc.control.config import PredictionModel
 
     return None if name is None else PredictionModel(name)

@@ -251,9 +251,6 @@ def test_flat_sqp_with_longer_horizons_is_feasible_and_as_good_as_slsqp(sampled)
     assert _bad(recs) == []
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="defect: solve_slsqp lets the ValueError of a trial point whose "
-                   "flat prediction crosses the horizon escape (solve_sqp backtracks instead)")
 def test_slsqp_survives_trial_points_without_a_prediction(sampled):
     raised = [(r.model.value, r.Nc, r.index) for r in sampled if r.slsqp_cost is None]
     assert raised == []
@@ -274,9 +271,6 @@ def test_sqp_leaves_the_initial_guess_on_a_far_target():
     assert np.linalg.norm(out.theta) > 0.3
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="defect: scipy SLSQP (1.17) stops at once on this unnormalised "
-                   "cost (gradient ~1e5): solve_slsqp returns theta0 and reports CONVERGED")
 def test_slsqp_leaves_a_non_stationary_initial_guess():
     problem = _far_target_problem()
     out = solve_slsqp(problem, np.zeros(2))
@@ -284,9 +278,6 @@ def test_slsqp_leaves_a_non_stationary_initial_guess():
     assert out.lin.cost <= best * (1 + REL)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="defect: same as above through the controller: SolverKind.SLSQP "
-                   "returns u = (0, 0) with status OK from rest")
 def test_slsqp_controller_moves_from_rest_towards_a_far_target():
     ctrl = VisualPredictiveController(VPCConfig(model=PredictionModel.NONLINEAR, solver=SolverKind.SLSQP),
                                       CAM, X0)

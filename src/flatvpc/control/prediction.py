@@ -124,6 +124,11 @@ class FlatContext:
     direction: float  # +1 forward, -1 backward
 
 
+def _wrap_half(a: FloatArray) -> FloatArray:
+    """Angle wrapped to [-pi/2, pi/2): the turn between two directions of the same axis."""
+    return (a + 0.5 * np.pi) % np.pi - 0.5 * np.pi
+
+
 def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
     """z component of a x b for a (..., 2) and b (..., 2[, n]) (b may carry a last axis)."""
     if b.ndim == a.ndim + 1:
@@ -200,19 +205,29 @@ class FlatPredictor:
         return q, J, dp, N
 
     def evaluate(self, ctx: FlatContext, theta: FloatArray, jacobian: bool = True) -> Evaluation:
-        s, Te = ctx.direction, self.Te_s
+        Te = self.Te_s
         z, dz = self.flat_trajectory(ctx, theta)
         p, Jg, dp, Ng = self._floor(z, dz, jacobian)
-        heading = np.arctan2(s * dp[:, 1], s * dp[:, 0])
+        # The robot's axis is the flat velocity's direction modulo pi: continuous even where
+        # the flat velocity passes through zero (the robot stops and reverses). The first
+        # heading is the internal model's own (the sign of the creeping speed says which);
+        # the others are unwrapped from it.
+        axis = np.arctan2(dp[:, 1], dp[:, 0])
+        axis[0] = np.arctan2(ctx.direction * dp[0, 1], ctx.direction * dp[0, 0])
+        jumps = np.round(np.diff(axis) / np.pi) * np.pi  # unwrap with period pi
+        heading = axis - np.concatenate(([0.0], np.cumsum(jumps)))
         chord = p[1:] - p[:-1]
-        phi = np.arctan2(s * chord[:, 1], s * chord[:, 0])
-        w = 2.0 * unicycle.wrap_angle(phi - heading[:-1]) / Te
+        phi = np.arctan2(chord[:, 1], chord[:, 0])
+        w = 2.0 * _wrap_half(phi - heading[:-1]) / Te
         half = 0.5 * Te * w
         sc = unicycle.sinc(half)
         chord2 = np.maximum(chord[:, 0] ** 2 + chord[:, 1] ** 2, _TINY)
         chord_len = np.sqrt(chord2)
+        # forward (+1) when the chord points ahead of the heading, else backward
+        s = np.where(chord[:, 0] * np.cos(heading[:-1]) + chord[:, 1] * np.sin(heading[:-1]) >= 0,
+                     1.0, -1.0)
         v = s * chord_len / (Te * sc)
-        w_end = 2.0 * unicycle.wrap_angle(heading[1:] - phi) / Te
+        w_end = 2.0 * _wrap_half(heading[1:] - phi) / Te
         commands = np.column_stack((v, w))
         if not jacobian:
             return Evaluation(z[1:], None, commands, None, self.weights, w_end)

@@ -15,7 +15,7 @@ reference against which the fast solver is checked (the analogue of the paper's 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 
 import daqp
@@ -29,7 +29,8 @@ FloatArray = NDArray[np.float64]
 
 _INF = 1e30  # same as problem._BIG
 _EPS_SLACK = 1e-6
-_LM = 1e-9  # Levenberg-Marquardt floor on the Gauss-Newton Hessian (relative)
+_MU0 = 1e4  # initial merit weight of actuator violations (px^2 per unit)
+_LM = 1e-6  # Levenberg-Marquardt floor on the Gauss-Newton Hessian (relative to its mean diagonal)
 
 
 class SolveStatus(Enum):
@@ -100,19 +101,20 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
         lin = _safe_linearise(problem, theta)
         if lin is None:
             raise ValueError("the prediction is undefined at the initial guess")
-    mu = rho
+    mu = _MU0  # raised above twice the actuator multipliers the QPs report
     n = theta.size
     status = SolveStatus.MAX_ITER
     it = 0
     for it in range(1, cfg.max_iter + 1):
         x, _, flag, lam = _qp(lin, rho, False)
-        if flag != 1:
-            x, _, flag, lam = _qp(lin, 10.0 * rho, True)
+        softened = flag != 1
+        if softened:  # the linearised actuator rows are inconsistent: soften them this once
+            x, _, flag, lam = _qp(lin, _MU0, True)
             if flag != 1:
                 status = SolveStatus.QP_FAILED if it == 1 else SolveStatus.STALLED
                 break
         p = x[:n]
-        if lam.size > n + 1:
+        if not softened and lam.size > n + 1:
             mu = max(mu, 2.0 * float(np.abs(lam[n + 1:n + 1 + lin.g_hard.size]).max(initial=0.0)))
         small = float(np.abs(p).max(initial=0.0)) <= cfg.tol_step * (1.0 + float(np.abs(theta).max()))
         if small:  # converged: theta is within tol_step of the stationary point
@@ -122,8 +124,25 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
         # full step first, with derivatives (reused by the next iteration when accepted)
         trial = _safe_linearise(problem, theta + p)
         alpha = 1.0
-        if trial is None or _merit(trial, mu, rho) >= m0:
-            trial = None
+        step = p
+        if trial is not None and _merit(trial, mu, rho) >= m0:
+            # second-order correction: the full step often lands next to the solution but
+            # outside a curved constraint (Maratos effect); re-solve the QP with the
+            # constraint values seen at theta + p and try the corrected step once
+            corrected = replace(lin, g_hard=trial.g_hard - lin.G_hard @ p,
+                                g_soft=trial.g_soft - lin.G_soft @ p)
+            xc, _, flag_c, _ = _qp(corrected, rho, False)
+            if flag_c == 1:
+                soc = _safe_linearise(problem, theta + xc[:n])
+                if soc is not None and _merit(soc, mu, rho) < m0:
+                    trial, step = soc, xc[:n]
+                else:
+                    trial = None
+            else:
+                trial = None
+        elif trial is None:
+            pass
+        if trial is None:
             for _ in range(9):
                 alpha *= 0.5
                 probe = _safe_linearise(problem, theta + alpha * p, jacobian=False)
@@ -133,39 +152,57 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
         if trial is None:
             status = SolveStatus.STALLED
             break
-        theta, lin = theta + alpha * p, trial
+        theta, lin = theta + alpha * step, trial
     return SolveOutcome(theta, status, it, lin)
 
 
 def solve_slsqp(problem: StepProblem, theta0: FloatArray, maxiter: int = 500) -> SolveOutcome:
-    """Reference: scipy SLSQP on the exact cost with all constraints hard."""
-    cache: dict[bytes, Linearisation] = {}
+    """Reference: scipy SLSQP on the exact cost with all constraints hard.
 
-    def lin_at(t: FloatArray) -> Linearisation:
+    The cost is divided by its value at ``theta0`` (same minimisers): SLSQP's stopping test
+    is absolute, and costs of 1e4-1e5 px^2 otherwise stop it at its first iterate. A trial
+    point where the prediction is undefined (above the horizon) gets a huge cost.
+    """
+    cache: dict[bytes, Linearisation | None] = {}
+
+    def lin_at(t: FloatArray) -> Linearisation | None:
         key = t.tobytes()
         if key not in cache:
             cache.clear()
-            cache[key] = problem.linearise(np.array(t))
+            cache[key] = _safe_linearise(problem, np.array(t))
         return cache[key]
+
+    lin0 = lin_at(np.asarray(theta0, float))
+    if lin0 is None:
+        raise ValueError("the prediction is undefined at the initial guess")
+    scale = 1.0 / max(lin0.cost, 1e-12)
+    n_rows = lin0.g_hard.size + lin0.g_soft.size
+    n = lin0.Jr.shape[1]
 
     def fun(t: FloatArray) -> tuple[float, FloatArray]:
         lin = lin_at(t)
-        return lin.cost, 2.0 * (lin.r @ lin.Jr)
+        if lin is None:
+            return 1e30, np.zeros(n)
+        return lin.cost * scale, 2.0 * scale * (lin.r @ lin.Jr)
 
     def cons(t: FloatArray) -> FloatArray:
         lin = lin_at(t)
+        if lin is None:
+            return np.full(n_rows, -1e6)
         return -np.concatenate((lin.g_hard, lin.g_soft))
 
     def cons_jac(t: FloatArray) -> FloatArray:
         lin = lin_at(t)
+        if lin is None:
+            return np.zeros((n_rows, n))
         return -np.concatenate((lin.G_hard, lin.G_soft))
 
-    lin0 = lin_at(np.asarray(theta0, float))
-    constraints = []
-    if lin0.g_hard.size + lin0.g_soft.size:
-        constraints.append({"type": "ineq", "fun": cons, "jac": cons_jac})
+    constraints = [{"type": "ineq", "fun": cons, "jac": cons_jac}] if n_rows else []
     res = minimize(fun, np.asarray(theta0, float), jac=True, method="SLSQP", constraints=constraints,
-                   options={"maxiter": maxiter, "ftol": 1e-14})
+                   options={"maxiter": maxiter, "ftol": 1e-15})
     theta = np.asarray(res.x, float)
+    lin = _safe_linearise(problem, theta)
+    if lin is None:
+        theta, lin = np.asarray(theta0, float), lin0
     status = SolveStatus.CONVERGED if res.success else SolveStatus.MAX_ITER
-    return SolveOutcome(theta, status, int(res.nit), problem.linearise(theta))
+    return SolveOutcome(theta, status, int(res.nit), lin)

@@ -87,6 +87,7 @@ class VisualPredictiveController:
         self._d = np.zeros(2)
         self._d_rate = np.zeros(2)
         self._d_seen = False
+        self._x_prev: FloatArray | None = None
         self._direction = 1.0  # flat model: the direction of motion (+1 forward)
         self._theta: FloatArray | None = None
         self._chol = StepProblem.factors(config)
@@ -199,7 +200,8 @@ class VisualPredictiveController:
             ua = np.asarray(u_applied_prev, dtype=float).reshape(2)
             if not np.all(np.isfinite(ua)):
                 raise ValueError(f"applied command must be finite, got {ua.tolist()}")
-            self._x = unicycle.step_exact(self._x_prev, ua, cfg.Te_s)
+            if self._x_prev is not None:  # before the first step there is nothing to redo
+                self._x = unicycle.step_exact(self._x_prev, ua, cfg.Te_s)
             self._u_prev = ua
         y_m = self.camera.project(self._x[:2])
         y = np.asarray(y_measured_px, dtype=float).reshape(2)
@@ -256,7 +258,7 @@ class VisualPredictiveController:
             pred = lin.evaluation.uv_px + d_h
             cost, iters, solver_status = lin.cost, outcome.iterations, outcome.status
             self._theta = outcome.theta
-            if soft > max(cfg.tol_feas, 1e-6):
+            if soft > cfg.visibility_tol_px:
                 status = StepStatus.INFEASIBLE
             elif outcome.status is not SolveStatus.CONVERGED:
                 status = StepStatus.NOT_CONVERGED

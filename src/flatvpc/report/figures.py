@@ -7,22 +7,22 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Circle as CirclePatch  # noqa: E402
-from matplotlib.patches import Ellipse as EllipsePatch  # noqa: E402
-from matplotlib.patches import Polygon as PolygonPatch  # noqa: E402
-from matplotlib.patches import Rectangle  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Circle as CirclePatch
+from matplotlib.patches import Ellipse as EllipsePatch
+from matplotlib.patches import Polygon as PolygonPatch
+from matplotlib.patches import Rectangle
 
-from flatvpc.control.config import VPCConfig  # noqa: E402
-from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse, ForbiddenArea  # noqa: E402
-from flatvpc.models.camera import Camera  # noqa: E402
-from flatvpc.sim.closed_loop import ClosedLoopLog  # noqa: E402
+from flatvpc.control.config import VPCConfig
+from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse, ForbiddenArea
+from flatvpc.models.camera import Camera
+from flatvpc.sim.closed_loop import ClosedLoopLog
 
 RED, BLUE, GREEN = "#d62728", "#1f77b4", "#2ca02c"
 
 
-def _area_patch(area: ForbiddenArea):  # noqa: ANN202
+def _area_patch(area: ForbiddenArea):
     style = {"facecolor": "0.6", "edgecolor": "0.2", "alpha": 0.5, "hatch": "//"}
     if isinstance(area, Circle):
         return CirclePatch(tuple(area.center_px), area.radius_px, **style)

@@ -20,7 +20,7 @@ from flatvpc.sim.scenario import Scenario, load
 
 
 @contextmanager
-def _progress(total: int, label: str, enabled: bool):  # noqa: ANN202
+def _progress(total: int, label: str, enabled: bool):
     """A rich progress bar that only appears once the run has taken more than a second."""
     state: dict[str, Any] = {"t0": time.monotonic(), "bar": None, "task": None}
 

@@ -52,7 +52,7 @@ class KheperaActuator:
     def pulses(self, u: ArrayLike) -> tuple[int, int]:
         """Integer (left, right) speed in pulses, as the ``D,l,r`` command sends them."""
         left, right = self.wheel_speeds(u) / self.pulse_mps
-        return int(round(left)), int(round(right))
+        return round(float(left)), round(float(right))
 
     def executed(self, u: ArrayLike) -> FloatArray:
         """The unicycle command the robot really executes for ``u``."""

@@ -209,7 +209,7 @@ class Scenario:
 
     @property
     def steps(self) -> int:
-        return int(round(self.spec.duration_s / self.config.Te_s))
+        return round(self.spec.duration_s / self.config.Te_s)
 
     def with_model(self, model: PredictionModel) -> Scenario:
         from dataclasses import replace as dc_replace
@@ -352,7 +352,7 @@ def parse(text: str, source: str, base: Path | None = None) -> Scenario:
     return build(data, source, base)
 
 
-def _shipped_dir():  # noqa: ANN202
+def _shipped_dir():
     return resources.files("flatvpc").joinpath("scenarios")
 
 

@@ -1,0 +1,166 @@
+"""Metrics and log of a closed-loop run, on hand-made logs with known answers."""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from flatvpc.control.config import ImageBounds, VPCConfig
+from flatvpc.control.forbidden import Circle
+from flatvpc.control.solver import SolveStatus
+from flatvpc.control.vpc import StepResult, StepStatus
+from flatvpc.report.metrics import LOG_COLUMNS, metrics, violations, write_log, write_metrics
+from flatvpc.sim.closed_loop import ClosedLoopLog
+
+AREA = Circle(np.array([320.0, 140.0]), 45.0)
+
+
+def result(u, status=StepStatus.OK, solver=SolveStatus.CONVERGED, ms=1.0, iterations=3,
+           valid=True, cost=0.0, model_px=(0.0, 0.0)) -> StepResult:
+    return StepResult(np.asarray(u, float), status, solver, np.zeros((10, 2)), np.asarray(model_px, float),
+                      np.zeros(2), cost, iterations, 0.0, 0.0, ms * 1e-3, valid)
+
+
+def make_log(u, process_px, reference_px=None, model_px=None, results=None, Te=0.1) -> ClosedLoopLog:
+    u = np.asarray(u, float)
+    n = len(u)
+    p = np.asarray(process_px, float)
+    ref = p.copy() if reference_px is None else np.asarray(reference_px, float)
+    mod = p.copy() if model_px is None else np.asarray(model_px, float)
+    results = results or tuple(result(ui, model_px=mi) for ui, mi in zip(u, mod, strict=True))
+    return ClosedLoopLog(np.arange(n) * Te, ref, p, p.copy(), mod, np.zeros((n, 3)), u, u.copy(),
+                         tuple(results))
+
+
+def config(**kw) -> VPCConfig:
+    base = {"du_min": [-0.1, -1.0], "du_max": [0.1, 1.0], "image_bounds": ImageBounds.image(640, 480),
+            "forbidden": (AREA,)}
+    base.update(kw)
+    return VPCConfig(**base)
+
+
+U = [[0.05, 0.5],   # first command, judged against the rest command (0, 0): within rates
+     [0.10, 0.5],
+     [0.60, 0.5],   # beyond v_max = 0.5 (actuator) and a jump of +0.5 m/s (rate)
+     [0.50, 0.5],   # back: dv = -0.1, exactly at the rate bound
+     [0.50, 2.0],   # dw = +1.5 > 1 rad/s (rate)
+     [0.50, 2.0]]
+P = [[100.0, 100.0],
+     [650.0, 200.0],           # beyond the right image border
+     [320.0, 140.0 + 40.0],    # 5 px inside the forbidden circle
+     [320.0, 140.0 + 44.5],    # 0.5 px inside: within 3 x 0.3 px of noise
+     [-1.0, 479.0],            # beyond the left border
+     [640.0, 480.0]]           # on the corner: inside the bounds
+
+
+def test_violations_count_a_synthetic_log():
+    log = make_log(U, P)
+    assert violations(log, config(), 0.9, (AREA,)) == {
+        "actuator": 1, "rate": 2, "image_bounds": 2, "forbidden": 1}
+    # no tolerance: the shallow entry counts too
+    assert violations(log, config(), 0.0, (AREA,))["forbidden"] == 2
+    # no areas given: nothing forbidden
+    assert violations(log, config(), 0.0, ())["forbidden"] == 0
+
+
+def test_violations_without_bounds_are_zero():
+    cfg = VPCConfig(u_min=None, u_max=None)
+    assert violations(make_log(U, P), cfg, 0.0, ()) == {
+        "actuator": 0, "rate": 0, "image_bounds": 0, "forbidden": 0}
+
+
+def test_rate_of_the_first_command_is_judged_from_rest():
+    log = make_log([[0.2, 0.0], [0.2, 0.0]], [[100, 100], [100, 100]])
+    assert violations(log, config(), 0.0, ())["rate"] == 1  # 0 -> 0.2 m/s > 0.1
+    assert violations(log, config(du_min=None, du_max=None), 0.0, ())["rate"] == 0
+
+
+def test_lower_bounds_count():
+    log = make_log([[-0.6, 0.0], [-0.6, -4.5]], [[100, 100], [100, 100]])
+    v = violations(log, config(du_min=[-1.0, -1.0]), 0.0, ())
+    assert v["actuator"] == 2
+    assert v["rate"] == 1  # dv = -0.6 is allowed, dw = -4.5 < -1 is not
+
+
+def test_criterion_and_errors_by_hand():
+    p = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 0.0], [1.0, 1.0], [5.0, 5.0]])
+    r = np.array([[3.0, 4.0], [10.0, 2.0], [0.0, 0.0], [1.0, 2.0], [5.0, 5.0]])  # errors 5, 2, 0, 1, 0
+    mod = r + np.array([[0.0, 0.0], [0.0, 0.0], [30.0, 40.0], [0.0, 0.0], [6.0, 8.0]])  # 0 0 50 0 10
+    statuses = [StepStatus.OK, StepStatus.INFEASIBLE, StepStatus.OK, StepStatus.INVALID_MEASUREMENT,
+                StepStatus.INFEASIBLE]
+    solvers = [SolveStatus.CONVERGED, SolveStatus.MAX_ITER, SolveStatus.CONVERGED,
+               SolveStatus.STALLED, SolveStatus.CONVERGED]
+    ms = [1.0, 2.0, 3.0, 4.0, 10.0]
+    res = [result([0.0, 0.0], s, q, t, iterations=i, valid=s is not StepStatus.INVALID_MEASUREMENT)
+           for s, q, t, i in zip(statuses, solvers, ms, [1, 2, 3, 4, 5], strict=True)]
+    log = make_log(np.zeros((5, 2)), p, r, mod, res)
+    assert log.criterion_px == pytest.approx(math.sqrt(25 + 4 + 0 + 1 + 0), rel=1e-15)
+    m = metrics(log, VPCConfig(), "syn", "flat", transient_s=0.2)
+    assert m["scenario"] == "syn" and m["controller"] == "flat" and m["steps"] == 5
+    assert m["criterion_px"] == pytest.approx(math.sqrt(30.0), rel=1e-15)
+    assert m["rms_px"] == pytest.approx(math.sqrt(30.0 / 5), rel=1e-15)
+    assert m["max_px"] == pytest.approx(5.0)
+    # after 0.2 s: samples k = 2, 3, 4 (errors 0, 1, 0)
+    assert m["max_px_after_transient"] == pytest.approx(1.0)
+    assert m["rms_px_after_transient"] == pytest.approx(math.sqrt(1.0 / 3), rel=1e-15)
+    assert m["model_max_px_after_transient"] == pytest.approx(50.0)
+    assert m["model_rms_px_after_transient"] == pytest.approx(math.sqrt(2600.0 / 3), rel=1e-15)
+    assert m["infeasible_steps"] == 2
+    assert m["not_converged_steps"] == 2
+    assert m["invalid_measurements"] == 1
+    assert m["mean_iterations"] == pytest.approx(3.0)
+    assert m["solve_ms"]["mean"] == pytest.approx(4.0)
+    assert m["solve_ms"]["median"] == pytest.approx(3.0)
+    assert m["solve_ms"]["max"] == pytest.approx(10.0)
+    assert m["solve_ms"]["p95"] == pytest.approx(4.0 + 0.8 * 6.0)  # linear interpolation
+    assert m["forbidden_tolerance_px"] == pytest.approx(1e-6)
+    assert "max_px_away_from_obstacles" not in m
+
+
+def test_transient_longer_than_the_run_gives_nan():
+    log = make_log(np.zeros((3, 2)), np.zeros((3, 2)) + 100)
+    m = metrics(log, VPCConfig(), "s", "flat", transient_s=10.0)
+    assert math.isnan(m["max_px_after_transient"]) and math.isnan(m["rms_px_after_transient"])
+
+
+def test_metrics_near_and_away_from_obstacles():
+    # the reference passes through the circle; errors are large only near it
+    ref = np.array([[100.0, 300.0], [200.0, 300.0], [320.0, 140.0], [320.0, 200.0], [320.0, 186.0],
+                    [500.0, 300.0]])
+    err = np.array([[2.0, 0.0], [0.0, 3.0], [0.0, 60.0], [0.0, 25.0], [20.0, 0.0], [0.0, 4.0]])
+    log = make_log(np.zeros((6, 2)), ref + err, ref)
+    m = metrics(log, config(), "s", "flat", transient_s=0.0, noise_px=0.5)
+    # clearances of the reference: >30, >30, -45, 15, 1, >30 -> away: k = 0, 1, 5
+    assert m["max_px_away_from_obstacles"] == pytest.approx(4.0)
+    assert m["rms_px_away_from_obstacles"] == pytest.approx(math.sqrt((4 + 9 + 16) / 3))
+    assert m["max_px_after_transient"] == pytest.approx(60.0)
+    # the process point closest to the circle: k = 4 at (340, 186)
+    assert m["min_clearance_px"] == pytest.approx(math.hypot(20.0, 46.0) - 45.0, rel=1e-12)
+    assert m["forbidden_tolerance_px"] == pytest.approx(1.5 + 1e-6)
+    assert m["violations"]["forbidden"] == 0
+    # the true areas override the controller's
+    m2 = metrics(log, config(), "s", "flat", 0.0, 0.5, forbidden=(Circle(np.array([500.0, 300.0]), 10.0),))
+    assert m2["violations"]["forbidden"] == 1
+    assert m2["max_px_away_from_obstacles"] == pytest.approx(60.0)  # k = 0 .. 4 are away now
+    assert m2["rms_px_away_from_obstacles"] == pytest.approx(math.sqrt((4 + 9 + 3600 + 625 + 400) / 5))
+
+
+def test_write_metrics_and_log(tmp_path):
+    log = make_log(U, P)
+    m = metrics(log, config(), "syn", "nonlinear", 0.0, 0.3)
+    write_metrics(m, tmp_path / "metrics.json")
+    back = json.loads((tmp_path / "metrics.json").read_text())
+    assert back["violations"] == {"actuator": 1, "rate": 2, "image_bounds": 2, "forbidden": 1}
+    assert back["controller"] == "nonlinear" and back["steps"] == 6
+    write_log(log, tmp_path / "log.csv")
+    rows = list(csv.reader((tmp_path / "log.csv").open()))
+    assert tuple(rows[0]) == LOG_COLUMNS
+    assert len(rows) == 1 + 6
+    col = {name: i for i, name in enumerate(LOG_COLUMNS)}
+    assert [int(r[col["k"]]) for r in rows[1:]] == list(range(6))
+    assert [float(r[col["v_mps"]]) for r in rows[1:]] == [u[0] for u in U]
+    assert float(rows[2][col["proc_u_px"]]) == 650.0
+    assert rows[1][col["status"]] == "ok" and rows[1][col["solver_status"]] == "converged"
+    assert float(rows[1][col["solve_ms"]]) == pytest.approx(1.0)
