@@ -171,16 +171,12 @@ def test_run_missing_file_is_one_line_error(tmp_path, name):
     assert_one_line_error(cli("run", tmp_path / name, "--quiet", cwd=tmp_path), name)
 
 
-@pytest.mark.xfail(strict=True, reason="defect: duration_s = inf is accepted by the scenario "
-                   "validation and crashes 'flatvpc run' with an OverflowError traceback (exit 1)")
 def test_run_infinite_duration_is_one_line_error(tmp_path):
     path = tmp_path / "inf.toml"
     path.write_text(S.shipped_text("exp1").replace("duration_s = 40.0", "duration_s = inf"))
     assert_one_line_error(cli("run", path, "--quiet", cwd=tmp_path), "duration_s")
 
 
-@pytest.mark.xfail(strict=True, reason="defect: a duration below half a sample gives zero steps; "
-                   "the error is numpy's 'axis 1 is out of bounds', naming neither file nor key")
 def test_run_zero_step_duration_names_the_key(tmp_path):
     path = short_exp1(tmp_path, 0.01)
     assert_one_line_error(cli("run", path, "--quiet", cwd=tmp_path), "duration_s")

@@ -11,7 +11,7 @@ from flatvpc.control.config import ImageBounds, VPCConfig
 from flatvpc.control.forbidden import Circle
 from flatvpc.control.solver import SolveStatus
 from flatvpc.control.vpc import StepResult, StepStatus
-from flatvpc.report.metrics import LOG_COLUMNS, metrics, violations, write_log, write_metrics
+from flatvpc.report.metrics import LOG_COLUMNS, metrics, violations, write_log, write_metrics, write_timing
 from flatvpc.sim.closed_loop import ClosedLoopLog
 
 AREA = Circle(np.array([320.0, 140.0]), 45.0)
@@ -163,4 +163,7 @@ def test_write_metrics_and_log(tmp_path):
     assert [float(r[col["v_mps"]]) for r in rows[1:]] == [u[0] for u in U]
     assert float(rows[2][col["proc_u_px"]]) == 650.0
     assert rows[1][col["status"]] == "ok" and rows[1][col["solver_status"]] == "converged"
-    assert float(rows[1][col["solve_ms"]]) == pytest.approx(1.0)
+    write_timing(log, tmp_path / "timing.csv")
+    timing = list(csv.reader((tmp_path / "timing.csv").open()))
+    assert timing[0] == ["k", "t_s", "solve_ms"] and len(timing) == 1 + 6
+    assert float(timing[1][2]) == pytest.approx(1.0)

@@ -79,8 +79,6 @@ def test_table1_flat_criterion_within_20_percent_of_nonlinear(name):
     assert flat["violations"]["actuator"] == nl["violations"]["actuator"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="defect: log.csv holds the measured wall-clock solve_ms "
-                   "column, so two runs with the same seed are not byte-identical")
 def test_same_seed_gives_a_byte_identical_log(exp1, tmp_path):
     write_log(exp1[0], tmp_path / "a.csv")
     write_log(simulate(S.load("exp1")), tmp_path / "b.csv")
@@ -97,7 +95,7 @@ def test_same_seed_gives_the_same_log_apart_from_solve_times(exp1, tmp_path):
     write_log(simulate(S.load("exp1")), tmp_path / "b.csv")
     write_log(simulate(S.load("exp1"), seed=2), tmp_path / "c.csv")
     a, b, c = (_without_timing(tmp_path / f) for f in ("a.csv", "b.csv", "c.csv"))
-    assert (tmp_path / "a.csv").read_text().splitlines()[0].endswith(",solve_ms")
+    assert "solve_ms" not in (tmp_path / "a.csv").read_text().splitlines()[0]
     assert len(a) == 401
     assert a == b
     assert a != c

@@ -74,7 +74,9 @@ def test_saturation_keeps_the_wheel_speed_ratio(v, w, wheel_max):
         ue = KheperaActuator(wheel_max_mps=wheel_max, quantise=False).executed([v, w])
         assert ue[1] / ue[0] == pytest.approx(w / v, rel=1e-9, abs=1e-9)
     quantised = KheperaActuator(wheel_max_mps=wheel_max).wheel_speeds([v, w])
-    assert np.all(np.abs(quantised - exact) <= 0.5 * P + 1e-12)
+    # nearest pulse, except that a saturated wheel is rounded down to a whole pulse
+    assert np.all(np.abs(quantised - exact) <= P + 1e-12)
+    assert np.all(np.abs(quantised) <= wheel_max + 1e-12)
 
 
 def test_saturation_example():
@@ -85,8 +87,6 @@ def test_saturation_example():
                        [0.160, 0.200], rtol=0, atol=1e-15)  # 20.29 -> 20 and 25 pulses
 
 
-@pytest.mark.xfail(strict=True, reason="defect: quantisation after saturation can round a wheel "
-                   "above wheel_max_mps when wheel_max_mps is not a multiple of pulse_mps")
 def test_quantised_wheel_speed_never_exceeds_wheel_max():
     a = KheperaActuator(wheel_max_mps=0.102)  # 12.75 pulses
     assert np.all(np.abs(a.wheel_speeds([1.0, 0.0])) <= 0.102)

@@ -193,7 +193,7 @@ def test_from_csv_round_trip_of_a_written_file(tmp_path):
     ("0,1,2\n1,3,4\n1,5,6\n", "times must increase strictly"),
     ("t,u,v\n0,1,2\n", "at least two rows"),
     ("", "at least two rows"),
-    ("0,1\n1,2\n", "at least two rows"),
+    ("0,1\n1,2\n", "expected 3 columns"),
 ])
 def test_from_csv_malformed_files_raise_a_clear_value_error(tmp_path, text, match):
     path = tmp_path / "bad.csv"
@@ -204,8 +204,6 @@ def test_from_csv_malformed_files_raise_a_clear_value_error(tmp_path, text, matc
     assert "\n" not in str(exc.value)
 
 
-@pytest.mark.xfail(strict=True, reason="defect: a row with fewer than 3 columns among full rows "
-                   "gives numpy's 'inhomogeneous shape' error without the file name")
 def test_from_csv_short_row_names_the_file(tmp_path):
     path = tmp_path / "short.csv"
     path.write_text("0,1,2\n1,2\n2,3,4\n")

@@ -141,8 +141,6 @@ def test_csv_reference_is_found_next_to_the_scenario_file(tmp_path):
         S.load(tmp_path / "csv.toml")
 
 
-@pytest.mark.xfail(strict=True, reason="defect: the spec models use pydantic's lax mode, so a TOML "
-                   "string or boolean is silently accepted where a number is expected")
 @pytest.mark.parametrize("value", ["0.5", True], ids=["numeric_string", "boolean"])
 def test_wrong_toml_type_for_a_number_is_rejected(value):
     data = exp1()
@@ -151,8 +149,6 @@ def test_wrong_toml_type_for_a_number_is_rejected(value):
         S.build(data, "bad.toml")
 
 
-@pytest.mark.xfail(strict=True, reason="defect: duration_s = inf passes validation; Scenario.steps "
-                   "then raises OverflowError (a traceback from the CLI)")
 def test_infinite_duration_is_rejected():
     data = exp1()
     data["duration_s"] = float("inf")
@@ -160,8 +156,6 @@ def test_infinite_duration_is_rejected():
         _ = S.build(data, "bad.toml").steps
 
 
-@pytest.mark.xfail(strict=True, reason="defect: a duration shorter than half a sample builds a "
-                   "scenario with zero steps")
 def test_duration_shorter_than_a_sample_is_rejected():
     data = exp1()
     data["duration_s"] = 0.01

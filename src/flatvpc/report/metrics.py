@@ -111,11 +111,13 @@ def write_metrics(m: dict[str, Any], path: Path) -> None:
 LOG_COLUMNS = ("k", "t_s", "ref_u_px", "ref_v_px", "proc_u_px", "proc_v_px", "meas_u_px",
                "meas_v_px", "model_u_px", "model_v_px", "x_m", "y_m", "theta_rad", "v_mps",
                "w_radps", "v_exec_mps", "w_exec_radps", "cost", "status", "solver_status",
-               "iterations", "solve_ms")
+               "iterations")
 
 
 def write_log(log: ClosedLoopLog, path: Path) -> None:
-    """One row per sample; floats written with repr precision (byte-identical for a seed)."""
+    """One row per sample; floats written with repr precision, so that two runs with the
+    same seed give the same bytes. The solve times (wall clock, never reproducible) go to
+    ``timing.csv`` beside it (``write_timing``)."""
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(LOG_COLUMNS)
@@ -124,5 +126,13 @@ def write_log(log: ClosedLoopLog, path: Path) -> None:
                         *map(repr, log.process_px[k].tolist()), *map(repr, log.measured_px[k].tolist()),
                         *map(repr, log.model_px[k].tolist()), *map(repr, log.state_m_rad[k].tolist()),
                         *map(repr, log.u[k].tolist()), *map(repr, log.u_executed[k].tolist()),
-                        repr(float(r.cost)), r.status.value, r.solver_status.value, r.iterations,
-                        f"{r.solve_time_s * 1e3:.4f}"])
+                        repr(float(r.cost)), r.status.value, r.solver_status.value, r.iterations])
+
+
+def write_timing(log: ClosedLoopLog, path: Path) -> None:
+    """Per-sample solve time (ms), measured around the whole controller step."""
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(("k", "t_s", "solve_ms"))
+        for k, r in enumerate(log.results):
+            w.writerow([k, repr(float(log.t_s[k])), f"{r.solve_time_s * 1e3:.4f}"])

@@ -13,7 +13,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from flatvpc.control.config import PredictionModel
 from flatvpc.report.figures import write_figures
-from flatvpc.report.metrics import metrics, write_log, write_metrics
+from flatvpc.report.metrics import metrics, write_log, write_metrics, write_timing
 from flatvpc.sim.closed_loop import ClosedLoopLog
 from flatvpc.sim.runner import simulate
 from flatvpc.sim.scenario import Scenario, load
@@ -60,6 +60,7 @@ def report(scenario: Scenario, log: ClosedLoopLog, out: Path, pdf: bool = False,
                 scenario.spec.transient_s, scenario.spec.measurement.noise_px, scenario.forbidden)
     write_metrics(m, out / "metrics.json")
     write_log(log, out / "log.csv")
+    write_timing(log, out / "timing.csv")
     if figures:
         write_figures(log, scenario.config, scenario.true_camera, scenario.forbidden,
                       scenario.spec.transient_s, out,

@@ -46,7 +46,8 @@ class KheperaActuator:
         if peak > self.wheel_max_mps:
             wheels *= self.wheel_max_mps / peak
         if self.quantise:
-            wheels = np.round(wheels / self.pulse_mps) * self.pulse_mps
+            top = math.floor(self.wheel_max_mps / self.pulse_mps + 1e-9)  # whole pulses only
+            wheels = np.clip(np.round(wheels / self.pulse_mps), -top, top) * self.pulse_mps
         return wheels
 
     def pulses(self, u: ArrayLike) -> tuple[int, int]:

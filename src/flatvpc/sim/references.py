@@ -168,16 +168,20 @@ def floor_circle(camera: Camera, center_m: ArrayLike, radius_m: float, speed_mps
 def from_csv(path: str | Path) -> ImageReference:
     """Reference from a CSV file with columns t, u_px, v_px (header optional); its own time law."""
     path = Path(path)
-    rows = []
+    rows: list[list[float]] = []
+    seen_line = False
     with path.open(newline="") as fh:
         for i, row in enumerate(csv.reader(fh)):
-            if not row or row[0].strip().startswith("#"):
+            if not row or not "".join(row).strip() or row[0].strip().startswith("#"):
                 continue
+            first, seen_line = not seen_line, True
+            if len(row) < 3:
+                raise ValueError(f"{path}: line {i + 1}: expected 3 columns t, u_px, v_px")
             try:
                 rows.append([float(x) for x in row[:3]])
             except ValueError:
-                if i == 0:
-                    continue  # header
+                if first and not rows:
+                    continue  # a header line
                 raise ValueError(f"{path}: line {i + 1}: expected numbers t, u_px, v_px") from None
     data = np.asarray(rows, dtype=float)
     if data.ndim != 2 or data.shape[0] < 2 or data.shape[1] != 3:

@@ -37,7 +37,7 @@ class ScenarioError(ValueError):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=False, frozen=True)
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
 
 
 class IntrinsicsSpec(_Strict):
@@ -304,6 +304,9 @@ def build(data: dict, source: str, base: Path | None = None) -> Scenario:
         model_cam = _camera(spec.camera, spec.model_error)
     except ValueError as exc:
         raise ScenarioError(f"{source}: camera: {exc}") from None
+    if round(spec.duration_s / spec.controller.Te_s) < 1:
+        raise ScenarioError(f"{source}: duration_s: shorter than one sample "
+                            f"(Te_s = {spec.controller.Te_s} s)")
     r = spec.robot
     x0 = np.array([*r.x0_m, np.deg2rad(r.theta0_deg)])
     mx0 = x0 + np.array([*r.model_x0_error_m, np.deg2rad(r.model_theta0_error_deg)])
