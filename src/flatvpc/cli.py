@@ -129,6 +129,123 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_realtime_metrics(result, out: Path, extra: dict) -> dict:
+    import json
+
+    from flatvpc.realtime.loop import loop_metrics
+
+    m = {**extra, **loop_metrics(result, extra.get("transient_s", 2.0))}
+    (out / "metrics.json").write_text(json.dumps(m, indent=2, default=str) + "\n")
+    return m
+
+
+def _realtime_summary(m: dict) -> str:
+    track = (f"; tracking after {m['transient_s']:g} s max {m['max_px_after_transient']:.2f} px"
+             if "max_px_after_transient" in m else "")
+    return (f"{m['ending']}: {m['steps']} periods, latency median {m['latency_ms']['median']:.2f} ms "
+            f"p99 {m['latency_ms']['p99']:.2f} ms max {m['latency_ms']['max']:.2f} ms, jitter p99 "
+            f"{m['jitter_ms']['p99']:.2f} ms, overruns {m['overruns']}, lost frames "
+            f"{m['lost_frames']}, safe stops {m['safe_stops']}{track}")
+
+
+def _realtime(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.sim:
+        from flatvpc.realtime.rig import Faults, run_sil
+        from flatvpc.sim.scenario import load
+
+        scenario = load(args.sim)
+        faults = Faults(
+            hide_marker=None if args.hide_marker is None else tuple(args.hide_marker),
+            drop_link=None if args.drop_link is None else tuple(args.drop_link))
+        duration = args.duration if args.duration is not None else scenario.spec.duration_s
+        result = run_sil(scenario, out / "log.csv", duration, args.speedup, args.te, faults,
+                         args.max_lost_steps)
+        extra = {"scenario": scenario.spec.name, "controller": scenario.config.model.value,
+                 "Te_s": args.te or scenario.config.Te_s, "speedup": args.speedup,
+                 "transient_s": scenario.spec.transient_s}
+    else:
+        result, extra = _realtime_bench(args, out)
+    m = _write_realtime_metrics(result, out, extra)
+    print(_realtime_summary(m))
+    if result.error:
+        print(f"flatvpc: {result.ending.value}: {result.error}", file=sys.stderr)
+    print(f"wrote {out}/log.csv and metrics.json")
+    return result.exit_code
+
+
+def _realtime_bench(args: argparse.Namespace, out: Path):
+    """The loop on a real bench: camera, Khepera on a serial port, calibration files."""
+    from flatvpc.control.config import ImageBounds, PredictionModel, VPCConfig
+    from flatvpc.control.vpc import VisualPredictiveController
+    from flatvpc.realtime.calibration import camera_from_files, read_intrinsics
+    from flatvpc.realtime.drivers import KheperaDriver, SerialSettings
+    from flatvpc.realtime.loop import LoopConfig, RealtimeLoop
+    from flatvpc.realtime.vision import ArucoDetector, MarkerSpec, VideoSource
+    from flatvpc.sim.references import from_csv
+
+    missing = [name for name in ("camera", "robot", "intrinsics", "plane", "trajectory")
+               if getattr(args, name) is None]
+    if missing:
+        raise UserError("a real bench needs --" + ", --".join(missing) + " (or use --sim SCENARIO)")
+    camera = camera_from_files(args.intrinsics, args.plane)
+    K, dist, _, _ = read_intrinsics(args.intrinsics)
+    marker = MarkerSpec(size_m=args.marker_size, height_m=args.marker_height)
+    detector = ArucoDetector(K, dist, marker)
+    source = VideoSource(int(args.camera) if str(args.camera).isdigit() else args.camera)
+    reference = from_csv(args.trajectory)
+    te = args.te or 0.1
+    config = VPCConfig(Np=10, Nc=1, Te_s=te, model=PredictionModel(args.controller or "flat"),
+                       image_bounds=ImageBounds.image(camera.intrinsics.width_px,
+                                                      camera.intrinsics.height_px))
+    # the internal model starts where the marker is first seen, with the given heading
+    first = None
+    for _ in range(50):
+        frame = source.grab()
+        det = detector.detect(frame.image) if frame is not None else None
+        if det is not None and det.found:
+            first = det.uv_px
+            break
+    if first is None:
+        raise UserError("the marker was not seen in the first 50 frames")
+    xy = camera.back_project(first)
+    controller = VisualPredictiveController(config, camera, [xy[0], xy[1], np.deg2rad(args.theta0_deg)])
+    try:
+        driver = KheperaDriver(SerialSettings(port=args.robot, baudrate=args.baudrate))
+    except RuntimeError as exc:  # DriverError: the port cannot be opened
+        raise UserError(str(exc)) from None
+    loop = RealtimeLoop(controller, source, detector, driver, reference,
+                        LoopConfig(Te_s=te, duration_s=args.duration or reference.duration_s,
+                                   max_lost_steps=args.max_lost_steps), out / "log.csv")
+    try:
+        result = loop.run()
+    finally:
+        driver.close()
+        source.close()
+    return result, {"scenario": "bench", "controller": config.model.value, "Te_s": te,
+                    "transient_s": 2.0}
+
+
+def _calibrate_plane(args: argparse.Namespace) -> int:
+    import cv2
+
+    from flatvpc.realtime.calibration import calibrate_plane, read_intrinsics, write_plane
+
+    image = cv2.imread(args.image)
+    if image is None:
+        raise UserError(f"cannot read the image {args.image}")
+    K, dist, _, _ = read_intrinsics(args.intrinsics)
+    calib = calibrate_plane(image, K, dist, args.marker_size, marker_id=args.marker_id)
+    write_plane(Path(args.out), calib)
+    R = cv2.Rodrigues(np.asarray(calib.rvec, float))[0]
+    centre = -R.T @ np.asarray(calib.tvec, float).reshape(3)
+    print(f"floor pose from marker {args.marker_id}: camera centre {np.round(centre, 4).tolist()} m "
+          f"in the marker frame; reprojection error {calib.reprojection_error_px:.3f} px")
+    print(f"wrote {args.out}")
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, exit code 2
         self.exit(2, f"{self.prog}: error: {message}\n")
@@ -168,6 +285,38 @@ def build_parser() -> argparse.ArgumentParser:
     t1.add_argument("--out", default="flatvpc-table1", help="output folder")
     t1.add_argument("--quiet", action="store_true", help="no progress bar")
     t1.set_defaults(func=_table1)
+
+    rt = sub.add_parser("realtime", help="the fixed-rate loop: software-in-the-loop or a real bench")
+    rt.add_argument("--sim", metavar="SCENARIO", help="software-in-the-loop on this scenario")
+    rt.add_argument("--duration", type=float, help="seconds of loop time")
+    rt.add_argument("--speedup", type=float, default=1.0, help="run K times faster than real time")
+    rt.add_argument("--te", type=float, help="sample time (s), default the scenario's / 0.1")
+    rt.add_argument("--out", default="flatvpc-realtime", help="output folder")
+    rt.add_argument("--max-lost-steps", type=int, default=5,
+                    help="periods on the internal model after the marker is lost, then stop")
+    rt.add_argument("--hide-marker", type=float, nargs=2, metavar=("START_S", "DURATION_S"),
+                    help="(--sim) hide the marker over this window")
+    rt.add_argument("--drop-link", type=float, nargs=2, metavar=("START_S", "DURATION_S"),
+                    help="(--sim) drop the serial link over this window")
+    rt.add_argument("--camera", help="camera index, video file or stream URL (real bench)")
+    rt.add_argument("--robot", help="serial port of the Khepera II, e.g. /dev/ttyUSB0")
+    rt.add_argument("--baudrate", type=int, default=9600)
+    rt.add_argument("--intrinsics", help="ROS camera_info or OpenCV YAML")
+    rt.add_argument("--plane", help="floor pose YAML from 'flatvpc calibrate-plane'")
+    rt.add_argument("--trajectory", help="reference CSV: t, u_px, v_px")
+    rt.add_argument("--controller", choices=("flat", "nonlinear"))
+    rt.add_argument("--marker-size", type=float, default=0.05, help="marker side (m)")
+    rt.add_argument("--marker-height", type=float, default=0.03, help="marker above the floor (m)")
+    rt.add_argument("--theta0-deg", type=float, default=0.0, help="robot heading at the start")
+    rt.set_defaults(func=_realtime)
+
+    cp = sub.add_parser("calibrate-plane", help="floor pose from an image of an ArUco marker")
+    cp.add_argument("image")
+    cp.add_argument("--intrinsics", required=True, help="ROS camera_info or OpenCV YAML")
+    cp.add_argument("--marker-size", type=float, required=True, help="marker side (m)")
+    cp.add_argument("--marker-id", type=int, default=0)
+    cp.add_argument("--out", required=True, help="plane YAML to write")
+    cp.set_defaults(func=_calibrate_plane)
 
     bench = sub.add_parser("bench", help="time the controllers per step (Table 1 and beyond)")
     bench.add_argument("--json", metavar="PATH", help="also write the rows as JSON")

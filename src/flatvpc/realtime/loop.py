@@ -1,0 +1,339 @@
+"""The fixed-rate control loop: grab frame -> detect -> controller step -> send command -> log.
+
+Timing: one step per period ``Te / speedup`` of wall-clock time on a monotonic clock, with
+absolute deadlines ``t0 + k * period`` (no drift). Overrun policy: a command computed late
+is still sent; the next deadline is kept, so a late step is followed at once by the next
+one and the loop catches up; no period is ever skipped, so the log has exactly one row per
+period.
+
+Safety:
+
+* marker lost (no detection): the controller goes on with its internal model (the
+  measurement is NaN, the last disturbance estimate is kept) for ``max_lost_steps``
+  periods, then the robot is commanded to stop; tracking resumes when the marker is seen
+  again;
+* serial link lost (the driver raises ``DriverError``): the loop keeps commanding a stop
+  every period until the robot answers again, and resumes tracking only after
+  ``resume_after_steps`` good periods; the internal model is told what the robot really
+  executes (the last command it acknowledged);
+* Ctrl-C, SIGTERM or any exception: the robot is sent a stop, the log is flushed (each row
+  is flushed as it is written), and ``LoopResult.exit_code`` says how the loop ended.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import math
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from flatvpc.control.vpc import VisualPredictiveController
+
+FloatArray = NDArray[np.float64]
+
+
+class Mode(Enum):
+    TRACKING = "tracking"
+    COASTING = "coasting"  # marker lost: the internal model carries on
+    STOPPED = "stopped"  # marker lost for too long: robot commanded to stop
+    LINK_DOWN = "link_down"  # the driver cannot reach the robot
+
+
+class Ending(Enum):
+    COMPLETED = "completed"
+    INTERRUPTED = "interrupted"  # Ctrl-C or SIGTERM
+    FAULT = "fault"  # an exception
+
+
+EXIT_CODES = {Ending.COMPLETED: 0, Ending.INTERRUPTED: 130, Ending.FAULT: 1}
+
+
+class FrameLike(Protocol):
+    image: Any
+    t_s: float
+
+
+class Source(Protocol):
+    def grab(self) -> FrameLike | None: ...
+
+
+class Detector(Protocol):
+    def detect(self, image: Any) -> Any: ...  # returns an object with .uv_px and .found
+
+
+class Driver(Protocol):
+    def send(self, v_mps: float, w_radps: float) -> FloatArray: ...
+    def stop(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Timing and safety settings of the loop."""
+
+    Te_s: float = 0.1
+    duration_s: float = 60.0
+    speedup: float = 1.0  # wall period = Te / speedup (software-in-the-loop tests)
+    max_lost_steps: int = 5  # periods on the internal model before a stop
+    resume_after_steps: int = 1  # good periods on the link before tracking resumes
+    compensate_delay: bool = False  # sample the reference later by the measured latency
+
+    def __post_init__(self) -> None:
+        if not (self.Te_s > 0 and math.isfinite(self.Te_s)):
+            raise ValueError(f"Te_s must be > 0, got {self.Te_s}")
+        if not self.duration_s > 0:
+            raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
+        if not self.speedup > 0:
+            raise ValueError(f"speedup must be > 0, got {self.speedup}")
+        if self.max_lost_steps < 0 or self.resume_after_steps < 1:
+            raise ValueError("max_lost_steps must be >= 0 and resume_after_steps >= 1")
+
+    @property
+    def period_s(self) -> float:
+        return self.Te_s / self.speedup
+
+    @property
+    def steps(self) -> int:
+        return max(1, round(self.duration_s / self.Te_s))
+
+
+LOG_COLUMNS = ("k", "t_s", "lateness_ms", "grab_ms", "detect_ms", "control_ms", "send_ms",
+               "latency_ms", "overrun", "found", "meas_u_px", "meas_v_px", "ref_u_px", "ref_v_px",
+               "model_u_px", "model_v_px", "v_cmd_mps", "w_cmd_radps", "v_exec_mps", "w_exec_radps",
+               "mode", "status", "events", "true_u_px", "true_v_px", "x_m", "y_m", "theta_rad")
+
+
+@dataclass
+class LoopResult:
+    """What the loop measured; ``rows`` mirrors ``log.csv``."""
+
+    ending: Ending
+    error: str | None
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    safe_stops: int = 0
+    lost_frames: int = 0
+    overruns: int = 0
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_CODES[self.ending]
+
+
+class _InterruptedError(Exception):
+    pass
+
+
+def _fmt(x: Any) -> Any:
+    if isinstance(x, float | np.floating):
+        return repr(float(x))
+    return x
+
+
+class RealtimeLoop:
+    """Runs one controller against a frame source, a detector and a robot driver.
+
+    ``world_tick(k)`` (software-in-the-loop only) is called at the start of each period,
+    before the frame is grabbed: there the simulated robot moves by one period.
+    ``truth()`` (optional) returns the true image point and posture for the log.
+    """
+
+    def __init__(self, controller: VisualPredictiveController, source: Source, detector: Detector,
+                 driver: Driver, reference: Callable[[FloatArray], FloatArray], config: LoopConfig,
+                 log_path: Path, world_tick: Callable[[int], None] | None = None,
+                 truth: Callable[[], tuple[FloatArray, FloatArray]] | None = None,
+                 clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
+        if abs(controller.config.Te_s - config.Te_s) > 1e-12:
+            raise ValueError(f"controller Te_s {controller.config.Te_s} != loop Te_s {config.Te_s}")
+        self.controller = controller
+        self.source = source
+        self.detector = detector
+        self.driver = driver
+        self.reference = reference
+        self.config = config
+        self.log_path = log_path
+        self.world_tick = world_tick
+        self.truth = truth
+        self.clock = clock
+        self.sleep = sleep
+
+    # ------------------------------------------------------------------ one period
+    def _tick(self, k: int, deadline: float, state: dict[str, Any]) -> dict[str, Any]:
+        cfg = self.config
+        Np = self.controller.config.Np
+        t_start = self.clock()
+        events: list[str] = []
+        if self.world_tick is not None:
+            self.world_tick(k)
+        t0 = self.clock()
+        frame = self.source.grab()
+        t_grab = self.clock()
+        det = self.detector.detect(frame.image) if frame is not None else None
+        t_det = self.clock()
+        found = bool(det is not None and det.found)
+        uv = np.asarray(det.uv_px, float) if found else np.full(2, np.nan)
+
+        # marker bookkeeping
+        if found:
+            if state["lost"] > cfg.max_lost_steps:
+                events.append("resumed")
+            if state["lost"] > 0:
+                events.append("marker_found")
+            state["lost"] = 0
+        else:
+            if state["lost"] == 0:
+                events.append("marker_lost")
+            state["lost"] += 1
+        lead = state["lead_s"] if cfg.compensate_delay else 0.0
+        t = k * cfg.Te_s
+        ref_h = self.reference(t + lead + cfg.Te_s * np.arange(1, Np + 1))
+        res = self.controller.step(uv, ref_h, state["u_robot"])
+        t_ctl = self.clock()
+
+        stop_for_marker = state["lost"] > cfg.max_lost_steps
+        if stop_for_marker and state["lost"] == cfg.max_lost_steps + 1:
+            events.append("safe_stop")
+            state["safe_stops"] += 1
+        link_ok_long_enough = state["link_good"] >= cfg.resume_after_steps
+        u_cmd = res.u if (not stop_for_marker and link_ok_long_enough) else np.zeros(2)
+        try:
+            executed = np.asarray(self.driver.send(float(u_cmd[0]), float(u_cmd[1])), float)
+            if state["link_good"] == 0:
+                events.append("link_restored" if k > 0 else "link_up")
+            state["link_good"] += 1
+            state["u_robot"] = executed
+        except (RuntimeError, OSError) as exc:  # the driver's DriverError, or the port's error
+            if state["link_good"] > 0 or k == 0:
+                events.append("link_lost")
+                state["safe_stops"] += 1
+                events.append("safe_stop")
+            state["link_good"] = 0
+            state["link_error"] = str(exc)
+            executed = np.full(2, np.nan)  # unknown: the robot keeps its last command
+        t_sent = self.clock()
+
+        if state["link_good"] == 0:
+            mode = Mode.LINK_DOWN
+        elif stop_for_marker:
+            mode = Mode.STOPPED
+        elif not found:
+            mode = Mode.COASTING
+        else:
+            mode = Mode.TRACKING
+        latency = t_sent - t0
+        state["lead_s"] = 0.9 * state["lead_s"] + 0.1 * latency * cfg.speedup
+        next_deadline = deadline + cfg.period_s
+        overrun = t_sent > next_deadline
+        if overrun:
+            events.append("overrun")
+        row: dict[str, Any] = {
+            "k": k, "t_s": t, "lateness_ms": (t_start - deadline) * 1e3,
+            "grab_ms": (t_grab - t0) * 1e3, "detect_ms": (t_det - t_grab) * 1e3,
+            "control_ms": (t_ctl - t_det) * 1e3, "send_ms": (t_sent - t_ctl) * 1e3,
+            "latency_ms": latency * 1e3, "overrun": int(overrun), "found": int(found),
+            "meas_u_px": uv[0], "meas_v_px": uv[1], "ref_u_px": float(self.reference(t)[0]),
+            "ref_v_px": float(self.reference(t)[1]), "model_u_px": res.model_uv_px[0],
+            "model_v_px": res.model_uv_px[1], "v_cmd_mps": u_cmd[0], "w_cmd_radps": u_cmd[1],
+            "v_exec_mps": executed[0], "w_exec_radps": executed[1], "mode": mode.value,
+            "status": res.status.value, "events": ";".join(events),
+        }
+        if self.truth is not None:
+            true_uv, x = self.truth()
+            row.update({"true_u_px": true_uv[0], "true_v_px": true_uv[1], "x_m": x[0], "y_m": x[1],
+                        "theta_rad": x[2]})
+        return row
+
+    # ------------------------------------------------------------------ the run
+    def run(self) -> LoopResult:
+        cfg = self.config
+        result = LoopResult(Ending.COMPLETED, None)
+        state: dict[str, Any] = {"lost": 0, "link_good": 1, "u_robot": np.zeros(2), "lead_s": 0.0,
+                                 "safe_stops": 0, "link_error": None}
+        previous = {}
+
+        def on_term(signum: int, _frame: Any) -> None:
+            raise _InterruptedError(signal.Signals(signum).name)
+
+        with contextlib.suppress(ValueError):  # not in the main thread: Ctrl-C still works
+            previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, on_term)
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with self.log_path.open("w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=LOG_COLUMNS, extrasaction="ignore")
+            writer.writeheader()
+            fh.flush()
+            start = self.clock()
+            try:
+                for k in range(cfg.steps):
+                    deadline = start + k * cfg.period_s
+                    wait = deadline - self.clock()
+                    if wait > 0:
+                        self.sleep(wait)
+                    row = self._tick(k, deadline, state)
+                    writer.writerow({key: _fmt(v) for key, v in row.items()})
+                    fh.flush()
+                    result.rows.append(row)
+                    result.overruns += row["overrun"]
+                    result.lost_frames += 1 - row["found"]
+            except (KeyboardInterrupt, _InterruptedError) as exc:
+                result.ending, result.error = Ending.INTERRUPTED, str(exc) or "interrupted"
+            except Exception as exc:  # a fault: stop the robot, keep the log
+                result.ending, result.error = Ending.FAULT, f"{type(exc).__name__}: {exc}"
+            finally:
+                try:
+                    self.driver.stop()
+                except Exception as exc:  # the link may be down: say so, do not hide the cause
+                    if result.error is None:
+                        result.error = f"final stop failed: {exc}"
+                fh.flush()
+                for sig, handler in previous.items():
+                    signal.signal(sig, handler)
+        result.safe_stops = state["safe_stops"]
+        return result
+
+
+def loop_metrics(result: LoopResult, transient_s: float = 2.0) -> dict[str, Any]:
+    """The loop's own figures for ``metrics.json``."""
+    rows = result.rows
+    lat = np.array([r["latency_ms"] for r in rows]) if rows else np.zeros(1)
+    late = np.array([r["lateness_ms"] for r in rows]) if rows else np.zeros(1)
+    out: dict[str, Any] = {
+        "ending": result.ending.value,
+        "error": result.error,
+        "steps": len(rows),
+        "latency_ms": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),
+                       "max": float(lat.max())},
+        "latency_parts_ms": {part: float(np.median([r[f"{part}_ms"] for r in rows])) if rows else 0.0
+                             for part in ("grab", "detect", "control", "send")},
+        "jitter_ms": {"p99": float(np.percentile(np.abs(late), 99)), "max": float(np.abs(late).max())},
+        "overruns": result.overruns,
+        "lost_frames": result.lost_frames,
+        "safe_stops": result.safe_stops,
+        "modes": {m.value: sum(r["mode"] == m.value for r in rows) for m in Mode},
+    }
+    if rows and "true_u_px" in rows[0]:
+        t = np.array([r["t_s"] for r in rows])
+        ref = np.array([[r["ref_u_px"], r["ref_v_px"]] for r in rows])
+        true = np.array([[r["true_u_px"], r["true_v_px"]] for r in rows])
+        meas = np.array([[r["meas_u_px"], r["meas_v_px"]] for r in rows])
+        e = np.linalg.norm(ref - true, axis=1)
+        after = (t >= transient_s) & np.array([r["mode"] == Mode.TRACKING.value for r in rows])
+        em = np.linalg.norm(ref - meas, axis=1)
+        out.update({
+            "transient_s": transient_s,
+            "criterion_px": float(np.sqrt(np.sum(e**2))),
+            "max_px_after_transient": float(e[after].max()) if after.any() else float("nan"),
+            "rms_px_after_transient": float(np.sqrt(np.mean(e[after] ** 2))) if after.any()
+            else float("nan"),
+            "detector_max_px_after_transient": float(np.nanmax(em[after])) if after.any()
+            else float("nan"),
+            "detection_error_px_max": float(np.nanmax(np.linalg.norm(meas - true, axis=1))),
+        })
+    return out

@@ -1,0 +1,99 @@
+"""Software-in-the-loop rig: the same loop as on a bench, with a simulated world.
+
+The world is a Khepera II emulator on a pseudo-terminal (the robot and its serial port)
+and a synthetic camera that renders what the *true* camera sees. Each period the robot
+moves by Te (exact integration of the wheel speeds it last received), a frame is rendered,
+the ArUco detector finds the marker, the controller runs, and the Khepera driver writes the
+speed command to the pty, where the emulator reads it: every code path of a real bench
+except the physics and the optics.
+
+Faults for tests: the marker hidden over a time window, the serial link dropped over
+another (in simulated seconds).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flatvpc.control.vpc import VisualPredictiveController
+from flatvpc.realtime.drivers import KheperaDriver, SerialSettings
+from flatvpc.realtime.emulator import KheperaEmulator
+from flatvpc.realtime.loop import LoopConfig, LoopResult, RealtimeLoop
+from flatvpc.realtime.vision import ArucoDetector, Frame, MarkerSpec, SyntheticRenderer
+from flatvpc.sim.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class Faults:
+    """Fault windows in simulated seconds: ``(start_s, duration_s)`` or None."""
+
+    hide_marker: tuple[float, float] | None = None
+    drop_link: tuple[float, float] | None = None
+
+
+def _inside(window: tuple[float, float] | None, t: float) -> bool:
+    return window is not None and window[0] <= t < window[0] + window[1]
+
+
+class SyntheticSource:
+    """Renders the emulator's robot as the true camera sees it, hiding the marker on demand."""
+
+    def __init__(self, renderer: SyntheticRenderer, emulator: KheperaEmulator) -> None:
+        self.renderer = renderer
+        self.emulator = emulator
+        self.hidden = False
+
+    def grab(self) -> Frame:
+        import time
+
+        return Frame(self.renderer.render(self.emulator.state, hide_marker=self.hidden),
+                     time.monotonic())
+
+    def close(self) -> None:
+        pass
+
+
+def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float = 1.0,
+            Te_s: float | None = None, faults: Faults = Faults(), max_lost_steps: int = 5,
+            marker: MarkerSpec | None = None, noise_std: float = 2.0,
+            rng: np.random.Generator | None = None) -> LoopResult:
+    """Run the scenario's controller in the software-in-the-loop rig."""
+    from dataclasses import replace
+
+    config = scenario.config if Te_s is None else replace(scenario.config, Te_s=Te_s)
+    loop_cfg = LoopConfig(Te_s=config.Te_s, duration_s=duration_s, speedup=speedup,
+                          max_lost_steps=max_lost_steps)
+    marker = marker or MarkerSpec(size_m=0.05, height_m=0.03, offset_m=(0.0, 0.0))
+    rng = rng if rng is not None else np.random.default_rng(scenario.spec.seed)
+    renderer = SyntheticRenderer(scenario.true_camera, marker, noise_std=noise_std, rng=rng)
+    K = scenario.true_camera.intrinsics.K  # the detector knows the lens (calibration)
+    detector = ArucoDetector(K, None, marker)
+    controller = VisualPredictiveController(config, scenario.model_camera, scenario.model_x0_m_rad)
+    with KheperaEmulator(scenario.x0_m_rad, scenario.actuator) as emulator:
+        driver = KheperaDriver(SerialSettings(port=emulator.port, timeout_s=0.05),
+                               scenario.actuator)
+        source = SyntheticSource(renderer, emulator)
+        dropped = {"done": False}
+
+        def world_tick(k: int) -> None:
+            t = k * config.Te_s
+            if k > 0:
+                emulator.advance(config.Te_s)
+            source.hidden = _inside(faults.hide_marker, t)
+            if faults.drop_link is not None and not dropped["done"] and t >= faults.drop_link[0]:
+                emulator.drop_link(faults.drop_link[1] / speedup)
+                dropped["done"] = True
+
+        def truth() -> tuple[np.ndarray, np.ndarray]:
+            x = emulator.state
+            return scenario.true_camera.project(x[:2]), x
+
+        loop = RealtimeLoop(controller, source, detector, driver, scenario.reference, loop_cfg,
+                            out_log, world_tick=world_tick, truth=truth)
+        try:
+            return loop.run()
+        finally:
+            driver.close()
