@@ -10,6 +10,7 @@ import numpy as np
 from flatvpc.control import StepResult, VisualPredictiveController, VPCConfig
 from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera, Intrinsics
+from tests.numerics import fd_jacobian  # noqa: F401  (re-exported for the control tests)
 
 TE = 0.1
 X0 = np.array([0.25, 0.35, 1.0])
@@ -30,17 +31,6 @@ def circle_floor(t_s: np.ndarray, rate_radps: float = 0.5) -> np.ndarray:
 def circle_reference(camera: Camera, k: int, n: int, rate_radps: float = 0.5) -> np.ndarray:
     """image_d(k+1 .. k+n) (n, 2)."""
     return camera.project(circle_floor((k + 1 + np.arange(n)) * TE, rate_radps))
-
-
-def fd_jacobian(f, x, eps=1e-6):
-    """Central finite differences of ``f`` at ``x``: shape f(x).shape + (x.size,)."""
-    x = np.asarray(x, float)
-    cols = []
-    for i in range(x.size):
-        d = np.zeros_like(x)
-        d[i] = eps
-        cols.append((np.asarray(f(x + d)) - np.asarray(f(x - d))) / (2 * eps))
-    return np.stack(cols, axis=-1)
 
 
 def assert_jacobian_close(J, fd, rtol=1e-6, atol=1e-9):

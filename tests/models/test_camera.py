@@ -5,7 +5,7 @@ from scipy.spatial.transform import Rotation
 
 from flatvpc.models import homography
 from flatvpc.models.camera import Camera, Intrinsics
-from tests.models.test_unicycle import fd_jacobian
+from tests.numerics import fd_jacobian
 from tests.strategies import camera_and_state, cameras
 
 INTR = Intrinsics(800.0, 780.0, 320.0, 240.0)

@@ -8,7 +8,7 @@ from scipy.linalg import expm
 from flatvpc.models import flatness as F
 from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera, Intrinsics
-from tests.models.test_unicycle import fd_jacobian
+from tests.numerics import fd_jacobian
 from tests.strategies import camera_and_state, speeds
 
 

@@ -4,19 +4,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from flatvpc.models import unicycle
+from tests.numerics import fd_jacobian
 
 states = st.tuples(st.floats(-5, 5), st.floats(-5, 5), st.floats(-np.pi, np.pi)).map(np.array)
 inputs = st.tuples(st.floats(-0.5, 0.5), st.floats(-4, 4)).map(np.array)
-
-
-def fd_jacobian(f, x, eps=1e-6):
-    x = np.asarray(x, float)
-    cols = []
-    for i in range(x.size):
-        d = np.zeros_like(x)
-        d[i] = eps
-        cols.append((f(x + d) - f(x - d)) / (2 * eps))
-    return np.stack(cols, axis=-1)
 
 
 def test_sinc_and_derivative_near_zero_match_exact_formula():

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from flatvpc.control import PredictionModel, VPCConfig, VisualPredictiveController
+from flatvpc.control import PredictionModel, VisualPredictiveController, VPCConfig
 from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera, Intrinsics
 from flatvpc.realtime.loop import LOG_COLUMNS, Ending, LoopConfig, Mode, RealtimeLoop, loop_metrics
@@ -95,7 +95,7 @@ def run(tmp_path, world: World, steps: int = 100, work_s: float = 0.0, **cfg):
 
 def test_absolute_deadlines_no_drift_and_one_row_per_period(tmp_path):
     world = World()
-    result, clock = run(tmp_path, world, steps=50, work_s=0.001)
+    result, _ = run(tmp_path, world, steps=50, work_s=0.001)
     assert result.ending is Ending.COMPLETED and result.exit_code == 0
     rows = list(csv.DictReader((tmp_path / "log.csv").open()))
     assert len(rows) == 50 and [int(r["k"]) for r in rows] == list(range(50))
@@ -113,7 +113,7 @@ def test_absolute_deadlines_no_drift_and_one_row_per_period(tmp_path):
 def test_overrun_is_counted_the_command_still_sent_and_the_schedule_kept(tmp_path):
     world = World()
     # each clock read costs 30 ms: a period's work (~8 reads) overruns the 100 ms period
-    result, clock = run(tmp_path, world, steps=20, work_s=0.03)
+    result, _ = run(tmp_path, world, steps=20, work_s=0.03)
     assert result.overruns > 0
     assert len(world.sent) == 20  # every late command was sent
     assert len(result.rows) == 20  # no period skipped

@@ -37,8 +37,9 @@ _POLL_S = 0.02  # how often the thread checks for close()
 class KheperaEmulator:
     """Emulated Khepera II on a pty: wheel speeds (pulses per 10 ms), posture, position counters.
 
-    Fault injection: ``drop_link`` ignores commands (no reply) for a while, and
-    ``corrupt_next_reply`` garbles one reply. All state is guarded by a lock.
+    Fault injection: ``drop_link`` ignores commands (no reply) for a while,
+    ``corrupt_next_reply`` garbles one reply and ``delay_next_reply`` sends one late.
+    All state is guarded by a lock.
     """
 
     def __init__(self, x0_m_rad: ArrayLike, actuator: KheperaActuator | None = None) -> None:
@@ -55,6 +56,7 @@ class KheperaEmulator:
         self._replies = 0
         self._drop_until = 0.0  # time.monotonic() until which the link is down
         self._corrupt_next = False
+        self._delay_next_s = 0.0
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
         self._port = os.ttyname(self._slave)
@@ -147,6 +149,13 @@ class KheperaEmulator:
         with self._lock:
             self._corrupt_next = True
 
+    def delay_next_reply(self, delay_s: float) -> None:
+        """Send the next reply ``delay_s`` s late (a slow robot: the reply arrives after a timeout)."""
+        if not (math.isfinite(delay_s) and delay_s >= 0):
+            raise ValueError(f"delay_s must be finite and >= 0, got {delay_s}")
+        with self._lock:
+            self._delay_next_s = delay_s
+
     def close(self) -> None:
         """Stop the thread and close both ends of the pty; idempotent."""
         if self._stop.is_set():
@@ -170,7 +179,8 @@ class KheperaEmulator:
         return np.array([0.5 * (left + right), (right - left) / self.actuator.wheel_base_m])
 
     def _counter_ints(self) -> tuple[int, int]:
-        left, right = (math.floor(c + 1e-9) for c in self._counters)
+        # whole pulses travelled; the tolerance keeps float round-off (-100.00000000000003) at -100
+        left, right = (math.floor(c + 1e-6) for c in self._counters)
         return left, right
 
     def _serve(self) -> None:
@@ -185,27 +195,30 @@ class KheperaEmulator:
                 return
             *lines, pending = re.split(rb"(?<=[\r\n])", pending)
             for line in lines:
-                reply = self._handle(line)
+                reply, delay_s = self._handle(line)
+                if delay_s > 0 and self._stop.wait(delay_s):
+                    return
                 if reply:
                     with contextlib.suppress(OSError):
                         os.write(self._master, reply)
 
-    def _handle(self, line: bytes) -> bytes:
-        """Reply to one command line (terminator included); b"" for none."""
+    def _handle(self, line: bytes) -> tuple[bytes, float]:
+        """Reply to one command line (terminator included), b"" for none, and its delay in s."""
         body = line.rstrip(b"\r\n")
         if not body:
-            return b""  # an empty line, e.g. the \n of \r\n
+            return b"", 0.0  # an empty line, e.g. the \n of \r\n
         with self._lock:
             self._received.append(line)
             if time.monotonic() < self._drop_until:
                 self._ignored += 1
-                return b""
+                return b"", 0.0
             reply = self._execute(body)
             if self._corrupt_next:
                 self._corrupt_next = False
                 reply = GARBAGE_REPLY
+            delay_s, self._delay_next_s = self._delay_next_s, 0.0
             self._replies += 1
-            return reply
+            return reply, delay_s
 
     def _execute(self, body: bytes) -> bytes:
         match = _COMMAND.match(body)
