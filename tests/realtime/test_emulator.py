@@ -1,0 +1,162 @@
+"""The Khepera II emulator: protocol round trips over its pty, exact motion, fault injection."""
+
+import math
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import serial
+
+from flatvpc.models import unicycle
+from flatvpc.realtime.emulator import GARBAGE_REPLY, KheperaEmulator
+from flatvpc.sim.process import KheperaActuator
+
+B, P = 0.052, 0.008  # wheel base (m), speed pulse (m/s)
+
+
+@pytest.fixture
+def emu() -> Iterator[KheperaEmulator]:
+    with KheperaEmulator([0.1, -0.2, 0.3]) as e:
+        yield e
+
+
+@pytest.fixture
+def link(emu: KheperaEmulator) -> Iterator[serial.Serial]:
+    port = serial.Serial(emu.port, baudrate=9600, stopbits=2, timeout=1.0)
+    yield port
+    port.close()
+
+
+def ask(link: serial.Serial, command: bytes) -> bytes:
+    link.write(command)
+    return link.readline()
+
+
+def test_port_is_the_pty_slave_device(emu):
+    assert emu.port.startswith("/dev/")
+    assert emu.wheel_pulses == (0, 0)
+    assert np.array_equal(emu.state, [0.1, -0.2, 0.3])
+
+
+def test_D_sets_the_wheel_speeds_and_E_reads_them(emu, link):
+    assert ask(link, b"D,5,-3\r") == b"d\r\n"
+    assert emu.wheel_pulses == (5, -3)
+    assert ask(link, b"E\r") == b"e,5,-3\r\n"
+    assert ask(link, b"D,-12,40\n") == b"d\r\n"  # \n terminates a command too
+    assert ask(link, b"E\r\n") == b"e,-12,40\r\n"  # \r\n is one terminator, one reply
+    assert emu.received == [b"D,5,-3\r", b"E\r", b"D,-12,40\n", b"E\r"]
+    assert emu.commands_received == 4 and emu.replies_sent == 4
+    assert np.allclose(emu.command, [0.5 * (-12 + 40) * P, (40 + 12) * P / B], rtol=0, atol=1e-15)
+
+
+def test_a_command_split_over_several_writes_is_assembled(emu, link):
+    link.write(b"D,1")
+    link.flush()
+    time.sleep(0.05)
+    assert ask(link, b"7,-2\r") == b"d\r\n"
+    assert emu.wheel_pulses == (17, -2)
+
+
+def test_H_reads_the_position_counters_after_advance_and_G_sets_them(emu, link):
+    assert ask(link, b"H\r") == b"h,0,0\r\n"
+    ask(link, b"D,10,-20\r")
+    emu.advance(0.5)  # 10 pulses/10 ms = 1 position pulse/10 ms -> 500 and -1000
+    assert ask(link, b"H\r") == b"h,500,-1000\r\n"
+    emu.advance(0.1)
+    assert emu.counters == (600, -1200)
+    assert ask(link, b"G,7,-8\r") == b"g\r\n"
+    assert ask(link, b"H\r") == b"h,7,-8\r\n"
+    ask(link, b"D,-10,0\r")
+    for _ in range(10):  # float round-off must not lose a pulse
+        emu.advance(0.1)
+    assert ask(link, b"H\r") == b"h,-993,-8\r\n"
+
+
+@pytest.mark.parametrize(
+    "command", [b"X\r", b"D,1\r", b"D,1,2,3\r", b"d,1,2\r", b"D,a,2\r", b"E,1\r", b"D 1 2\r"]
+)
+def test_an_unknown_or_malformed_command_is_answered_z(emu, link, command):
+    ask(link, b"D,3,4\r")
+    assert ask(link, command) == b"z\r\n"
+    assert emu.wheel_pulses == (3, 4)  # unchanged
+
+
+def test_advance_integrates_exactly_like_the_unicycle(emu, link):
+    x = emu.state
+    for pulses, dt in [((9, 16), 0.1), ((-25, -25), 0.25), ((-13, 13), 0.1), ((64, 125), 0.05)]:
+        ask(link, b"D,%d,%d\r" % pulses)
+        left, right = pulses
+        u = np.array([0.5 * (left + right) * P, (right - left) * P / B])
+        x = unicycle.step_exact(x, u, dt)
+        assert np.array_equal(emu.advance(dt), x)
+        assert np.array_equal(emu.state, x)
+    # (9, 16) for 0.1 s from theta = 0.3: an arc of 0.1 m/s, 1.0769 rad/s
+    first = unicycle.step_exact([0.1, -0.2, 0.3], [0.1, 7 * P / B], 0.1)
+    assert first[2] == pytest.approx(0.3 + 0.1 * 7 * P / B, abs=1e-15)
+
+
+def test_advance_uses_the_actuators_wheel_base():
+    with KheperaEmulator([0.0, 0.0, 0.0], KheperaActuator(wheel_base_m=0.1)) as e:
+        link = serial.Serial(e.port, timeout=1.0)
+        assert ask(link, b"D,-5,5\r") == b"d\r\n"
+        link.close()
+        assert np.allclose(e.advance(1.0), [0.0, 0.0, 10 * P / 0.1], rtol=0, atol=1e-15)
+
+
+def test_drop_link_ignores_commands_until_the_time_has_passed(emu, link):
+    ask(link, b"D,1,1\r")
+    emu.drop_link(0.4)
+    assert not emu.link_up
+    link.timeout = 0.1
+    assert ask(link, b"D,2,2\r") == b""  # no reply during the drop ...
+    assert emu.wheel_pulses == (1, 1)  # ... and the command is ignored
+    assert emu.commands_ignored == 1
+    time.sleep(0.35)
+    assert emu.link_up
+    link.timeout = 1.0
+    assert ask(link, b"D,3,3\r") == b"d\r\n"
+    assert emu.wheel_pulses == (3, 3)
+
+
+def test_restore_link_ends_a_drop_early(emu, link):
+    emu.drop_link(60.0)
+    link.timeout = 0.1
+    assert ask(link, b"E\r") == b""
+    emu.restore_link()
+    assert ask(link, b"E\r") == b"e,0,0\r\n"
+
+
+def test_corrupt_next_reply_garbles_exactly_one_reply(emu, link):
+    emu.corrupt_next_reply()
+    assert ask(link, b"D,4,4\r") == GARBAGE_REPLY
+    assert emu.wheel_pulses == (4, 4)  # the command itself was executed
+    assert ask(link, b"E\r") == b"e,4,4\r\n"
+
+
+def test_delay_next_reply_sends_it_late(emu, link):
+    emu.delay_next_reply(0.2)
+    link.timeout = 0.05
+    t0 = time.perf_counter()
+    assert ask(link, b"D,6,6\r") == b""
+    link.timeout = 1.0
+    assert link.readline() == b"d\r\n"
+    assert time.perf_counter() - t0 >= 0.19
+
+
+def test_close_stops_the_thread_and_is_idempotent():
+    e = KheperaEmulator([0.0, 0.0, 0.0])
+    e.close()
+    e.close()
+    assert not e._thread.is_alive()
+
+
+@pytest.mark.parametrize("bad", [[0.0, math.nan, 0.0]])
+def test_rejects_a_nonfinite_posture(bad):
+    with pytest.raises(ValueError, match="finite"):
+        KheperaEmulator(bad)
+
+
+def test_rejects_a_negative_step(emu):
+    with pytest.raises(ValueError, match="dt_s"):
+        emu.advance(-0.1)
