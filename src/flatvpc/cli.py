@@ -192,7 +192,7 @@ def _realtime_bench(args: argparse.Namespace, out: Path):
     camera = camera_from_files(args.intrinsics, args.plane)
     K, dist, _, _ = read_intrinsics(args.intrinsics)
     marker = MarkerSpec(size_m=args.marker_size, height_m=args.marker_height)
-    detector = ArucoDetector(K, dist, marker)
+    detector = ArucoDetector(K, dist, marker, floor=camera)
     source = VideoSource(int(args.camera) if str(args.camera).isdigit() else args.camera)
     reference = from_csv(args.trajectory)
     te = args.te or 0.1

@@ -70,7 +70,7 @@ def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float
     rng = rng if rng is not None else np.random.default_rng(scenario.spec.seed)
     renderer = SyntheticRenderer(scenario.true_camera, marker, noise_std=noise_std, rng=rng)
     K = scenario.true_camera.intrinsics.K  # the detector knows the lens (calibration)
-    detector = ArucoDetector(K, None, marker)
+    detector = ArucoDetector(K, None, marker, floor=scenario.true_camera)
     controller = VisualPredictiveController(config, scenario.model_camera, scenario.model_x0_m_rad)
     with KheperaEmulator(scenario.x0_m_rad, scenario.actuator) as emulator:
         driver = KheperaDriver(SerialSettings(port=emulator.port, timeout_s=0.05),

@@ -1,0 +1,232 @@
+"""Bench calibration files: camera intrinsics (ROS or OpenCV YAML) and the floor's pose.
+
+The floor frame is the frame of a square ArUco marker lying on the floor, facing up: its
+centre is the floor origin, its ``x`` axis (towards the printed marker's right) the floor's
+``x``, ``z`` up. ``calibrate_plane`` gives the floor's pose as ``cv2.solvePnP`` returns it
+(``p_cam = R(rvec) p_floor + tvec``), the convention of ``flatvpc.models.camera``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import yaml
+from numpy.typing import ArrayLike, NDArray
+
+from flatvpc.models.camera import Camera
+from flatvpc.realtime.vision import (
+    _check_dist,
+    _check_K,
+    aruco_detector,
+    find_marker,
+    marker_object_points,
+    marker_pose,
+)
+
+FloatArray = NDArray[np.float64]
+
+
+# ----------------------------------------------------------------------------- intrinsics
+def _intrinsics_checked(path: Path, K: Any, dist: Any, w: Any, h: Any
+                        ) -> tuple[FloatArray, FloatArray, int, int]:
+    try:
+        K = np.asarray(K, dtype=float).reshape(3, 3)
+        dist = np.asarray(dist, dtype=float).reshape(-1)
+        wf, hf = float(w), float(h)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: malformed intrinsics ({exc})") from None
+    if not np.isfinite(K).all() or not np.isfinite(dist).all():
+        raise ValueError(f"{path}: camera_matrix and distortion_coefficients must be finite")
+    if dist.size not in (0, 4, 5, 8, 12, 14):
+        raise ValueError(f"{path}: distortion_coefficients has {dist.size} entries, "
+                         "expected 4, 5, 8, 12 or 14")
+    if not (wf > 0 and hf > 0 and wf.is_integer() and hf.is_integer()):
+        raise ValueError(f"{path}: image_width and image_height must be positive integers, "
+                         f"got {w} and {h}")
+    return K, dist, int(wf), int(hf)
+
+
+def _read_ros(path: Path, text: str) -> tuple[FloatArray, FloatArray, int, int]:
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{path}: not a YAML file ({str(exc).splitlines()[0]})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: not a ROS camera_info or OpenCV intrinsics YAML file")
+
+    def get(key: str, sub: str | None = None) -> Any:
+        node = doc.get(key)
+        if node is None:
+            raise ValueError(f"{path}: missing key '{key}'")
+        if sub is None:
+            return node
+        if not isinstance(node, dict) or node.get(sub) is None:
+            raise ValueError(f"{path}: missing key '{key}.{sub}'")
+        return node[sub]
+
+    return _intrinsics_checked(path, get("camera_matrix", "data"),
+                               get("distortion_coefficients", "data"),
+                               get("image_width"), get("image_height"))
+
+
+def _read_opencv(path: Path) -> tuple[FloatArray, FloatArray, int, int]:
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_AUTO)
+    try:
+        if not fs.isOpened():
+            raise ValueError(f"{path}: cannot be read by cv2.FileStorage")
+        values = []
+        for key in ("camera_matrix", "distortion_coefficients", "image_width", "image_height"):
+            node = fs.getNode(key)
+            if node.empty() or node.isNone():
+                raise ValueError(f"{path}: missing key '{key}'")
+            values.append(node.mat() if key.endswith(("matrix", "coefficients")) else node.real())
+            if values[-1] is None:
+                raise ValueError(f"{path}: '{key}' is not an !!opencv-matrix")
+    finally:
+        fs.release()
+    return _intrinsics_checked(path, *values)
+
+
+def read_intrinsics(path: str | Path) -> tuple[FloatArray, FloatArray, int, int]:
+    """``(K (3, 3), dist (N,), width_px, height_px)`` from a ROS camera_info YAML
+    (``image_width``, ``image_height``, ``camera_matrix.data``,
+    ``distortion_coefficients.data``) or an OpenCV ``cv2.FileStorage`` file (``%YAML:1.0``
+    with ``!!opencv-matrix`` ``camera_matrix`` and ``distortion_coefficients``, as
+    OpenCV's calibration sample writes it; OpenCV 5 writes ``%YAML 1.2``; XML and JSON
+    too). An ``opencv-matrix`` type or a ``%YAML:``/XML header tells the OpenCV format."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise ValueError(f"cannot read intrinsics file {path}: {exc.strerror}") from None
+    head = text.lstrip()
+    if head.startswith(("%YAML:", "<?xml", "<opencv_storage")) or "opencv-matrix" in text:
+        return _read_opencv(path)
+    return _read_ros(path, text)
+
+
+def write_intrinsics_opencv(path: str | Path, K: ArrayLike, dist: ArrayLike | None,
+                            width_px: int, height_px: int) -> None:
+    """Write intrinsics as an OpenCV FileStorage YAML file (what ``read_intrinsics`` reads)."""
+    K = _check_K(K)
+    d = np.zeros(5) if dist is None else np.asarray(dist, dtype=float).reshape(-1)
+    _check_dist(d)
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    try:
+        fs.write("image_width", int(width_px))
+        fs.write("image_height", int(height_px))
+        fs.write("camera_matrix", K)
+        fs.write("distortion_coefficients", d.reshape(-1, 1))
+    finally:
+        fs.release()
+
+
+# ----------------------------------------------------------------------------- floor pose
+@dataclass(frozen=True, eq=False)
+class PlaneCalibration:
+    """The floor's pose in the camera frame (Rodrigues ``rvec`` (3,), ``tvec`` (3,) in m)
+    and the RMS reprojection error of the marker's corners (px)."""
+
+    rvec: np.ndarray
+    tvec: np.ndarray
+    reprojection_error_px: float
+
+    def __post_init__(self) -> None:
+        for name in ("rvec", "tvec"):
+            v = np.array(getattr(self, name), dtype=float).reshape(-1)  # a copy
+            if v.shape != (3,) or not np.isfinite(v).all():
+                raise ValueError(f"{name} must be 3 finite numbers, got {v.tolist()}")
+            object.__setattr__(self, name, v)
+        err = float(self.reprojection_error_px)
+        if not (np.isfinite(err) and err >= 0):
+            raise ValueError(f"reprojection_error_px must be >= 0, got {err}")
+        object.__setattr__(self, "reprojection_error_px", err)
+
+    @property
+    def R_plane_to_cam(self) -> FloatArray:
+        return cv2.Rodrigues(self.rvec)[0]
+
+    @property
+    def camera_center_m(self) -> FloatArray:
+        """The camera centre in the floor frame (3,), ``-R^T t``."""
+        return -self.R_plane_to_cam.T @ self.tvec
+
+
+def calibrate_plane(image: np.ndarray | str | Path, K: ArrayLike, dist: ArrayLike | None,
+                    marker_size_m: float, dictionary: str = "DICT_4X4_50",
+                    marker_id: int = 0) -> PlaneCalibration:
+    """The floor's pose from one image of a marker (black square side ``marker_size_m``)
+    lying on the floor: its corners (ArUco detection, sub-pixel refinement), then
+    ``cv2.solvePnP`` IPPE_SQUARE and ``cv2.solvePnPRefineLM`` with ``K`` and ``dist``.
+
+    The floor frame is the marker's (see the module docstring); ``image`` is an array
+    (BGR or grey) or an image file.
+    """
+    K = _check_K(K)
+    d = _check_dist(dist)
+    if not (np.isfinite(marker_size_m) and marker_size_m > 0):
+        raise ValueError(f"marker_size_m must be > 0, got {marker_size_m}")
+    name = "the image"
+    if isinstance(image, str | Path):
+        name = str(image)
+        image = cv2.imread(name, cv2.IMREAD_COLOR)
+        if image is None:
+            raise ValueError(f"cannot read the image {name}")
+    image = np.asarray(image)
+    if image.ndim not in (2, 3) or image.size == 0:
+        raise ValueError(f"image must be (H, W) or (H, W, 3), got shape {image.shape}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"image must be uint8, got {image.dtype}")
+    corners = find_marker(aruco_detector(dictionary), image, marker_id, upscale=1)
+    if corners is None:
+        raise ValueError(f"no marker {marker_id} ({dictionary}) found in {name}")
+    rvec, tvec = marker_pose(corners, marker_size_m, K, d)
+    proj = cv2.projectPoints(marker_object_points(marker_size_m), rvec, tvec, K, d)[0]
+    err = float(np.sqrt(np.mean(np.sum((proj.reshape(4, 2) - corners) ** 2, axis=1))))
+    return PlaneCalibration(rvec, tvec, err)
+
+
+def write_plane(path: str | Path, calib: PlaneCalibration) -> None:
+    """Write the floor's pose as YAML: ``rvec``, ``tvec`` lists and ``reprojection_error_px``."""
+    doc = {"rvec": [float(v) for v in calib.rvec], "tvec": [float(v) for v in calib.tvec],
+           "reprojection_error_px": float(calib.reprojection_error_px)}
+    Path(path).write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
+
+
+def read_plane(path: str | Path) -> PlaneCalibration:
+    """The floor's pose written by ``write_plane``."""
+    path = Path(path)
+    try:
+        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ValueError(f"cannot read plane file {path}: {exc.strerror}") from None
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{path}: not a YAML file ({str(exc).splitlines()[0]})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: not a plane calibration file")
+    for key in ("rvec", "tvec"):
+        if doc.get(key) is None:
+            raise ValueError(f"{path}: missing key '{key}'")
+    try:
+        return PlaneCalibration(np.asarray(doc["rvec"], dtype=float),
+                                np.asarray(doc["tvec"], dtype=float),
+                                float(doc.get("reprojection_error_px", 0.0)))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
+def camera_from_files(intrinsics_path: str | Path, plane_path: str | Path) -> Camera:
+    """The controller's ``Camera`` (eq. 2, 3) from an intrinsics file and a plane file,
+    via ``Camera.from_opencv(K, rvec, tvec, w, h)``.
+
+    The lens distortion in the intrinsics file is not part of this pinhole model: the
+    detectors undistort what they measure (``ArucoDetector(K, dist, ...)``), so their image
+    points are ideal pinhole pixels of this camera.
+    """
+    K, _, w, h = read_intrinsics(intrinsics_path)
+    calib = read_plane(plane_path)
+    return Camera.from_opencv(K, calib.rvec, calib.tvec, w, h)

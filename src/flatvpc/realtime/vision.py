@@ -1,0 +1,630 @@
+"""Vision: frame sources, a synthetic camera and the detectors of the robot's image point.
+
+The controller needs, each period, the image point of the robot: the projection by the
+ideal pinhole model of eq. (2) (no lens distortion) of the middle of the wheel axle *on the
+floor*. The robot carries a square ArUco marker lying flat on top of it; the detector finds
+the marker's corners, locates the marker (``cv2.solvePnP`` with the lens distortion, or,
+given the floor's pose, the corner rays met with the marker's plane), moves from the marker
+centre down to the axle middle on the floor and projects that point with ``K`` only.
+
+Frames follow ``flatvpc.models.camera``: floor ``z = 0``, ``z`` up; OpenCV camera frame;
+``p_cam = R_plane_to_cam p + T``. Marker frame: ``x`` along the robot's heading, ``y`` to
+its left, ``z`` up; ArUco corner order (top-left, top-right, bottom-right, bottom-left of
+the printed marker) is ``(-s/2, s/2), (s/2, s/2), (s/2, -s/2), (-s/2, -s/2)`` in it, the
+order ``cv2.SOLVEPNP_IPPE_SQUARE`` expects.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.special import ndtri
+
+from flatvpc.models.camera import Camera
+
+FloatArray = NDArray[np.float64]
+
+#: Convergence of the iterative undistortion (the default runs 5 iterations, not enough
+#: towards the image corners with strong distortion).
+UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 30, 1e-8)
+_DIST_SIZES = (4, 5, 8, 12, 14)
+
+
+# ----------------------------------------------------------------------------- frames
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One camera image and its capture time."""
+
+    image: np.ndarray  # (H, W, 3) uint8 BGR
+    t_s: float  # time.monotonic() at capture
+
+
+class FrameSource(Protocol):
+    """Where frames come from; ``grab`` returns None when there is none (end, read failure)."""
+
+    def grab(self) -> Frame | None: ...
+
+    def close(self) -> None: ...
+
+
+class VideoSource:
+    """Frames from ``cv2.VideoCapture``: a device index, a video file or a stream URL."""
+
+    def __init__(self, source: int | str | Path) -> None:
+        src = str(source) if isinstance(source, Path) else source
+        self._cap = cv2.VideoCapture(src)
+        if not self._cap.isOpened():
+            self._cap.release()
+            raise ValueError(f"cannot open video source {source}")
+        self.source = source
+
+    def grab(self) -> Frame | None:
+        ok, image = self._cap.read()
+        t = time.monotonic()
+        if not ok or image is None:
+            return None
+        if image.ndim == 2:
+            image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+        return Frame(image, t)
+
+    def close(self) -> None:
+        self._cap.release()
+
+    def __enter__(self) -> VideoSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class FolderSource:
+    """The images of a folder matching ``pattern``, in sorted file-name order, then None."""
+
+    def __init__(self, folder: str | Path, pattern: str = "*.png") -> None:
+        folder = Path(folder)
+        if not folder.is_dir():
+            raise ValueError(f"{folder} is not a folder")
+        self.paths = sorted(p for p in folder.glob(pattern) if p.is_file())
+        if not self.paths:
+            raise ValueError(f"no images matching {pattern!r} in {folder}")
+        self._next = 0
+
+    def grab(self) -> Frame | None:
+        if self._next >= len(self.paths):
+            return None
+        path = self.paths[self._next]
+        self._next += 1
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        t = time.monotonic()
+        return None if image is None else Frame(image, t)
+
+    def close(self) -> None:
+        self._next = len(self.paths)
+
+
+# ----------------------------------------------------------------------------- marker
+def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
+    """The predefined ArUco dictionary called ``name`` (e.g. ``"DICT_4X4_50"``)."""
+    if not (isinstance(name, str) and name.startswith("DICT_") and hasattr(cv2.aruco, name)):
+        raise ValueError(f"unknown ArUco dictionary {name!r} (e.g. 'DICT_4X4_50')")
+    return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
+
+
+def _check_marker_id(dictionary: str, marker_id: int) -> None:
+    n = aruco_dictionary(dictionary).bytesList.shape[0]
+    if not (isinstance(marker_id, int | np.integer) and 0 <= marker_id < n):
+        raise ValueError(f"marker_id must be an integer in [0, {n - 1}] for {dictionary}, "
+                         f"got {marker_id}")
+
+
+@dataclass(frozen=True)
+class MarkerSpec:
+    """The square marker on the robot: it lies flat, facing up, ``height_m`` above the
+    floor, its centre at ``offset_m`` (x forward, y left, robot frame, m) from the axle
+    middle; ``size_m`` is the side of its black square (the white quiet zone is extra)."""
+
+    dictionary: str = "DICT_4X4_50"
+    marker_id: int = 0
+    size_m: float = 0.04
+    height_m: float = 0.03
+    offset_m: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        _check_marker_id(self.dictionary, self.marker_id)
+        if not (np.isfinite(self.size_m) and self.size_m > 0):
+            raise ValueError(f"marker size_m must be > 0, got {self.size_m}")
+        if not (np.isfinite(self.height_m) and self.height_m >= 0):
+            raise ValueError(f"marker height_m must be >= 0, got {self.height_m}")
+        off = np.asarray(self.offset_m, dtype=float)
+        if off.shape != (2,) or not np.isfinite(off).all():
+            raise ValueError(f"marker offset_m must be two finite numbers, got {self.offset_m}")
+        object.__setattr__(self, "offset_m", (float(off[0]), float(off[1])))
+
+    @property
+    def axle_in_marker_m(self) -> FloatArray:
+        """The axle middle on the floor in the marker frame (3,)."""
+        return np.array([-self.offset_m[0], -self.offset_m[1], -self.height_m])
+
+
+def marker_object_points(size_m: float) -> FloatArray:
+    """The marker's corners (4, 3) in its frame, in ArUco / IPPE_SQUARE order."""
+    h = 0.5 * size_m
+    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+
+
+def marker_texture(dictionary: str, marker_id: int, cell_px: int = 16,
+                   quiet_cells: int = 1) -> np.ndarray:
+    """Printable marker image (uint8 grey, square): the black-bordered ArUco marker of
+    ``cell_px`` pixels per bit with a white quiet zone of ``quiet_cells`` bits around it."""
+    _check_marker_id(dictionary, marker_id)
+    d = aruco_dictionary(dictionary)
+    cells = d.markerSize + 2
+    img = cv2.aruco.generateImageMarker(d, int(marker_id), cells * cell_px, borderBits=1)
+    q = quiet_cells * cell_px
+    return cv2.copyMakeBorder(img, q, q, q, q, cv2.BORDER_CONSTANT, value=255)
+
+
+def _check_K(K: ArrayLike) -> FloatArray:
+    K = np.asarray(K, dtype=float)
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        raise ValueError(f"K must be a finite 3x3 matrix, got shape {K.shape}")
+    return K
+
+
+def _check_dist(dist: ArrayLike | None) -> FloatArray | None:
+    """Distortion coefficients in OpenCV order, or None when absent or all zero."""
+    if dist is None:
+        return None
+    d = np.asarray(dist, dtype=float).reshape(-1)
+    if d.size == 0:
+        return None
+    if d.size not in _DIST_SIZES or not np.isfinite(d).all():
+        raise ValueError(f"distortion coefficients must be 4, 5, 8, 12 or 14 finite numbers, "
+                         f"got {d.size}")
+    return None if not d.any() else d
+
+
+# ----------------------------------------------------------------------------- rendering
+class _Lens:
+    """The (possibly distorted) image and an ideal pinhole canvas, with the same ``K`` up to
+    a shift, large enough to hold every pixel the distorted image looks at.
+
+    ``map_x``, ``map_y`` (H, W): canvas coordinates seen by each image pixel (None when
+    there is no distortion: the canvas is then the image itself).
+    """
+
+    def __init__(self, K: FloatArray, dist: FloatArray | None, width: int, height: int) -> None:
+        self.K, self.dist, self.width, self.height = K, dist, width, height
+        self.map_x = self.map_y = None
+        self.origin = np.zeros(2)
+        self.canvas_size = (width, height)
+        if dist is None:
+            return
+        u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
+        uv = np.stack((u.ravel(), v.ravel()), axis=1)
+        ideal = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, dist, P=K,
+                                    criteria=UNDISTORT_CRITERIA).reshape(-1, 2)
+        back = _distort(ideal, K, dist)
+        if not np.isfinite(ideal).all() or np.abs(back - uv).max() > 1e-3:
+            raise ValueError("the distortion coefficients cannot be inverted over the image")
+        lo = np.floor(ideal.min(axis=0)) - 3
+        hi = np.ceil(ideal.max(axis=0)) + 3
+        size = hi - lo
+        if size[0] > 4 * width or size[1] > 4 * height:
+            raise ValueError("the distortion is too strong: the image sees more than 4 times "
+                             "its ideal field of view")
+        self.origin = lo
+        self.canvas_size = (int(size[0]), int(size[1]))
+        self.map_x = (ideal[:, 0] - lo[0]).reshape(height, width).astype(np.float32)
+        self.map_y = (ideal[:, 1] - lo[1]).reshape(height, width).astype(np.float32)
+
+    def canvas_px(self, p_cam: FloatArray) -> FloatArray:
+        """Ideal pinhole pixels (N, 2) of camera-frame points (N, 3), in canvas coordinates."""
+        q = p_cam @ self.K.T
+        return q[:, :2] / q[:, 2:3] - self.origin
+
+    def image_px(self, p_cam: FloatArray) -> FloatArray:
+        """Pixels (N, 2) of camera-frame points (N, 3) in the (distorted) image."""
+        if self.dist is None:
+            return self.canvas_px(p_cam)
+        zero = np.zeros(3)
+        return cv2.projectPoints(p_cam.reshape(-1, 1, 3), zero, zero, self.K,
+                                 self.dist)[0].reshape(-1, 2)
+
+    def to_image(self, canvas: np.ndarray) -> np.ndarray:
+        """The image seen through the lens of a whole canvas."""
+        if self.map_x is None:
+            return canvas.copy()
+        return cv2.remap(canvas, self.map_x, self.map_y, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+
+
+def _distort(ideal_px: FloatArray, K: FloatArray, dist: FloatArray) -> FloatArray:
+    rays = np.column_stack((ideal_px, np.ones(len(ideal_px)))) @ np.linalg.inv(K).T
+    zero = np.zeros(3)
+    return cv2.projectPoints(rays.reshape(-1, 1, 3), zero, zero, K, dist)[0].reshape(-1, 2)
+
+
+def _texture_corners(texture: np.ndarray) -> np.ndarray:
+    """Outer corners of a texture in pixel coordinates (pixel centres at integers), in
+    top-left, top-right, bottom-right, bottom-left order."""
+    h, w = texture.shape[:2]
+    return np.float32([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
+
+
+def _composite(lens: _Lens, floor_canvas: np.ndarray, out: np.ndarray,
+               hull_cam: FloatArray | None, hull_grey: float,
+               squares: Sequence[tuple[np.ndarray, FloatArray]], supersample: int) -> None:
+    """Draw, anti-aliased, a dark convex silhouette and textured 3-D squares over ``out``.
+
+    ``hull_cam`` (N, 3): camera-frame points whose projections' convex hull is filled with
+    ``hull_grey``; ``squares``: (texture, its corners (4, 3) in the camera frame, texture
+    order). Only the region the robot covers is redrawn: the scene is drawn in the ideal
+    canvas at ``supersample`` times the resolution, area-averaged, blended over the floor
+    canvas and seen through the lens.
+    """
+    t = np.linspace(0.0, 1.0, 9, endpoint=False)[:, None, None]  # edges bend through a lens
+    edges = [(c + t * (np.roll(c, -1, axis=0) - c)).reshape(-1, 3) for _, c in squares]
+    p_cam = np.concatenate(([] if hull_cam is None else [hull_cam]) + edges)
+    if np.any(p_cam[:, 2] <= 1e-6):
+        raise ValueError("part of the robot is behind the camera")
+    img_px = lens.image_px(p_cam)
+    x0, y0 = np.floor(img_px.min(axis=0)).astype(int) - 2
+    x1, y1 = np.ceil(img_px.max(axis=0)).astype(int) + 3
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, lens.width), min(y1, lens.height)
+    if x1 <= x0 or y1 <= y0:
+        return  # out of view
+    cw, ch = lens.canvas_size
+    if lens.map_x is None:
+        cx0, cy0, cx1, cy1 = x0, y0, x1, y1
+    else:
+        mx, my = lens.map_x[y0:y1, x0:x1], lens.map_y[y0:y1, x0:x1]
+        cx0, cy0 = max(int(np.floor(mx.min())) - 2, 0), max(int(np.floor(my.min())) - 2, 0)
+        cx1, cy1 = min(int(np.ceil(mx.max())) + 3, cw), min(int(np.ceil(my.max())) + 3, ch)
+    pw, ph = cx1 - cx0, cy1 - cy0
+    s = supersample
+    shift = np.array([cx0, cy0], dtype=float)
+
+    def to_ss(p: FloatArray) -> FloatArray:  # canvas pixel -> supersampled patch pixel
+        return s * (lens.canvas_px(p) - shift) + 0.5 * (s - 1)
+
+    grey = np.zeros((ph * s, pw * s), np.float32)
+    alpha = np.zeros_like(grey)
+    if hull_cam is not None:
+        hull = cv2.convexHull(np.round(to_ss(hull_cam) * 16).astype(np.int32))
+        cv2.fillConvexPoly(grey, hull, float(hull_grey), cv2.LINE_8, 4)
+        cv2.fillConvexPoly(alpha, hull, 1.0, cv2.LINE_8, 4)
+    for texture, corners_cam in squares:
+        M = cv2.getPerspectiveTransform(_texture_corners(texture),
+                                        to_ss(corners_cam).astype(np.float32))
+        tex = cv2.warpPerspective(texture.astype(np.float32), M, (pw * s, ph * s),
+                                  flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        cover = cv2.warpPerspective(np.ones(texture.shape[:2], np.float32), M, (pw * s, ph * s),
+                                    flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        grey = grey * (1.0 - cover) + tex  # tex is already weighted by its coverage
+        alpha = alpha * (1.0 - cover) + cover
+    if s > 1:
+        grey = cv2.resize(grey, (pw, ph), interpolation=cv2.INTER_AREA)
+        alpha = cv2.resize(alpha, (pw, ph), interpolation=cv2.INTER_AREA)
+    patch = floor_canvas[cy0:cy1, cx0:cx1].astype(np.float32)
+    patch = patch * (1.0 - alpha[..., None]) + grey[..., None]
+    if lens.map_x is None:
+        out[y0:y1, x0:x1] = np.clip(patch + 0.5, 0, 255).astype(np.uint8)
+    else:
+        seen = cv2.remap(patch, lens.map_x[y0:y1, x0:x1] - cx0, lens.map_y[y0:y1, x0:x1] - cy0,
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        out[y0:y1, x0:x1] = np.clip(seen + 0.5, 0, 255).astype(np.uint8)
+
+
+def _floor_canvas(camera: Camera, lens: _Lens, period_m: float = 0.25) -> np.ndarray:
+    """A light floor (BGR uint8) over the ideal canvas: smooth tiles of shade and a gentle
+    gradient (no sharp edges: no marker candidates for the detector); the part above the
+    horizon is a flat grey wall."""
+    cw, ch = lens.canvas_size
+    u, v = np.meshgrid(np.arange(cw, dtype=float) + lens.origin[0],
+                       np.arange(ch, dtype=float) + lens.origin[1])
+    q = np.stack((u, v, np.ones_like(u)), axis=-1) @ camera.H_inv.T
+    floor = q[..., 2] > 1e-12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.where(floor, q[..., 0] / q[..., 2], 0.0)
+        y = np.where(floor, q[..., 1] / q[..., 2], 0.0)
+    k = 2.0 * np.pi / period_m
+    shade = 185.0 + 15.0 * np.sin(k * x) * np.sin(k * y) + 10.0 * np.tanh(x)
+    img = np.empty((ch, cw, 3), np.float32)
+    img[..., 0] = shade - 8.0
+    img[..., 1] = shade
+    img[..., 2] = shade + 8.0
+    img[~floor] = (110.0, 110.0, 110.0)
+    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+
+
+def _marker_corners_floor(center_xyz_m: FloatArray, yaw_rad: float, half_m: float) -> FloatArray:
+    """Corners (4, 3), texture order, of a horizontal square facing up, in the floor frame."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    local = np.array([[-half_m, half_m], [half_m, half_m], [half_m, -half_m], [-half_m, -half_m]])
+    xy = local @ np.array([[c, s], [-s, c]]) + center_xyz_m[:2]
+    return np.column_stack((xy, np.full(4, center_xyz_m[2])))
+
+
+class SyntheticRenderer:
+    """What the true camera sees: a textured floor, the robot (a dark cylinder of radius
+    ``body_radius_m`` up to the marker's height) and its ArUco marker on top.
+
+    ``dist_coeffs`` (OpenCV order) distorts the image; ``noise_std`` adds Gaussian noise
+    of that standard deviation (grey levels, the same on the three channels, independent
+    from pixel to pixel and frame to frame) drawn from ``rng``. The floor, the lens
+    maps and the marker texture are precomputed and only the robot's few dozen pixels are
+    redrawn (``supersample`` x ``supersample`` samples per pixel): a 640x480 frame takes
+    about 0.6 ms, 2 ms with noise (``tests/realtime/test_vision.py`` prints it).
+    """
+
+    def __init__(self, camera: Camera, marker: MarkerSpec, dist_coeffs: ArrayLike | None = None,
+                 noise_std: float = 0.0, rng: np.random.Generator | None = None,
+                 body_radius_m: float = 0.035, supersample: int = 4) -> None:
+        if not (np.isfinite(noise_std) and noise_std >= 0):
+            raise ValueError(f"noise_std must be >= 0, got {noise_std}")
+        if not (np.isfinite(body_radius_m) and body_radius_m > 0):
+            raise ValueError(f"body_radius_m must be > 0, got {body_radius_m}")
+        if not (isinstance(supersample, int) and 1 <= supersample <= 8):
+            raise ValueError(f"supersample must be an integer in [1, 8], got {supersample}")
+        if noise_std > 0 and rng is None:
+            raise ValueError("noise_std > 0 needs a numpy Generator rng")
+        self.camera, self.marker = camera, marker
+        self.noise_std, self.rng = float(noise_std), rng
+        self.body_radius_m, self.supersample = float(body_radius_m), supersample
+        intr = camera.intrinsics
+        self.dist_coeffs = _check_dist(dist_coeffs)
+        self._lens = _Lens(intr.K, self.dist_coeffs, intr.width_px, intr.height_px)
+        self._floor_canvas = _floor_canvas(camera, self._lens)
+        self.floor_image = self._lens.to_image(self._floor_canvas)
+        self.floor_image.setflags(write=False)
+        self._texture = marker_texture(marker.dictionary, marker.marker_id)
+        cells = aruco_dictionary(marker.dictionary).markerSize + 2
+        self._half_m = 0.5 * marker.size_m * (cells + 2) / cells  # with the quiet zone
+        angles = np.linspace(0.0, 2.0 * np.pi, 48, endpoint=False)
+        self._circle = body_radius_m * np.column_stack((np.cos(angles), np.sin(angles)))
+        # Gaussian noise by inverse CDF of 16-bit uniforms (tails cut at 4.3 sigma): 4x
+        # faster than rng.standard_normal for a whole frame
+        self._noise_lut = None if noise_std == 0 else (
+            noise_std * ndtri((np.arange(65536) + 0.5) / 65536)).astype(np.float32)
+
+    def _to_cam(self, p_m: FloatArray) -> FloatArray:
+        return p_m @ self.camera.R_plane_to_cam.T + self.camera.T_plane_to_cam_m
+
+    def render(self, x_m_rad: ArrayLike, hide_marker: bool = False) -> np.ndarray:
+        """The (H, W, 3) uint8 BGR image of the robot at posture ``(x, y, theta)`` (m, rad);
+        ``hide_marker`` draws the robot without its marker (occlusion)."""
+        x, y, th = (float(a) for a in np.asarray(x_m_rad, dtype=float).reshape(3))
+        h = self.marker.height_m
+        ring = self._circle + np.array([x, y])
+        body = np.vstack((np.column_stack((ring, np.zeros(len(ring)))),
+                          np.column_stack((ring, np.full(len(ring), h)))))
+        squares = []
+        if not hide_marker:
+            c, s = np.cos(th), np.sin(th)
+            ox, oy = self.marker.offset_m
+            centre = np.array([x + c * ox - s * oy, y + s * ox + c * oy, h])
+            corners = _marker_corners_floor(centre, th, self._half_m)
+            squares.append((self._texture, self._to_cam(corners)))
+        out = self.floor_image.copy()
+        _composite(self._lens, self._floor_canvas, out, self._to_cam(body), 40.0, squares,
+                   self.supersample)
+        return self._add_noise(out)
+
+    def _add_noise(self, image: np.ndarray) -> np.ndarray:
+        if self._noise_lut is None:
+            return image
+        assert self.rng is not None
+        idx = self.rng.integers(0, self._noise_lut.size, image.shape[:2], dtype=np.uint16)
+        noise = cv2.cvtColor(np.take(self._noise_lut, idx), cv2.COLOR_GRAY2BGR)
+        return cv2.add(image, noise, dtype=cv2.CV_8U)  # rounded and saturated
+
+
+def render_marker_on_floor(camera: Camera, size_m: float, pose_m_rad: ArrayLike = (0.0, 0.0, 0.0),
+                           dictionary: str = "DICT_4X4_50", marker_id: int = 0,
+                           dist_coeffs: ArrayLike | None = None, background: int = 128,
+                           supersample: int = 4) -> np.ndarray:
+    """The (H, W, 3) uint8 image of only a marker (black square of side ``size_m``, with a
+    one-bit white quiet zone) lying on the floor, facing up, its centre at ``(x, y)`` and its
+    ``x`` axis at ``yaw`` (``pose_m_rad``), over a uniform ``background`` grey.
+
+    With pose ``(0, 0, 0)`` the marker frame is the floor frame (plane calibration).
+    """
+    if not (np.isfinite(size_m) and size_m > 0):
+        raise ValueError(f"marker size_m must be > 0, got {size_m}")
+    x, y, yaw = (float(a) for a in np.asarray(pose_m_rad, dtype=float).reshape(3))
+    intr = camera.intrinsics
+    lens = _Lens(intr.K, _check_dist(dist_coeffs), intr.width_px, intr.height_px)
+    cells = aruco_dictionary(dictionary).markerSize + 2
+    corners = _marker_corners_floor(np.array([x, y, 0.0]), yaw, 0.5 * size_m * (cells + 2) / cells)
+    corners_cam = corners @ camera.R_plane_to_cam.T + camera.T_plane_to_cam_m
+    if np.any(corners_cam[:, 2] <= 1e-6):
+        raise ValueError("the marker is behind the camera")
+    # texture cells about as large as the supersampled image's, for a sharp warp
+    span = np.ptp(lens.canvas_px(corners_cam), axis=0).max() * supersample / (cells + 2)
+    texture = marker_texture(dictionary, marker_id, cell_px=int(np.clip(np.ceil(span), 8, 256)))
+    cw, ch = lens.canvas_size
+    canvas = np.full((ch, cw, 3), background, np.uint8)
+    out = lens.to_image(canvas)
+    _composite(lens, canvas, out, None, 0.0, [(texture, corners_cam)], supersample)
+    return out
+
+
+# ----------------------------------------------------------------------------- detection
+@dataclass(frozen=True, eq=False)
+class Detection:
+    """The robot's image point in one frame."""
+
+    uv_px: np.ndarray | None  # (2,) axle middle on the floor, ideal pinhole pixels (eq. 2)
+    found: bool
+    detect_s: float  # time the detection took (s)
+    corners_px: np.ndarray | None = None  # (4, 2) marker corners as detected (distorted image)
+
+
+def aruco_detector(dictionary: str) -> cv2.aruco.ArucoDetector:
+    """``cv2.aruco.ArucoDetector`` for ``dictionary`` with sub-pixel corner refinement and
+    8 pixels per bit when reading the marker's bits (small markers)."""
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    params.perspectiveRemovePixelPerCell = 8
+    return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
+
+
+def find_marker(detector: cv2.aruco.ArucoDetector, image: np.ndarray, marker_id: int,
+                upscale: int = 1) -> FloatArray | None:
+    """Corners (4, 2) of the largest marker ``marker_id`` in ``image``, or None; with
+    ``upscale`` > 1 the detection runs on the image enlarged that many times (bicubic),
+    which finds markers of only a few pixels per bit."""
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if upscale > 1:
+        image = cv2.resize(image, None, fx=upscale, fy=upscale, interpolation=cv2.INTER_CUBIC)
+    corners, ids, _ = detector.detectMarkers(image)
+    if ids is None:
+        return None
+    best, best_area = None, 0.0
+    for c, i in zip(corners, ids.reshape(-1), strict=True):
+        if int(i) != marker_id:
+            continue
+        c = (c.reshape(4, 2).astype(float) + 0.5) / upscale - 0.5  # pixel centres at integers
+        area = abs(float(cv2.contourArea(c.astype(np.float32))))
+        if area > best_area:
+            best, best_area = c, area
+    return best
+
+
+def marker_pose(corners_px: FloatArray, size_m: float, K: FloatArray,
+                dist: FloatArray | None) -> tuple[FloatArray, FloatArray]:
+    """Marker pose ``(rvec, tvec)`` (3,), (3,) (marker frame -> camera frame) from its
+    corners: ``cv2.solvePnP`` IPPE_SQUARE then ``cv2.solvePnPRefineLM``."""
+    obj = marker_object_points(size_m)
+    img = np.asarray(corners_px, dtype=float).reshape(4, 1, 2)
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    if not ok:
+        raise ValueError("cv2.solvePnP found no marker pose")
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, dist, rvec, tvec)
+    return rvec.reshape(3), tvec.reshape(3)
+
+
+class ArucoDetector:
+    """The robot's image point from its ArUco marker.
+
+    Without ``floor`` the marker's pose comes from its four refined corners with ``K`` and
+    the lens distortion ``dist`` (``cv2.solvePnP`` IPPE_SQUARE, then
+    ``cv2.solvePnPRefineLM``); the axle middle on the floor, ``(-offset_x, -offset_y,
+    -height)`` in the marker frame, is moved to the camera frame and projected with ``K``
+    only (eq. 2). A small marker far away is seen nearly orthographically, and IPPE's two
+    poses then fit the corners almost equally: the tilt may flip, which moves the axle point
+    by up to about ``height * f / depth`` pixels (16 px for a 5 cm marker 3 cm high seen
+    from 2 m at f = 800 px).
+
+    With ``floor`` (a ``Camera`` from the plane calibration: only its ``R_plane_to_cam``
+    and ``T_plane_to_cam_m`` are used, ``K`` stays the detector's) the marker is known to lie
+    in the plane ``z = height_m``: the undistorted corner rays meet that plane at the
+    corners' 3-D positions, whose mean is the marker centre and whose least-squares
+    rotation onto the marker model is the heading. No ambiguity, no depth from the marker's
+    apparent size; the axle middle is the centre minus the rotated offset, on the floor.
+    """
+
+    def __init__(self, K: ArrayLike, dist: ArrayLike | None, marker: MarkerSpec,
+                 floor: Camera | None = None, upscale: int = 2) -> None:
+        if not (isinstance(upscale, int) and 1 <= upscale <= 4):
+            raise ValueError(f"upscale must be an integer in [1, 4], got {upscale}")
+        self.upscale = upscale
+        self.K = _check_K(K)
+        self.dist = _check_dist(dist)
+        self.marker = marker
+        self.floor = floor
+        self._detector = aruco_detector(marker.dictionary)
+        self._axle = marker.axle_in_marker_m
+        h = 0.5 * marker.size_m  # the corners as complex numbers x + i y, marker frame
+        self._model = np.array([-h + 1j * h, h + 1j * h, h - 1j * h, -h - 1j * h])
+
+    def detect(self, image: np.ndarray) -> Detection:
+        t0 = time.perf_counter()
+        corners = find_marker(self._detector, image, self.marker.marker_id, self.upscale)
+        if corners is None:
+            return Detection(None, False, time.perf_counter() - t0, None)
+        p = self._axle_pnp(corners) if self.floor is None else self._axle_floor(corners)
+        if p is None or p[2] <= 1e-9:
+            return Detection(None, False, time.perf_counter() - t0, corners)
+        q = self.K @ p
+        return Detection(q[:2] / q[2], True, time.perf_counter() - t0, corners)
+
+    def _axle_pnp(self, corners: FloatArray) -> FloatArray:
+        """The axle middle on the floor in the camera frame (3,), from the marker's pose."""
+        rvec, tvec = marker_pose(corners, self.marker.size_m, self.K, self.dist)
+        return cv2.Rodrigues(rvec)[0] @ self._axle + tvec
+
+    def _axle_floor(self, corners: FloatArray) -> FloatArray | None:
+        """The axle middle on the floor in the camera frame (3,), from the corner rays met
+        with the marker's plane; None if a ray misses it."""
+        assert self.floor is not None
+        R, T = self.floor.R_plane_to_cam, self.floor.T_plane_to_cam_m
+        n = cv2.undistortPoints(corners.reshape(4, 1, 2), self.K, self.dist,
+                                criteria=UNDISTORT_CRITERIA).reshape(4, 2)
+        rays = np.column_stack((n, np.ones(4))) @ R  # R^T (x, y, 1), floor frame
+        centre = -R.T @ T
+        s = (self.marker.height_m - centre[2]) / rays[:, 2]
+        if np.any(s <= 0):
+            return None
+        xy = centre[:2] + s[:, None] * rays[:, :2]
+        pc = xy[:, 0] + 1j * xy[:, 1]
+        mid = pc.mean()
+        rot = np.sum((pc - mid) * np.conj(self._model))
+        axle = mid + complex(self._axle[0], self._axle[1]) * rot / abs(rot)
+        return R @ np.array([axle.real, axle.imag, 0.0]) + T
+
+
+class BlobDetector:
+    """The robot's image point as the centroid of the largest blob of colour.
+
+    Pixels whose HSV (OpenCV ranges: H in [0, 180), S, V in [0, 255]) lie in
+    ``[hsv_low, hsv_high]`` form the blob (a hue range with ``low > high`` wraps around red);
+    the centroid of the largest contour of at least ``min_area_px`` is undistorted with
+    ``cv2.undistortPoints(P=K)``. Assumes the blob lies on the floor above the axle middle:
+    no height correction.
+    """
+
+    def __init__(self, K: ArrayLike, dist: ArrayLike | None, hsv_low: Sequence[int],
+                 hsv_high: Sequence[int], min_area_px: float = 30) -> None:
+        self.K = _check_K(K)
+        self.dist = _check_dist(dist)
+        lo, hi = np.asarray(hsv_low, dtype=int), np.asarray(hsv_high, dtype=int)
+        if lo.shape != (3,) or hi.shape != (3,):
+            raise ValueError("hsv_low and hsv_high need three values (H, S, V)")
+        if np.any(lo[1:] > hi[1:]):
+            raise ValueError(f"hsv_low {lo.tolist()} exceeds hsv_high {hi.tolist()} in S or V")
+        if not min_area_px >= 0:
+            raise ValueError(f"min_area_px must be >= 0, got {min_area_px}")
+        self.hsv_low, self.hsv_high, self.min_area_px = lo, hi, float(min_area_px)
+
+    def mask(self, image: np.ndarray) -> np.ndarray:
+        """The uint8 mask (H, W) of the pixels in the colour range."""
+        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+        lo, hi = self.hsv_low, self.hsv_high
+        if lo[0] <= hi[0]:
+            return cv2.inRange(hsv, lo, hi)
+        return cv2.inRange(hsv, lo, np.array([179, hi[1], hi[2]])) | cv2.inRange(
+            hsv, np.array([0, lo[1], lo[2]]), hi)
+
+    def detect(self, image: np.ndarray) -> Detection:
+        t0 = time.perf_counter()
+        contours, _ = cv2.findContours(self.mask(image), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        best = max(contours, key=cv2.contourArea, default=None)
+        if best is None or cv2.contourArea(best) < max(self.min_area_px, 1e-9):
+            return Detection(None, False, time.perf_counter() - t0, None)
+        m = cv2.moments(best)
+        uv = np.array([[m["m10"] / m["m00"], m["m01"] / m["m00"]]])
+        if self.dist is not None:
+            uv = cv2.undistortPoints(uv.reshape(1, 1, 2), self.K, self.dist, P=self.K,
+                                     criteria=UNDISTORT_CRITERIA)
+        return Detection(np.asarray(uv, dtype=float).reshape(2), True,
+                         time.perf_counter() - t0, None)

@@ -1,0 +1,201 @@
+"""Calibration files and the floor's pose from one image of a marker lying on it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+cv2 = pytest.importorskip("cv2")
+
+from scipy.spatial.transform import Rotation  # noqa: E402
+
+from flatvpc.models.camera import Camera, Intrinsics  # noqa: E402
+from flatvpc.realtime.calibration import (  # noqa: E402
+    PlaneCalibration,
+    calibrate_plane,
+    camera_from_files,
+    read_intrinsics,
+    read_plane,
+    write_intrinsics_opencv,
+    write_plane,
+)
+from flatvpc.realtime.vision import render_marker_on_floor  # noqa: E402
+
+K = np.array([[812.5, 0.0, 318.25], [0.0, 809.75, 241.5], [0.0, 0.0, 1.0]])
+DIST = np.array([-0.21, 0.047, 0.0012, -0.0008, 0.0])
+
+ROS_YAML = """\
+image_width: 640
+image_height: 480
+camera_name: narrow_stereo
+camera_matrix:
+  rows: 3
+  cols: 3
+  data: [812.5, 0, 318.25, 0, 809.75, 241.5, 0, 0, 1]
+distortion_model: plumb_bob
+distortion_coefficients:
+  rows: 1
+  cols: 5
+  data: [-0.21, 0.047, 0.0012, -0.0008, 0]
+rectification_matrix:
+  rows: 3
+  cols: 3
+  data: [1, 0, 0, 0, 1, 0, 0, 0, 1]
+projection_matrix:
+  rows: 3
+  cols: 4
+  data: [812.5, 0, 318.25, 0, 0, 809.75, 241.5, 0, 0, 0, 1, 0]
+"""
+
+OPENCV_YAML = """\
+%YAML:1.0
+---
+calibration_time: "Mon 01 Jan 2024 10:00:00 CET"
+nr_of_frames: 25
+image_width: 640
+image_height: 480
+board_width: 9
+board_height: 6
+square_size: 25.
+flags: 0
+camera_matrix: !!opencv-matrix
+   rows: 3
+   cols: 3
+   dt: d
+   data: [ 812.5, 0., 318.25, 0., 809.75, 241.5, 0., 0., 1. ]
+distortion_coefficients: !!opencv-matrix
+   rows: 5
+   cols: 1
+   dt: d
+   data: [ -0.21, 0.047, 0.0012, -0.0008, 0. ]
+avg_reprojection_error: 0.21
+"""
+
+# a camera that sees the 0.2 m marker ~500 px wide, so that the ArUco corners' sub-pixel
+# bias (~0.15 px inwards) costs well under a millimetre
+CALIB_INTR = Intrinsics(2500, 2500, 640, 480, 1280, 960)
+POSES = [([0.0, -0.5, 0.8], [0.0, 0.0], 0.0), ([0.3, -0.4, 0.8], [0.02, 0.02], 0.2),
+         ([-0.4, 0.3, 0.8], [0.0, 0.0], -0.3)]
+
+
+# ----------------------------------------------------------------------------- intrinsics
+def test_ros_camera_info_round_trip(tmp_path) -> None:
+    path = tmp_path / "ost.yaml"
+    path.write_text(ROS_YAML)
+    K_r, d_r, w, h = read_intrinsics(path)
+    np.testing.assert_allclose(K_r, K)
+    np.testing.assert_allclose(d_r, DIST)
+    assert (w, h) == (640, 480)
+
+
+def test_opencv_file_storage_round_trip(tmp_path) -> None:
+    path = tmp_path / "camera.yml"
+    write_intrinsics_opencv(path, K, DIST, 640, 480)
+    assert "!!opencv-matrix" in path.read_text()
+    K_r, d_r, w, h = read_intrinsics(path)
+    np.testing.assert_allclose(K_r, K)
+    np.testing.assert_allclose(d_r, DIST)
+    assert (w, h) == (640, 480)
+
+
+def test_opencv_calibration_sample_yaml(tmp_path) -> None:
+    """The %YAML:1.0 file of OpenCV's calibration sample (OpenCV <= 4 header)."""
+    path = tmp_path / "out_camera_data.yml"
+    path.write_text(OPENCV_YAML)
+    K_r, d_r, w, h = read_intrinsics(path)
+    np.testing.assert_allclose(K_r, K)
+    np.testing.assert_allclose(d_r, DIST)
+    assert (w, h) == (640, 480)
+
+
+def test_intrinsics_errors_name_the_file_and_key(tmp_path) -> None:
+    ros = tmp_path / "ros.yaml"
+    ros.write_text(ROS_YAML.replace("camera_matrix:", "camera_matrixx:"))
+    with pytest.raises(ValueError, match=r"ros\.yaml: missing key 'camera_matrix'"):
+        read_intrinsics(ros)
+    ros.write_text(ROS_YAML.replace("image_height: 480\n", ""))
+    with pytest.raises(ValueError, match="missing key 'image_height'"):
+        read_intrinsics(ros)
+    ocv = tmp_path / "ocv.yml"
+    fs = cv2.FileStorage(str(ocv), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", 640)
+    fs.write("image_height", 480)
+    fs.write("camera_matrix", K)
+    fs.release()
+    with pytest.raises(ValueError, match=r"ocv\.yml: missing key 'distortion_coefficients'"):
+        read_intrinsics(ocv)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("just a string")
+    with pytest.raises(ValueError, match=r"bad\.yaml: not a ROS camera_info"):
+        read_intrinsics(bad)
+    with pytest.raises(ValueError, match="cannot read intrinsics file"):
+        read_intrinsics(tmp_path / "missing.yaml")
+
+
+# ----------------------------------------------------------------------------- floor pose
+def test_calibrate_plane_recovers_the_camera_pose() -> None:
+    cases = [(pose, None) for pose in POSES] + [(POSES[1], np.array([-0.2, 0.05, 0, 0, 0]))]
+    for (pos, look, roll), dist in cases:
+        truth = Camera.from_look_at(CALIB_INTR, pos, look, roll)
+        image = render_marker_on_floor(truth, 0.2, dist_coeffs=dist)
+        calib = calibrate_plane(image, CALIB_INTR.K, dist, 0.2)
+        centre_mm = 1e3 * np.linalg.norm(calib.camera_center_m - truth.center_m)
+        rot_deg = np.degrees(Rotation.from_matrix(
+            calib.R_plane_to_cam @ truth.R_plane_to_cam.T).magnitude())
+        print(f"\ncamera at {pos}, distortion {dist is not None}: centre error "
+              f"{centre_mm:.3f} mm, rotation error {rot_deg:.4f} deg, reprojection "
+              f"{calib.reprojection_error_px:.3f} px")
+        assert centre_mm < 1.0
+        assert rot_deg < 0.1
+        assert calib.reprojection_error_px < 0.2
+
+
+def test_calibrate_plane_errors(tmp_path) -> None:
+    truth = Camera.from_look_at(CALIB_INTR, *POSES[0])
+    image = render_marker_on_floor(truth, 0.2)
+    with pytest.raises(ValueError, match=r"no marker 3 \(DICT_4X4_50\) found in the image"):
+        calibrate_plane(image, CALIB_INTR.K, None, 0.2, marker_id=3)
+    path = tmp_path / "floor.png"
+    cv2.imwrite(str(path), np.full((40, 40, 3), 128, np.uint8))
+    with pytest.raises(ValueError, match=r"no marker 0 .* found in .*floor\.png"):
+        calibrate_plane(path, CALIB_INTR.K, None, 0.2)
+    with pytest.raises(ValueError, match="marker_size_m must be > 0"):
+        calibrate_plane(image, CALIB_INTR.K, None, 0.0)
+
+
+def test_plane_file_round_trip_and_errors(tmp_path) -> None:
+    calib = PlaneCalibration(np.array([2.1, 0.1, -0.05]), np.array([0.01, 0.2, 0.95]), 0.031)
+    path = tmp_path / "plane.yaml"
+    write_plane(path, calib)
+    back = read_plane(path)
+    np.testing.assert_allclose(back.rvec, calib.rvec)
+    np.testing.assert_allclose(back.tvec, calib.tvec)
+    assert back.reprojection_error_px == pytest.approx(0.031)
+    path.write_text("rvec: [1, 2, 3]\n")
+    with pytest.raises(ValueError, match=r"plane\.yaml: missing key 'tvec'"):
+        read_plane(path)
+    path.write_text("rvec: [1, 2]\ntvec: [0, 0, 1]\n")
+    with pytest.raises(ValueError, match="rvec must be 3 finite numbers"):
+        read_plane(path)
+
+
+def test_camera_from_files_matches_the_true_camera(tmp_path) -> None:
+    """The loop's camera (640x480, f = 800 px, 2.3 m from the workspace centre) calibrated
+    with a 0.4 m marker: floor points over the 1 m x 1 m workspace project within 0.5 px."""
+    intr = Intrinsics(800, 800, 320, 240)
+    truth = Camera.from_look_at(intr, [0, -1.2, 1.5], [0, 0.5])
+    intr_path, plane_path = tmp_path / "camera.yml", tmp_path / "plane.yaml"
+    write_intrinsics_opencv(intr_path, intr.K, None, 640, 480)
+    K_r, d_r, _, _ = read_intrinsics(intr_path)
+    write_plane(plane_path, calibrate_plane(render_marker_on_floor(truth, 0.4), K_r, d_r, 0.4))
+    camera = camera_from_files(intr_path, plane_path)
+    assert camera.intrinsics == intr
+    grid = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 11), np.linspace(-0.5, 0.5, 11)),
+                    axis=-1).reshape(-1, 2)
+    grid = grid[truth.sees(grid)]
+    assert len(grid) > 80
+    err = np.linalg.norm(camera.project(grid) - truth.project(grid), axis=1).max()
+    centre_mm = 1e3 * np.linalg.norm(camera.center_m - truth.center_m)
+    print(f"\ncamera_from_files: floor projection error max {err:.3f} px over the "
+          f"workspace (camera centre off by {centre_mm:.2f} mm)")
+    assert err < 0.5
