@@ -1,0 +1,112 @@
+"""Software-in-the-loop runs through the very same code paths (rendered frames, ArUco
+detection, the Khepera driver on a pty), sped up so that the suite stays short; and the
+realtime and calibrate-plane commands."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from flatvpc.models.camera import Camera, Intrinsics
+from flatvpc.realtime.calibration import read_plane, write_intrinsics_opencv
+from flatvpc.realtime.loop import Ending, Mode, loop_metrics
+from flatvpc.realtime.rig import Faults, run_sil
+from flatvpc.realtime.vision import render_marker_on_floor
+from flatvpc.sim.scenario import load
+
+
+@pytest.fixture(scope="module")
+def exp1():
+    return load("exp1")
+
+
+def test_sil_exp1_tracks_through_rendered_frames_and_the_serial_driver(exp1, tmp_path):
+    result = run_sil(exp1, tmp_path / "log.csv", duration_s=12.0, speedup=3.0)
+    assert result.ending is Ending.COMPLETED and result.error is None
+    rows = list(csv.DictReader((tmp_path / "log.csv").open()))
+    assert len(rows) == 120 and [int(r["k"]) for r in rows] == list(range(120))
+    m = loop_metrics(result, exp1.spec.transient_s)
+    assert m["lost_frames"] == 0 and m["safe_stops"] == 0
+    assert m["detection_error_px_max"] < 1.0  # the detector sees the true axle point
+    assert m["max_px_after_transient"] < 5.0  # tracking through the whole rig
+    assert m["latency_ms"]["p99"] > 0 and m["modes"]["tracking"] == 120
+
+
+def test_sil_fault_run_stops_safely_recovers_and_logs_every_period(exp1, tmp_path):
+    faults = Faults(hide_marker=(4.0, 2.0), drop_link=(9.0, 1.0))
+    result = run_sil(exp1, tmp_path / "log.csv", duration_s=16.0, speedup=3.0, faults=faults,
+                     max_lost_steps=5)
+    assert result.ending is Ending.COMPLETED
+    rows = list(csv.DictReader((tmp_path / "log.csv").open()))
+    assert [int(r["k"]) for r in rows] == list(range(160))  # nothing missing
+    modes = [r["mode"] for r in rows]
+    hidden = modes[40:60]
+    assert hidden[:5] == [Mode.COASTING.value] * 5  # internal model for 5 periods
+    assert set(hidden[5:]) == {Mode.STOPPED.value}  # then a stop
+    assert all(float(r["v_cmd_mps"]) == 0.0 and float(r["w_cmd_radps"]) == 0.0 for r in rows[45:60])
+    down = [k for k, mode in enumerate(modes) if mode == Mode.LINK_DOWN.value]
+    assert down and 88 <= down[0] <= 92 and len(down) <= 12  # about 1 s
+    after = down[-1] + 1
+    assert float(rows[after]["v_cmd_mps"]) == 0.0  # first command through is a stop
+    assert modes[-1] == Mode.TRACKING.value
+    events = ";".join(r["events"] for r in rows)
+    for e in ("marker_lost", "safe_stop", "resumed", "link_lost", "link_restored"):
+        assert e in events
+    assert result.safe_stops == 2
+    err = [np.hypot(float(r["ref_u_px"]) - float(r["true_u_px"]),
+                    float(r["ref_v_px"]) - float(r["true_v_px"])) for r in rows[-15:]]
+    assert max(err) < 5.0  # recovered
+
+
+def test_realtime_cli_writes_log_and_metrics(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "flatvpc.cli", "realtime", "--sim", "exp1",
+                          "--duration", "3", "--speedup", "3", "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    for key in ("latency_ms", "jitter_ms", "overruns", "lost_frames", "safe_stops", "criterion_px"):
+        assert key in m
+    assert set(m["latency_ms"]) >= {"median", "p99", "max"} and "p99" in m["jitter_ms"]
+    assert len((tmp_path / "log.csv").read_text().splitlines()) == 1 + 30
+
+
+def test_realtime_cli_bench_needs_its_files(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "flatvpc.cli", "realtime", "--camera", "0",
+                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert res.stderr.strip().count("\n") == 0 and "--robot" in res.stderr
+
+
+def test_calibrate_plane_cli_recovers_a_synthetic_pose(tmp_path):
+    intr = Intrinsics(2500, 2500, 640, 480, 1280, 960)
+    truth = Camera.from_look_at(intr, [0.25, -0.45, 0.8], [0.03, 0.01], 0.15)
+    cv2.imwrite(str(tmp_path / "floor.png"), render_marker_on_floor(truth, 0.2))
+    write_intrinsics_opencv(tmp_path / "cam.yaml", intr.K, np.zeros(5), 1280, 960)
+    res = subprocess.run([sys.executable, "-m", "flatvpc.cli", "calibrate-plane",
+                          str(tmp_path / "floor.png"), "--intrinsics", str(tmp_path / "cam.yaml"),
+                          "--marker-size", "0.2", "--out", str(tmp_path / "plane.yaml")],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "reprojection error" in res.stdout
+    calib = read_plane(tmp_path / "plane.yaml")
+    centre_err = np.linalg.norm(calib.camera_center_m - truth.center_m)
+    R_err = calib.R_plane_to_cam @ truth.R_plane_to_cam.T
+    angle_deg = np.degrees(np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1)))
+    assert centre_err < 1e-3 and angle_deg < 0.1
+
+
+def test_calibrate_plane_cli_without_marker_is_one_line_error(tmp_path):
+    cv2.imwrite(str(tmp_path / "empty.png"), np.full((480, 640, 3), 128, np.uint8))
+    write_intrinsics_opencv(tmp_path / "cam.yaml", Intrinsics(800, 800, 320, 240).K, np.zeros(5), 640, 480)
+    res = subprocess.run([sys.executable, "-m", "flatvpc.cli", "calibrate-plane",
+                          str(tmp_path / "empty.png"), "--intrinsics", str(tmp_path / "cam.yaml"),
+                          "--marker-size", "0.2", "--out", str(tmp_path / "plane.yaml")],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert res.stderr.startswith("flatvpc: error:") and res.stderr.count("\n") == 1
