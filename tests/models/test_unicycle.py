@@ -81,3 +81,14 @@ def test_rk4_rejects_zero_substeps():
 
 def test_wrap_angle():
     assert np.allclose(unicycle.wrap_angle([3 * np.pi, -3.5 * np.pi, 0.1]), [-np.pi, 0.5 * np.pi, 0.1])
+
+
+def test_dsinc_over_sinc_is_the_ratio():
+    a = np.array([-1.4, -0.3, -2e-3, -5e-4, 0.0, 1e-6, 8e-4, 0.01, 0.7, 1.5])
+    # independent: cot(a) - 1/a in long double where it cancels least
+    aa = a.astype(np.longdouble)
+    safe = np.where(aa == 0, 1, aa)
+    ref = np.where(aa == 0, 0, np.cos(safe) / np.sin(safe) - 1 / safe).astype(float)
+    assert np.allclose(unicycle.dsinc_over_sinc(a), ref, rtol=1e-9, atol=1e-15)
+    ratio = unicycle.dsinc(a) / unicycle.sinc(a)
+    assert np.allclose(unicycle.dsinc_over_sinc(a), ratio, rtol=1e-8, atol=1e-15)

@@ -214,8 +214,11 @@ class FlatPredictor:
         # the others are unwrapped from it.
         axis = np.arctan2(dp[:, 1], dp[:, 0])
         axis[0] = np.arctan2(ctx.direction * dp[0, 1], ctx.direction * dp[0, 0])
-        jumps = np.round(np.diff(axis) / np.pi) * np.pi  # unwrap with period pi
-        heading = axis - np.concatenate(([0.0], np.cumsum(jumps)))
+        steps = np.diff(axis)
+        if np.abs(steps).max() < 0.5 * np.pi:  # the usual case: nothing to unwrap
+            heading = axis
+        else:  # unwrap with period pi
+            heading = axis - np.concatenate(([0.0], np.cumsum(np.round(steps / np.pi) * np.pi)))
         chord = p[1:] - p[:-1]
         phi = np.arctan2(chord[:, 1], chord[:, 0])
         w = 2.0 * _wrap_half(phi - heading[:-1]) / Te
@@ -242,7 +245,7 @@ class FlatPredictor:
         Dphi = _cross(chord, Dchord) / chord2[:, None]
         Dw = (2.0 / Te) * (Dphi - Dheading[:-1])
         Dlen = (chord[:, 0, None] * Dchord[:, 0] + chord[:, 1, None] * Dchord[:, 1]) / chord_len[:, None]
-        Dv = (s / (Te * sc))[:, None] * Dlen - (v * unicycle.dsinc(half) / sc * 0.5 * Te)[:, None] * Dw
+        Dv = (s / (Te * sc))[:, None] * Dlen - (v * unicycle.dsinc_over_sinc(half) * 0.5 * Te)[:, None] * Dw
         Dw_end = (2.0 / Te) * (Dheading[1:] - Dphi)
         return Evaluation(z[1:], self.Dz[1:], commands, np.stack((Dv, Dw), axis=1),
                           self.weights, w_end, Dw_end)

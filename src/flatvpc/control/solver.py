@@ -30,7 +30,8 @@ FloatArray = NDArray[np.float64]
 _INF = 1e30  # same as problem._BIG
 _EPS_SLACK = 1e-6
 _MU0 = 1e4  # initial merit weight of actuator violations (px^2 per unit)
-_LM = 1e-6  # Levenberg-Marquardt floor on the Gauss-Newton Hessian (relative to its mean diagonal)
+_LM = 1e-9  # Levenberg-Marquardt floor on the Gauss-Newton Hessian (relative to its mean diagonal)
+_LM_RETRY = 1e-5  # ... and when DAQP fails on a nearly singular Hessian (e.g. w at v = 0)
 
 
 class SolveStatus(Enum):
@@ -50,9 +51,10 @@ class SolveOutcome:
     lin: Linearisation  # at theta
 
 
-def _merit(lin: Linearisation, mu: float, rho: float) -> float:
+def _merit(lin: Linearisation, mu: float, nu: float) -> float:
+    """Exact-penalty merit: ``mu`` weighs the actuator violations, ``nu`` the visibility slack."""
     hard = float(np.maximum(lin.g_hard, 0.0).sum())
-    return lin.cost + mu * hard + rho * lin.soft_violation
+    return lin.cost + mu * hard + nu * lin.soft_violation
 
 
 def _safe_linearise(problem: StepProblem, theta: FloatArray,
@@ -66,12 +68,13 @@ def _safe_linearise(problem: StepProblem, theta: FloatArray,
     return lin
 
 
-def _qp(lin: Linearisation, rho: float, soften_hard: bool) -> tuple[FloatArray, float, int, FloatArray]:
+def _qp(lin: Linearisation, rho: float, soften_hard: bool,
+        lm: float = _LM) -> tuple[FloatArray, float, int, FloatArray]:
     n = lin.Jr.shape[1]
     H = np.zeros((n + 1, n + 1))
     JtJ = lin.Jr.T @ lin.Jr
-    H[:n, :n] = 2.0 * JtJ + (_LM * max(1.0, float(JtJ.trace()) / n)) * np.eye(n)
-    H[n, n] = _EPS_SLACK
+    H[:n, :n] = 2.0 * JtJ + (lm * max(1.0, float(JtJ.trace()) / n)) * np.eye(n)
+    H[n, n] = max(_EPS_SLACK, 1e-8 * rho)  # well scaled against the linear penalty rho
     f = np.zeros(n + 1)
     f[:n] = 2.0 * (lin.r @ lin.Jr)
     f[n] = rho
@@ -101,31 +104,37 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
         lin = _safe_linearise(problem, theta)
         if lin is None:
             raise ValueError("the prediction is undefined at the initial guess")
-    mu = _MU0  # raised above twice the actuator multipliers the QPs report
+    # merit weights, raised above twice the multipliers the QPs report (the QP's own exact
+    # penalty rho only caps the visibility multipliers)
+    mu = nu = _MU0
     n = theta.size
     status = SolveStatus.MAX_ITER
     it = 0
     for it in range(1, cfg.max_iter + 1):
         x, _, flag, lam = _qp(lin, rho, False)
+        if flag != 1:  # a nearly singular Hessian: regularise more
+            x, _, flag, lam = _qp(lin, rho, False, _LM_RETRY)
         softened = flag != 1
         if softened:  # the linearised actuator rows are inconsistent: soften them this once
-            x, _, flag, lam = _qp(lin, _MU0, True)
+            x, _, flag, lam = _qp(lin, _MU0, True, _LM_RETRY)
             if flag != 1:
                 status = SolveStatus.QP_FAILED if it == 1 else SolveStatus.STALLED
                 break
         p = x[:n]
         if not softened and lam.size > n + 1:
-            mu = max(mu, 2.0 * float(np.abs(lam[n + 1:n + 1 + lin.g_hard.size]).max(initial=0.0)))
+            ph = lin.g_hard.size
+            mu = max(mu, 2.0 * float(np.abs(lam[n + 1:n + 1 + ph]).max(initial=0.0)))
+            nu = max(nu, 2.0 * float(np.abs(lam[n + 1 + ph:]).sum()))
         small = float(np.abs(p).max(initial=0.0)) <= cfg.tol_step * (1.0 + float(np.abs(theta).max()))
         if small:  # converged: theta is within tol_step of the stationary point
             status = SolveStatus.CONVERGED
             break
-        m0 = _merit(lin, mu, rho)
+        m0 = _merit(lin, mu, nu)
         # full step first, with derivatives (reused by the next iteration when accepted)
         trial = _safe_linearise(problem, theta + p)
         alpha = 1.0
         step = p
-        if trial is not None and _merit(trial, mu, rho) >= m0:
+        if trial is not None and _merit(trial, mu, nu) >= m0:
             # second-order correction: the full step often lands next to the solution but
             # outside a curved constraint (Maratos effect); re-solve the QP with the
             # constraint values seen at theta + p and try the corrected step once
@@ -134,7 +143,7 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
             xc, _, flag_c, _ = _qp(corrected, rho, False)
             if flag_c == 1:
                 soc = _safe_linearise(problem, theta + xc[:n])
-                if soc is not None and _merit(soc, mu, rho) < m0:
+                if soc is not None and _merit(soc, mu, nu) < m0:
                     trial, step = soc, xc[:n]
                 else:
                     trial = None
@@ -146,7 +155,7 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
             for _ in range(9):
                 alpha *= 0.5
                 probe = _safe_linearise(problem, theta + alpha * p, jacobian=False)
-                if probe is not None and _merit(probe, mu, rho) < m0:
+                if probe is not None and _merit(probe, mu, nu) < m0:
                     trial = _safe_linearise(problem, theta + alpha * p)
                     break
         if trial is None:

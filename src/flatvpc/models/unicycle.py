@@ -39,6 +39,19 @@ def dsinc(a: ArrayLike) -> FloatArray:
     return np.where(small, -a / 3.0 + a * a2 / 30.0 - a * a2 * a2 / 840.0, exact)
 
 
+def dsinc_over_sinc(a: ArrayLike) -> FloatArray:
+    """``dsinc(a) / sinc(a) = cot(a) - 1/a`` for ``|a| < pi``, with its series near 0."""
+    a = np.asarray(a, dtype=float)
+    a2 = a * a
+    # below |a| = 0.05 the series (relative error < 1e-11) beats cot - 1/a (cancellation)
+    series = -a / 3.0 - a * a2 / 45.0 - 2.0 * a * a2 * a2 / 945.0 - a * a2 * a2 * a2 / 4725.0
+    if np.abs(a).max(initial=0.0) < 0.05:
+        return series
+    small = np.abs(a) < 0.05
+    safe = np.where(small, 1.0, a)
+    return np.where(small, series, 1.0 / np.tan(safe) - 1.0 / safe)
+
+
 def dynamics(x: ArrayLike, u: ArrayLike) -> FloatArray:
     """Eq. (1)/(5): time derivative of the posture, ``(v cos th, v sin th, w)``, shape (..., 3)."""
     x = np.asarray(x, dtype=float)
