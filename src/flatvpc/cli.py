@@ -161,7 +161,7 @@ def _realtime(args: argparse.Namespace) -> int:
             drop_link=None if args.drop_link is None else tuple(args.drop_link))
         duration = args.duration if args.duration is not None else scenario.spec.duration_s
         result = run_sil(scenario, out / "log.csv", duration, args.speedup, args.te, faults,
-                         args.max_lost_steps)
+                         args.max_lost_steps, compensate_delay=args.compensate_delay)
         extra = {"scenario": scenario.spec.name, "controller": scenario.config.model.value,
                  "Te_s": args.te or scenario.config.Te_s, "speedup": args.speedup,
                  "transient_s": scenario.spec.transient_s}
@@ -217,7 +217,8 @@ def _realtime_bench(args: argparse.Namespace, out: Path):
         raise UserError(str(exc)) from None
     loop = RealtimeLoop(controller, source, detector, driver, reference,
                         LoopConfig(Te_s=te, duration_s=args.duration or reference.duration_s,
-                                   max_lost_steps=args.max_lost_steps), out / "log.csv")
+                                   max_lost_steps=args.max_lost_steps,
+                                   compensate_delay=args.compensate_delay), out / "log.csv")
     try:
         result = loop.run()
     finally:
@@ -294,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     rt.add_argument("--out", default="flatvpc-realtime", help="output folder")
     rt.add_argument("--max-lost-steps", type=int, default=5,
                     help="periods on the internal model after the marker is lost, then stop")
+    rt.add_argument("--compensate-delay", action="store_true",
+                    help="plan from the instant the command takes effect (measured latency)")
     rt.add_argument("--hide-marker", type=float, nargs=2, metavar=("START_S", "DURATION_S"),
                     help="(--sim) hide the marker over this window")
     rt.add_argument("--drop-link", type=float, nargs=2, metavar=("START_S", "DURATION_S"),

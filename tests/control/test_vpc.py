@@ -299,3 +299,24 @@ def test_controller_camera_must_see_the_robot():
     cam = Camera.from_look_at(CAM.intrinsics, [0.0, 2.0, 0.5], [0.0, 5.0])  # X0 is behind it
     with pytest.raises(ValueError):
         VisualPredictiveController(VPCConfig(), cam, X0)
+
+
+def test_delay_compensation_predicts_to_the_instant_the_command_takes_effect():
+    from flatvpc.models import unicycle as uni
+
+    cam = typical_camera()
+    cfg = VPCConfig(model=PredictionModel.NONLINEAR)
+    a = VisualPredictiveController(cfg, cam, X0, u_prev=(0.1, 0.2))
+    b = VisualPredictiveController(cfg, cam, X0, u_prev=(0.1, 0.2))
+    ref = circle_reference(cam, 0, cfg.Np)
+    ra = a.step(cam.project(X0[:2]), ref)
+    assert np.allclose(a.model_state, uni.step_exact(X0, ra.u, cfg.Te_s))
+    lead = 0.03
+    rb = b.step(cam.project(X0[:2]), ref, lead_s=lead)
+    x_eff = uni.step_exact(X0, [0.1, 0.2], lead)  # the old command runs until the new one acts
+    assert np.allclose(b.model_state, uni.step_exact(x_eff, rb.u, cfg.Te_s - lead), atol=1e-15)
+    assert not np.allclose(ra.u, rb.u)  # it planned from the later posture
+    # the executed command of that period is re-applied from the same instant
+    b.step(cam.project(b.model_state[:2]), ref, u_applied_prev=[0.05, 0.1], lead_s=lead)
+    with pytest.raises(ValueError, match="lead_s"):
+        b.step(cam.project(X0[:2]), ref, lead_s=cfg.Te_s)

@@ -87,7 +87,8 @@ class VisualPredictiveController:
         self._d = np.zeros(2)
         self._d_rate = np.zeros(2)
         self._d_seen = False
-        self._x_prev: FloatArray | None = None
+        self._x_prev: FloatArray | None = None  # where the last command took effect
+        self._lead_prev = 0.0
         self._direction = 1.0  # flat model: the direction of motion (+1 forward)
         self._theta: FloatArray | None = None
         self._chol = StepProblem.factors(config)
@@ -125,21 +126,21 @@ class VisualPredictiveController:
         return self._clip_amplitude(u)
 
     # ------------------------------------------------------------------ per-step set-up
-    def _flat_context(self, reference_model: FloatArray) -> FlatContext:
+    def _flat_context(self, x: FloatArray, reference_model: FloatArray) -> FlatContext:
         cfg = self.config
         v0 = float(self._u_prev[0])
-        th = self._x[2]
+        th = x[2]
         heading = np.array([np.cos(th), np.sin(th)])
         if abs(v0) < cfg.v_start_mps:
             # towards the target; keep the last direction unless the target is clearly
             # behind (more than one period of creeping), so noise cannot flip it back and forth
-            ahead = float((self.camera.back_project(reference_model[0]) - self._x[:2]) @ heading)
+            ahead = float((self.camera.back_project(reference_model[0]) - x[:2]) @ heading)
             if ahead * self._direction < -cfg.v_start_mps * cfg.Te_s:
                 self._direction = -self._direction
             v0 = cfg.v_start_mps * self._direction
         else:
             self._direction = 1.0 if v0 > 0 else -1.0
-        z0, J = self.camera.project_jacobian(self._x[:2])
+        z0, J = self.camera.project_jacobian(x[:2])
         return self._flat.context(z0, J @ (v0 * heading), 1.0 if v0 > 0 else -1.0,
                                   reference_model)
 
@@ -164,11 +165,15 @@ class VisualPredictiveController:
             return False
         return bool(np.abs(target - y_m).max() <= cfg.rest_tolerance_px)
 
+    def _advance(self, x_start: FloatArray, u: FloatArray, lead_s: float) -> None:
+        """The internal model from the instant u takes effect to the next measurement."""
+        self._x_prev, self._lead_prev = x_start, lead_s
+        self._x = unicycle.step_exact(x_start, u, self.config.Te_s - lead_s)
+
     def _hold(self, t0: float, target: FloatArray, y_m: FloatArray, d_h: FloatArray,
-              valid: bool) -> StepResult:
+              valid: bool, x_start: FloatArray, lead_s: float) -> StepResult:
         u = self._clip(np.zeros(2))
-        self._x_prev = self._x
-        self._x = unicycle.step_exact(self._x, u, self.config.Te_s)
+        self._advance(x_start, u, lead_s)
         self._u_prev = u
         self._theta = None
         e = target - y_m
@@ -179,14 +184,19 @@ class VisualPredictiveController:
 
     # ------------------------------------------------------------------ the step
     def step(self, y_measured_px: ArrayLike, reference_px: ArrayLike,
-             u_applied_prev: ArrayLike | None = None) -> StepResult:
+             u_applied_prev: ArrayLike | None = None, lead_s: float = 0.0) -> StepResult:
         """One sample of the IMC loop.
 
         ``y_measured_px``: process image point y_p(k) (2,), NaN when not detected;
-        ``reference_px``: image_d(k+1), ..., at least Np rows (N, 2);
-        ``u_applied_prev``: the command the robot really executed over [k-1, k) if it differs
-        from the one returned (quantised, saturated): the internal model is then advanced
-        with it instead.
+        ``reference_px``: image_d(k+1), ..., at least Np rows (N, 2) — with ``lead_s``, the
+        reference at those instants plus ``lead_s``;
+        ``u_applied_prev``: the command the robot really executed over the last period if it
+        differs from the one returned (quantised, saturated): the internal model is then
+        advanced with it instead;
+        ``lead_s`` (delay compensation, ``0 <= lead_s < Te``): the command will only take
+        effect ``lead_s`` after the measurement. The internal model is predicted to that
+        instant with the command still running (``u_{k-1}``), the optimisation starts there,
+        and the model then runs ``Te - lead_s`` with the new command to the next measurement.
         """
         t0 = time.perf_counter()
         cfg = self.config
@@ -201,8 +211,10 @@ class VisualPredictiveController:
             if not np.all(np.isfinite(ua)):
                 raise ValueError(f"applied command must be finite, got {ua.tolist()}")
             if self._x_prev is not None:  # before the first step there is nothing to redo
-                self._x = unicycle.step_exact(self._x_prev, ua, cfg.Te_s)
+                self._x = unicycle.step_exact(self._x_prev, ua, cfg.Te_s - self._lead_prev)
             self._u_prev = ua
+        if not 0.0 <= lead_s < cfg.Te_s:
+            raise ValueError(f"lead_s must be in [0, Te_s), got {lead_s}")
         y_m = self.camera.project(self._x[:2])
         y = np.asarray(y_measured_px, dtype=float).reshape(2)
         valid = bool(np.all(np.isfinite(y)))
@@ -215,16 +227,18 @@ class VisualPredictiveController:
         # disturbance over the horizon: constant (the paper), or extrapolated at its rate
         d_h = self._d + np.arange(1, cfg.Np + 1)[:, None] * self._d_rate
         target = ref - d_h
+        # where the robot will be when the command takes effect (the delay compensation)
+        x_start = self._x if lead_s == 0.0 else unicycle.step_exact(self._x, self._u_prev, lead_s)
 
         ctx = None
         if self._nl is not None:
-            x0 = self._x
+            x0 = x_start
             nl = self._nl
 
             def evaluate(theta: FloatArray, jacobian: bool):
                 return nl.evaluate(x0, theta, jacobian)
         else:
-            ctx = self._flat_context(target)
+            ctx = self._flat_context(x_start, target)
             flat = self._flat
 
             def evaluate(theta: FloatArray, jacobian: bool):
@@ -236,7 +250,7 @@ class VisualPredictiveController:
         if ctx is not None and self._at_rest_on_target(target, y_m):
             # Flat-MPC at v = 0 with the target reached: stay at rest (the flat inverse is
             # singular there and a tiny chord has no direction)
-            return self._hold(t0, target, y_m, d_h, valid)
+            return self._hold(t0, target, y_m, d_h, valid, x_start, lead_s)
         try:
             outcome = (solve_sqp(problem, theta0) if cfg.solver is SolverKind.SQP
                        else solve_slsqp(problem, theta0))
@@ -267,8 +281,7 @@ class VisualPredictiveController:
         if not valid:
             status = StepStatus.INVALID_MEASUREMENT
         u = self._clip(np.where(np.isfinite(u_raw), u_raw, 0.0))
-        self._x_prev = self._x
-        self._x = unicycle.step_exact(self._x, u, cfg.Te_s)
+        self._advance(x_start, u, lead_s)
         self._u_prev = u
         return StepResult(u, status, solver_status, pred, y_m, self._d.copy(), cost, iters, viol,
                           soft, time.perf_counter() - t0, valid)

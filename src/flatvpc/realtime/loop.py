@@ -84,7 +84,7 @@ class LoopConfig:
     speedup: float = 1.0  # wall period = Te / speedup (software-in-the-loop tests)
     max_lost_steps: int = 5  # periods on the internal model before a stop
     resume_after_steps: int = 1  # good periods on the link before tracking resumes
-    compensate_delay: bool = False  # sample the reference later by the measured latency
+    compensate_delay: bool = False  # plan from the instant the command takes effect
 
     def __post_init__(self) -> None:
         if not (self.Te_s > 0 and math.isfinite(self.Te_s)):
@@ -192,10 +192,11 @@ class RealtimeLoop:
             if state["lost"] == 0:
                 events.append("marker_lost")
             state["lost"] += 1
-        lead = state["lead_s"] if cfg.compensate_delay else 0.0
+        # delay compensation: the command takes effect about one latency after the frame
+        lead = min(state["lead_s"], 0.9 * cfg.Te_s) if cfg.compensate_delay else 0.0
         t = k * cfg.Te_s
         ref_h = self.reference(t + lead + cfg.Te_s * np.arange(1, Np + 1))
-        res = self.controller.step(uv, ref_h, state["u_robot"])
+        res = self.controller.step(uv, ref_h, state["u_robot"], lead_s=lead)
         t_ctl = self.clock()
 
         stop_for_marker = state["lost"] > cfg.max_lost_steps

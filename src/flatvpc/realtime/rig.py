@@ -59,13 +59,13 @@ class SyntheticSource:
 def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float = 1.0,
             Te_s: float | None = None, faults: Faults = Faults(), max_lost_steps: int = 5,
             marker: MarkerSpec | None = None, noise_std: float = 2.0,
-            rng: np.random.Generator | None = None) -> LoopResult:
+            rng: np.random.Generator | None = None, compensate_delay: bool = False) -> LoopResult:
     """Run the scenario's controller in the software-in-the-loop rig."""
     from dataclasses import replace
 
     config = scenario.config if Te_s is None else replace(scenario.config, Te_s=Te_s)
     loop_cfg = LoopConfig(Te_s=config.Te_s, duration_s=duration_s, speedup=speedup,
-                          max_lost_steps=max_lost_steps)
+                          max_lost_steps=max_lost_steps, compensate_delay=compensate_delay)
     marker = marker or MarkerSpec(size_m=0.05, height_m=0.03, offset_m=(0.0, 0.0))
     rng = rng if rng is not None else np.random.default_rng(scenario.spec.seed)
     renderer = SyntheticRenderer(scenario.true_camera, marker, noise_std=noise_std, rng=rng)
