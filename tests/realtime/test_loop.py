@@ -179,3 +179,12 @@ def test_bad_loop_settings_rejected():
         LoopConfig(Te_s=0.0)
     with pytest.raises(ValueError, match="speedup"):
         LoopConfig(speedup=0.0)
+
+
+def test_delay_compensation_runs_with_the_measured_latency(tmp_path):
+    world = World()
+    result, _ = run(tmp_path, world, steps=60, work_s=0.002, compensate_delay=True)
+    assert result.ending is Ending.COMPLETED and len(result.rows) == 60
+    lat = np.median([r["latency_ms"] for r in result.rows])
+    assert lat > 5.0  # the fake work gives a latency that the loop feeds forward
+    assert loop_metrics(result)["max_px_after_transient"] < 5.0

@@ -15,13 +15,16 @@ import math
 import re
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 import serial
 from numpy.typing import NDArray
 
-from flatvpc.sim.process import KheperaActuator, Process
+from flatvpc.models.khepera import KheperaActuator
+
+if TYPE_CHECKING:  # the simulated robot only needs the process's interface
+    from flatvpc.sim.process import Process
 
 FloatArray = NDArray[np.float64]
 

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flatvpc.models import unicycle
-from flatvpc.sim.process import KheperaActuator
+from flatvpc.models.khepera import KheperaActuator
 
 FloatArray = NDArray[np.float64]
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,7 +24,9 @@ from flatvpc.realtime.drivers import KheperaDriver, SerialSettings
 from flatvpc.realtime.emulator import KheperaEmulator
 from flatvpc.realtime.loop import LoopConfig, LoopResult, RealtimeLoop
 from flatvpc.realtime.vision import ArucoDetector, Frame, MarkerSpec, SyntheticRenderer
-from flatvpc.sim.scenario import Scenario
+
+if TYPE_CHECKING:  # the rig runs a scenario of the simulation layer, passed in
+    from flatvpc.sim.scenario import Scenario
 
 
 @dataclass(frozen=True)

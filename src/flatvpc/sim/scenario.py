@@ -25,8 +25,9 @@ from flatvpc.control.config import (
 )
 from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse, ForbiddenArea
 from flatvpc.models.camera import Camera, Intrinsics
+from flatvpc.models.khepera import KheperaActuator
 from flatvpc.sim import references as refs
-from flatvpc.sim.process import KheperaActuator, MeasurementModel
+from flatvpc.sim.process import MeasurementModel
 
 Pair = Annotated[list[float], Field(min_length=2, max_length=2)]
 Triple = Annotated[list[float], Field(min_length=3, max_length=3)]
