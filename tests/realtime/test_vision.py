@@ -145,7 +145,7 @@ def test_detection_time_is_measured() -> None:
         render_s.append(time.perf_counter() - t0)
         assert image.shape == (480, 640, 3) and image.dtype == np.uint8
         detect_s.append(detector.detect(image).detect_s)
-    assert all(0.0 < t < 10.0 for t in detect_s) and all(0.0 < t for t in render_s)
+    assert all(0.0 < t < 10.0 for t in detect_s) and all(t > 0.0 for t in render_s)
 
 
 # ----------------------------------------------------------------------------- blob
