@@ -84,7 +84,7 @@ def test_wrap_angle():
 
 
 def test_dsinc_over_sinc_is_the_ratio():
-    a = np.array([-1.4, -0.3, -2e-3, -5e-4, 0.0, 1e-6, 8e-4, 0.01, 0.7, 1.5])
+    a = np.array([-1.4, -0.49, -0.3, -2e-3, -5e-4, 0.0, 1e-6, 8e-4, 0.01, 0.45, 0.7, 1.5])
     # independent: cot(a) - 1/a in long double where it cancels least
     aa = a.astype(np.longdouble)
     safe = np.where(aa == 0, 1, aa)

@@ -231,7 +231,8 @@ class FlatPredictor:
                      1.0, -1.0)
         v = s * chord_len / (Te * sc)
         w_end = 2.0 * _wrap_half(heading[1:] - phi) / Te
-        commands = np.column_stack((v, w))
+        commands = np.empty((v.size, 2))
+        commands[:, 0], commands[:, 1] = v, w
         if not jacobian:
             return Evaluation(z[1:], None, commands, None, self.weights, w_end)
         n = 2 * self.Nc
@@ -247,5 +248,7 @@ class FlatPredictor:
         Dlen = (chord[:, 0, None] * Dchord[:, 0] + chord[:, 1, None] * Dchord[:, 1]) / chord_len[:, None]
         Dv = (s / (Te * sc))[:, None] * Dlen - (v * unicycle.dsinc_over_sinc(half) * 0.5 * Te)[:, None] * Dw
         Dw_end = (2.0 / Te) * (Dheading[1:] - Dphi)
-        return Evaluation(z[1:], self.Dz[1:], commands, np.stack((Dv, Dw), axis=1),
+        dcommands = np.empty((v.size, 2, n))
+        dcommands[:, 0], dcommands[:, 1] = Dv, Dw
+        return Evaluation(z[1:], self.Dz[1:], commands, dcommands,
                           self.weights, w_end, Dw_end)

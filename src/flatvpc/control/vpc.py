@@ -22,6 +22,7 @@ speed, so the first command is regular and within bounds.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from enum import Enum
@@ -112,21 +113,29 @@ class VisualPredictiveController:
         return self._u_prev.copy()
 
     def _clip_amplitude(self, u: FloatArray) -> FloatArray:
-        cfg = self.config
-        lo = cfg.u_min if cfg.u_min is not None else np.full(2, -np.inf)
-        hi = cfg.u_max if cfg.u_max is not None else np.full(2, np.inf)
-        return np.clip(u, lo, hi)
+        return self._clip(u, rate=False)
 
-    def _clip(self, u: FloatArray) -> FloatArray:
+    def _clip(self, u: FloatArray, rate: bool = True) -> FloatArray:
+        """The command within the rate bounds (from the last command) and the amplitude bounds,
+        exactly; a non-finite entry becomes 0 first."""
         cfg = self.config
-        if cfg.du_min is not None:
-            u = np.maximum(u, self._u_prev + cfg.du_min)
-        if cfg.du_max is not None:
-            u = np.minimum(u, self._u_prev + cfg.du_max)
-        return self._clip_amplitude(u)
+        out = []
+        for i in range(2):
+            x = float(u[i]) if math.isfinite(u[i]) else 0.0
+            if rate and cfg.du_min is not None:
+                x = max(x, float(self._u_prev[i] + cfg.du_min[i]))
+            if rate and cfg.du_max is not None:
+                x = min(x, float(self._u_prev[i] + cfg.du_max[i]))
+            if cfg.u_min is not None:
+                x = max(x, float(cfg.u_min[i]))
+            if cfg.u_max is not None:
+                x = min(x, float(cfg.u_max[i]))
+            out.append(x)
+        return np.array(out)
 
     # ------------------------------------------------------------------ per-step set-up
-    def _flat_context(self, x: FloatArray, reference_model: FloatArray) -> FlatContext:
+    def _flat_context(self, x: FloatArray, reference_model: FloatArray,
+                      projected: tuple[FloatArray, FloatArray] | None = None) -> FlatContext:
         cfg = self.config
         v0 = float(self._u_prev[0])
         th = x[2]
@@ -140,7 +149,7 @@ class VisualPredictiveController:
             v0 = cfg.v_start_mps * self._direction
         else:
             self._direction = 1.0 if v0 > 0 else -1.0
-        z0, J = self.camera.project_jacobian(x[:2])
+        z0, J = projected if projected is not None else self.camera.project_jacobian(x[:2])
         return self._flat.context(z0, J @ (v0 * heading), 1.0 if v0 > 0 else -1.0,
                                   reference_model)
 
@@ -204,7 +213,7 @@ class VisualPredictiveController:
         if ref.ndim != 2 or ref.shape[1] != 2 or ref.shape[0] < cfg.Np:
             raise ValueError(f"reference must have shape (>= Np={cfg.Np}, 2), got {ref.shape}")
         ref = ref[: cfg.Np]
-        if not np.all(np.isfinite(ref)):
+        if not np.isfinite(ref).all():
             raise ValueError("reference contains non-finite values")
         if u_applied_prev is not None:
             ua = np.asarray(u_applied_prev, dtype=float).reshape(2)
@@ -215,7 +224,12 @@ class VisualPredictiveController:
             self._u_prev = ua
         if not 0.0 <= lead_s < cfg.Te_s:
             raise ValueError(f"lead_s must be in [0, Te_s), got {lead_s}")
-        y_m = self.camera.project(self._x[:2])
+        projected = None
+        if self._flat is not None and lead_s == 0.0:  # the flat context needs J there too
+            projected = self.camera.project_jacobian(self._x[:2])
+            y_m = projected[0]
+        else:
+            y_m = self.camera.project(self._x[:2])
         y = np.asarray(y_measured_px, dtype=float).reshape(2)
         valid = bool(np.all(np.isfinite(y)))
         if valid:
@@ -238,7 +252,7 @@ class VisualPredictiveController:
             def evaluate(theta: FloatArray, jacobian: bool):
                 return nl.evaluate(x0, theta, jacobian)
         else:
-            ctx = self._flat_context(x_start, target)
+            ctx = self._flat_context(x_start, target, projected)
             flat = self._flat
 
             def evaluate(theta: FloatArray, jacobian: bool):
@@ -280,7 +294,7 @@ class VisualPredictiveController:
                 status = StepStatus.OK
         if not valid:
             status = StepStatus.INVALID_MEASUREMENT
-        u = self._clip(np.where(np.isfinite(u_raw), u_raw, 0.0))
+        u = self._clip(u_raw)
         self._advance(x_start, u, lead_s)
         self._u_prev = u
         return StepResult(u, status, solver_status, pred, y_m, self._d.copy(), cost, iters, viol,

@@ -13,7 +13,9 @@ the floor point seen at a pixel (eq. 13).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -245,31 +247,33 @@ class Camera:
                 f"camera (depth {float(np.reshape(depth, -1)[i]):.6g} m)"
             )
 
+    def _through(self, forward: bool, points: ArrayLike, check: bool,
+                 derivative: Callable[..., tuple[FloatArray, ...]]) -> Any:
+        """``derivative(M, points)`` of the floor-to-image homography (``forward``) or of its
+        inverse, with the points' checks; the scale is dropped from the result."""
+        name, M, checker = (("floor points", self.H, self._check_front) if forward
+                            else ("pixels", self.H_inv, self._check_floor_pixels))
+        pts = _finite(name, points) if check else np.asarray(points, dtype=float)
+        out = derivative(M, pts)
+        if check:
+            checker(pts, out[1])
+        return out[0] if len(out) == 2 else (out[0], *out[2:])
+
     def project(self, xy_m: ArrayLike, check: bool = True) -> FloatArray:
         """Eq. (12): pixels (..., 2) of floor points ``xy_m`` (..., 2).
 
         With ``check`` a ``ValueError`` names the first point that is not finite or lies
         behind the camera.
         """
-        xy = _finite("floor points", xy_m) if check else np.asarray(xy_m, dtype=float)
-        uv, depth = homography.apply(self.H, xy)
-        if check:
-            self._check_front(xy, depth)
-        return uv
+        return self._through(True, xy_m, check, homography.apply)
 
     def project_jacobian(self, xy_m: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Pixels (..., 2) and Jacobian d(u,v)/d(x,y) (..., 2, 2) in px/m."""
-        xy = _finite("floor points", xy_m)
-        uv, depth, J = homography.jacobian(self.H, xy)
-        self._check_front(xy, depth)
-        return uv, J
+        return self._through(True, xy_m, True, homography.jacobian)
 
     def project_derivatives(self, xy_m: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Pixels, Jacobian d(u,v)/d(x,y) (..., 2, 2) in px/m, and Hessian (..., 2, 2, 2)."""
-        xy = _finite("floor points", xy_m)
-        uv, depth, J, Hq = homography.derivatives(self.H, xy)
-        self._check_front(xy, depth)
-        return uv, J, Hq
+        return self._through(True, xy_m, True, homography.derivatives)
 
     def _check_floor_pixels(self, uv: FloatArray, scale: FloatArray) -> None:
         i = _first_false(scale > 0)
@@ -285,27 +289,17 @@ class Camera:
         With ``check`` a ``ValueError`` names the first pixel that is not finite or is on
         or above the horizon line.
         """
-        uv = _finite("pixels", uv_px) if check else np.asarray(uv_px, dtype=float)
-        xy, scale = homography.apply(self.H_inv, uv)
-        if check:
-            self._check_floor_pixels(uv, scale)
-        return xy
+        return self._through(False, uv_px, check, homography.apply)
 
     def back_project_jacobian(self, uv_px: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Floor points (..., 2) and Jacobian d(x,y)/d(u,v) (..., 2, 2) in m/px."""
-        uv = _finite("pixels", uv_px)
-        xy, scale, J = homography.jacobian(self.H_inv, uv)
-        self._check_floor_pixels(uv, scale)
-        return xy, J
+        return self._through(False, uv_px, True, homography.jacobian)
 
     def back_project_derivatives(
         self, uv_px: ArrayLike
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Floor points, Jacobian d(x,y)/d(u,v) (..., 2, 2) in m/px, Hessian (..., 2, 2, 2)."""
-        uv = _finite("pixels", uv_px)
-        xy, scale, J, Hq = homography.derivatives(self.H_inv, uv)
-        self._check_floor_pixels(uv, scale)
-        return xy, J, Hq
+        return self._through(False, uv_px, True, homography.derivatives)
 
     def check_workspace(self, xy_min_m: ArrayLike, xy_max_m: ArrayLike) -> None:
         """Raise ``ValueError`` unless the whole floor rectangle is in front of the camera."""

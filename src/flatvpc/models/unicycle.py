@@ -40,14 +40,20 @@ def dsinc(a: ArrayLike) -> FloatArray:
 
 
 def dsinc_over_sinc(a: ArrayLike) -> FloatArray:
-    """``dsinc(a) / sinc(a) = cot(a) - 1/a`` for ``|a| < pi``, with its series near 0."""
+    """``dsinc(a) / sinc(a) = cot(a) - 1/a`` for ``|a| < pi``.
+
+    For ``|a| < 0.5`` (every turn of a period at |w| < 10 rad/s, Te = 0.1 s) the Laurent
+    series of the cotangent to ``a^13`` (relative error < 2e-10, no cancellation);
+    beyond, the closed form.
+    """
     a = np.asarray(a, dtype=float)
     a2 = a * a
-    # below |a| = 0.05 the series (relative error < 1e-11) beats cot - 1/a (cancellation)
-    series = -a / 3.0 - a * a2 / 45.0 - 2.0 * a * a2 * a2 / 945.0 - a * a2 * a2 * a2 / 4725.0
-    if np.abs(a).max(initial=0.0) < 0.05:
+    series = -a * (1.0 / 3.0 + a2 * (1.0 / 45.0 + a2 * (2.0 / 945.0 + a2 * (
+        1.0 / 4725.0 + a2 * (2.0 / 93555.0 + a2 * (1382.0 / 638512875.0
+                                                   + a2 * (4.0 / 18243225.0)))))))
+    if np.abs(a).max(initial=0.0) < 0.5:
         return series
-    small = np.abs(a) < 0.05
+    small = np.abs(a) < 0.5
     safe = np.where(small, 1.0, a)
     return np.where(small, series, 1.0 / np.tan(safe) - 1.0 / safe)
 
