@@ -150,7 +150,6 @@ class VPCConfig:
     solver: SolverKind = SolverKind.SQP
     max_iter: int = 30
     tol_step: float = 1e-6
-    tol_feas: float = 1e-7
     soft_penalty: float = 1e6
     v_start_mps: float = 0.01
     rest_tolerance_px: float = 1.0
@@ -198,7 +197,7 @@ class VPCConfig:
         for name in ("max_iter",):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
-        for name in ("tol_step", "tol_feas", "soft_penalty", "v_start_mps", "rest_tolerance_px",
+        for name in ("tol_step", "soft_penalty", "v_start_mps", "rest_tolerance_px",
                      "visibility_tol_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")

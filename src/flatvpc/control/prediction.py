@@ -158,7 +158,6 @@ class FlatPredictor:
         self._tail_map = self._build_tail_map()
         eye = np.eye(2)
         self.Dz = np.einsum("jm,ab->jamb", Kp, eye).reshape(Np + 1, 2, 2 * Nc)
-        self.Dzd = np.einsum("jm,ab->jamb", Kv, eye).reshape(Np + 1, 2, 2 * Nc)
         self.weights = np.ones(Np)
 
     def context(self, z0_px: FloatArray, dz0_pxps: FloatArray, direction: float,

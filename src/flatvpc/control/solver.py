@@ -149,8 +149,6 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
                     trial = None
             else:
                 trial = None
-        elif trial is None:
-            pass
         if trial is None:
             for _ in range(9):
                 alpha *= 0.5

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -71,8 +70,7 @@ def report(scenario: Scenario, log: ClosedLoopLog, out: Path, pdf: bool = False,
 TABLE1 = ("table1-sim1", "table1-sim2", "table1-sim3")
 
 
-def table1(out: Path, progress: bool = True,
-           echo: Callable[[str], None] = print) -> list[dict[str, Any]]:
+def table1(out: Path, progress: bool = True) -> list[dict[str, Any]]:
     """The three Table 1 simulations with both controllers and the same solver."""
     rows = []
     for name in TABLE1:
