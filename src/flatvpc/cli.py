@@ -156,6 +156,11 @@ def _realtime(args: argparse.Namespace) -> int:
         from flatvpc.sim.scenario import load
 
         scenario = load(args.sim)
+        for name in ("hide_marker", "drop_link"):
+            window = getattr(args, name)
+            if window is not None and not (window[0] >= 0 and window[1] > 0):
+                raise UserError(f"--{name.replace('_', '-')} needs START_S >= 0 and DURATION_S > 0, "
+                                f"got {window[0]:g} {window[1]:g}")
         faults = Faults(
             hide_marker=None if args.hide_marker is None else tuple(args.hide_marker),
             drop_link=None if args.drop_link is None else tuple(args.drop_link))
@@ -216,7 +221,8 @@ def _realtime_bench(args: argparse.Namespace, out: Path):
     except RuntimeError as exc:  # DriverError: the port cannot be opened
         raise UserError(str(exc)) from None
     loop = RealtimeLoop(controller, source, detector, driver, reference,
-                        LoopConfig(Te_s=te, duration_s=args.duration or reference.duration_s,
+                        LoopConfig(Te_s=te, duration_s=(args.duration if args.duration is not None
+                                                        else reference.duration_s),
                                    max_lost_steps=args.max_lost_steps,
                                    compensate_delay=args.compensate_delay), out / "log.csv")
     try:

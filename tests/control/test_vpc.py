@@ -320,3 +320,32 @@ def test_delay_compensation_predicts_to_the_instant_the_command_takes_effect():
     b.step(cam.project(b.model_state[:2]), ref, u_applied_prev=[0.05, 0.1], lead_s=lead)
     with pytest.raises(ValueError, match="lead_s"):
         b.step(cam.project(X0[:2]), ref, lead_s=cfg.Te_s)
+
+
+def test_disturbance_rate_spans_a_measurement_gap():
+    """With the rate extension, a gap of NaN measurements must not inflate the rate."""
+    cam = typical_camera()
+    cfg = VPCConfig(model=PredictionModel.NONLINEAR, disturbance_rate_gain=1.0, u_min=None,
+                    u_max=None)
+    ctl = VisualPredictiveController(cfg, cam, X0)
+    ref = circle_reference(cam, 0, cfg.Np)
+    rate = np.array([1.0, -0.5])  # px per period, the true drift of the disturbance
+    for k in range(12):
+        y_m = cam.project(ctl.model_state[:2])
+        y = np.full(2, np.nan) if 5 <= k <= 8 else y_m + k * rate
+        res = ctl.step(y, ref)
+        if k in (6, 7):  # during the gap: extrapolated from the last estimate at the same rate
+            assert np.allclose(res.disturbance_px, 4 * rate)
+        if k >= 10:
+            assert np.allclose(ctl._d_rate, rate, atol=1e-9)
+
+
+def test_a_rejected_step_changes_nothing():
+    cam = typical_camera()
+    ctl = VisualPredictiveController(VPCConfig(), cam, X0)
+    ref = circle_reference(cam, 0, 10)
+    ctl.step(cam.project(X0[:2]), ref)
+    before = (ctl.model_state, ctl.last_command)
+    with pytest.raises(ValueError, match="lead_s"):
+        ctl.step(cam.project(X0[:2]), ref, u_applied_prev=[0.3, 0.0], lead_s=5.0)
+    assert np.array_equal(ctl.model_state, before[0]) and np.array_equal(ctl.last_command, before[1])

@@ -188,3 +188,17 @@ def test_delay_compensation_runs_with_the_measured_latency(tmp_path):
     lat = np.median([r["latency_ms"] for r in result.rows])
     assert lat > 5.0  # the fake work gives a latency that the loop feeds forward
     assert loop_metrics(result)["max_px_after_transient"] < 5.0
+
+
+def test_sigterm_handler_is_restored_when_the_log_cannot_be_opened(tmp_path):
+    import signal
+
+    before = signal.getsignal(signal.SIGTERM)
+    world = World()
+    controller = VisualPredictiveController(VPCConfig(model=PredictionModel.FLAT), CAM, X0)
+    (tmp_path / "log.csv").mkdir()  # a folder where the log should go
+    loop = RealtimeLoop(controller, world, world, world, floor_circle(CAM, (0.0, 0.5), 0.3, 0.15),
+                        LoopConfig(duration_s=1.0), tmp_path / "log.csv")
+    with pytest.raises(IsADirectoryError):
+        loop.run()
+    assert signal.getsignal(signal.SIGTERM) == before

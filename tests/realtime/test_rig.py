@@ -51,9 +51,11 @@ def test_sil_fault_run_stops_safely_recovers_and_logs_every_period(exp1, tmp_pat
     assert set(hidden[5:]) == {Mode.STOPPED.value}  # then a stop
     assert all(float(r["v_cmd_mps"]) == 0.0 and float(r["w_cmd_radps"]) == 0.0 for r in rows[45:60])
     down = [k for k, mode in enumerate(modes) if mode == Mode.LINK_DOWN.value]
-    assert down and 88 <= down[0] <= 92 and len(down) <= 12  # about 1 s
-    after = down[-1] + 1
-    assert float(rows[after]["v_cmd_mps"]) == 0.0  # first command through is a stop
+    assert down and 88 <= down[0] <= 92 and len(down) <= 13  # about 1 s
+    back = down[-1]  # the period the link came back: its command (a stop) went through
+    assert "link_restored" in rows[back]["events"]
+    assert float(rows[back]["v_cmd_mps"]) == 0.0 and float(rows[back]["v_exec_mps"]) == 0.0
+    assert modes[back + 1] == Mode.TRACKING.value
     assert modes[-1] == Mode.TRACKING.value
     events = ";".join(r["events"] for r in rows)
     for e in ("marker_lost", "safe_stop", "resumed", "link_lost", "link_restored"):
@@ -110,3 +112,12 @@ def test_calibrate_plane_cli_without_marker_is_one_line_error(tmp_path):
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert res.stderr.startswith("flatvpc: error:") and res.stderr.count("\n") == 1
+
+
+@pytest.mark.parametrize("window", [["0", "-1"], ["-2", "1"]])
+def test_realtime_cli_rejects_bad_fault_windows(tmp_path, window):
+    res = subprocess.run([sys.executable, "-m", "flatvpc.cli", "realtime", "--sim", "exp1",
+                          "--drop-link", *window, "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and res.stderr.startswith("flatvpc: error: --drop-link")
+    assert res.stderr.count("\n") == 1

@@ -7,7 +7,8 @@ and constraints are linearised analytically, and the dense QP
     s.t.         g_hard + G_hard p <= 0,   g_soft + G_soft p <= sigma,   sigma >= 0
 
 is solved by DAQP (a dual active-set solver written for embedded MPC). The step is accepted
-by backtracking on the exact-penalty merit ``F + mu sum max(0, g_hard) + rho max(0, g_soft)``.
+by backtracking on the exact-penalty merit ``F + mu sum max(0, g_hard) + nu max(0, g_soft)``
+(``mu``, ``nu`` kept above the multipliers), with a second-order correction.
 
 ``solve_slsqp``: scipy's SLSQP on the same cost and constraints (visibility hard), the
 reference against which the fast solver is checked (the analogue of the paper's fmincon).

@@ -47,7 +47,7 @@ class StepStatus(Enum):
     NOT_CONVERGED = "not_converged"  # iteration limit or stall: best iterate applied
     INFEASIBLE = "infeasible"  # visibility constraints could not all hold: softened
     INVALID_MEASUREMENT = "invalid_measurement"  # NaN measurement: last disturbance kept
-    SOLVER_FAILED = "solver_failed"  # no QP solution: the shifted previous plan, clipped
+    SOLVER_FAILED = "solver_failed"  # no QP solution: the previous command, clipped
 
 
 @dataclass(frozen=True)
@@ -88,6 +88,7 @@ class VisualPredictiveController:
         self._d = np.zeros(2)
         self._d_rate = np.zeros(2)
         self._d_seen = False
+        self._d_age = 1  # periods since the disturbance was last measured
         self._x_prev: FloatArray | None = None  # where the last command took effect
         self._lead_prev = 0.0
         self._direction = 1.0  # flat model: the direction of motion (+1 forward)
@@ -215,6 +216,8 @@ class VisualPredictiveController:
         ref = ref[: cfg.Np]
         if not np.isfinite(ref).all():
             raise ValueError("reference contains non-finite values")
+        if not 0.0 <= lead_s < cfg.Te_s:
+            raise ValueError(f"lead_s must be in [0, Te_s), got {lead_s}")
         if u_applied_prev is not None:
             ua = np.asarray(u_applied_prev, dtype=float).reshape(2)
             if not np.all(np.isfinite(ua)):
@@ -222,8 +225,6 @@ class VisualPredictiveController:
             if self._x_prev is not None:  # before the first step there is nothing to redo
                 self._x = unicycle.step_exact(self._x_prev, ua, cfg.Te_s - self._lead_prev)
             self._u_prev = ua
-        if not 0.0 <= lead_s < cfg.Te_s:
-            raise ValueError(f"lead_s must be in [0, Te_s), got {lead_s}")
         projected = None
         if self._flat is not None and lead_s == 0.0:  # the flat context needs J there too
             projected = self.camera.project_jacobian(self._x[:2])
@@ -236,10 +237,15 @@ class VisualPredictiveController:
             d_new = y - y_m
             if self._d_seen and cfg.disturbance_rate_gain is not None:
                 a = cfg.disturbance_rate_gain
-                self._d_rate = (1.0 - a) * self._d_rate + a * (d_new - self._d)
-            self._d, self._d_seen = d_new, True
-        # disturbance over the horizon: constant (the paper), or extrapolated at its rate
-        d_h = self._d + np.arange(1, cfg.Np + 1)[:, None] * self._d_rate
+                # the change since the last valid sample, per period
+                per_period = (d_new - self._d) / self._d_age
+                self._d_rate = (1.0 - a) * self._d_rate + a * per_period
+            self._d, self._d_seen, self._d_age = d_new, True, 1
+        else:
+            self._d_age += 1
+        # disturbance over the horizon: constant (the paper), or extrapolated at its rate from
+        # the last valid estimate (d_age periods old)
+        d_h = self._d + (self._d_age - 1 + np.arange(1, cfg.Np + 1))[:, None] * self._d_rate
         target = ref - d_h
         # where the robot will be when the command takes effect (the delay compensation)
         x_start = self._x if lead_s == 0.0 else unicycle.step_exact(self._x, self._u_prev, lead_s)

@@ -208,7 +208,7 @@ class RealtimeLoop:
         try:
             executed = np.asarray(self.driver.send(float(u_cmd[0]), float(u_cmd[1])), float)
             if state["link_good"] == 0:
-                events.append("link_restored" if k > 0 else "link_up")
+                events.append("link_restored")
             state["link_good"] += 1
             state["u_robot"] = executed
         except (RuntimeError, OSError) as exc:  # the driver's DriverError, or the port's error
@@ -221,7 +221,7 @@ class RealtimeLoop:
             executed = np.full(2, np.nan)  # unknown: the robot keeps its last command
         t_sent = self.clock()
 
-        if state["link_good"] == 0:
+        if state["link_good"] == 0 or not link_ok_long_enough:  # down, or not trusted yet
             mode = Mode.LINK_DOWN
         elif stop_for_marker:
             mode = Mode.STOPPED
@@ -231,6 +231,7 @@ class RealtimeLoop:
             mode = Mode.TRACKING
         latency = t_sent - t0
         state["lead_s"] = 0.9 * state["lead_s"] + 0.1 * latency * cfg.speedup
+        ref_now = self.reference(t)
         next_deadline = deadline + cfg.period_s
         overrun = t_sent > next_deadline
         if overrun:
@@ -240,8 +241,8 @@ class RealtimeLoop:
             "grab_ms": (t_grab - t0) * 1e3, "detect_ms": (t_det - t_grab) * 1e3,
             "control_ms": (t_ctl - t_det) * 1e3, "send_ms": (t_sent - t_ctl) * 1e3,
             "latency_ms": latency * 1e3, "overrun": int(overrun), "found": int(found),
-            "meas_u_px": uv[0], "meas_v_px": uv[1], "ref_u_px": float(self.reference(t)[0]),
-            "ref_v_px": float(self.reference(t)[1]), "model_u_px": res.model_uv_px[0],
+            "meas_u_px": uv[0], "meas_v_px": uv[1], "ref_u_px": float(ref_now[0]),
+            "ref_v_px": float(ref_now[1]), "model_u_px": res.model_uv_px[0],
             "model_v_px": res.model_uv_px[1], "v_cmd_mps": u_cmd[0], "w_cmd_radps": u_cmd[1],
             "v_exec_mps": executed[0], "w_exec_radps": executed[1], "mode": mode.value,
             "status": res.status.value, "events": ";".join(events),
@@ -256,15 +257,14 @@ class RealtimeLoop:
     def run(self) -> LoopResult:
         cfg = self.config
         result = LoopResult(Ending.COMPLETED, None)
-        state: dict[str, Any] = {"lost": 0, "link_good": 1, "u_robot": np.zeros(2), "lead_s": 0.0,
+        state: dict[str, Any] = {"lost": 0, "link_good": cfg.resume_after_steps,
+                                 "u_robot": np.zeros(2), "lead_s": 0.0,
                                  "safe_stops": 0, "link_error": None}
         previous = {}
 
         def on_term(signum: int, _frame: Any) -> None:
             raise _InterruptedError(signal.Signals(signum).name)
 
-        with contextlib.suppress(ValueError):  # not in the main thread: Ctrl-C still works
-            previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, on_term)
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         with self.log_path.open("w", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=LOG_COLUMNS, extrasaction="ignore")
@@ -272,6 +272,8 @@ class RealtimeLoop:
             fh.flush()
             start = self.clock()
             try:
+                with contextlib.suppress(ValueError):  # not in the main thread: Ctrl-C still works
+                    previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, on_term)
                 for k in range(cfg.steps):
                     deadline = start + k * cfg.period_s
                     wait = deadline - self.clock()
