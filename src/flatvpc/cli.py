@@ -198,37 +198,40 @@ def _realtime_bench(args: argparse.Namespace, out: Path):
     K, dist, _, _ = read_intrinsics(args.intrinsics)
     marker = MarkerSpec(size_m=args.marker_size, height_m=args.marker_height)
     detector = ArucoDetector(K, dist, marker, floor=camera)
-    source = VideoSource(int(args.camera) if str(args.camera).isdigit() else args.camera)
     reference = from_csv(args.trajectory)
     te = args.te or 0.1
     config = VPCConfig(Np=10, Nc=1, Te_s=te, model=PredictionModel(args.controller or "flat"),
                        image_bounds=ImageBounds.image(camera.intrinsics.width_px,
                                                       camera.intrinsics.height_px))
-    # the internal model starts where the marker is first seen, with the given heading
-    first = None
-    for _ in range(50):
-        frame = source.grab()
-        det = detector.detect(frame.image) if frame is not None else None
-        if det is not None and det.found:
-            first = det.uv_px
-            break
-    if first is None:
-        raise UserError("the marker was not seen in the first 50 frames")
-    xy = camera.back_project(first)
-    controller = VisualPredictiveController(config, camera, [xy[0], xy[1], np.deg2rad(args.theta0_deg)])
+    loop_config = LoopConfig(Te_s=te, duration_s=(args.duration if args.duration is not None
+                                                  else reference.duration_s),
+                             max_lost_steps=args.max_lost_steps,
+                             compensate_delay=args.compensate_delay)
+    source = VideoSource(int(args.camera) if str(args.camera).isdigit() else args.camera)
+    driver = None
     try:
-        driver = KheperaDriver(SerialSettings(port=args.robot, baudrate=args.baudrate))
-    except RuntimeError as exc:  # DriverError: the port cannot be opened
-        raise UserError(str(exc)) from None
-    loop = RealtimeLoop(controller, source, detector, driver, reference,
-                        LoopConfig(Te_s=te, duration_s=(args.duration if args.duration is not None
-                                                        else reference.duration_s),
-                                   max_lost_steps=args.max_lost_steps,
-                                   compensate_delay=args.compensate_delay), out / "log.csv")
-    try:
-        result = loop.run()
+        # the internal model starts where the marker is first seen, with the given heading
+        first = None
+        for _ in range(50):
+            frame = source.grab()
+            det = detector.detect(frame.image) if frame is not None else None
+            if det is not None and det.found:
+                first = det.uv_px
+                break
+        if first is None:
+            raise UserError("the marker was not seen in the first 50 frames")
+        xy = camera.back_project(first)
+        controller = VisualPredictiveController(config, camera,
+                                                [xy[0], xy[1], np.deg2rad(args.theta0_deg)])
+        try:
+            driver = KheperaDriver(SerialSettings(port=args.robot, baudrate=args.baudrate))
+        except RuntimeError as exc:  # DriverError: the port cannot be opened
+            raise UserError(str(exc)) from None
+        result = RealtimeLoop(controller, source, detector, driver, reference, loop_config,
+                              out / "log.csv").run()
     finally:
-        driver.close()
+        if driver is not None:
+            driver.close()
         source.close()
     return result, {"scenario": "bench", "controller": config.model.value, "Te_s": te,
                     "transient_s": 2.0}

@@ -121,3 +121,46 @@ def test_realtime_cli_rejects_bad_fault_windows(tmp_path, window):
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and res.stderr.startswith("flatvpc: error: --drop-link")
     assert res.stderr.count("\n") == 1
+
+
+def test_bench_command_end_to_end_with_a_recorded_video_and_the_pty_robot(tmp_path):
+    """The real-bench path of 'flatvpc realtime': frames from an image sequence through
+    cv2.VideoCapture, the calibration files, and the Khepera driver on the emulator's pty."""
+    from scipy.spatial.transform import Rotation
+
+    from flatvpc.realtime.calibration import PlaneCalibration, write_plane
+    from flatvpc.realtime.emulator import KheperaEmulator
+    from flatvpc.realtime.vision import MarkerSpec, SyntheticRenderer
+
+    cam = Camera.from_look_at(Intrinsics(800, 800, 320, 240), [0.0, -1.2, 1.5], [0.0, 0.5])
+    x = np.array([0.0, 0.5, 0.3])
+    renderer = SyntheticRenderer(cam, MarkerSpec(size_m=0.05, height_m=0.03), noise_std=1.0,
+                                 rng=np.random.default_rng(0))
+    (tmp_path / "frames").mkdir()
+    for i in range(40):
+        cv2.imwrite(str(tmp_path / "frames" / f"{i:03d}.png"), renderer.render(x))
+    write_intrinsics_opencv(tmp_path / "cam.yaml", cam.intrinsics.K, np.zeros(5), 640, 480)
+    rvec = Rotation.from_matrix(cam.R_plane_to_cam).as_rotvec()
+    write_plane(tmp_path / "plane.yaml", PlaneCalibration(rvec, cam.T_plane_to_cam_m.copy(), 0.0))
+    uv0 = cam.project(x[:2])
+    t = np.arange(0.0, 5.0, 0.1)
+    with (tmp_path / "traj.csv").open("w") as fh:
+        fh.write("t,u_px,v_px\n")
+        for ti in t:
+            fh.write(f"{ti},{uv0[0] + 4.0 * ti},{uv0[1]}\n")
+    with KheperaEmulator(x) as robot:
+        res = subprocess.run([sys.executable, "-m", "flatvpc.cli", "realtime",
+                              "--camera", str(tmp_path / "frames" / "%03d.png"),
+                              "--robot", robot.port, "--intrinsics", str(tmp_path / "cam.yaml"),
+                              "--plane", str(tmp_path / "plane.yaml"),
+                              "--trajectory", str(tmp_path / "traj.csv"), "--theta0-deg", "17.19",
+                              "--duration", "2", "--out", str(tmp_path / "out")],
+                             capture_output=True, text=True, timeout=120)
+        received = list(robot.received)
+    assert res.returncode == 0, res.stderr
+    rows = list(csv.DictReader((tmp_path / "out" / "log.csv").open()))
+    assert len(rows) == 20 and all(r["found"] == "1" for r in rows[:10])
+    speed = [c for c in received if c.startswith(b"D,")]
+    assert len(speed) >= 20 and speed[-1] == b"D,0,0\r"  # commands sent, then the final stop
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert m["ending"] == "completed" and m["steps"] == 20
