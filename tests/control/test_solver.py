@@ -241,11 +241,9 @@ def test_sqp_and_slsqp_agree_two_sided_on_most_instances(sampled):
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known limit: Flat-MPC with Nc >= 2 ends short of SLSQP's optimum on 5 of "
-                   "62 instances (3 MAX_ITER with the arc-end turn rate still 2e-5 to 3e-4 rad/s over "
-                   "its bound, 2 STALLED; costs +1.3 %, +17 %, +0.7 %, 2x, 2.5x): optima where the "
-                   "predicted robot stops or reverses inside the horizon, where the flat turn-rate "
-                   "rows are strongly curved")
+                   reason="known limit: 1 of 62 Flat-MPC instances with Nc >= 2 (Nc = 3) cycles "
+                   "until MAX_ITER around an optimum where the predicted robot stops inside the "
+                   "horizon; the best feasible iterate returned costs 2.8x SLSQP's")
 def test_flat_sqp_with_longer_horizons_is_feasible_and_as_good_as_slsqp(sampled):
     recs = [r for r in sampled if r.model is PredictionModel.FLAT and r.Nc > 1 and r.slsqp_cost is not None]
     assert len(recs) >= 60

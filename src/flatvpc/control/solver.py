@@ -32,6 +32,8 @@ _INF = 1e30  # same as problem._BIG
 _EPS_SLACK = 1e-6
 _MU0 = 1e4  # initial merit weight of actuator violations (px^2 per unit)
 _LM = 1e-9  # Levenberg-Marquardt floor on the Gauss-Newton Hessian (relative to its mean diagonal)
+_NONMONOTONE = 10  # merits remembered by the non-monotone line search ...
+_MONOTONE_ITERATIONS = 8  # ... which starts after this many monotone iterations
 _LM_RETRY = 1e-5  # ... and when DAQP fails on a nearly singular Hessian (e.g. w at v = 0)
 
 
@@ -94,6 +96,15 @@ def _qp(lin: Linearisation, rho: float, soften_hard: bool,
     return np.asarray(x, float), float(x[n]) if flag == 1 else np.inf, int(flag), np.asarray(lam)
 
 
+def _better(a: Linearisation, b: Linearisation, tol: float = 1e-9) -> bool:
+    """Is ``a`` a better iterate than ``b``: less infeasible, or as feasible and cheaper."""
+    va = max(a.hard_violation, a.soft_violation)
+    vb = max(b.hard_violation, b.soft_violation)
+    if va > tol or vb > tol:
+        return va < vb
+    return a.cost < b.cost
+
+
 def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
     """Gauss-Newton SQP over DAQP from ``theta0`` (see the module docstring)."""
     cfg = problem.config
@@ -108,6 +119,8 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
     # merit weights, raised above twice the multipliers the QPs report (the QP's own exact
     # penalty rho only caps the visibility multipliers)
     mu = nu = _MU0
+    recent: list[float] = []
+    best = (theta, lin)
     n = theta.size
     status = SolveStatus.MAX_ITER
     it = 0
@@ -130,7 +143,11 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
         if small:  # converged: theta is within tol_step of the stationary point
             status = SolveStatus.CONVERGED
             break
-        m0 = _merit(lin, mu, nu)
+        m_now = _merit(lin, mu, nu)
+        recent.append(m_now)
+        # after _MONOTONE_ITERATIONS the search becomes non-monotone (the largest of the last
+        # few merits): a monotone search crawls along strongly curved constraints
+        m0 = m_now if it <= _MONOTONE_ITERATIONS else max(recent[-_NONMONOTONE:])
         # full step first, with derivatives (reused by the next iteration when accepted)
         trial = _safe_linearise(problem, theta + p)
         alpha = 1.0
@@ -161,6 +178,10 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
             status = SolveStatus.STALLED
             break
         theta, lin = theta + alpha * step, trial
+        if _better(lin, best[1]):
+            best = (theta, lin)
+    if status is not SolveStatus.CONVERGED and best[1] is not lin and _better(best[1], lin):
+        theta, lin = best  # the non-monotone search may end above the best point it saw
     return SolveOutcome(theta, status, it, lin)
 
 
