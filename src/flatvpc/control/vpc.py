@@ -264,13 +264,13 @@ class VisualPredictiveController:
             def evaluate(theta: FloatArray, jacobian: bool):
                 return flat.evaluate(ctx, theta, jacobian)
 
-        problem = StepProblem(cfg, evaluate, target, d_h, self._u_prev, self._chol)
-        theta0 = self._initial_guess(target, ctx)
-        outcome: SolveOutcome | None
         if ctx is not None and self._at_rest_on_target(target, y_m):
             # Flat-MPC at v = 0 with the target reached: stay at rest (the flat inverse is
             # singular there and a tiny chord has no direction)
             return self._hold(t0, target, y_m, d_h, valid, x_start, lead_s)
+        problem = StepProblem(cfg, evaluate, target, d_h, self._u_prev, self._chol)
+        theta0 = self._initial_guess(target, ctx)
+        outcome: SolveOutcome | None
         try:
             outcome = (solve_sqp(problem, theta0) if cfg.solver is SolverKind.SQP
                        else solve_slsqp(problem, theta0))
