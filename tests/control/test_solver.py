@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from flatvpc.control import (
     ImageBounds,
@@ -17,6 +19,7 @@ from flatvpc.control import (
     SolveStatus,
     VisualPredictiveController,
     VPCConfig,
+    solver,
 )
 from flatvpc.control.config import FlatTail
 from flatvpc.control.prediction import FlatPredictor, NonlinearPredictor
@@ -137,7 +140,15 @@ class Record:
     index: int
     sqp: SolveOutcome
     slsqp_cost: float | None  # None when SLSQP raised
+    slsqp_hard: float = 0.0  # SLSQP's largest actuator and visibility violations
+    slsqp_soft: float = 0.0
     polish_cost: float | None = None  # SLSQP restarted from the SQP solution, when SQP is worse
+
+    @property
+    def compared(self) -> bool:
+        """SLSQP returned a feasible point: a problem with a reference optimum to compare to
+        (a target far out of the image can leave no feasible point)."""
+        return self.slsqp_cost is not None and self.slsqp_hard <= FEAS and self.slsqp_soft <= FEAS
 
     @property
     def rel(self) -> float:
@@ -161,33 +172,46 @@ class Record:
         return self.feasible and (self.no_worse or self.local_minimum)
 
 
-@pytest.fixture(scope="module")
-def sampled():
-    """SQP (tol_step 1e-10, 100 iterations) and SLSQP from the same initial guess on
-    N_PER_CASE instances per (model, Nc). SLSQP is given the same problem with Q divided by
-    the initial cost (same minimisers): on costs of order 1e4 px^2 and more it can stop at its
-    initial guess (see test_slsqp_leaves_a_non_stationary_initial_guess)."""
+def _compare(build, theta0, model: PredictionModel, Nc: int, index: int) -> Record:
+    """SQP (tol_step 1e-10, 100 iterations) and SLSQP from the same initial guess. SLSQP is
+    given the same problem with Q divided by the initial cost (same minimisers): on costs of
+    order 1e4 px^2 and more it can stop at its initial guess (see
+    test_slsqp_leaves_a_non_stationary_initial_guess)."""
+    problem = build(1.0)
+    sqp = solve_sqp(problem, theta0)
+    c0 = problem.linearise(theta0, jacobian=False).cost
+    scaled = build(1.0 / max(c0, 1.0))
+    try:
+        ref = solve_slsqp(scaled, theta0, maxiter=200)
+    except ValueError:
+        return Record(model, Nc, index, sqp, None)
+    at_ref = problem.linearise(ref.theta)
+    rec = Record(model, Nc, index, sqp, at_ref.cost, at_ref.hard_violation, at_ref.soft_violation)
+    if not rec.no_worse:
+        with contextlib.suppress(ValueError):
+            polished = solve_slsqp(scaled, sqp.theta, maxiter=200)
+            rec.polish_cost = problem.linearise(polished.theta).cost
+    return rec
+
+
+def sample(seed: int = 2024, only: tuple[PredictionModel, int, int] | None = None) -> list[Record]:
+    """``_compare`` on N_PER_CASE instances per (model, Nc) drawn from ``seed``; with
+    ``only = (model, Nc, index)`` just that instance (the draws before it are replayed)."""
     records = []
     for case, (model, Nc) in enumerate(CASES):
-        rng = np.random.default_rng([2024, case])
-        for i in range(N_PER_CASE):
+        if only is not None and only[:2] != (model, Nc):
+            continue
+        rng = np.random.default_rng([seed, case])
+        for i in range(N_PER_CASE if only is None else only[2] + 1):
             build, theta0 = _instance(rng, model, Nc)
-            problem = build(1.0)
-            sqp = solve_sqp(problem, theta0)
-            c0 = problem.linearise(theta0, jacobian=False).cost
-            scaled = build(1.0 / max(c0, 1.0))
-            try:
-                ref = solve_slsqp(scaled, theta0, maxiter=200)
-            except ValueError:
-                records.append(Record(model, Nc, i, sqp, None))
-                continue
-            rec = Record(model, Nc, i, sqp, problem.linearise(ref.theta).cost)
-            if not rec.no_worse:
-                with contextlib.suppress(ValueError):
-                    polished = solve_slsqp(scaled, sqp.theta, maxiter=200)
-                    rec.polish_cost = problem.linearise(polished.theta).cost
-            records.append(rec)
+            if only is None or i == only[2]:
+                records.append(_compare(build, theta0, model, Nc, i))
     return records
+
+
+@pytest.fixture(scope="module")
+def sampled() -> list[Record]:
+    return sample()
 
 
 def _summary(records):
@@ -196,7 +220,7 @@ def _summary(records):
 
 
 def test_sample_is_large_and_exercises_the_constraints(sampled):
-    compared = [r for r in sampled if r.slsqp_cost is not None]
+    compared = [r for r in sampled if r.compared]
     assert len(sampled) == len(CASES) * N_PER_CASE
     assert len(compared) >= 200
     # the actuator bounds (or, for Flat-MPC, the arc-end turn rate) and the image bounds bind
@@ -213,7 +237,7 @@ def _bad(recs):
 def test_nonlinear_sqp_is_feasible_and_as_good_as_slsqp(sampled):
     """Hard and soft constraints within 1e-6, and the cost no more than 1e-4 above SLSQP's
     unless SLSQP restarted from the SQP solution cannot improve it (another local minimum)."""
-    recs = [r for r in sampled if r.model is PredictionModel.NONLINEAR and r.slsqp_cost is not None]
+    recs = [r for r in sampled if r.model is PredictionModel.NONLINEAR and r.compared]
     assert len(recs) >= 100
     assert _bad(recs) == []
     # two-sided agreement: the others are minima where SLSQP ends higher (4 of 105 when written)
@@ -223,31 +247,72 @@ def test_nonlinear_sqp_is_feasible_and_as_good_as_slsqp(sampled):
 
 def test_flat_sqp_with_the_papers_horizon_is_feasible_and_as_good_as_slsqp(sampled):
     """Nc = 1, the paper's choice."""
-    recs = [r for r in sampled if r.model is PredictionModel.FLAT and r.Nc == 1 and r.slsqp_cost is not None]
+    recs = [r for r in sampled if r.model is PredictionModel.FLAT and r.Nc == 1 and r.compared]
     assert len(recs) >= 30
     assert _bad(recs) == []
 
 
 def test_converged_flag_means_feasible_and_as_good_as_slsqp(sampled):
-    recs = [r for r in sampled if r.sqp.status is SolveStatus.CONVERGED and r.slsqp_cost is not None]
+    recs = [r for r in sampled if r.sqp.status is SolveStatus.CONVERGED and r.compared]
     assert len(recs) >= 60
     assert _bad(recs) == []
 
 
 def test_sqp_and_slsqp_agree_two_sided_on_most_instances(sampled):
-    recs = [r for r in sampled if r.slsqp_cost is not None]
+    recs = [r for r in sampled if r.compared]
     agree = sum(abs(r.rel) <= REL for r in recs)
     assert agree >= 0.9 * len(recs), _summary(recs)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known limit: 1 of 62 Flat-MPC instances with Nc >= 2 (Nc = 3) cycles "
-                   "until MAX_ITER around an optimum where the predicted robot stops inside the "
-                   "horizon; the best feasible iterate returned costs 2.8x SLSQP's")
 def test_flat_sqp_with_longer_horizons_is_feasible_and_as_good_as_slsqp(sampled):
-    recs = [r for r in sampled if r.model is PredictionModel.FLAT and r.Nc > 1 and r.slsqp_cost is not None]
+    """Nc = 2, 3 without smoothing: a nearly flat cost along alternating accelerations, pinned
+    by curved actuator rows, where the solver's BFGS phase is needed (see solver.py)."""
+    recs = [r for r in sampled if r.model is PredictionModel.FLAT and r.Nc > 1 and r.compared]
     assert len(recs) >= 60
     assert _bad(recs) == []
+
+
+def test_gauss_newton_alone_cycles_on_the_flat_instance_that_needs_bfgs(monkeypatch):
+    """Seed 2024, Flat-MPC Nc = 3, instance 1: with the BFGS phase switched off the SQP cycles
+    to its iteration limit at 2.8 times SLSQP's cost; with it, it matches SLSQP. (Over 12
+    samples of 210, Gauss-Newton alone falls short on 22 instances, with BFGS on 2.)"""
+    (with_bfgs,) = sample(only=(PredictionModel.FLAT, 3, 1))
+    assert with_bfgs.compared and with_bfgs.acceptable and abs(with_bfgs.rel) <= REL
+    monkeypatch.setattr(solver, "_bfgs", lambda B, s, y: None)  # Gauss-Newton Hessian throughout
+    (gauss_newton,) = sample(only=(PredictionModel.FLAT, 3, 1))
+    assert gauss_newton.sqp.status is SolveStatus.MAX_ITER and gauss_newton.rel > 1.0
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(1, 8), st.integers(0, 2**32 - 1), st.floats(-2.0, 2.0))
+def test_damped_bfgs_keeps_the_hessian_positive_definite_and_meets_the_secant(n, seed, alignment):
+    """Powell's damping: B+ is symmetric positive definite for any pair, and B+ s = y exactly
+    when s'y >= 0.2 s'Bs (the undamped BFGS update)."""
+    rng = np.random.default_rng(seed)
+    M = rng.normal(size=(n, n))
+    B = M @ M.T + 0.1 * np.eye(n)
+    s = rng.normal(size=n)
+    y = alignment * (B @ s) + rng.normal(size=n)
+    B1 = solver._bfgs(B, s, y)
+    assert np.allclose(B1, B1.T, rtol=0, atol=1e-10 * np.abs(B1).max())
+    assert np.linalg.eigvalsh(0.5 * (B1 + B1.T)).min() > 0
+    sBs = s @ B @ s
+    if s @ y >= 0.2 * sBs:
+        assert np.allclose(B1 @ s, y, rtol=1e-8, atol=1e-8 * np.abs(y).max())
+    else:  # damped: the secant holds for y pulled towards B s, and s'y+ = 0.2 s'Bs
+        assert s @ B1 @ s == pytest.approx(0.2 * sBs, rel=1e-8)
+
+
+@pytest.mark.parametrize("seed, model, Nc, index", [(1, PredictionModel.FLAT, 1, 20),
+                                                    (4, PredictionModel.FLAT, 1, 7),
+                                                    (7, PredictionModel.FLAT, 2, 3)])
+def test_where_slsqp_finds_no_feasible_point_sqp_violates_the_actuators_less(seed, model, Nc, index):
+    """Instances of other samples (see the sweep at the end of this file) where SLSQP ends
+    infeasible (a target far out of the image): the actuator rows are hard for SQP, so its
+    actuator violation is at most SLSQP's."""
+    (r,) = sample(seed, only=(model, Nc, index))
+    assert r.slsqp_cost is not None and not r.compared
+    assert r.sqp.lin.hard_violation <= r.slsqp_hard + FEAS
 
 
 def test_slsqp_survives_trial_points_without_a_prediction(sampled):
@@ -282,3 +347,13 @@ def test_slsqp_controller_moves_from_rest_towards_a_far_target():
                                       CAM, X0)
     res = ctrl.step(CAM.project(X0[:2]), circle_reference(CAM, 0, NP) + np.array([20.0, 0.0]))
     assert np.linalg.norm(res.u) > 0.1
+
+
+if __name__ == "__main__":  # the same comparison on other samples: python -m tests.control.test_solver 1 2
+    import sys
+
+    for seed in map(int, sys.argv[1:] or ["2024"]):
+        recs = sample(seed)
+        compared = [r for r in recs if r.compared]
+        print(f"seed {seed}: {len(compared)} compared, {len(recs) - len(compared)} without a feasible "
+              f"reference, shortfalls {_bad(compared)}", flush=True)

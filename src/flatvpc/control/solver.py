@@ -10,6 +10,14 @@ is solved by DAQP (a dual active-set solver written for embedded MPC). The step 
 by backtracking on the exact-penalty merit ``F + mu sum max(0, g_hard) + nu max(0, g_soft)``
 (``mu``, ``nu`` kept above the multipliers), with a second-order correction.
 
+The Gauss-Newton Hessian ignores the curvature of the constraints. Where the cost is nearly
+flat along a direction that only the constraints pin (Flat-MPC with Nc >= 3 and no smoothing:
+alternating image accelerations move the image little and the commands a lot), that
+curvature decides the solution and Gauss-Newton steps cycle around it. So after
+``_GN_ITERATIONS`` iterations without convergence the QP Hessian becomes a damped BFGS
+approximation of the Lagrangian's Hessian, started from the Gauss-Newton one (a step of the
+closed loop rarely gets there: 2 iterations is typical).
+
 ``solve_slsqp``: scipy's SLSQP on the same cost and constraints (visibility hard), the
 reference against which the fast solver is checked (the analogue of the paper's fmincon).
 """
@@ -31,10 +39,12 @@ FloatArray = NDArray[np.float64]
 _INF = 1e30  # same as problem._BIG
 _EPS_SLACK = 1e-6
 _MU0 = 1e4  # initial merit weight of actuator violations (px^2 per unit)
-_LM = 1e-9  # Levenberg-Marquardt floor on the Gauss-Newton Hessian (relative to its mean diagonal)
-_NONMONOTONE = 10  # merits remembered by the non-monotone line search ...
-_MONOTONE_ITERATIONS = 8  # ... which starts after this many monotone iterations
+_LM = 1e-9  # Levenberg-Marquardt floor on the QP Hessian (relative to its mean diagonal) ...
 _LM_RETRY = 1e-5  # ... and when DAQP fails on a nearly singular Hessian (e.g. w at v = 0)
+_NONMONOTONE = 10  # merits remembered by the non-monotone line search ...
+_GN_ITERATIONS = 8  # ... which starts after this many Gauss-Newton iterations, as does BFGS
+_POWELL = 0.2  # Powell's damping: keep s'y >= _POWELL s'Bs so that B stays positive definite
+_HALVINGS = 20  # backtracking halvings before STALLED (down to a step of 1e-6 of the QP's)
 
 
 class SolveStatus(Enum):
@@ -71,12 +81,19 @@ def _safe_linearise(problem: StepProblem, theta: FloatArray,
     return lin
 
 
-def _qp(lin: Linearisation, rho: float, soften_hard: bool,
-        lm: float = _LM) -> tuple[FloatArray, float, int, FloatArray]:
+def _gauss_newton(lin: Linearisation) -> FloatArray:
+    """``2 Jr'Jr``, the Gauss-Newton Hessian of the cost."""
+    return 2.0 * (lin.Jr.T @ lin.Jr)
+
+
+def _qp(lin: Linearisation, rho: float, soften_hard: bool, lm: float = _LM,
+        hessian: FloatArray | None = None) -> tuple[FloatArray, float, int, FloatArray]:
+    """One QP at ``lin``, with the Gauss-Newton Hessian unless ``hessian`` is given; a
+    Levenberg-Marquardt floor ``lm`` (relative to the mean diagonal) is added to it."""
     n = lin.Jr.shape[1]
     H = np.zeros((n + 1, n + 1))
-    JtJ = lin.Jr.T @ lin.Jr
-    H[:n, :n] = 2.0 * JtJ + (lm * max(1.0, float(JtJ.trace()) / n)) * np.eye(n)
+    B = _gauss_newton(lin) if hessian is None else hessian
+    H[:n, :n] = B + (lm * max(1.0, 0.5 * float(B.trace()) / n)) * np.eye(n)
     H[n, n] = max(_EPS_SLACK, 1e-8 * rho)  # well scaled against the linear penalty rho
     f = np.zeros(n + 1)
     f[:n] = 2.0 * (lin.r @ lin.Jr)
@@ -94,6 +111,28 @@ def _qp(lin: Linearisation, rho: float, soften_hard: bool,
     x, _, flag, info = daqp.solve(H, f, A, bu, bl, sense)
     lam = info["lam"] if isinstance(info, dict) and "lam" in info else np.zeros(bu.size)
     return np.asarray(x, float), float(x[n]) if flag == 1 else np.inf, int(flag), np.asarray(lam)
+
+
+def _lagrangian_gradient(lin: Linearisation, lam: FloatArray) -> FloatArray:
+    """Gradient of ``F + lam' g`` (hard rows, then soft rows) at ``lin``."""
+    ph = lin.g_hard.size
+    return 2.0 * (lin.r @ lin.Jr) + lin.G_hard.T @ lam[:ph] + lin.G_soft.T @ lam[ph:]
+
+
+def _bfgs(B: FloatArray, s: FloatArray, y: FloatArray) -> FloatArray:
+    """Powell-damped BFGS update of ``B`` for the step ``s`` and gradient change ``y``: ``y``
+    is pulled towards ``B s`` until ``s'y >= _POWELL s'Bs``, so ``B`` stays positive
+    definite (Nocedal and Wright, procedure 18.2)."""
+    Bs = B @ s
+    sBs = float(s @ Bs)
+    if not sBs > 0.0:
+        return B
+    sy = float(s @ y)
+    if sy < _POWELL * sBs:
+        t = (1.0 - _POWELL) * sBs / (sBs - sy)
+        y = t * y + (1.0 - t) * Bs
+        sy = float(s @ y)
+    return B + np.outer(y, y) / sy - np.outer(Bs, Bs) / sBs
 
 
 def _better(a: Linearisation, b: Linearisation, tol: float = 1e-9) -> bool:
@@ -119,18 +158,19 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
     # merit weights, raised above twice the multipliers the QPs report (the QP's own exact
     # penalty rho only caps the visibility multipliers)
     mu = nu = _MU0
+    B: FloatArray | None = None  # BFGS Hessian of the Lagrangian, after _GN_ITERATIONS
     recent: list[float] = []
     best = (theta, lin)
     n = theta.size
     status = SolveStatus.MAX_ITER
     it = 0
     for it in range(1, cfg.max_iter + 1):
-        x, _, flag, lam = _qp(lin, rho, False)
+        x, _, flag, lam = _qp(lin, rho, False, hessian=B)
         if flag != 1:  # a nearly singular Hessian: regularise more
-            x, _, flag, lam = _qp(lin, rho, False, _LM_RETRY)
+            x, _, flag, lam = _qp(lin, rho, False, _LM_RETRY, B)
         softened = flag != 1
         if softened:  # the linearised actuator rows are inconsistent: soften them this once
-            x, _, flag, lam = _qp(lin, _MU0, True, _LM_RETRY)
+            x, _, flag, lam = _qp(lin, _MU0, True, _LM_RETRY, B)
             if flag != 1:
                 status = SolveStatus.QP_FAILED if it == 1 else SolveStatus.STALLED
                 break
@@ -145,9 +185,9 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
             break
         m_now = _merit(lin, mu, nu)
         recent.append(m_now)
-        # after _MONOTONE_ITERATIONS the search becomes non-monotone (the largest of the last
+        # after _GN_ITERATIONS the search becomes non-monotone (the largest of the last
         # few merits): a monotone search crawls along strongly curved constraints
-        m0 = m_now if it <= _MONOTONE_ITERATIONS else max(recent[-_NONMONOTONE:])
+        m0 = m_now if it <= _GN_ITERATIONS else max(recent[-_NONMONOTONE:])
         # full step first, with derivatives (reused by the next iteration when accepted)
         trial = _safe_linearise(problem, theta + p)
         alpha = 1.0
@@ -158,7 +198,7 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
             # constraint values seen at theta + p and try the corrected step once
             corrected = replace(lin, g_hard=trial.g_hard - lin.G_hard @ p,
                                 g_soft=trial.g_soft - lin.G_soft @ p)
-            xc, _, flag_c, _ = _qp(corrected, rho, False)
+            xc, _, flag_c, _ = _qp(corrected, rho, False, hessian=B)
             if flag_c == 1:
                 soc = _safe_linearise(problem, theta + xc[:n])
                 if soc is not None and _merit(soc, mu, nu) < m0:
@@ -168,7 +208,7 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
             else:
                 trial = None
         if trial is None:
-            for _ in range(9):
+            for _ in range(_HALVINGS):
                 alpha *= 0.5
                 probe = _safe_linearise(problem, theta + alpha * p, jacobian=False)
                 if probe is not None and _merit(probe, mu, nu) < m0:
@@ -177,6 +217,11 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
         if trial is None:
             status = SolveStatus.STALLED
             break
+        if B is None and it >= _GN_ITERATIONS:
+            B = _gauss_newton(lin)
+        if B is not None:  # secant pair of the Lagrangian, multipliers of this QP
+            B = _bfgs(B, alpha * step, _lagrangian_gradient(trial, lam[n + 1:])
+                      - _lagrangian_gradient(lin, lam[n + 1:]))
         theta, lin = theta + alpha * step, trial
         if _better(lin, best[1]):
             best = (theta, lin)
