@@ -16,7 +16,9 @@ alternating image accelerations move the image little and the commands a lot), t
 curvature decides the solution and Gauss-Newton steps cycle around it. So after
 ``_GN_ITERATIONS`` iterations without convergence the QP Hessian becomes a damped BFGS
 approximation of the Lagrangian's Hessian, started from the Gauss-Newton one (a step of the
-closed loop rarely gets there: 2 iterations is typical).
+closed loop rarely gets there: 2 iterations is typical). Not with the tanh transform (eq. 21):
+there the saturated moves sit where tanh' ~ 2e-4 and the secant pairs mislead BFGS (measured:
+a start from rest went from 16 iterations to the limit), so Gauss-Newton is kept throughout.
 
 ``solve_slsqp``: scipy's SLSQP on the same cost and constraints (visibility hard), the
 reference against which the fast solver is checked (the analogue of the paper's fmincon).
@@ -32,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
+from flatvpc.control.config import InputTransform
 from flatvpc.control.problem import Linearisation, StepProblem
 
 FloatArray = NDArray[np.float64]
@@ -217,7 +220,7 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
         if trial is None:
             status = SolveStatus.STALLED
             break
-        if B is None and it >= _GN_ITERATIONS:
+        if B is None and it >= _GN_ITERATIONS and cfg.input_transform is not InputTransform.TANH:
             B = _gauss_newton(lin)
         if B is not None:  # secant pair of the Lagrangian, multipliers of this QP
             B = _bfgs(B, alpha * step, _lagrangian_gradient(trial, lam[n + 1:])
