@@ -120,7 +120,10 @@ def _bench(args: argparse.Namespace) -> int:
 
     if args.steps < 10:
         raise UserError(f"--steps must be >= 10, got {args.steps}")
-    rows = bench.run_bench(steps=args.steps, reference_solver=not args.no_reference)
+    if args.repeats < 1:
+        raise UserError(f"--repeats must be >= 1, got {args.repeats}")
+    rows = bench.run_bench(steps=args.steps, reference_solver=not args.no_reference,
+                           repeats=args.repeats)
     print(bench.table(rows))
     print(f"machine: {bench.machine()}")
     if args.json:
@@ -334,6 +337,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
     bench.add_argument("--steps", type=int, default=300, help="closed-loop samples per row")
     bench.add_argument("--no-reference", action="store_true", help="skip the SLSQP rows")
+    bench.add_argument("--repeats", type=int, default=3,
+                       help="interleaved repetitions pooled into the time statistics")
     bench.set_defaults(func=_bench)
     return parser
 

@@ -275,10 +275,10 @@ def test_flat_sqp_with_longer_horizons_is_feasible_and_as_good_as_slsqp(sampled)
 def test_gauss_newton_alone_cycles_on_the_flat_instance_that_needs_bfgs(monkeypatch):
     """Seed 2024, Flat-MPC Nc = 3, instance 1: with the BFGS phase switched off the SQP cycles
     to its iteration limit at 2.8 times SLSQP's cost; with it, it matches SLSQP. (Over 12
-    samples of 210, Gauss-Newton alone falls short on 22 instances, with BFGS on 2.)"""
+    samples of 210, Gauss-Newton alone falls short on 20 instances, with BFGS on 2.)"""
     (with_bfgs,) = sample(only=(PredictionModel.FLAT, 3, 1))
     assert with_bfgs.compared and with_bfgs.acceptable and abs(with_bfgs.rel) <= REL
-    monkeypatch.setattr(solver, "_bfgs", lambda B, s, y: None)  # Gauss-Newton Hessian throughout
+    monkeypatch.setattr(solver, "_BFGS_AFTER", 10**6)  # Gauss-Newton Hessian throughout
     (gauss_newton,) = sample(only=(PredictionModel.FLAT, 3, 1))
     assert gauss_newton.sqp.status is SolveStatus.MAX_ITER and gauss_newton.rel > 1.0
 
@@ -303,15 +303,27 @@ def test_damped_bfgs_keeps_the_hessian_positive_definite_and_meets_the_secant(n,
         assert s @ B1 @ s == pytest.approx(0.2 * sBs, rel=1e-8)
 
 
-@pytest.mark.parametrize("seed, model, Nc, index", [(1, PredictionModel.FLAT, 1, 20),
-                                                    (4, PredictionModel.FLAT, 1, 7),
-                                                    (7, PredictionModel.FLAT, 2, 3)])
-def test_where_slsqp_finds_no_feasible_point_sqp_violates_the_actuators_less(seed, model, Nc, index):
+def test_damped_bfgs_skips_a_zero_step_and_a_non_finite_pair():
+    B = np.array([[2.0, 0.5], [0.5, 1.0]])
+    assert solver._bfgs(B, np.zeros(2), np.ones(2)) is B
+    assert solver._bfgs(B, np.ones(2), np.array([np.nan, 1.0])) is B
+    assert solver._bfgs(B, np.ones(2), np.array([np.inf, 1.0])) is B
+
+
+@pytest.mark.parametrize("seed, model, Nc, index, sqp_feasible", [
+    (1, PredictionModel.FLAT, 1, 20, False), (4, PredictionModel.FLAT, 1, 7, False),
+    (7, PredictionModel.FLAT, 2, 3, False), (3, PredictionModel.FLAT, 1, 29, True),
+    (5, PredictionModel.FLAT, 3, 27, True)])
+def test_where_slsqp_ends_infeasible_sqp_is_feasible_or_violates_the_actuators_less(
+        seed, model, Nc, index, sqp_feasible):
     """Instances of other samples (see the sweep at the end of this file) where SLSQP ends
-    infeasible (a target far out of the image): the actuator rows are hard for SQP, so its
-    actuator violation is at most SLSQP's."""
+    infeasible. Over 12 samples there are 13: SQP is feasible on 5 (two here); on 7 both are
+    infeasible (a target far out of the image) and, since the actuator rows are hard for SQP,
+    its actuator violation is the smaller (three here). The 13th is a known limit
+    (docs/solver.md): SQP stalls there at a larger one."""
     (r,) = sample(seed, only=(model, Nc, index))
     assert r.slsqp_cost is not None and not r.compared
+    assert r.feasible is sqp_feasible
     assert r.sqp.lin.hard_violation <= r.slsqp_hard + FEAS
 
 
@@ -355,5 +367,10 @@ if __name__ == "__main__":  # the same comparison on other samples: python -m te
     for seed in map(int, sys.argv[1:] or ["2024"]):
         recs = sample(seed)
         compared = [r for r in recs if r.compared]
-        print(f"seed {seed}: {len(compared)} compared, {len(recs) - len(compared)} without a feasible "
-              f"reference, shortfalls {_bad(compared)}", flush=True)
+        apart = [r for r in recs if not r.compared]
+        found = [r.index for r in apart if r.feasible]  # SQP found a feasible point where SLSQP did not
+        worse = [(r.model.value, r.Nc, r.index, r.sqp.status.value, r.sqp.lin.hard_violation, r.slsqp_hard)
+                 for r in apart if not r.feasible and r.sqp.lin.hard_violation > r.slsqp_hard + FEAS]
+        print(f"seed {seed}: {len(compared)} compared, shortfalls {_bad(compared)}; "
+              f"{len(apart)} without a feasible reference: SQP feasible on {len(found)}, "
+              f"violates the actuators more on {worse}", flush=True)

@@ -3,18 +3,19 @@
 ``solve_sqp``: Gauss-Newton sequential quadratic programming. At each iterate the residuals
 and constraints are linearised analytically, and the dense QP
 
-    min_p,sigma  1/2 p' (2 Jr'Jr + lambda I) p + 2 r'Jr p + rho sigma + 1/2 eps sigma^2
+    min_p,sigma  1/2 p' (B + lambda I) p + 2 r'Jr p + rho sigma + 1/2 eps sigma^2
     s.t.         g_hard + G_hard p <= 0,   g_soft + G_soft p <= sigma,   sigma >= 0
 
-is solved by DAQP (a dual active-set solver written for embedded MPC). The step is accepted
-by backtracking on the exact-penalty merit ``F + mu sum max(0, g_hard) + nu max(0, g_soft)``
+with ``B = 2 Jr'Jr`` (Gauss-Newton) and ``lambda`` a small floor relative to B's mean
+diagonal, is solved by DAQP (a dual active-set solver written for embedded MPC). The step
+is accepted by backtracking on the exact-penalty merit ``F + mu sum max(0, g_hard) + nu max(0, g_soft)``
 (``mu``, ``nu`` kept above the multipliers), with a second-order correction.
 
 The Gauss-Newton Hessian ignores the curvature of the constraints. Where the cost is nearly
 flat along a direction that only the constraints pin (Flat-MPC with Nc >= 3 and no smoothing:
 alternating image accelerations move the image little and the commands a lot), that
 curvature decides the solution and Gauss-Newton steps cycle around it. So after
-``_GN_ITERATIONS`` iterations without convergence the QP Hessian becomes a damped BFGS
+``_BFGS_AFTER`` iterations without convergence the QP Hessian B becomes a damped BFGS
 approximation of the Lagrangian's Hessian, started from the Gauss-Newton one (a step of the
 closed loop rarely gets there: 2 iterations is typical). Not with the tanh transform (eq. 21):
 there the saturated moves sit where tanh' ~ 2e-4 and the secant pairs mislead BFGS (measured:
@@ -45,7 +46,8 @@ _MU0 = 1e4  # initial merit weight of actuator violations (px^2 per unit)
 _LM = 1e-9  # Levenberg-Marquardt floor on the QP Hessian (relative to its mean diagonal) ...
 _LM_RETRY = 1e-5  # ... and when DAQP fails on a nearly singular Hessian (e.g. w at v = 0)
 _NONMONOTONE = 10  # merits remembered by the non-monotone line search ...
-_GN_ITERATIONS = 8  # ... which starts after this many Gauss-Newton iterations, as does BFGS
+_NONMONOTONE_AFTER = 8  # ... which starts after this many iterations
+_BFGS_AFTER = 8  # Gauss-Newton iterations before the QP Hessian turns to BFGS
 _POWELL = 0.2  # Powell's damping: keep s'y >= _POWELL s'Bs so that B stays positive definite
 _HALVINGS = 20  # backtracking halvings before STALLED (down to a step of 1e-6 of the QP's)
 
@@ -125,10 +127,11 @@ def _lagrangian_gradient(lin: Linearisation, lam: FloatArray) -> FloatArray:
 def _bfgs(B: FloatArray, s: FloatArray, y: FloatArray) -> FloatArray:
     """Powell-damped BFGS update of ``B`` for the step ``s`` and gradient change ``y``: ``y``
     is pulled towards ``B s`` until ``s'y >= _POWELL s'Bs``, so ``B`` stays positive
-    definite (Nocedal and Wright, procedure 18.2)."""
+    definite (Nocedal and Wright, procedure 18.2). A pair that is not finite, or a step
+    with ``s'Bs = 0``, leaves ``B`` as it is."""
     Bs = B @ s
     sBs = float(s @ Bs)
-    if not sBs > 0.0:
+    if not (sBs > 0.0 and np.isfinite(sBs) and np.all(np.isfinite(y))):
         return B
     sy = float(s @ y)
     if sy < _POWELL * sBs:
@@ -161,7 +164,7 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
     # merit weights, raised above twice the multipliers the QPs report (the QP's own exact
     # penalty rho only caps the visibility multipliers)
     mu = nu = _MU0
-    B: FloatArray | None = None  # BFGS Hessian of the Lagrangian, after _GN_ITERATIONS
+    B: FloatArray | None = None  # BFGS Hessian of the Lagrangian, after _BFGS_AFTER
     recent: list[float] = []
     best = (theta, lin)
     n = theta.size
@@ -171,6 +174,9 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
         x, _, flag, lam = _qp(lin, rho, False, hessian=B)
         if flag != 1:  # a nearly singular Hessian: regularise more
             x, _, flag, lam = _qp(lin, rho, False, _LM_RETRY, B)
+        if flag != 1 and B is not None:  # BFGS may have gone astray: restart from Gauss-Newton
+            B = None
+            x, _, flag, lam = _qp(lin, rho, False, _LM_RETRY)
         softened = flag != 1
         if softened:  # the linearised actuator rows are inconsistent: soften them this once
             x, _, flag, lam = _qp(lin, _MU0, True, _LM_RETRY, B)
@@ -188,9 +194,9 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
             break
         m_now = _merit(lin, mu, nu)
         recent.append(m_now)
-        # after _GN_ITERATIONS the search becomes non-monotone (the largest of the last
+        # after _NONMONOTONE_AFTER the search becomes non-monotone (the largest of the last
         # few merits): a monotone search crawls along strongly curved constraints
-        m0 = m_now if it <= _GN_ITERATIONS else max(recent[-_NONMONOTONE:])
+        m0 = m_now if it <= _NONMONOTONE_AFTER else max(recent[-_NONMONOTONE:])
         # full step first, with derivatives (reused by the next iteration when accepted)
         trial = _safe_linearise(problem, theta + p)
         alpha = 1.0
@@ -220,9 +226,9 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
         if trial is None:
             status = SolveStatus.STALLED
             break
-        if B is None and it >= _GN_ITERATIONS and cfg.input_transform is not InputTransform.TANH:
+        if B is None and it >= _BFGS_AFTER and cfg.input_transform is not InputTransform.TANH:
             B = _gauss_newton(lin)
-        if B is not None:  # secant pair of the Lagrangian, multipliers of this QP
+        if B is not None and not softened:  # secant pair of the Lagrangian, this QP's multipliers
             B = _bfgs(B, alpha * step, _lagrangian_gradient(trial, lam[n + 1:])
                       - _lagrangian_gradient(lin, lam[n + 1:]))
         theta, lin = theta + alpha * step, trial

@@ -47,41 +47,59 @@ class BenchRow:
     median_ms: float
     p95_ms: float
     max_ms: float
-    steps: int
-    not_converged: int
+    steps: int  # closed-loop samples per repetition
+    not_converged: int  # steps of one repetition that ended otherwise than CONVERGED
     mean_iterations: float
+    repeats: int  # repetitions pooled into the time statistics
 
 
 BENCH_SCENARIO = "exp1"
 
 
 def run_bench(steps: int = 300, horizons: tuple[tuple[int, int], ...] = HORIZONS,
-              reference_solver: bool = True) -> list[BenchRow]:
+              reference_solver: bool = True, repeats: int = 3) -> list[BenchRow]:
     """Time every row on the same closed loop: the shipped ``exp1`` scenario (an ellipse
-    drawn in the image, Khepera actuator, 0.3 px noise, paper settings), cut to ``steps``."""
+    drawn in the image, Khepera actuator, 0.3 px noise, paper settings), cut to ``steps``.
+
+    The rows are run ``repeats`` times, interleaved (all rows, then all rows again), and the
+    per-step times of the repetitions are pooled: a burst of load on a shared machine then
+    touches a few steps of every row instead of the whole of one. The closed loop itself is
+    deterministic (same seed), so the criterion and the solver statuses are those of any
+    repetition."""
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
     base = load_shipped(BENCH_SCENARIO)
     plan = [(Np, Nc, label, model, transform, SolverKind.SQP)
             for Np, Nc in horizons for label, model, transform in CONTROLLERS]
     if reference_solver:
         plan += [(10, 1, label, model, InputTransform.NONE, SolverKind.SLSQP)
                  for label, model in REFERENCE_ROWS]
-    rows = []
-    for Np, Nc, label, model, transform, solver in plan:
+    scenarios = []
+    for Np, Nc, _, model, transform, solver in plan:
         smooth = Nc > 1
         flat = model is PredictionModel.FLAT
         cfg = replace(base.config, Np=Np, Nc=Nc, model=model, input_transform=transform,
                       solver=solver, R=R_DELTA_U if smooth and not flat else None,
                       RV=RV_FLAT if smooth and flat else None, input_penalty=InputPenalty.DELTA_U)
-        sc = replace(base, config=cfg, spec=base.spec.model_copy(
-            update={"duration_s": steps * cfg.Te_s}))
-        simulate(replace(sc, spec=sc.spec.model_copy(update={"duration_s": 5 * cfg.Te_s})))  # warm-up
-        log = simulate(sc)
-        ms = log.solve_ms
+        scenarios.append(replace(base, config=cfg, spec=base.spec.model_copy(
+            update={"duration_s": steps * cfg.Te_s})))
+    times: list[list[np.ndarray]] = [[] for _ in plan]
+    logs = []
+    for rep in range(repeats):
+        for i, sc in enumerate(scenarios):
+            simulate(replace(sc, spec=sc.spec.model_copy(update={"duration_s": 5 * sc.config.Te_s})))
+            log = simulate(sc)  # after a 5-step warm-up
+            times[i].append(log.solve_ms)
+            if rep == 0:
+                logs.append(log)
+    rows = []
+    for (Np, Nc, label, *_), log, runs in zip(plan, logs, times, strict=True):
+        ms = np.concatenate(runs)
         nc = sum(r.solver_status is not SolveStatus.CONVERGED for r in log.results)
         rows.append(BenchRow(label, Np, Nc, round(log.criterion_px, 3), float(ms.mean()),
                              float(np.median(ms)), float(np.percentile(ms, 95)),
-                             float(ms.max()), len(ms), nc,
-                             float(np.mean([r.iterations for r in log.results]))))
+                             float(ms.max()), len(log.solve_ms), nc,
+                             float(np.mean([r.iterations for r in log.results])), repeats))
     return rows
 
 
@@ -102,11 +120,11 @@ def machine() -> str:
 
 def table(rows: list[BenchRow]) -> str:
     head = ("| controller | Np | Nc | criterion (px) | mean (ms) | median (ms) | p95 (ms) | "
-            "max (ms) | steps | not converged |")
+            "max (ms) | steps x repeats | not converged |")
     lines = [head, "|" + "---|" * 10]
     for r in rows:
         lines.append(f"| {r.controller} | {r.Np} | {r.Nc} | {r.criterion_px:.1f} | {r.mean_ms:.3f} | "
-                     f"{r.median_ms:.3f} | {r.p95_ms:.3f} | {r.max_ms:.3f} | {r.steps} | "
+                     f"{r.median_ms:.3f} | {r.p95_ms:.3f} | {r.max_ms:.3f} | {r.steps} x {r.repeats} | "
                      f"{r.not_converged} |")
     return "\n".join(lines)
 
