@@ -18,8 +18,10 @@ curvature decides the solution and Gauss-Newton steps cycle around it. So after
 ``_BFGS_AFTER`` iterations without convergence the QP Hessian B becomes a damped BFGS
 approximation of the Lagrangian's Hessian, started from the Gauss-Newton one (a step of the
 closed loop rarely gets there: 2 iterations is typical). Not with the tanh transform (eq. 21):
-there the saturated moves sit where tanh' ~ 2e-4 and the secant pairs mislead BFGS (measured:
-a start from rest went from 16 iterations to the limit), so Gauss-Newton is kept throughout.
+it leaves only linear box rows hard, and there the solver stays plain Gauss-Newton with a
+monotone line search (measured in ``flatvpc bench``: with BFGS a start from rest went from
+16 iterations to the limit; with the non-monotone search one stopped at the limit after
+wandering to 15 times the best cost).
 
 ``solve_slsqp``: scipy's SLSQP on the same cost and constraints (visibility hard), the
 reference against which the fast solver is checked (the analogue of the paper's fmincon).
@@ -164,6 +166,10 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
     # merit weights, raised above twice the multipliers the QPs report (the QP's own exact
     # penalty rho only caps the visibility multipliers)
     mu = nu = _MU0
+    # with the tanh transform only linear box rows remain hard: plain Gauss-Newton with a
+    # monotone search (measured: the non-monotone search and BFGS made starts from rest slower)
+    plain = cfg.input_transform is InputTransform.TANH
+    phase2_after = cfg.max_iter if plain else _NONMONOTONE_AFTER
     B: FloatArray | None = None  # BFGS Hessian of the Lagrangian, after _BFGS_AFTER
     recent: list[float] = []
     best = (theta, lin)
@@ -196,7 +202,7 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
         recent.append(m_now)
         # after _NONMONOTONE_AFTER the search becomes non-monotone (the largest of the last
         # few merits): a monotone search crawls along strongly curved constraints
-        m0 = m_now if it <= _NONMONOTONE_AFTER else max(recent[-_NONMONOTONE:])
+        m0 = m_now if it <= phase2_after else max(recent[-_NONMONOTONE:])
         # full step first, with derivatives (reused by the next iteration when accepted)
         trial = _safe_linearise(problem, theta + p)
         alpha = 1.0
@@ -226,7 +232,7 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
         if trial is None:
             status = SolveStatus.STALLED
             break
-        if B is None and it >= _BFGS_AFTER and cfg.input_transform is not InputTransform.TANH:
+        if B is None and it >= _BFGS_AFTER and not plain:
             B = _gauss_newton(lin)
         if B is not None and not softened:  # secant pair of the Lagrangian, this QP's multipliers
             B = _bfgs(B, alpha * step, _lagrangian_gradient(trial, lam[n + 1:])
