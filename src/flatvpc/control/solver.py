@@ -93,13 +93,12 @@ def _gauss_newton(lin: Linearisation) -> FloatArray:
     return 2.0 * (lin.Jr.T @ lin.Jr)
 
 
-def _qp(lin: Linearisation, rho: float, soften_hard: bool, lm: float = _LM,
-        hessian: FloatArray | None = None) -> tuple[FloatArray, float, int, FloatArray]:
-    """One QP at ``lin``, with the Gauss-Newton Hessian unless ``hessian`` is given; a
-    Levenberg-Marquardt floor ``lm`` (relative to the mean diagonal) is added to it."""
+def _qp(lin: Linearisation, B: FloatArray, rho: float, soften_hard: bool,
+        lm: float = _LM) -> tuple[FloatArray, float, int, FloatArray]:
+    """One QP at ``lin`` with the Hessian ``B`` plus a Levenberg-Marquardt floor ``lm``
+    (relative to the mean diagonal of B / 2, i.e. of Jr'Jr for Gauss-Newton)."""
     n = lin.Jr.shape[1]
     H = np.zeros((n + 1, n + 1))
-    B = _gauss_newton(lin) if hessian is None else hessian
     H[:n, :n] = B + (lm * max(1.0, 0.5 * float(B.trace()) / n)) * np.eye(n)
     H[n, n] = max(_EPS_SLACK, 1e-8 * rho)  # well scaled against the linear penalty rho
     f = np.zeros(n + 1)
@@ -169,7 +168,6 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
     # with the tanh transform only linear box rows remain hard: plain Gauss-Newton with a
     # monotone search (measured: the non-monotone search and BFGS made starts from rest slower)
     plain = cfg.input_transform is InputTransform.TANH
-    phase2_after = cfg.max_iter if plain else _NONMONOTONE_AFTER
     B: FloatArray | None = None  # BFGS Hessian of the Lagrangian, after _BFGS_AFTER
     recent: list[float] = []
     best = (theta, lin)
@@ -177,15 +175,16 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
     status = SolveStatus.MAX_ITER
     it = 0
     for it in range(1, cfg.max_iter + 1):
-        x, _, flag, lam = _qp(lin, rho, False, hessian=B)
+        H = _gauss_newton(lin) if B is None else B  # this iteration's QP Hessian
+        x, _, flag, lam = _qp(lin, H, rho, False)
         if flag != 1:  # a nearly singular Hessian: regularise more
-            x, _, flag, lam = _qp(lin, rho, False, _LM_RETRY, B)
+            x, _, flag, lam = _qp(lin, H, rho, False, _LM_RETRY)
         if flag != 1 and B is not None:  # BFGS may have gone astray: restart from Gauss-Newton
-            B = None
-            x, _, flag, lam = _qp(lin, rho, False, _LM_RETRY)
+            B, H = None, _gauss_newton(lin)
+            x, _, flag, lam = _qp(lin, H, rho, False, _LM_RETRY)
         softened = flag != 1
         if softened:  # the linearised actuator rows are inconsistent: soften them this once
-            x, _, flag, lam = _qp(lin, _MU0, True, _LM_RETRY, B)
+            x, _, flag, lam = _qp(lin, H, _MU0, True, _LM_RETRY)
             if flag != 1:
                 status = SolveStatus.QP_FAILED if it == 1 else SolveStatus.STALLED
                 break
@@ -202,7 +201,7 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
         recent.append(m_now)
         # after _NONMONOTONE_AFTER the search becomes non-monotone (the largest of the last
         # few merits): a monotone search crawls along strongly curved constraints
-        m0 = m_now if it <= phase2_after else max(recent[-_NONMONOTONE:])
+        m0 = m_now if plain or it <= _NONMONOTONE_AFTER else max(recent[-_NONMONOTONE:])
         # full step first, with derivatives (reused by the next iteration when accepted)
         trial = _safe_linearise(problem, theta + p)
         alpha = 1.0
@@ -213,7 +212,7 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
             # constraint values seen at theta + p and try the corrected step once
             corrected = replace(lin, g_hard=trial.g_hard - lin.G_hard @ p,
                                 g_soft=trial.g_soft - lin.G_soft @ p)
-            xc, _, flag_c, _ = _qp(corrected, rho, False, hessian=B)
+            xc, _, flag_c, _ = _qp(corrected, H, rho, False)  # same Jr: same Hessian
             if flag_c == 1:
                 soc = _safe_linearise(problem, theta + xc[:n])
                 if soc is not None and _merit(soc, mu, nu) < m0:
@@ -233,7 +232,7 @@ def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
             status = SolveStatus.STALLED
             break
         if B is None and it >= _BFGS_AFTER and not plain:
-            B = _gauss_newton(lin)
+            B = H  # BFGS starts from this iteration's Gauss-Newton Hessian
         if B is not None and not softened:  # secant pair of the Lagrangian, this QP's multipliers
             B = _bfgs(B, alpha * step, _lagrangian_gradient(trial, lam[n + 1:])
                       - _lagrangian_gradient(lin, lam[n + 1:]))
