@@ -199,6 +199,7 @@ def test_sigterm_handler_is_restored_when_the_log_cannot_be_opened(tmp_path):
     (tmp_path / "log.csv").mkdir()  # a folder where the log should go
     loop = RealtimeLoop(controller, world, world, world, floor_circle(CAM, (0.0, 0.5), 0.3, 0.15),
                         LoopConfig(duration_s=1.0), tmp_path / "log.csv")
-    with pytest.raises(IsADirectoryError):
-        loop.run()
+    result = loop.run()
+    assert result.ending is Ending.FAULT and "IsADirectoryError" in result.error
+    assert result.stop_acknowledged and world.stops == 1  # the robot is stopped all the same
     assert signal.getsignal(signal.SIGTERM) == before

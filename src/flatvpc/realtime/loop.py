@@ -25,7 +25,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import math
-import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -37,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from flatvpc.control.vpc import VisualPredictiveController
+from flatvpc.realtime.signals import SignalGuard, interruption
 
 FloatArray = NDArray[np.float64]
 
@@ -85,6 +85,7 @@ class LoopConfig:
     max_lost_steps: int = 5  # periods on the internal model before a stop
     resume_after_steps: int = 1  # good periods on the link before tracking resumes
     compensate_delay: bool = False  # plan from the instant the command takes effect
+    stop_deadline_s: float = 2.0  # the final stop is retried this long for its acknowledgement
 
     def __post_init__(self) -> None:
         if not (self.Te_s > 0 and math.isfinite(self.Te_s)):
@@ -113,22 +114,62 @@ LOG_COLUMNS = ("k", "t_s", "lateness_ms", "grab_ms", "detect_ms", "control_ms", 
 
 @dataclass
 class LoopResult:
-    """What the loop measured; ``rows`` mirrors ``log.csv``."""
+    """How the loop ended and its counters; the periods themselves are in ``log_path``
+    (streamed as they happen, never held in memory: a 30-minute run stays small)."""
 
     ending: Ending
     error: str | None
-    rows: list[dict[str, Any]] = field(default_factory=list)
+    log_path: Path
+    steps: int = 0
     safe_stops: int = 0
     lost_frames: int = 0
     overruns: int = 0
+    acknowledged: int = 0  # commands the robot acknowledged
+    marker_seen: int = 0  # periods with a detection
+    stop_acknowledged: bool = False  # the final stop reached the robot
+    signal_name: str | None = None  # the terminating signal, when interrupted
+    signal_code: int = 130
 
     @property
     def exit_code(self) -> int:
+        if self.ending is Ending.INTERRUPTED:
+            return self.signal_code
         return EXIT_CODES[self.ending]
 
+    @property
+    def rows(self) -> list[dict[str, Any]]:
+        """The log read back, numbers parsed (for tests and analysis)."""
+        return read_log(self.log_path)
 
-class _InterruptedError(Exception):
-    pass
+
+_TEXT_COLUMNS = frozenset({"mode", "status", "events"})
+_INT_COLUMNS = frozenset({"k", "overrun", "found"})
+
+
+def read_log(path: Path) -> list[dict[str, Any]]:
+    """``log.csv`` as dicts: ints, floats and text as the loop wrote them."""
+    with path.open(newline="") as fh:
+        return [{key: (v if key in _TEXT_COLUMNS else int(v) if key in _INT_COLUMNS
+                       else float(v) if v != "" else float("nan"))
+                 for key, v in row.items() if v is not None}
+                for row in csv.DictReader(fh)]
+
+
+def stop_acknowledged(driver: Driver, deadline_s: float, clock: Callable[[], float] = time.monotonic,
+                      sleep: Callable[[float], None] = time.sleep) -> tuple[bool, str | None]:
+    """Send a stop until the robot acknowledges it or ``deadline_s`` passes (the driver's own
+    timeout bounds each try); returns (acknowledged, last error)."""
+    end = clock() + deadline_s
+    error: str | None = None
+    while True:
+        try:
+            driver.stop()
+            return True, None
+        except Exception as exc:  # the link may be down: retry until the deadline
+            error = f"{type(exc).__name__}: {exc}"
+        if clock() >= end:
+            return False, error
+        sleep(0.02)
 
 
 def _fmt(x: Any) -> Any:
@@ -210,6 +251,7 @@ class RealtimeLoop:
             if state["link_good"] == 0:
                 events.append("link_restored")
             state["link_good"] += 1
+            state["acked"] += 1
             state["u_robot"] = executed
         except (RuntimeError, OSError) as exc:  # the driver's DriverError, or the port's error
             if state["link_good"] > 0 or k == 0:
@@ -254,89 +296,148 @@ class RealtimeLoop:
         return row
 
     # ------------------------------------------------------------------ the run
-    def run(self) -> LoopResult:
+    def _periods(self, writer: Any, fh: Any, result: LoopResult, state: dict[str, Any]) -> None:
         cfg = self.config
-        result = LoopResult(Ending.COMPLETED, None)
-        state: dict[str, Any] = {"lost": 0, "link_good": cfg.resume_after_steps,
-                                 "u_robot": np.zeros(2), "lead_s": 0.0,
-                                 "safe_stops": 0, "link_error": None}
-        previous = {}
-
-        def on_term(signum: int, _frame: Any) -> None:
-            raise _InterruptedError(signal.Signals(signum).name)
-
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        with self.log_path.open("w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=LOG_COLUMNS, extrasaction="ignore")
-            writer.writeheader()
+        start = self.clock()
+        for k in range(cfg.steps):
+            deadline = start + k * cfg.period_s
+            wait = deadline - self.clock()
+            if wait > 0:
+                self.sleep(wait)
+            row = self._tick(k, deadline, state)
+            writer.writerow({key: _fmt(v) for key, v in row.items()})
             fh.flush()
-            start = self.clock()
+            result.steps += 1
+            result.overruns += row["overrun"]
+            result.lost_frames += 1 - row["found"]
+            result.marker_seen += row["found"]
+
+    def _end(self, result: LoopResult, exc: BaseException | None, guard: SignalGuard) -> None:
+        """How the loop ended: a signal, a fault, or the last period done."""
+        it = interruption(exc) if exc is not None else guard.first
+        if it is not None:
+            result.ending, result.error = Ending.INTERRUPTED, f"interrupted by {it.name}"
+            result.signal_name, result.signal_code = it.name, it.exit_code
+        elif exc is not None:
+            result.ending, result.error = Ending.FAULT, f"{type(exc).__name__}: {exc}"
+
+    def _final_stop(self, result: LoopResult) -> None:
+        """The stop, acknowledged, whatever ended the loop; a stop that did not get through,
+        or a robot that never answered, makes the run a fault."""
+        ok, error = stop_acknowledged(self.driver, self.config.stop_deadline_s, self.clock, self.sleep)
+        result.stop_acknowledged = ok
+        problems = []
+        if result.steps > 0 and result.acknowledged == 0:
+            problems.append("the robot never acknowledged a command")
+        if not ok:
+            problems.append(f"the final stop was not acknowledged ({error})")
+        if result.steps > 0 and result.marker_seen == 0:
+            problems.append("the marker was never seen")
+        if problems and result.ending is not Ending.FAULT:
+            before = f"; {result.error}" if result.error else ""
+            result.ending, result.error = Ending.FAULT, "; ".join(problems) + before
+        elif problems:
+            result.error = "; ".join([result.error or "", *problems]).lstrip("; ")
+
+    def run(self, guard: SignalGuard | None = None) -> LoopResult:
+        """Run every period; always ends with the stop sent (and its acknowledgement checked).
+
+        ``guard``: the caller's signal guard (the CLI installs one before start-up); without
+        one the loop installs its own for its duration.
+        """
+        own = guard is None
+        guard = guard if guard is not None else SignalGuard()
+        with contextlib.ExitStack() as stack:
+            if own:
+                stack.enter_context(guard)
+            return self._run_guarded(guard)
+        raise AssertionError("unreachable")  # pragma: no cover - the with block returns
+
+    def _run_guarded(self, guard: SignalGuard) -> LoopResult:
+        cfg = self.config
+        result = LoopResult(Ending.COMPLETED, None, self.log_path)
+        state: dict[str, Any] = {"lost": 0, "link_good": cfg.resume_after_steps,
+                                 "u_robot": np.zeros(2), "lead_s": 0.0, "acked": 0,
+                                 "safe_stops": 0, "link_error": None}
+        fh = None
+        try:
             try:
-                with contextlib.suppress(ValueError):  # not in the main thread: Ctrl-C still works
-                    previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, on_term)
-                for k in range(cfg.steps):
-                    deadline = start + k * cfg.period_s
-                    wait = deadline - self.clock()
-                    if wait > 0:
-                        self.sleep(wait)
-                    row = self._tick(k, deadline, state)
-                    writer.writerow({key: _fmt(v) for key, v in row.items()})
-                    fh.flush()
-                    result.rows.append(row)
-                    result.overruns += row["overrun"]
-                    result.lost_frames += 1 - row["found"]
-            except (KeyboardInterrupt, _InterruptedError) as exc:
-                result.ending, result.error = Ending.INTERRUPTED, str(exc) or "interrupted"
-            except Exception as exc:  # a fault: stop the robot, keep the log
-                result.ending, result.error = Ending.FAULT, f"{type(exc).__name__}: {exc}"
-            finally:
-                try:
-                    self.driver.stop()
-                except Exception as exc:  # the link may be down: say so, do not hide the cause
-                    if result.error is None:
-                        result.error = f"final stop failed: {exc}"
+                fh = self.log_path.open("w", newline="")
+                writer = csv.DictWriter(fh, fieldnames=LOG_COLUMNS, extrasaction="ignore")
+                writer.writeheader()
                 fh.flush()
-                for sig, handler in previous.items():
-                    signal.signal(sig, handler)
-        result.safe_stops = state["safe_stops"]
+                if guard.first is None:  # a signal deferred during the start-up: stop at once
+                    self._periods(writer, fh, result, state)
+                self._end(result, None, guard)
+            except BaseException as exc:  # a signal, Ctrl-C or a fault: the robot is stopped below
+                guard.hold()
+                guard.record(exc)
+                self._end(result, exc, guard)
+        except BaseException as late:  # a signal while the first cause was being recorded
+            guard.hold()
+            self._end(result, late, guard)
+        finally:
+            guard.hold()  # nothing may break the stop
+            result.safe_stops = state["safe_stops"]
+            result.acknowledged = state["acked"]
+            self._final_stop(result)
+            if fh is not None:
+                fh.close()
         return result
 
 
+def _column(rows: list[dict[str, Any]], key: str) -> FloatArray:
+    return np.array([r[key] for r in rows], dtype=float)
+
+
+def _stat(x: FloatArray, fn: Callable[[FloatArray], float]) -> float | None:
+    """A statistic, or None (JSON null) when it is undefined (no sample)."""
+    x = x[np.isfinite(x)]
+    return float(fn(x)) if x.size else None
+
+
+def _tracking_metrics(rows: list[dict[str, Any]], transient_s: float) -> dict[str, Any]:
+    t = _column(rows, "t_s")
+    ref = np.column_stack((_column(rows, "ref_u_px"), _column(rows, "ref_v_px")))
+    true = np.column_stack((_column(rows, "true_u_px"), _column(rows, "true_v_px")))
+    meas = np.column_stack((_column(rows, "meas_u_px"), _column(rows, "meas_v_px")))
+    e = np.linalg.norm(ref - true, axis=1)
+    after = (t >= transient_s) & np.array([r["mode"] == Mode.TRACKING.value for r in rows])
+    em = np.linalg.norm(ref - meas, axis=1)
+    return {
+        "transient_s": transient_s,
+        "criterion_px": float(np.sqrt(np.sum(e**2))),
+        "max_px_after_transient": _stat(e[after], np.max),
+        "rms_px_after_transient": _stat(e[after], lambda x: np.sqrt(np.mean(x**2))),
+        "detector_max_px_after_transient": _stat(em[after], np.max),
+        "detection_error_px_max": _stat(np.linalg.norm(meas - true, axis=1), np.max),
+    }
+
+
 def loop_metrics(result: LoopResult, transient_s: float = 2.0) -> dict[str, Any]:
-    """The loop's own figures for ``metrics.json``."""
-    rows = result.rows
-    lat = np.array([r["latency_ms"] for r in rows]) if rows else np.zeros(1)
-    late = np.array([r["lateness_ms"] for r in rows]) if rows else np.zeros(1)
+    """The loop's own figures for ``metrics.json``, computed from the log on disk, so that
+    they always describe exactly the rows it holds. Undefined statistics are None."""
+    rows = read_log(result.log_path) if result.log_path.exists() else []
+    lat, late = _column(rows, "latency_ms"), np.abs(_column(rows, "lateness_ms"))
     out: dict[str, Any] = {
         "ending": result.ending.value,
         "error": result.error,
+        "signal": result.signal_name,
+        "exit_code": result.exit_code,
+        "stop_acknowledged": result.stop_acknowledged,
+        "acknowledged_commands": result.acknowledged,
         "steps": len(rows),
-        "latency_ms": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),
-                       "max": float(lat.max())},
-        "latency_parts_ms": {part: float(np.median([r[f"{part}_ms"] for r in rows])) if rows else 0.0
+        "latency_ms": {"median": _stat(lat, np.median), "p99": _stat(lat, lambda x: np.percentile(x, 99)),
+                       "max": _stat(lat, np.max)},
+        "latency_parts_ms": {part: _stat(_column(rows, f"{part}_ms"), np.median)
                              for part in ("grab", "detect", "control", "send")},
-        "jitter_ms": {"p99": float(np.percentile(np.abs(late), 99)), "max": float(np.abs(late).max())},
-        "overruns": result.overruns,
-        "lost_frames": result.lost_frames,
+        "jitter_ms": {"p99": _stat(late, lambda x: np.percentile(x, 99)), "max": _stat(late, np.max)},
+        "overruns": int(sum(r["overrun"] for r in rows)),
+        "overrun_share": (sum(r["overrun"] for r in rows) / len(rows)) if rows else None,
+        "lost_frames": int(sum(1 - r["found"] for r in rows)),
         "safe_stops": result.safe_stops,
         "modes": {m.value: sum(r["mode"] == m.value for r in rows) for m in Mode},
     }
-    if rows and "true_u_px" in rows[0]:
-        t = np.array([r["t_s"] for r in rows])
-        ref = np.array([[r["ref_u_px"], r["ref_v_px"]] for r in rows])
-        true = np.array([[r["true_u_px"], r["true_v_px"]] for r in rows])
-        meas = np.array([[r["meas_u_px"], r["meas_v_px"]] for r in rows])
-        e = np.linalg.norm(ref - true, axis=1)
-        after = (t >= transient_s) & np.array([r["mode"] == Mode.TRACKING.value for r in rows])
-        em = np.linalg.norm(ref - meas, axis=1)
-        out.update({
-            "transient_s": transient_s,
-            "criterion_px": float(np.sqrt(np.sum(e**2))),
-            "max_px_after_transient": float(e[after].max()) if after.any() else float("nan"),
-            "rms_px_after_transient": float(np.sqrt(np.mean(e[after] ** 2))) if after.any()
-            else float("nan"),
-            "detector_max_px_after_transient": float(np.nanmax(em[after])) if after.any()
-            else float("nan"),
-            "detection_error_px_max": float(np.nanmax(np.linalg.norm(meas - true, axis=1))),
-        })
+    if rows and "true_u_px" in rows[0] and np.isfinite(rows[0]["true_u_px"]):
+        out.update(_tracking_metrics(rows, transient_s))
     return out

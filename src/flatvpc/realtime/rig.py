@@ -13,16 +13,18 @@ another (in simulated seconds).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from flatvpc.control.config import VPCConfig
 from flatvpc.control.vpc import VisualPredictiveController
 from flatvpc.realtime.drivers import KheperaDriver, SerialSettings
 from flatvpc.realtime.emulator import KheperaEmulator
 from flatvpc.realtime.loop import LoopConfig, LoopResult, RealtimeLoop
+from flatvpc.realtime.signals import SignalGuard
 from flatvpc.realtime.vision import ArucoDetector, Frame, MarkerSpec, SyntheticRenderer
 
 if TYPE_CHECKING:  # the rig runs a scenario of the simulation layer, passed in
@@ -62,41 +64,62 @@ class SyntheticSource:
 def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float = 1.0,
             Te_s: float | None = None, faults: Faults = Faults(), max_lost_steps: int = 5,
             marker: MarkerSpec | None = None, noise_std: float = 2.0,
-            rng: np.random.Generator | None = None, compensate_delay: bool = False) -> LoopResult:
-    """Run the scenario's controller in the software-in-the-loop rig."""
-    from dataclasses import replace
+            rng: np.random.Generator | None = None, compensate_delay: bool = False,
+            guard: SignalGuard | None = None) -> LoopResult:
+    """Run the scenario's controller in the software-in-the-loop rig.
 
-    config = scenario.config if Te_s is None else replace(scenario.config, Te_s=Te_s)
-    loop_cfg = LoopConfig(Te_s=config.Te_s, duration_s=duration_s, speedup=speedup,
-                          max_lost_steps=max_lost_steps, compensate_delay=compensate_delay)
-    marker = marker or MarkerSpec(size_m=0.05, height_m=0.03, offset_m=(0.0, 0.0))
-    rng = rng if rng is not None else np.random.default_rng(scenario.spec.seed)
-    renderer = SyntheticRenderer(scenario.true_camera, marker, noise_std=noise_std, rng=rng)
-    K = scenario.true_camera.intrinsics.K  # the detector knows the lens (calibration)
-    detector = ArucoDetector(K, None, marker, floor=scenario.true_camera)
-    controller = VisualPredictiveController(config, scenario.model_camera, scenario.model_x0_m_rad)
-    with KheperaEmulator(scenario.x0_m_rad, scenario.actuator) as emulator:
-        driver = KheperaDriver(SerialSettings(port=emulator.port, timeout_s=0.05),
-                               scenario.actuator)
-        source = SyntheticSource(renderer, emulator)
-        dropped = {"done": False}
-
-        def world_tick(k: int) -> None:
-            t = k * config.Te_s
-            if k > 0:
-                emulator.advance(config.Te_s)
-            source.hidden = _inside(faults.hide_marker, t)
-            if faults.drop_link is not None and not dropped["done"] and t >= faults.drop_link[0]:
-                emulator.drop_link(faults.drop_link[1] / speedup)
-                dropped["done"] = True
-
-        def truth() -> tuple[np.ndarray, np.ndarray]:
-            x = emulator.state
-            return scenario.true_camera.project(x[:2]), x
-
-        loop = RealtimeLoop(controller, source, detector, driver, scenario.reference, loop_cfg,
-                            out_log, world_tick=world_tick, truth=truth)
+    ``guard``: the caller's signal guard; signals during the start-up are deferred to the
+    loop, which then stops the robot at once (the stop is acknowledged like any other).
+    """
+    if guard is None:
+        with SignalGuard() as own:
+            return run_sil(scenario, out_log, duration_s, speedup, Te_s, faults, max_lost_steps,
+                           marker, noise_std, rng, compensate_delay, own)
+    with guard.defer():
+        config = scenario.config if Te_s is None else replace(scenario.config, Te_s=Te_s)
+        loop_cfg = LoopConfig(Te_s=config.Te_s, duration_s=duration_s, speedup=speedup,
+                              max_lost_steps=max_lost_steps, compensate_delay=compensate_delay)
+        marker = marker or MarkerSpec(size_m=0.05, height_m=0.03, offset_m=(0.0, 0.0))
+        rng = rng if rng is not None else np.random.default_rng(scenario.spec.seed)
+        renderer = SyntheticRenderer(scenario.true_camera, marker, noise_std=noise_std, rng=rng)
+        K = scenario.true_camera.intrinsics.K  # the detector knows the lens (calibration)
+        detector = ArucoDetector(K, None, marker, floor=scenario.true_camera)
+        controller = VisualPredictiveController(config, scenario.model_camera,
+                                                scenario.model_x0_m_rad)
+        emulator = KheperaEmulator(scenario.x0_m_rad, scenario.actuator)
+    with emulator:
+        with guard.defer():
+            driver = KheperaDriver(SerialSettings(port=emulator.port, timeout_s=0.05),
+                                   scenario.actuator)
         try:
-            return loop.run()
+            loop = _sil_loop(scenario, config, loop_cfg, faults, speedup, renderer, detector,
+                             controller, emulator, driver, out_log)
+            return loop.run(guard)
         finally:
-            driver.close()
+            with guard.defer():
+                driver.close()
+
+
+def _sil_loop(scenario: Scenario, config: VPCConfig, loop_cfg: LoopConfig, faults: Faults,
+              speedup: float, renderer: SyntheticRenderer, detector: ArucoDetector,
+              controller: VisualPredictiveController, emulator: KheperaEmulator,
+              driver: KheperaDriver, out_log: Path) -> RealtimeLoop:
+    """The loop over the emulated world: the robot moves one period per tick, faults applied."""
+    source = SyntheticSource(renderer, emulator)
+    dropped = {"done": False}
+
+    def world_tick(k: int) -> None:
+        t = k * config.Te_s
+        if k > 0:
+            emulator.advance(config.Te_s)
+        source.hidden = _inside(faults.hide_marker, t)
+        if faults.drop_link is not None and not dropped["done"] and t >= faults.drop_link[0]:
+            emulator.drop_link(faults.drop_link[1] / speedup)
+            dropped["done"] = True
+
+    def truth() -> tuple[np.ndarray, np.ndarray]:
+        x = emulator.state
+        return scenario.true_camera.project(x[:2]), x
+
+    return RealtimeLoop(controller, source, detector, driver, scenario.reference, loop_cfg,
+                        out_log, world_tick=world_tick, truth=truth)

@@ -1,0 +1,134 @@
+"""Terminating signals turned into one exception, raised once, then only recorded.
+
+A bench must end with the robot stopped whatever ends the process: Ctrl-C (SIGINT), a
+``kill`` (SIGTERM), a closed terminal (SIGHUP) or Ctrl-\\ (SIGQUIT). ``SignalGuard``
+installs one handler for all four. The first signal raises ``Interrupted`` where the
+program is (a blocking grab, a solve, a sleep), so the shutdown starts at once; from then
+on every further signal is only recorded, so that a second Ctrl-C cannot break the stop
+that is under way. ``hold()`` enters that recording-only state without a signal (a fault
+or the normal end has begun the shutdown).
+
+The exit code of an interrupted command is the shell's ``128 + signal number``: 130 for
+SIGINT, 143 for SIGTERM, 129 for SIGHUP, 131 for SIGQUIT.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
+from types import FrameType, TracebackType
+from typing import Any
+
+#: The signals that end a command; each leads to a stop and an exit code 128 + number.
+TERMINATING: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP,
+                                           signal.SIGQUIT)
+
+
+class Interrupted(BaseException):
+    """A terminating signal arrived. A ``BaseException``, like ``KeyboardInterrupt``, so that
+    no ``except Exception`` on the way can take it for a fault and swallow it."""
+
+    def __init__(self, signum: int) -> None:
+        self.signum = int(signum)
+        super().__init__(signal.Signals(self.signum).name)
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
+def interruption(exc: BaseException) -> Interrupted | None:
+    """``exc`` as an ``Interrupted`` (``KeyboardInterrupt`` is SIGINT), else None."""
+    if isinstance(exc, Interrupted):
+        return exc
+    if isinstance(exc, KeyboardInterrupt):
+        return Interrupted(signal.SIGINT)
+    return None
+
+
+class SignalGuard:
+    """Context manager: while inside, the terminating signals raise ``Interrupted`` once.
+
+    Outside the main thread no handler can be installed (Python's rule); the guard then
+    only keeps its state, and Ctrl-C still arrives as ``KeyboardInterrupt`` in the main
+    thread. Guards nest: an inner guard sees the signals first and leaves the outer
+    handlers in place when it exits.
+    """
+
+    def __init__(self) -> None:
+        self._holding = False
+        self._deferred = False
+        self._received: list[int] = []
+        self._previous: dict[int, Any] = {}
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ state
+    @property
+    def received(self) -> tuple[str, ...]:
+        """Names of every terminating signal received, in order."""
+        return tuple(signal.Signals(s).name for s in self._received)
+
+    @property
+    def first(self) -> Interrupted | None:
+        """The first signal received, as an ``Interrupted``; None if there was none."""
+        return Interrupted(self._received[0]) if self._received else None
+
+    @property
+    def holding(self) -> bool:
+        return self._holding
+
+    def hold(self) -> None:
+        """From now on, record signals without raising: a shutdown is under way."""
+        self._holding = True
+
+    @contextlib.contextmanager
+    def defer(self) -> Iterator[None]:
+        """Record signals without raising inside the block (a start-up that must not be torn
+        half-way, a rename that must be whole); a signal received there starts the shutdown
+        after it (``first`` is set and the guard holds)."""
+        with self._lock:
+            was = self._deferred
+            self._deferred = True
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._deferred = was
+                if self._received:
+                    self._holding = True
+
+    def record(self, exc: BaseException) -> None:
+        """Count an interruption that reached the program another way (KeyboardInterrupt)."""
+        it = interruption(exc)
+        if it is not None and not self._received:
+            self._received.append(it.signum)
+
+    # ------------------------------------------------------------------ handler
+    def _handler(self, signum: int, _frame: FrameType | None) -> None:
+        with self._lock:
+            self._received.append(signum)
+            if self._holding or self._deferred:
+                return
+            self._holding = True  # raise once: the shutdown it starts must not be broken
+        raise Interrupted(signum)
+
+    def __enter__(self) -> SignalGuard:
+        if threading.current_thread() is not threading.main_thread():
+            return self
+        for sig in TERMINATING:
+            with contextlib.suppress(ValueError, OSError):
+                self._previous[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        for sig, handler in self._previous.items():
+            with contextlib.suppress(ValueError, OSError, TypeError):
+                signal.signal(sig, handler)
+        self._previous.clear()

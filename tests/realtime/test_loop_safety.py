@@ -1,0 +1,144 @@
+"""Every way a loop can end leaves the robot stopped, that stop acknowledged, and says how
+it ended: real signals sent to this process, repeated signals, a signal during start-up or
+during the stop itself, a robot that never answers, a stop that never gets through, a
+marker never seen."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from flatvpc.control import PredictionModel, VisualPredictiveController, VPCConfig
+from flatvpc.realtime.loop import Ending, LoopConfig, RealtimeLoop, loop_metrics, stop_acknowledged
+from flatvpc.realtime.signals import TERMINATING, Interrupted, SignalGuard
+from flatvpc.sim.references import floor_circle
+from tests.realtime.test_loop import CAM, X0, FakeClock, FakeDetection, World
+
+
+def make_loop(tmp_path, world: World, steps: int = 30, clock: FakeClock | None = None,
+              detector=None, driver=None) -> RealtimeLoop:
+    clock = clock or FakeClock(0.0)
+    controller = VisualPredictiveController(VPCConfig(model=PredictionModel.FLAT), CAM, X0)
+    ref = floor_circle(CAM, (0.0, 0.5), 0.3, 0.15)
+    return RealtimeLoop(controller, world, detector or world, driver or world, ref,
+                        LoopConfig(Te_s=0.1, duration_s=steps * 0.1), tmp_path / "log.csv",
+                        world_tick=world.tick, clock=clock, sleep=clock.sleep)
+
+
+class SignalAt(World):
+    """Sends real signals to this very process at the start of given periods."""
+
+    def __init__(self, at: dict[int, list[int]]) -> None:
+        super().__init__()
+        self.at = at
+
+    def tick(self, k: int) -> None:
+        super().tick(k)
+        for sig in self.at.get(k, []):
+            os.kill(os.getpid(), sig)
+
+
+@pytest.mark.parametrize("sig", TERMINATING, ids=lambda s: s.name)
+def test_every_terminating_signal_stops_the_robot_and_sets_the_exit_code(tmp_path, sig):
+    # before: SIGHUP and SIGQUIT were not handled (the process died, the robot kept driving)
+    world = SignalAt({7: [sig]})
+    result = make_loop(tmp_path, world).run()
+    assert result.ending is Ending.INTERRUPTED and result.signal_name == sig.name
+    assert result.exit_code == 128 + sig
+    assert result.stop_acknowledged and world.stops == 1 and np.array_equal(world.u, [0, 0])
+    assert result.steps == 7 and len(result.rows) == 7  # the log holds every finished period
+    assert signal.getsignal(sig) is not None  # the handler was restored
+
+
+def test_a_second_ctrl_c_and_one_during_the_stop_are_ignored_until_the_stop_is_done(tmp_path):
+    class StopSignals(SignalAt):
+        def stop(self) -> None:
+            os.kill(os.getpid(), signal.SIGINT)  # the user presses Ctrl-C again, and again
+            os.kill(os.getpid(), signal.SIGTERM)
+            super().stop()
+
+    world = StopSignals({5: [signal.SIGINT, signal.SIGINT]})
+    result = make_loop(tmp_path, world).run()  # no exception escapes
+    assert result.ending is Ending.INTERRUPTED and result.exit_code == 130
+    assert result.stop_acknowledged and world.stops == 1
+
+
+def test_a_signal_during_start_up_stops_at_once_with_the_stop_acknowledged(tmp_path):
+    world = World()
+    with SignalGuard() as guard:
+        with guard.defer():  # what the CLI and the rig do while they build the bench
+            os.kill(os.getpid(), signal.SIGHUP)
+        result = make_loop(tmp_path, world).run(guard)
+    assert result.ending is Ending.INTERRUPTED and result.exit_code == 129
+    assert result.steps == 0 and result.stop_acknowledged and world.stops == 1
+
+
+class Silent(World):
+    def send(self, v: float, w: float) -> np.ndarray:
+        raise RuntimeError("no reply from the Khepera")
+
+
+def test_a_robot_that_never_answered_is_a_fault_not_completed(tmp_path):
+    # before: exit 0, "completed", with every period in LINK_DOWN
+    world = Silent()
+    result = make_loop(tmp_path, world).run()
+    assert result.ending is Ending.FAULT and result.exit_code == 1
+    assert "never acknowledged a command" in result.error
+    assert loop_metrics(result)["modes"]["link_down"] == 30
+
+
+class DeadStop(World):
+    def __init__(self, failures: int) -> None:
+        super().__init__()
+        self.failures, self.tries = failures, 0
+
+    def stop(self) -> None:
+        self.tries += 1
+        if self.tries <= self.failures:
+            raise RuntimeError("no reply from the Khepera")
+        super().stop()
+
+
+def test_a_final_stop_that_never_gets_through_is_a_fault(tmp_path):
+    world = DeadStop(failures=10**9)
+    result = make_loop(tmp_path, world).run()
+    assert result.ending is Ending.FAULT and not result.stop_acknowledged
+    assert "final stop was not acknowledged" in result.error
+    assert world.tries > 10  # retried until the deadline (2 s of the fake clock, 20 ms apart)
+
+
+@given(failures=st.integers(0, 50))
+@settings(max_examples=15, deadline=None)
+def test_the_stop_is_retried_until_acknowledged_within_the_deadline(failures):
+    world = DeadStop(failures)
+    clock = FakeClock(0.0)
+    ok, error = stop_acknowledged(world, 2.0, clock, clock.sleep)
+    assert ok == (failures * 0.02 <= 2.0 + 1e-9)
+    assert (error is None) == ok and world.tries == (failures + 1 if ok else world.tries)
+
+
+def test_a_marker_never_seen_is_a_fault(tmp_path):
+    class Blind(World):
+        def detect(self, image: np.ndarray) -> FakeDetection:
+            return FakeDetection(None, False)
+
+    world = Blind()
+    result = make_loop(tmp_path, world).run()
+    assert result.ending is Ending.FAULT and "marker was never seen" in result.error
+    assert result.stop_acknowledged
+
+
+def test_the_guard_raises_once_then_only_records():
+    with SignalGuard() as guard:
+        with pytest.raises(Interrupted) as exc:
+            os.kill(os.getpid(), signal.SIGTERM)
+        assert exc.value.exit_code == 143
+        os.kill(os.getpid(), signal.SIGINT)  # recorded, not raised
+        os.kill(os.getpid(), signal.SIGHUP)
+    assert guard.received == ("SIGTERM", "SIGINT", "SIGHUP")
+    assert guard.first is not None and guard.first.exit_code == 143
