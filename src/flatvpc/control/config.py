@@ -13,8 +13,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flatvpc.control.forbidden import ForbiddenArea
+from flatvpc.models.checks import check_int, check_optional_real, check_real
 
 FloatArray = NDArray[np.float64]
+
+#: Longest accepted prediction horizon (samples): the dense QP grows as Np * Nc.
+MAX_NP = 200
+#: Shortest accepted sample time (s): 1 ms.
+MIN_TE_S = 1e-3
 
 
 class PredictionModel(Enum):
@@ -157,20 +163,43 @@ class VPCConfig:
     disturbance_rate_gain: float | None = None
 
     def __post_init__(self) -> None:
-        if not isinstance(self.Np, int | np.integer) or self.Np < 1:
-            raise ValueError(f"prediction horizon Np must be an integer >= 1, got {self.Np}")
-        if not isinstance(self.Nc, int | np.integer) or not 1 <= self.Nc <= self.Np:
-            raise ValueError(f"control horizon Nc must satisfy 1 <= Nc <= Np={self.Np}, got {self.Nc}")
-        if not (np.isfinite(self.Te_s) and self.Te_s > 0):
-            raise ValueError(f"sample time Te_s must be > 0 s, got {self.Te_s}")
+        self._check_scalars()
         for name, enum in (("model", PredictionModel), ("input_penalty", InputPenalty),
                            ("input_transform", InputTransform), ("solver", SolverKind),
                            ("flat_tail", FlatTail)):
             if not isinstance(getattr(self, name), enum):
-                raise ValueError(f"{name} must be a {enum.__name__}, got {getattr(self, name)!r}")
+                raise TypeError(f"{name} must be a {enum.__name__}, got {getattr(self, name)!r}")
         object.__setattr__(self, "Q", _matrix("Q", self.Q, np.eye(2)))
         object.__setattr__(self, "R", _matrix("R", self.R, None))
         object.__setattr__(self, "Q_terminal", _matrix("Q_terminal", self.Q_terminal, None))
+        self._check_input_bounds()
+        if self.RV is not None and self.model is not PredictionModel.FLAT:
+            raise ValueError("RV weighs the flat input V: use it with the flat prediction model")
+        object.__setattr__(self, "forbidden", tuple(self.forbidden))
+
+    def _set(self, name: str, value: object) -> None:
+        object.__setattr__(self, name, value)
+
+    def _check_scalars(self) -> None:
+        """Types and ranges of the scalar parameters (``TypeError`` / ``ValueError`` naming
+        the parameter); numpy numbers are stored as Python ``int`` / ``float``."""
+        self._set("Np", check_int("Np", self.Np, 1, MAX_NP))
+        self._set("Nc", check_int("Nc", self.Nc, 1))
+        if self.Nc > self.Np:
+            raise ValueError(f"control horizon Nc must satisfy 1 <= Nc <= Np={self.Np}, "
+                             f"got {self.Nc}")
+        self._set("Te_s", check_real("Te_s", self.Te_s, MIN_TE_S))
+        self._set("max_iter", check_int("max_iter", self.max_iter, 1))
+        for name in ("tol_step", "soft_penalty", "v_start_mps", "rest_tolerance_px",
+                     "visibility_tol_px"):
+            self._set(name, check_real(name, getattr(self, name), 0.0, strict_min=True))
+        for name in ("RV", "terminal_tol_px"):
+            self._set(name, check_optional_real(name, getattr(self, name), 0.0, strict_min=True))
+        self._set("disturbance_rate_gain", check_optional_real(
+            "disturbance_rate_gain", self.disturbance_rate_gain, 0.0, 1.0, strict_min=True))
+
+    def _check_input_bounds(self) -> None:
+        """Eq. (7): amplitude and rate bounds, consistent with holding and stopping."""
         for name in ("u_min", "u_max", "du_min", "du_max"):
             object.__setattr__(self, name, _pair(name, getattr(self, name)))
         for lo, hi in (("u_min", "u_max"), ("du_min", "du_max")):
@@ -185,8 +214,6 @@ class VPCConfig:
             np.any(self.u_min > 0) or np.any(self.u_max < 0)
         ):
             raise ValueError("the actuator bounds must contain u = 0 (the robot must be able to stop)")
-        if self.terminal_tol_px is not None and not self.terminal_tol_px > 0:
-            raise ValueError(f"terminal_tol_px must be > 0, got {self.terminal_tol_px}")
         if self.input_transform is InputTransform.TANH:
             if self.model is not PredictionModel.NONLINEAR:
                 raise ValueError("the tanh input transform (eq. 21) needs box bounds on the decision "
@@ -194,20 +221,6 @@ class VPCConfig:
             if self.u_min is None or self.u_max is None or not np.all(np.isfinite(self.u_min)) \
                     or not np.all(np.isfinite(self.u_max)) or np.any(self.u_min >= self.u_max):
                 raise ValueError("the tanh input transform needs finite u_min < u_max")
-        for name in ("max_iter",):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1")
-        for name in ("tol_step", "soft_penalty", "v_start_mps", "rest_tolerance_px",
-                     "visibility_tol_px"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.RV is not None and not (np.isfinite(self.RV) and self.RV > 0):
-            raise ValueError(f"RV must be > 0, got {self.RV}")
-        if self.RV is not None and self.model is not PredictionModel.FLAT:
-            raise ValueError("RV weighs the flat input V: use it with the flat prediction model")
-        if self.disturbance_rate_gain is not None and not 0 < self.disturbance_rate_gain <= 1:
-            raise ValueError(f"disturbance_rate_gain must be in (0, 1], got {self.disturbance_rate_gain}")
-        object.__setattr__(self, "forbidden", tuple(self.forbidden))
 
     @property
     def n_free(self) -> int:

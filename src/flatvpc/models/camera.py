@@ -22,6 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from flatvpc.models import homography
+from flatvpc.models.checks import check_int, check_real
 
 FloatArray = NDArray[np.float64]
 
@@ -54,7 +55,9 @@ class Intrinsics:
 
     def __post_init__(self) -> None:
         for name in ("alpha_u_px", "alpha_v_px", "u0_px", "v0_px"):
-            _finite(name, getattr(self, name))
+            object.__setattr__(self, name, check_real(name, getattr(self, name)))
+        for name in ("width_px", "height_px"):
+            object.__setattr__(self, name, check_int(name, getattr(self, name)))
         if self.alpha_u_px <= 0 or self.alpha_v_px <= 0:
             raise ValueError(
                 f"focal lengths must be > 0 px, got alpha_u={self.alpha_u_px}, "
@@ -88,7 +91,7 @@ class Intrinsics:
         if np.any(np.abs(K[1:, 0]) > 1e-12) or abs(K[2, 1]) > 1e-12 or abs(K[2, 2] - 1.0) > 1e-12:
             raise ValueError(f"K's last row and lower triangle must be [0, 0, 1], got {K.tolist()}")
         return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
-                   int(width_px), int(height_px))
+                   check_int("width_px", width_px), check_int("height_px", height_px))
 
     def scaled(self, factor: float) -> Intrinsics:
         """The same camera with alpha_u, alpha_v, u0, v0 all multiplied by ``factor``."""
