@@ -1,23 +1,37 @@
 """Command-line interface: ``flatvpc --help``.
 
-User errors (a bad scenario, a bad option) print one line ``flatvpc: error: ...`` and exit
-with code 2; no traceback.
+Every ending is one line and an exit code, never a traceback:
+
+* a user error (a bad scenario, option or file): ``flatvpc: error: ...``, exit 2;
+* a missing optional dependency: the extra to install, exit 2;
+* a terminating signal (SIGINT, SIGTERM, SIGHUP, SIGQUIT): exit 128 + its number
+  (130, 143, 129, 131); the command's outputs are then left as they were;
+* a bug: ``flatvpc: internal error: ...``, exit 1 (``FLATVPC_DEBUG=1`` shows the traceback).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from flatvpc import __version__
+from flatvpc.cli_common import UserError
+from flatvpc.realtime.signals import SignalGuard, interruption
 
+if TYPE_CHECKING:
+    from flatvpc.control.config import PredictionModel
 
-class UserError(Exception):
-    """A mistake in what the user asked for: reported in one line, exit code 2."""
+#: Modules of the optional extras, and the extra that brings each.
+EXTRAS = {"cv2": "realtime", "serial": "realtime", "yaml": "realtime"}
+#: The most characters of an error's text printed on its one line.
+MESSAGE_CHARS = 400
 
 
 def _print_model_demo() -> None:
@@ -45,36 +59,62 @@ def _print_model_demo() -> None:
           f"w = {float(back.w_radps):.6f} rad/s from the image point alone")
 
 
-def _controller(name: str | None):
+def _controller(name: str | None) -> PredictionModel | None:
     from flatvpc.control.config import PredictionModel
 
     return None if name is None else PredictionModel(name)
 
 
-def _summary(m: dict) -> str:
+def _f(x: Any, fmt: str = ".2f") -> str:
+    """A number for a summary line; ``n/a`` where it is undefined (None or NaN)."""
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a"
+    return format(x, fmt)
+
+
+def _summary(m: dict[str, Any]) -> str:
     v = m["violations"]
-    return (f"{m['scenario']} ({m['controller']}): criterion {m['criterion_px']:.1f} px, "
-            f"after {m['transient_s']:g} s max {m['max_px_after_transient']:.2f} px "
-            f"rms {m['rms_px_after_transient']:.2f} px; violations actuator {v['actuator']} "
+    return (f"{m['scenario']} ({m['controller']}): criterion {_f(m['criterion_px'], '.1f')} px, "
+            f"after {m['transient_s']:g} s max {_f(m['max_px_after_transient'])} px "
+            f"rms {_f(m['rms_px_after_transient'])} px; violations actuator {v['actuator']} "
             f"rate {v['rate']} image {v['image_bounds']} forbidden {v['forbidden']}; "
-            f"solve median {m['solve_ms']['median']:.3f} ms")
+            f"solve median {_f(m['solve_ms']['median'], '.3f')} ms")
 
 
-def _run(args: argparse.Namespace) -> int:
+def _warn_slow(m: dict[str, Any]) -> None:
+    """A controller slower than its period cannot run on a bench: say so."""
+    median_ms = m["solve_ms"]["median"]
+    if median_ms is not None and math.isfinite(median_ms) and median_ms > 1e3 * m["Te_s"]:
+        print(f"flatvpc: warning: {m['scenario']}: the median control step takes {median_ms:.1f} ms, "
+              f"longer than the period Te_s = {1e3 * m['Te_s']:g} ms: it cannot run in real time",
+              file=sys.stderr)
+
+
+def _check_seed(seed: int | None) -> None:
+    if seed is not None and seed < 0:
+        raise UserError(f"--seed must be >= 0, got {seed}")
+
+
+def _run(args: argparse.Namespace, guard: SignalGuard) -> int:
+    from flatvpc.report.atomic import atomic_dir, check_out
     from flatvpc.report.outputs import report, run_scenario
     from flatvpc.sim.scenario import load
 
-    scenario = load(args.scenario)
-    out = Path(args.out) if args.out else Path("flatvpc-runs") / scenario.spec.name
-    sc, log = run_scenario(scenario, _controller(args.controller), args.seed,
-                           progress=not args.quiet)
-    m = report(sc, log, out, pdf=args.pdf)
+    _check_seed(args.seed)
+    scenario = load(args.scenario, max_steps=args.max_steps)
+    out = check_out(args.out if args.out is not None else Path("flatvpc-runs") / scenario.spec.name,
+                    args.overwrite)
+    with atomic_dir(out, args.overwrite, guard) as tmp:
+        sc, log = run_scenario(scenario, _controller(args.controller), args.seed,
+                               progress=not args.quiet)
+        m = report(sc, log, tmp, pdf=args.pdf)
     print(_summary(m))
+    _warn_slow(m)
     print(f"wrote {out}/metrics.json, log.csv and figures")
     return 0
 
 
-def _scenarios(_: argparse.Namespace) -> int:
+def _scenarios(_: argparse.Namespace, guard: SignalGuard) -> int:
     from flatvpc.sim.scenario import shipped
 
     for name, line in shipped().items():
@@ -82,180 +122,87 @@ def _scenarios(_: argparse.Namespace) -> int:
     return 0
 
 
-def _scenario_show(args: argparse.Namespace) -> int:
+def _scenario_show(args: argparse.Namespace, guard: SignalGuard) -> int:
     from flatvpc.sim.scenario import shipped_text
 
     print(shipped_text(args.name), end="")
     return 0
 
 
-def _table1(args: argparse.Namespace) -> int:
+def _table1(args: argparse.Namespace, guard: SignalGuard) -> int:
+    from flatvpc.report.atomic import atomic_dir, check_out
     from flatvpc.report.outputs import table1, table1_markdown
 
-    out = Path(args.out)
-    rows = table1(out, progress=not args.quiet)
+    out = check_out(args.out, args.overwrite)
+    with atomic_dir(out, args.overwrite, guard) as tmp:
+        rows = table1(tmp, progress=not args.quiet)
     print(table1_markdown(rows))
     print(f"wrote {out}/table1.md and table1.json")
     return 0
 
 
-def _demo(args: argparse.Namespace) -> int:
+def _demo(args: argparse.Namespace, guard: SignalGuard) -> int:
+    from flatvpc.report.atomic import atomic_dir, check_out
     from flatvpc.report.outputs import report, run_scenario
     from flatvpc.sim.scenario import load
 
+    out = check_out(args.out, args.overwrite)
     _print_model_demo()
-    out = Path(args.out)
-    for name in ("exp1", "exp2", "exp3"):
-        sc, log = run_scenario(load(name), progress=not args.quiet)
-        m = report(sc, log, out / name, pdf=args.pdf)
+    summaries = []
+    with atomic_dir(out, args.overwrite, guard) as tmp:
+        for name in ("exp1", "exp2", "exp3"):
+            sc, log = run_scenario(load(name), progress=not args.quiet)
+            m = report(sc, log, tmp / name, pdf=args.pdf)
+            summaries.append((name, m))
+    for name, m in summaries:
         print(_summary(m))
+        _warn_slow(m)
         print(f"  figures: {out / name}/image_plane.png, pixel_error.png, commands.png, "
               "cost.png, floor_path.png")
     return 0
 
 
-def _bench(args: argparse.Namespace) -> int:
+def _bench(args: argparse.Namespace, guard: SignalGuard) -> int:
     """Per-step solve times of NL-MPC, Flat-MPC and the tanh variant (a benchmark)."""
     from flatvpc.report import bench
+    from flatvpc.report.atomic import check_out_file
 
     if args.steps < 10:
         raise UserError(f"--steps must be >= 10, got {args.steps}")
     if args.repeats < 1:
         raise UserError(f"--repeats must be >= 1, got {args.repeats}")
+    if args.steps * args.repeats > 10**6:
+        raise UserError(f"--steps x --repeats must be <= 1000000, got {args.steps * args.repeats}")
+    path = None if args.json is None else check_out_file(args.json, args.overwrite, "--json")
     rows = bench.run_bench(steps=args.steps, reference_solver=not args.no_reference,
                            repeats=args.repeats)
     print(bench.table(rows))
     print(f"machine: {bench.machine()}")
-    if args.json:
-        bench.write_json(rows, Path(args.json))
-        print(f"wrote {args.json}")
+    if path is not None:
+        bench.write_json(rows, path)
+        print(f"wrote {path}")
     return 0
 
 
-def _write_realtime_metrics(result, out: Path, extra: dict) -> dict:
-    import json
-
-    from flatvpc.realtime.loop import loop_metrics
-
-    m = {**extra, **loop_metrics(result, extra.get("transient_s", 2.0))}
-    (out / "metrics.json").write_text(json.dumps(m, indent=2, default=str) + "\n")
-    return m
-
-
-def _realtime_summary(m: dict) -> str:
-    track = (f"; tracking after {m['transient_s']:g} s max {m['max_px_after_transient']:.2f} px"
-             if "max_px_after_transient" in m else "")
-    return (f"{m['ending']}: {m['steps']} periods, latency median {m['latency_ms']['median']:.2f} ms "
-            f"p99 {m['latency_ms']['p99']:.2f} ms max {m['latency_ms']['max']:.2f} ms, jitter p99 "
-            f"{m['jitter_ms']['p99']:.2f} ms, overruns {m['overruns']}, lost frames "
-            f"{m['lost_frames']}, safe stops {m['safe_stops']}{track}")
-
-
-def _realtime(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    if args.sim:
-        from flatvpc.realtime.rig import Faults, run_sil
-        from flatvpc.sim.scenario import load
-
-        scenario = load(args.sim)
-        for name in ("hide_marker", "drop_link"):
-            window = getattr(args, name)
-            if window is not None and not (window[0] >= 0 and window[1] > 0):
-                raise UserError(f"--{name.replace('_', '-')} needs START_S >= 0 and DURATION_S > 0, "
-                                f"got {window[0]:g} {window[1]:g}")
-        faults = Faults(
-            hide_marker=None if args.hide_marker is None else tuple(args.hide_marker),
-            drop_link=None if args.drop_link is None else tuple(args.drop_link))
-        duration = args.duration if args.duration is not None else scenario.spec.duration_s
-        result = run_sil(scenario, out / "log.csv", duration, args.speedup, args.te, faults,
-                         args.max_lost_steps, compensate_delay=args.compensate_delay)
-        extra = {"scenario": scenario.spec.name, "controller": scenario.config.model.value,
-                 "Te_s": args.te or scenario.config.Te_s, "speedup": args.speedup,
-                 "transient_s": scenario.spec.transient_s}
-    else:
-        result, extra = _realtime_bench(args, out)
-    m = _write_realtime_metrics(result, out, extra)
-    print(_realtime_summary(m))
-    if result.error:
-        print(f"flatvpc: {result.ending.value}: {result.error}", file=sys.stderr)
-    print(f"wrote {out}/log.csv and metrics.json")
-    return result.exit_code
-
-
-def _realtime_bench(args: argparse.Namespace, out: Path):
-    """The loop on a real bench: camera, Khepera on a serial port, calibration files."""
-    from flatvpc.control.config import ImageBounds, PredictionModel, VPCConfig
-    from flatvpc.control.vpc import VisualPredictiveController
-    from flatvpc.realtime.calibration import camera_from_files, read_intrinsics
-    from flatvpc.realtime.drivers import KheperaDriver, SerialSettings
-    from flatvpc.realtime.loop import LoopConfig, RealtimeLoop
-    from flatvpc.realtime.vision import ArucoDetector, MarkerSpec, VideoSource
-    from flatvpc.sim.references import from_csv
-
-    missing = [name for name in ("camera", "robot", "intrinsics", "plane", "trajectory")
-               if getattr(args, name) is None]
-    if missing:
-        raise UserError("a real bench needs --" + ", --".join(missing) + " (or use --sim SCENARIO)")
-    camera = camera_from_files(args.intrinsics, args.plane)
-    K, dist, _, _ = read_intrinsics(args.intrinsics)
-    marker = MarkerSpec(size_m=args.marker_size, height_m=args.marker_height)
-    detector = ArucoDetector(K, dist, marker, floor=camera)
-    reference = from_csv(args.trajectory)
-    te = args.te or 0.1
-    config = VPCConfig(Np=10, Nc=1, Te_s=te, model=PredictionModel(args.controller or "flat"),
-                       image_bounds=ImageBounds.image(camera.intrinsics.width_px,
-                                                      camera.intrinsics.height_px))
-    loop_config = LoopConfig(Te_s=te, duration_s=(args.duration if args.duration is not None
-                                                  else reference.duration_s),
-                             max_lost_steps=args.max_lost_steps,
-                             compensate_delay=args.compensate_delay)
-    source = VideoSource(int(args.camera) if str(args.camera).isdigit() else args.camera)
-    driver = None
-    try:
-        # the internal model starts where the marker is first seen, with the given heading
-        first = None
-        for _ in range(50):
-            frame = source.grab()
-            det = detector.detect(frame.image) if frame is not None else None
-            if det is not None and det.found:
-                first = det.uv_px
-                break
-        if first is None:
-            raise UserError("the marker was not seen in the first 50 frames")
-        xy = camera.back_project(first)
-        controller = VisualPredictiveController(config, camera,
-                                                [xy[0], xy[1], np.deg2rad(args.theta0_deg)])
-        try:
-            driver = KheperaDriver(SerialSettings(port=args.robot, baudrate=args.baudrate))
-        except RuntimeError as exc:  # DriverError: the port cannot be opened
-            raise UserError(str(exc)) from None
-        result = RealtimeLoop(controller, source, detector, driver, reference, loop_config,
-                              out / "log.csv").run()
-    finally:
-        if driver is not None:
-            driver.close()
-        source.close()
-    return result, {"scenario": "bench", "controller": config.model.value, "Te_s": te,
-                    "transient_s": 2.0}
-
-
-def _calibrate_plane(args: argparse.Namespace) -> int:
+def _calibrate_plane(args: argparse.Namespace, guard: SignalGuard) -> int:
     import cv2
 
     from flatvpc.realtime.calibration import calibrate_plane, read_intrinsics, write_plane
+    from flatvpc.report.atomic import atomic_file, check_out_file
 
+    out = check_out_file(args.out, args.overwrite, "--out")
     image = cv2.imread(args.image)
     if image is None:
         raise UserError(f"cannot read the image {args.image}")
     K, dist, _, _ = read_intrinsics(args.intrinsics)
     calib = calibrate_plane(image, K, dist, args.marker_size, marker_id=args.marker_id)
-    write_plane(Path(args.out), calib)
+    with atomic_file(out) as tmp:
+        write_plane(tmp, calib)
     R = cv2.Rodrigues(np.asarray(calib.rvec, float))[0]
     centre = -R.T @ np.asarray(calib.tvec, float).reshape(3)
     print(f"floor pose from marker {args.marker_id}: camera centre {np.round(centre, 4).tolist()} m "
           f"in the marker frame; reprojection error {calib.reprojection_error_px:.3f} px")
-    print(f"wrote {args.out}")
+    print(f"wrote {out}")
     return 0
 
 
@@ -264,25 +211,35 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="flatvpc",
-                     description="Visual predictive control of a mobile robot seen by a fixed camera.")
-    parser.add_argument("--version", action="version", version=f"flatvpc {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+def _max_steps(parser: argparse.ArgumentParser) -> None:
+    from flatvpc.sim.scenario import MAX_STEPS_DEFAULT
 
+    parser.add_argument("--max-steps", type=int, default=MAX_STEPS_DEFAULT,
+                        help=f"refuse runs longer than this many periods (default {MAX_STEPS_DEFAULT})")
+
+
+def _overwrite(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing output (an earlier flatvpc output) whole")
+
+
+def _sim_commands(sub: Any) -> None:
     demo = sub.add_parser("demo", help="run Experiments 1-3 and write their reports")
     demo.add_argument("--out", default="flatvpc-demo", help="output folder (default ./flatvpc-demo)")
     demo.add_argument("--pdf", action="store_true", help="also write PDF figures")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    _overwrite(demo)
     demo.set_defaults(func=_demo)
 
     run = sub.add_parser("run", help="simulate a scenario (shipped name or TOML file)")
     run.add_argument("scenario", metavar="SCENARIO_OR_FILE")
     run.add_argument("--controller", choices=("flat", "nonlinear"), help="override the model")
-    run.add_argument("--seed", type=int, help="random seed (default: the scenario's)")
+    run.add_argument("--seed", type=int, help="random seed >= 0 (default: the scenario's)")
     run.add_argument("--out", help="output folder (default ./flatvpc-runs/NAME)")
     run.add_argument("--pdf", action="store_true", help="also write PDF figures")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    _overwrite(run)
+    _max_steps(run)
     run.set_defaults(func=_run)
 
     lst = sub.add_parser("scenarios", help="list the shipped scenarios")
@@ -297,13 +254,18 @@ def build_parser() -> argparse.ArgumentParser:
     t1 = sub.add_parser("table1", help="reproduce Table 1 (both controllers, three simulations)")
     t1.add_argument("--out", default="flatvpc-table1", help="output folder")
     t1.add_argument("--quiet", action="store_true", help="no progress bar")
+    _overwrite(t1)
     t1.set_defaults(func=_table1)
+
+
+def _realtime_command(sub: Any) -> None:
+    from flatvpc.cli_realtime import realtime
 
     rt = sub.add_parser("realtime", help="the fixed-rate loop: software-in-the-loop or a real bench")
     rt.add_argument("--sim", metavar="SCENARIO", help="software-in-the-loop on this scenario")
     rt.add_argument("--duration", type=float, help="seconds of loop time")
     rt.add_argument("--speedup", type=float, default=1.0, help="run K times faster than real time")
-    rt.add_argument("--te", type=float, help="sample time (s), default the scenario's / 0.1")
+    rt.add_argument("--te", type=float, help="sample time (s, >= 0.001), default the scenario's / 0.1")
     rt.add_argument("--out", default="flatvpc-realtime", help="output folder")
     rt.add_argument("--max-lost-steps", type=int, default=5,
                     help="periods on the internal model after the marker is lost, then stop")
@@ -323,14 +285,19 @@ def build_parser() -> argparse.ArgumentParser:
     rt.add_argument("--marker-size", type=float, default=0.05, help="marker side (m)")
     rt.add_argument("--marker-height", type=float, default=0.03, help="marker above the floor (m)")
     rt.add_argument("--theta0-deg", type=float, default=0.0, help="robot heading at the start")
-    rt.set_defaults(func=_realtime)
+    _overwrite(rt)
+    _max_steps(rt)
+    rt.set_defaults(func=realtime)
 
+
+def _tool_commands(sub: Any) -> None:
     cp = sub.add_parser("calibrate-plane", help="floor pose from an image of an ArUco marker")
     cp.add_argument("image")
     cp.add_argument("--intrinsics", required=True, help="ROS camera_info or OpenCV YAML")
     cp.add_argument("--marker-size", type=float, required=True, help="marker side (m)")
     cp.add_argument("--marker-id", type=int, default=0)
     cp.add_argument("--out", required=True, help="plane YAML to write")
+    _overwrite(cp)
     cp.set_defaults(func=_calibrate_plane)
 
     bench = sub.add_parser("bench", help="time the controllers per step (Table 1 and beyond)")
@@ -339,22 +306,85 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--no-reference", action="store_true", help="skip the SLSQP rows")
     bench.add_argument("--repeats", type=int, default=3,
                        help="interleaved repetitions pooled into the time statistics")
+    _overwrite(bench)
     bench.set_defaults(func=_bench)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="flatvpc",
+                     description="Visual predictive control of a mobile robot seen by a fixed camera.")
+    parser.add_argument("--version", action="version", version=f"flatvpc {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    _sim_commands(sub)
+    _realtime_command(sub)
+    _tool_commands(sub)
     return parser
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= MESSAGE_CHARS else text[:MESSAGE_CHARS] + " ..."
+
+
+def _failure(exc: BaseException) -> int:
+    """One line and the exit code for whatever ended a command early."""
+    it = interruption(exc)
+    if it is not None:
+        print(f"flatvpc: interrupted by {it.name}: stopped before the outputs were complete, "
+              "nothing was written", file=sys.stderr)
+        return it.exit_code
+    if isinstance(exc, ModuleNotFoundError) and (exc.name or "").split(".")[0] in EXTRAS:
+        extra = EXTRAS[(exc.name or "").split(".")[0]]
+        print(f'flatvpc: error: this command needs the {extra} extra: pip install "flatvpc[{extra}]"',
+              file=sys.stderr)
+        return 2
+    if isinstance(exc, UserError | ValueError | OSError):
+        print(f"flatvpc: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    if isinstance(exc, MemoryError):
+        print("flatvpc: error: out of memory", file=sys.stderr)
+        return 1
+    if isinstance(exc, Exception):
+        print(f"flatvpc: internal error: {type(exc).__name__}: {_one_line(exc)} "
+              "(FLATVPC_DEBUG=1 shows the traceback)", file=sys.stderr)
+        return 1
+    raise exc  # SystemExit and the like keep their meaning
+
+
+def _dispatch(args: argparse.Namespace, guard: SignalGuard) -> int:
+    try:
+        code = int(args.func(args, guard))
+    except BaseException as exc:
+        guard.hold()  # a second signal must not break the clean-up
+        guard.record(exc)
+        if os.environ.get("FLATVPC_DEBUG") and interruption(exc) is None:
+            raise
+        return _failure(exc)
+    first = guard.first
+    if first is not None and code == 0:  # a signal during the shutdown
+        print(f"flatvpc: interrupted by {first.name} after the outputs were complete",
+              file=sys.stderr)
+        return first.exit_code
+    return code
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code (2 for a user error)."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not hasattr(args, "func"):
-        parser.print_help()
-        return 0
-    try:
-        return int(args.func(args))
-    except (UserError, ValueError, OSError) as exc:
-        print(f"flatvpc: error: {exc}", file=sys.stderr)
-        return 2
+    # OpenCV prints its own [ WARN ] lines (a camera that cannot be opened) before our error
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+    with SignalGuard() as guard:
+        try:
+            parser = build_parser()
+            args = parser.parse_args(argv)
+        except Exception as exc:  # never a traceback, even here
+            return _failure(exc)
+        if not hasattr(args, "func"):
+            parser.print_help()
+            return 0
+        if getattr(args, "max_steps", 1) < 1:
+            print(f"flatvpc: error: --max-steps must be >= 1, got {args.max_steps}", file=sys.stderr)
+            return 2
+        return _dispatch(args, guard)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -27,7 +27,7 @@ import csv
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 from typing import Any, Protocol
@@ -170,6 +170,25 @@ def stop_acknowledged(driver: Driver, deadline_s: float, clock: Callable[[], flo
         if clock() >= end:
             return False, error
         sleep(0.02)
+
+
+def stopped_before_start(driver: Driver, log_path: Path, guard: SignalGuard,
+                         deadline_s: float = 2.0) -> LoopResult:
+    """The result of a run interrupted during its start-up, before the loop could be built:
+    an empty log, the stop sent until acknowledged."""
+    with log_path.open("w", newline="") as fh:
+        csv.DictWriter(fh, fieldnames=LOG_COLUMNS).writeheader()
+    result = LoopResult(Ending.INTERRUPTED, None, log_path)
+    first = guard.first
+    if first is not None:
+        result.error = f"interrupted by {first.name} during the start-up"
+        result.signal_name, result.signal_code = first.name, first.exit_code
+    ok, error = stop_acknowledged(driver, deadline_s)
+    result.stop_acknowledged = ok
+    if not ok:
+        result.ending = Ending.FAULT
+        result.error = f"the final stop was not acknowledged ({error}); {result.error}"
+    return result
 
 
 def _fmt(x: Any) -> Any:

@@ -23,7 +23,6 @@ from typing import Any
 
 from flatvpc.realtime.signals import SignalGuard
 
-
 #: Written into every output folder; ``--overwrite`` only ever replaces a folder holding it,
 #: so that a mistyped ``--out ~`` cannot delete a home folder.
 MARKER = ".flatvpc-output"
@@ -107,18 +106,26 @@ def check_out_file(path: str | Path, overwrite: bool, option: str) -> Path:
     return p
 
 
-def write_file_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to a temporary sibling, then rename it over ``path``."""
+@contextlib.contextmanager
+def atomic_file(path: Path) -> Iterator[Path]:
+    """Yield a temporary sibling path to write; on a normal exit it is renamed over ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.partial-", dir=path.parent)
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.partial-", dir=path.parent)
+    os.close(fd)
+    tmp = Path(name)
     try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
+        yield tmp
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
-            os.unlink(tmp)
+            tmp.unlink()
         raise
+
+
+def write_file_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to a temporary sibling, then rename it over ``path``."""
+    with atomic_file(path) as tmp:
+        tmp.write_text(text)
 
 
 def strict(value: Any) -> Any:

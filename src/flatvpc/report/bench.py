@@ -3,7 +3,6 @@ closed-loop scenario (``exp1``), at the paper's settings and at longer control h
 
 from __future__ import annotations
 
-import json
 import platform
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -17,6 +16,7 @@ from flatvpc.control.config import (
     SolverKind,
 )
 from flatvpc.control.solver import SolveStatus
+from flatvpc.report.atomic import dumps, write_file_atomic
 from flatvpc.sim.runner import simulate
 from flatvpc.sim.scenario import load_shipped
 
@@ -131,4 +131,4 @@ def table(rows: list[BenchRow]) -> str:
 
 def write_json(rows: list[BenchRow], path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"rows": [asdict(r) for r in rows], "machine": machine()}, indent=2))
+    write_file_atomic(path, dumps({"rows": [asdict(r) for r in rows], "machine": machine()}))

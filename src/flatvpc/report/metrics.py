@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import json
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +12,7 @@ from flatvpc.control.config import VPCConfig
 from flatvpc.control.forbidden import ForbiddenArea
 from flatvpc.control.solver import SolveStatus
 from flatvpc.control.vpc import StepStatus
+from flatvpc.report.atomic import write_json
 from flatvpc.sim.closed_loop import ClosedLoopLog
 
 #: Reference points closer than this to a forbidden area are "near the obstacle".
@@ -105,7 +105,8 @@ def metrics(log: ClosedLoopLog, config: VPCConfig, scenario: str, controller: st
 
 
 def write_metrics(m: dict[str, Any], path: Path) -> None:
-    path.write_text(json.dumps(m, indent=2) + "\n")
+    """Strict JSON: undefined statistics (NaN here) are written as null."""
+    write_json(path, m)
 
 
 LOG_COLUMNS = ("k", "t_s", "ref_u_px", "ref_v_px", "proc_u_px", "proc_v_px", "meas_u_px",

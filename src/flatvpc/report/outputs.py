@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -11,6 +10,7 @@ from typing import Any
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from flatvpc.control.config import PredictionModel
+from flatvpc.report.atomic import write_json
 from flatvpc.report.figures import write_figures
 from flatvpc.report.metrics import metrics, write_log, write_metrics, write_timing
 from flatvpc.sim.closed_loop import ClosedLoopLog
@@ -55,11 +55,12 @@ def report(scenario: Scenario, log: ClosedLoopLog, out: Path, pdf: bool = False,
            figures: bool = True) -> dict[str, Any]:
     """Write metrics.json, log.csv and the figures of a run into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
+    # the log first: metrics and figures are derived from it
+    write_log(log, out / "log.csv")
+    write_timing(log, out / "timing.csv")
     m = metrics(log, scenario.config, scenario.spec.name, scenario.config.model.value,
                 scenario.spec.transient_s, scenario.spec.measurement.noise_px, scenario.forbidden)
     write_metrics(m, out / "metrics.json")
-    write_log(log, out / "log.csv")
-    write_timing(log, out / "timing.csv")
     if figures:
         write_figures(log, scenario.config, scenario.true_camera, scenario.forbidden,
                       scenario.spec.transient_s, out,
@@ -84,7 +85,7 @@ def table1(out: Path, progress: bool = True) -> list[dict[str, Any]]:
                          "max_ms": m["solve_ms"]["max"],
                          "not_converged_steps": m["not_converged_steps"]})
     out.mkdir(parents=True, exist_ok=True)
-    (out / "table1.json").write_text(json.dumps({"rows": rows}, indent=2) + "\n")
+    write_json(out / "table1.json", {"rows": rows})
     (out / "table1.md").write_text(table1_markdown(rows) + "\n")
     return rows
 

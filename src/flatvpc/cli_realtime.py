@@ -1,0 +1,234 @@
+"""``flatvpc realtime``: the fixed-rate loop, in the software-in-the-loop rig or on a bench.
+
+Order of work, for safety: every option, file and scenario is checked first (nothing is
+created, no device opened); then the output goes into a temporary folder, the devices are
+opened with signals deferred, the loop runs, the robot is stopped (acknowledged), the
+metrics are written, and only then is the folder renamed into place.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flatvpc.cli_common import UserError
+from flatvpc.realtime.signals import SignalGuard
+
+#: Periods waited for the first detection on a bench before giving up.
+FIRST_MARKER_FRAMES = 50
+
+
+def _positive(name: str, value: float | None, minimum: float = 0.0, strict: bool = True) -> None:
+    if value is None:
+        return
+    ok = math.isfinite(value) and (value > minimum if strict else value >= minimum)
+    if not ok:
+        raise UserError(f"{name} must be a finite number {'>' if strict else '>='} {minimum:g}, "
+                        f"got {value:g}")
+
+
+def check_options(args: argparse.Namespace) -> None:
+    """Every numeric option of ``realtime``, before anything is created."""
+    if args.te is not None and not (math.isfinite(args.te) and args.te >= 1e-3):
+        raise UserError(f"--te must be a finite number >= 0.001 s, got {args.te:g}")
+    _positive("--duration", args.duration)
+    _positive("--speedup", args.speedup)
+    if args.speedup > 1000:
+        raise UserError(f"--speedup must be <= 1000, got {args.speedup:g}")
+    _positive("--marker-size", args.marker_size)
+    _positive("--marker-height", args.marker_height, strict=False)
+    if not math.isfinite(args.theta0_deg):
+        raise UserError(f"--theta0-deg must be finite, got {args.theta0_deg:g}")
+    if args.max_lost_steps < 0:
+        raise UserError(f"--max-lost-steps must be >= 0, got {args.max_lost_steps}")
+    if args.baudrate <= 0:
+        raise UserError(f"--baudrate must be > 0, got {args.baudrate}")
+    for name in ("hide_marker", "drop_link"):
+        window = getattr(args, name)
+        if window is not None and not (math.isfinite(window[0]) and math.isfinite(window[1])
+                                       and window[0] >= 0 and window[1] > 0):
+            raise UserError(f"--{name.replace('_', '-')} needs START_S >= 0 and DURATION_S > 0, "
+                            f"got {window[0]:g} {window[1]:g}")
+
+
+def check_periods(duration_s: float, Te_s: float, max_steps: int) -> None:
+    n = round(duration_s / Te_s)
+    if n > max_steps:
+        raise UserError(f"--duration: {n} periods of {Te_s:g} s exceed the limit of {max_steps} "
+                        "(raise it with --max-steps)")
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """What the metrics say about the run besides the loop's own figures."""
+
+    scenario: str
+    controller: str
+    Te_s: float
+    speedup: float
+    transient_s: float
+
+
+def _sil(args: argparse.Namespace) -> tuple[Any, RunInfo, float]:
+    from flatvpc.sim.scenario import load
+
+    scenario = load(args.sim, max_steps=args.max_steps)
+    Te_s = args.te or scenario.config.Te_s
+    duration = args.duration if args.duration is not None else scenario.spec.duration_s
+    info = RunInfo(scenario.spec.name, scenario.config.model.value, Te_s, args.speedup,
+                   scenario.spec.transient_s)
+    return scenario, info, duration
+
+
+def _run_sil(args: argparse.Namespace, scenario: Any, duration_s: float, log: Path,
+             guard: SignalGuard) -> Any:
+    from flatvpc.realtime.rig import Faults, run_sil
+
+    faults = Faults(
+        hide_marker=None if args.hide_marker is None else tuple(args.hide_marker),
+        drop_link=None if args.drop_link is None else tuple(args.drop_link))
+    return run_sil(scenario, log, duration_s, args.speedup, args.te, faults,
+                   args.max_lost_steps, compensate_delay=args.compensate_delay, guard=guard)
+
+
+@dataclass(frozen=True)
+class BenchFiles:
+    """A real bench's calibration and trajectory, read and checked (no device opened)."""
+
+    camera: Any
+    K: Any
+    dist: Any
+    reference: Any
+
+
+def _bench_files(args: argparse.Namespace) -> tuple[BenchFiles, RunInfo, float]:
+    from flatvpc.realtime.calibration import camera_from_files, read_intrinsics
+    from flatvpc.sim.references import from_csv
+
+    missing = [name for name in ("camera", "robot", "intrinsics", "plane", "trajectory")
+               if getattr(args, name) is None]
+    if missing:
+        raise UserError("a real bench needs --" + ", --".join(missing) + " (or use --sim SCENARIO)")
+    camera = camera_from_files(args.intrinsics, args.plane)
+    K, dist, _, _ = read_intrinsics(args.intrinsics)
+    reference = from_csv(args.trajectory)
+    Te_s = args.te or 0.1
+    duration = args.duration if args.duration is not None else reference.duration_s
+    info = RunInfo("bench", args.controller or "flat", Te_s, 1.0, 2.0)
+    return BenchFiles(camera, K, dist, reference), info, duration
+
+
+def _first_marker(source: Any, detector: Any, guard: SignalGuard) -> Any:
+    for _ in range(FIRST_MARKER_FRAMES):
+        if guard.first is not None:
+            return None
+        frame = source.grab()
+        det = detector.detect(frame.image) if frame is not None else None
+        if det is not None and det.found:
+            return det.uv_px
+    raise UserError(f"the marker was not seen in the first {FIRST_MARKER_FRAMES} frames")
+
+
+def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, duration_s: float,
+               log: Path, guard: SignalGuard) -> Any:
+    """The loop on a real bench: camera, Khepera on a serial port, calibration files."""
+    from flatvpc.control.config import ImageBounds, PredictionModel, VPCConfig
+    from flatvpc.control.vpc import VisualPredictiveController
+    from flatvpc.realtime.drivers import DriverError, KheperaDriver, SerialSettings
+    from flatvpc.realtime.loop import LoopConfig, RealtimeLoop, stopped_before_start
+    from flatvpc.realtime.vision import ArucoDetector, MarkerSpec, VideoSource
+
+    i = files.camera.intrinsics
+    config = VPCConfig(Np=10, Nc=1, Te_s=info.Te_s, model=PredictionModel(info.controller),
+                       image_bounds=ImageBounds.image(i.width_px, i.height_px))
+    loop_config = LoopConfig(Te_s=info.Te_s, duration_s=duration_s,
+                             max_lost_steps=args.max_lost_steps,
+                             compensate_delay=args.compensate_delay)
+    detector = ArucoDetector(files.K, files.dist, MarkerSpec(size_m=args.marker_size,
+                                                             height_m=args.marker_height),
+                             floor=files.camera)
+    with guard.defer():
+        source = VideoSource(int(args.camera) if str(args.camera).isdigit() else args.camera)
+    driver = None
+    try:
+        with guard.defer():
+            try:
+                driver = KheperaDriver(SerialSettings(port=args.robot, baudrate=args.baudrate))
+            except DriverError as exc:  # the port cannot be opened
+                raise UserError(str(exc)) from None
+        with guard.defer():
+            first = _first_marker(source, detector, guard)
+        if first is None:  # interrupted while waiting for the marker
+            return stopped_before_start(driver, log, guard, loop_config.stop_deadline_s)
+        # the internal model starts where the marker is first seen, with the given heading
+        xy = files.camera.back_project(first)
+        controller = VisualPredictiveController(config, files.camera,
+                                                [xy[0], xy[1], np.deg2rad(args.theta0_deg)])
+        return RealtimeLoop(controller, source, detector, driver, files.reference, loop_config,
+                            log).run(guard)
+    finally:
+        with guard.defer():
+            if driver is not None:
+                driver.close()
+            source.close()
+
+
+def _ms(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.2f}"
+
+
+def summary(m: dict[str, Any]) -> str:
+    """One line: how it ended, timing, overruns (count and share), faults."""
+    lat = m["latency_ms"]
+    share = m["overrun_share"]
+    track = (f"; tracking after {m['transient_s']:g} s max {_ms(m['max_px_after_transient'])} px"
+             if "max_px_after_transient" in m else "")
+    over = f"overruns {m['overruns']}" + (f" ({100 * share:.1f} %)" if share else "")
+    stop = "stop acknowledged" if m["stop_acknowledged"] else "STOP NOT ACKNOWLEDGED"
+    return (f"{m['ending']}: {m['steps']} periods, latency median {_ms(lat['median'])} ms "
+            f"p99 {_ms(lat['p99'])} ms max {_ms(lat['max'])} ms, jitter p99 "
+            f"{_ms(m['jitter_ms']['p99'])} ms, {over}, lost frames {m['lost_frames']}, "
+            f"safe stops {m['safe_stops']}, {stop}{track}")
+
+
+def _late_signal(result: Any, guard: SignalGuard) -> None:
+    """A signal that came during the shutdown, after the last period: the exit code says so."""
+    from flatvpc.realtime.loop import Ending
+
+    first = guard.first
+    if first is not None and result.ending is Ending.COMPLETED:
+        result.ending = Ending.INTERRUPTED
+        result.error = f"interrupted by {first.name} during the shutdown (every period done)"
+        result.signal_name, result.signal_code = first.name, first.exit_code
+
+
+def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
+    from flatvpc.realtime.loop import loop_metrics
+    from flatvpc.report.atomic import atomic_dir, check_out, write_json
+
+    check_options(args)
+    out = check_out(args.out, args.overwrite)
+    if args.sim:
+        scenario, info, duration = _sil(args)
+    else:
+        files, info, duration = _bench_files(args)
+    check_periods(duration, info.Te_s, args.max_steps)
+    with atomic_dir(out, args.overwrite, guard) as tmp:
+        log = tmp / "log.csv"
+        result = (_run_sil(args, scenario, duration, log, guard) if args.sim
+                  else _run_bench(args, files, info, duration, log, guard))
+        _late_signal(result, guard)
+        m = {"scenario": info.scenario, "controller": info.controller, "Te_s": info.Te_s,
+             "speedup": info.speedup, **loop_metrics(result, info.transient_s)}
+        write_json(tmp / "metrics.json", m)
+    print(summary(m))
+    if result.error:
+        print(f"flatvpc: {result.ending.value}: {result.error}", file=sys.stderr)
+    print(f"wrote {out}/log.csv and metrics.json")
+    return int(result.exit_code)
