@@ -1,0 +1,280 @@
+"""The CLI under faults, signals and careless input: atomic and contained outputs, bounded
+runs, strict JSON, one line and the right exit code, never a traceback.
+
+Each test names the defect it reproduces (the behaviour before the fix) in a comment."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from flatvpc import cli
+from flatvpc.report.atomic import MARKER
+from flatvpc.sim import scenario as S
+from tests.test_cli_sim import dumps, short_exp1
+
+PY = [sys.executable, "-m", "flatvpc.cli"]
+
+
+def flatvpc(*args, cwd, timeout=180):
+    return subprocess.run([*PY, *map(str, args)], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def one_line(res, code: int, *needles: str) -> None:
+    assert res.returncode == code, (res.returncode, res.stderr)
+    assert "Traceback" not in res.stderr and res.stderr.count("\n") == 1, res.stderr
+    for needle in needles:
+        assert needle in res.stderr, res.stderr
+
+
+def strict_load(path: Path):
+    """json.loads that refuses NaN and Infinity, as strict parsers do."""
+    def refuse(name: str):
+        raise ValueError(f"{path}: non-standard JSON constant {name}")
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def scenario_file(tmp_path: Path, file: str = "s.toml", **changes) -> Path:
+    data = dict(S.load_shipped("exp1").spec.model_dump(exclude_none=True))
+    data.update(duration_s=1.0)
+    for dotted, value in changes.items():
+        *head, last = dotted.split("__")
+        table = data
+        for key in head:
+            table = table.setdefault(key, {})
+        table[last] = value
+    path = tmp_path / file
+    path.write_text(dumps(data))
+    return path
+
+
+# ------------------------------------------------------------------ outputs are atomic
+def test_an_existing_output_is_refused_then_replaced_whole_with_overwrite(tmp_path):
+    # before: a second run overwrote the folder file by file; old PDFs stayed beside new PNGs
+    path = short_exp1(tmp_path, 1.0)
+    out = tmp_path / "out"
+    assert flatvpc("run", path, "--out", out, "--quiet", "--pdf", cwd=tmp_path).returncode == 0
+    assert (out / "image_plane.pdf").exists() and (out / MARKER).exists()
+    before = (out / "metrics.json").read_bytes()
+    one_line(flatvpc("run", path, "--out", out, "--quiet", cwd=tmp_path), 2, "not empty",
+             "--overwrite")
+    assert (out / "metrics.json").read_bytes() == before
+    res = flatvpc("run", path, "--out", out, "--quiet", "--overwrite", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert not list(out.glob("*.pdf")) and (out / "image_plane.png").exists()
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no leftovers
+
+
+def test_overwrite_never_replaces_a_folder_flatvpc_did_not_write(tmp_path):
+    mine = tmp_path / "thesis"
+    mine.mkdir()
+    (mine / "chapter1.tex").write_text("years of work")
+    res = flatvpc("run", short_exp1(tmp_path, 1.0), "--out", mine, "--quiet", "--overwrite",
+                  cwd=tmp_path)
+    one_line(res, 2, "not a flatvpc output folder")
+    assert (mine / "chapter1.tex").read_text() == "years of work"
+    one_line(flatvpc("run", "exp1", "--out", ".", "--overwrite", cwd=mine), 2, "current folder")
+
+
+def test_a_failed_run_leaves_the_earlier_good_run_untouched(tmp_path):
+    # before: a run that failed with exit 2 still replaced part of the earlier folder
+    good = short_exp1(tmp_path, 1.0)
+    out = tmp_path / "out"
+    assert flatvpc("run", good, "--out", out, "--quiet", cwd=tmp_path).returncode == 0
+    snapshot = {p.name: p.read_bytes() for p in out.iterdir()}
+    bad = scenario_file(tmp_path, file="bad.toml", controller__Np=0)
+    one_line(flatvpc("run", bad, "--out", out, "--quiet", "--overwrite", cwd=tmp_path), 2, "Np")
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == snapshot
+
+
+def test_realtime_validates_before_touching_an_earlier_log(tmp_path):
+    # before: realtime truncated a good log.csv before it checked --te
+    out = tmp_path / "rt"
+    res = flatvpc("realtime", "--sim", "exp1", "--duration", "1", "--speedup", "5", "--out", out,
+                  cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    log = (out / "log.csv").read_bytes()
+    for bad in (["--te", "1e-9"], ["--duration", "inf"], ["--duration", "nan"],
+                ["--speedup", "0"], ["--duration", "1e9", "--te", "0.01"]):
+        res = flatvpc("realtime", "--sim", "exp1", *bad, "--out", out, "--overwrite", cwd=tmp_path)
+        one_line(res, 2, bad[0])
+        assert (out / "log.csv").read_bytes() == log
+
+
+def test_a_failed_realtime_leaves_no_folder(tmp_path):
+    # before: an empty folder was left behind
+    res = flatvpc("realtime", "--sim", "no-such-scenario", "--out", tmp_path / "rt", cwd=tmp_path)
+    one_line(res, 2, "no-such-scenario")
+    assert not (tmp_path / "rt").exists()
+
+
+def test_an_empty_out_is_an_error(tmp_path):
+    # before: --out '' was silently ignored
+    for command in (["run", "exp1"], ["demo"], ["table1"], ["realtime", "--sim", "exp1"]):
+        one_line(flatvpc(*command, "--out", "", cwd=tmp_path), 2, "--out: empty path")
+    assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------------ paths are contained
+@pytest.mark.parametrize("name", ["../../escaped", "/tmp/absolute-escape", "..", ".", "a/b"])
+def test_a_scenario_name_cannot_write_outside_the_chosen_folder(tmp_path, name):
+    # before: name = "../.." wrote wherever it pointed
+    work = tmp_path / "work"
+    work.mkdir()
+    path = scenario_file(tmp_path, file="evil.toml", name=name)
+    one_line(flatvpc("run", path, "--quiet", cwd=work), 2, "name")
+    assert list(work.iterdir()) == [] and not Path("/tmp/absolute-escape").exists()
+
+
+# ------------------------------------------------------------------ interrupts
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP],
+                         ids=lambda s: s.name)
+def test_an_interrupted_run_exits_with_the_signal_code_and_leaves_no_folder(tmp_path, sig):
+    # before: Ctrl-C gave a traceback, SIGTERM was silent, both left metrics.json saying
+    # 400 steps beside a log of 0-115 rows
+    path = scenario_file(tmp_path, duration_s=30.0)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([*PY, "run", str(path), "--out", str(out), "--quiet"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".out.partial-*")) and time.monotonic() < deadline:
+        time.sleep(0.05)  # the temporary folder exists: the run is under way
+    time.sleep(0.5)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + sig, err
+    assert "Traceback" not in err and err.count("\n") == 1 and sig.name in err
+    assert not out.exists() and not list(tmp_path.glob(".out.*"))
+
+
+def test_an_interrupt_while_the_report_is_written_leaves_no_folder(tmp_path, monkeypatch, capsys):
+    import flatvpc.report.outputs as outputs
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(outputs, "write_figures", interrupted)
+    out = tmp_path / "out"
+    assert cli.main(["run", str(short_exp1(tmp_path, 1.0)), "--out", str(out), "--quiet"]) == 130
+    err = capsys.readouterr().err
+    assert "SIGINT" in err and err.count("\n") == 1
+    assert not out.exists() and [p.name for p in tmp_path.iterdir()] == ["short.toml"]
+
+
+# ------------------------------------------------------------------ bounds
+def test_run_length_is_capped_with_a_flag_to_raise_it(tmp_path):
+    # before: duration_s = 1e9 ran "forever", memory growing, nothing written
+    path = scenario_file(tmp_path, duration_s=1e9)
+    t0 = time.monotonic()
+    one_line(flatvpc("run", path, "--quiet", cwd=tmp_path), 2, "duration_s", "--max-steps")
+    assert time.monotonic() - t0 < 30
+    short = scenario_file(tmp_path, file="short.toml", duration_s=1.0)
+    one_line(flatvpc("run", short, "--quiet", "--max-steps", "5", cwd=tmp_path), 2, "duration_s")
+    assert flatvpc("run", short, "--quiet", "--max-steps", "10", cwd=tmp_path).returncode == 0
+
+
+def test_a_slow_controller_is_flagged(capsys):
+    cli._warn_slow({"scenario": "s", "solve_ms": {"median": 300.0}, "Te_s": 0.1})
+    err = capsys.readouterr().err
+    assert "300.0 ms" in err and "100 ms" in err and "real time" in err
+    cli._warn_slow({"scenario": "s", "solve_ms": {"median": 0.5}, "Te_s": 0.1})
+    assert capsys.readouterr().err == ""
+
+
+# ------------------------------------------------------------------ strict JSON
+def test_every_json_the_cli_writes_is_strict(tmp_path):
+    # before: a run no longer than its transient wrote max_px_after_transient: NaN
+    path = scenario_file(tmp_path, duration_s=1.0, transient_s=5.0)
+    assert flatvpc("run", path, "--out", tmp_path / "run", "--quiet", cwd=tmp_path).returncode == 0
+    m = strict_load(tmp_path / "run" / "metrics.json")
+    assert m["max_px_after_transient"] is None and m["steps"] == 10
+    res = flatvpc("realtime", "--sim", "exp1", "--duration", "1", "--speedup", "5",
+                  "--out", tmp_path / "rt", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    m = strict_load(tmp_path / "rt" / "metrics.json")
+    assert m["max_px_after_transient"] is None and m["stop_acknowledged"] is True
+    res = flatvpc("bench", "--steps", "10", "--repeats", "1", "--no-reference", "--json",
+                  tmp_path / "bench.json", cwd=tmp_path, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert strict_load(tmp_path / "bench.json")["rows"]
+    one_line(flatvpc("bench", "--steps", "10", "--json", tmp_path / "bench.json", cwd=tmp_path),
+             2, "--overwrite")
+
+
+def bench_files(tmp_path: Path) -> dict[str, Path]:
+    """Calibration and trajectory files of a plausible bench (the test_rig camera)."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from flatvpc.models.camera import Camera, Intrinsics
+    from flatvpc.realtime.calibration import PlaneCalibration, write_intrinsics_opencv, write_plane
+
+    cam = Camera.from_look_at(Intrinsics(800, 800, 320, 240), [0.0, -1.2, 1.5], [0.0, 0.5])
+    write_intrinsics_opencv(tmp_path / "cam.yaml", cam.intrinsics.K, np.zeros(5), 640, 480)
+    rvec = Rotation.from_matrix(cam.R_plane_to_cam).as_rotvec()
+    write_plane(tmp_path / "plane.yaml", PlaneCalibration(rvec, cam.T_plane_to_cam_m.copy(), 0.0))
+    (tmp_path / "traj.csv").write_text("t,u_px,v_px\n0,300,250\n1,310,250\n2,320,250\n")
+    return {"intrinsics": tmp_path / "cam.yaml", "plane": tmp_path / "plane.yaml",
+            "trajectory": tmp_path / "traj.csv"}
+
+
+# ------------------------------------------------------------------ realtime endings
+def test_a_bench_run_whose_marker_is_never_seen_is_a_fault(tmp_path):
+    # before: exit 0, "completed"
+    res = flatvpc("realtime", "--sim", "exp1", "--duration", "1", "--speedup", "5",
+                  "--hide-marker", "0", "100", "--out", tmp_path / "rt", cwd=tmp_path)
+    assert res.returncode == 1 and "marker was never seen" in res.stderr
+    m = strict_load(tmp_path / "rt" / "metrics.json")
+    assert m["ending"] == "fault" and m["stop_acknowledged"] is True
+
+
+def test_sighup_during_realtime_stops_the_robot_and_writes_the_metrics(tmp_path):
+    # before: SIGHUP (the terminal closed) killed the process, the robot kept 0.5 m/s, no metrics
+    out = tmp_path / "rt"
+    proc = subprocess.Popen([*PY, "realtime", "--sim", "exp1", "--duration", "60", "--out",
+                             str(out)], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    logs: list[Path] = []
+    while time.monotonic() < deadline:
+        logs = list(tmp_path.glob(".rt.partial-*/log.csv"))
+        if logs and len(logs[0].read_text().splitlines()) > 5:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGHUP)
+    out_text, err = proc.communicate(timeout=60)
+    assert proc.returncode == 129, err
+    assert "Traceback" not in err
+    m = strict_load(out / "metrics.json")
+    assert m["ending"] == "interrupted" and m["signal"] == "SIGHUP" and m["stop_acknowledged"]
+    assert m["steps"] == len((out / "log.csv").read_text().splitlines()) - 1 >= 5
+
+
+def test_opencv_warnings_do_not_precede_the_one_line_error(tmp_path):
+    # before: "[ WARN ... ] global cap.cpp ..." lines printed before our error
+    files = bench_files(tmp_path)
+    res = flatvpc("realtime", "--camera", tmp_path / "missing.mp4", "--robot", "/dev/null-robot",
+                  "--intrinsics", files["intrinsics"], "--plane", files["plane"],
+                  "--trajectory", files["trajectory"], "--out", tmp_path / "rt", cwd=tmp_path)
+    assert res.returncode == 2 and "[ WARN" not in res.stderr and "[ERROR" not in res.stderr
+    assert res.stderr.count("\n") == 1 and not (tmp_path / "rt").exists()
+
+
+def test_a_missing_extra_is_named_in_one_line(tmp_path):
+    # before: "No module named 'serial'" with a traceback
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    (tmp_path / "serial.py").write_text("raise ModuleNotFoundError(\"No module named 'serial'\", "
+                                        "name='serial')\n")
+    res = subprocess.run([*PY, "realtime", "--sim", "exp1", "--duration", "1", "--out",
+                          str(tmp_path / "rt")], cwd=tmp_path, env=env, capture_output=True,
+                         text=True, timeout=120)
+    one_line(res, 2, 'pip install "flatvpc[realtime]"')
+    assert not (tmp_path / "rt").exists()
