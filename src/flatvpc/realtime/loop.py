@@ -385,9 +385,12 @@ class RealtimeLoop:
                 writer = csv.DictWriter(fh, fieldnames=LOG_COLUMNS, extrasaction="ignore")
                 writer.writeheader()
                 fh.flush()
-                if guard.first is None:  # a signal deferred during the start-up: stop at once
+                started = guard.first is None  # else a signal deferred during the start-up
+                if started:
                     self._periods(writer, fh, result, state)
                 self._end(result, None, guard)
+                if not started:
+                    result.error = f"{result.error} during the start-up"
             except BaseException as exc:  # a signal, Ctrl-C or a fault: the robot is stopped below
                 guard.hold()
                 guard.record(exc)

@@ -1,0 +1,131 @@
+"""The signal matrix of ``flatvpc realtime --sim``: each terminating signal, sent to this very
+process in each phase of a run (start-up, loop, shutdown), ends with the emulated Khepera
+stopped, that stop acknowledged, the metrics written, and exit code 128 + the signal.
+
+``python -m tests.realtime.test_signal_matrix`` prints the matrix as a table."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+import flatvpc.realtime.rig as rig
+import flatvpc.report.atomic as atomic
+from flatvpc import cli
+from flatvpc.realtime.drivers import KheperaDriver
+from flatvpc.realtime.emulator import KheperaEmulator
+from flatvpc.realtime.signals import TERMINATING
+
+PHASES = ("start-up", "loop", "shutdown")
+
+
+def _kill(sig: int, times: int = 1) -> None:
+    for _ in range(times):
+        os.kill(os.getpid(), sig)
+
+
+def _hooks(phase: str, sig: int, robots: list[KheperaEmulator]) -> dict[str, Any]:
+    """Replacements that send ``sig`` (twice: a repeated Ctrl-C) at the chosen phase."""
+
+    class Robot(KheperaEmulator):
+        def __init__(self, *a: Any, **k: Any) -> None:
+            super().__init__(*a, **k)
+            robots.append(self)
+
+    class Driver(KheperaDriver):
+        stops = 0
+
+        def __init__(self, *a: Any, **k: Any) -> None:
+            if phase == "start-up":
+                _kill(sig, 2)
+            super().__init__(*a, **k)
+
+        def stop(self) -> None:
+            Driver.stops += 1
+            if phase == "shutdown" and Driver.stops == 1:
+                _kill(sig, 2)
+            super().stop()
+
+    class Source(rig.SyntheticSource):
+        grabs = 0
+
+        def grab(self) -> Any:
+            Source.grabs += 1
+            if phase == "loop" and Source.grabs == 5:
+                _kill(sig, 2)
+            return super().grab()
+
+    return {"KheperaEmulator": Robot, "KheperaDriver": Driver, "SyntheticSource": Source}
+
+
+def run_case(tmp: Path, phase: str, sig: int, patch: Callable[[Any, str, Any], None]) -> dict[str, Any]:
+    robots: list[KheperaEmulator] = []
+    for name, value in _hooks(phase, sig, robots).items():
+        patch(rig, name, value)
+    if phase == "shutdown":  # and once more while the metrics are written
+        write_json = atomic.write_json
+
+        def late(path: Path, value: Any) -> None:
+            _kill(sig)
+            write_json(path, value)
+
+        patch(atomic, "write_json", late)
+    out = tmp / f"{phase}-{signal.Signals(sig).name}"
+    code = cli.main(["realtime", "--sim", "exp1", "--duration", "1", "--speedup", "5", "--out",
+                     str(out)])
+    metrics = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() \
+        else {}
+    robot = robots[0]
+    return {"phase": phase, "signal": signal.Signals(sig).name, "exit_code": code,
+            "stop_acknowledged": metrics.get("stop_acknowledged"),
+            "wheels": robot.wheel_pulses, "last_command": robot.received[-1],
+            "metrics_written": bool(metrics), "steps": metrics.get("steps"),
+            "ending": metrics.get("ending")}
+
+
+@pytest.mark.parametrize("phase", PHASES)
+@pytest.mark.parametrize("sig", TERMINATING, ids=lambda s: s.name)
+def test_signal_in_each_phase_stops_the_robot_and_writes_the_metrics(tmp_path, monkeypatch,
+                                                                     phase, sig):
+    case = run_case(tmp_path, phase, sig, monkeypatch.setattr)
+    assert case["exit_code"] == 128 + sig
+    assert case["stop_acknowledged"] is True and case["metrics_written"]
+    assert case["wheels"] == (0, 0) and case["last_command"] == b"D,0,0\r"
+    assert case["ending"] == "interrupted" or (phase == "shutdown" and case["ending"] == "completed")
+    if phase == "start-up":
+        assert case["steps"] == 0
+    if phase == "loop":
+        assert case["steps"] == 4  # four periods done, the fifth interrupted at its grab
+
+
+def main() -> None:  # pragma: no cover - prints the matrix for the docs
+    import tempfile
+
+    patches: list[tuple[Any, str, Any]] = []
+
+    def patch(obj: Any, name: str, value: Any) -> None:
+        patches.append((obj, name, getattr(obj, name)))
+        setattr(obj, name, value)
+
+    print("| signal | phase | exit code | stop acknowledged | wheels after | metrics written |")
+    print("|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        for sig in TERMINATING:
+            for phase in PHASES:
+                case = run_case(Path(tmp), phase, sig, patch)
+                for obj, name, value in reversed(patches):
+                    setattr(obj, name, value)
+                patches.clear()
+                print(f"| {case['signal']} | {phase} | {case['exit_code']} | "
+                      f"{case['stop_acknowledged']} | {case['wheels']} | "
+                      f"{case['metrics_written']} ({case['steps']} periods, {case['ending']}) |")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
