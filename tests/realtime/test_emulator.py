@@ -9,7 +9,7 @@ import pytest
 import serial
 
 from flatvpc.models import unicycle
-from flatvpc.realtime.emulator import GARBAGE_REPLY, KheperaEmulator
+from flatvpc.realtime.emulator import ERROR_REPLY, GARBAGE_REPLY, MAX_LINE_BYTES, KheperaEmulator
 from flatvpc.sim.process import KheperaActuator
 
 B, P = 0.052, 0.008  # wheel base (m), speed pulse (m/s)
@@ -160,3 +160,87 @@ def test_rejects_a_nonfinite_posture(bad):
 def test_rejects_a_negative_step(emu):
     with pytest.raises(ValueError, match="dt_s"):
         emu.advance(-0.1)
+
+
+# ---------------------------------------------------------------- speed limits and input bounds
+@pytest.mark.parametrize(
+    "command",
+    [b"D,126,0\r", b"D,0,-126\r", b"D,-126,-126\r", b"D,1000,1000\r",
+     b"D,12345678901,1\r",  # 11 digits: an absurdly long number
+     b"D,1," + b"9" * 200 + b"\r", b"D,-" + b"0" * 100 + b"1,1\r"],
+)
+def test_D_beyond_the_actuators_maximum_is_refused_with_z(emu, link, command):
+    assert emu.max_pulses == 125  # 1 m/s in pulses of 8 mm/s
+    ask(link, b"D,3,4\r")
+    assert ask(link, command) == ERROR_REPLY == b"z\r\n"
+    assert emu.wheel_pulses == (3, 4)  # unchanged
+    assert ask(link, b"D,125,-125\r") == b"d\r\n"  # the maximum itself is fine
+    assert emu.wheel_pulses == (125, -125)
+
+
+def test_the_speed_limit_follows_the_actuator():
+    with KheperaEmulator([0.0, 0.0, 0.0], KheperaActuator(wheel_max_mps=0.5)) as e:
+        link = serial.Serial(e.port, timeout=1.0)
+        assert e.max_pulses == 62  # 62.5 pulses, rounded down to whole ones
+        assert ask(link, b"D,62,-62\r") == b"d\r\n"
+        assert ask(link, b"D,63,0\r") == b"z\r\n"
+        link.close()
+        assert e.wheel_pulses == (62, -62)
+
+
+def test_G_beyond_32_bits_is_refused_with_z(emu, link):
+    assert ask(link, b"G,2147483648,0\r") == b"z\r\n"
+    assert ask(link, b"G,-2147483648,2147483647\r") == b"g\r\n"
+    assert emu.counters == (-2147483648, 2147483647)
+
+
+def test_a_1MB_unterminated_line_is_bounded_and_the_next_command_answered_promptly(emu, link):
+    t0 = time.perf_counter()
+    link.write(b"#" * 1_000_000)  # no terminator: one overlong line
+    link.write(b"\rE\r")
+    assert link.readline() == b"z\r\n"  # the overlong line, as one malformed command
+    assert link.readline() == b"e,0,0\r\n"
+    assert time.perf_counter() - t0 < 3.0  # linear: a rescan per read would take far longer
+    assert emu.peak_buffered_bytes <= MAX_LINE_BYTES
+    assert emu.buffered_bytes == 0
+    assert len(emu.received[-2]) == MAX_LINE_BYTES + 1  # kept cut, with its terminator
+
+
+def test_an_overlong_line_then_a_valid_one_in_the_same_write(emu, link):
+    link.write(b"D,1,1" + b"0" * 5000 + b"\nD,7,-7\r")
+    assert link.readline() == b"z\r\n"
+    assert link.readline() == b"d\r\n"
+    assert emu.wheel_pulses == (7, -7)
+
+
+def test_many_short_commands_in_one_write_are_all_answered(emu, link):
+    link.write(b"E\r" * 500)
+    replies = [link.readline() for _ in range(500)]
+    assert replies == [b"e,0,0\r\n"] * 500
+    assert emu.buffered_bytes == 0
+
+
+def test_corrupt_next_reply_sends_the_given_garbage(emu, link):
+    emu.corrupt_next_reply(b"#" * 5000)
+    link.write(b"E\r")
+    assert link.read(5000) == b"#" * 5000  # a host that reads slowly gets all of it
+    assert ask(link, b"E\r") == b"e,0,0\r\n"
+
+
+def test_inject_sends_unsolicited_bytes(emu, link):
+    assert emu.inject(b"e,1,1\r\n")
+    assert link.readline() == b"e,1,1\r\n"
+    assert emu.commands_received == 0
+
+
+def test_close_does_not_hang_while_the_host_does_not_read():
+    e = KheperaEmulator([0.0, 0.0, 0.0])
+    link = serial.Serial(e.port, timeout=1.0)
+    e.corrupt_next_reply(b"#" * 200_000)  # more than the pty holds: the thread waits for room
+    link.write(b"E\r")
+    time.sleep(0.1)
+    t0 = time.perf_counter()
+    e.close()
+    assert time.perf_counter() - t0 < 1.0 and not e._thread.is_alive()
+    assert not e.inject(b"x")  # closed
+    link.close()

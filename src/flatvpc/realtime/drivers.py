@@ -5,6 +5,12 @@ arguments and a carriage return; the robot answers with the lower-case letter, i
 and ``"\\r\\n"``. ``D,l,r`` sets the wheel speeds in pulses per 10 ms (1 pulse = 8 mm/s),
 ``E`` reads them, ``H`` reads the position counters (1 pulse = 0.08 mm of wheel travel),
 ``G,l,r`` sets the counters; an unknown command is answered ``z``.
+
+The protocol has no sequence numbers, so the driver keeps replies matched to commands itself:
+a reply must carry the lower-case letter of its command (other letters are stale replies of
+earlier commands and are skipped), and after a timeout or a bad reply the link is "dirty": the
+next command first drains the late bytes. Reads are bounded in bytes and in total time, so a
+flooding or babbling robot gives a short ``DriverError`` within about the timeout.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ import contextlib
 import dataclasses
 import math
 import re
+import time
 from dataclasses import dataclass
 from types import TracebackType
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
@@ -28,7 +35,17 @@ if TYPE_CHECKING:  # the simulated robot only needs the process's interface
 
 FloatArray = NDArray[np.float64]
 
-_PAIR_REPLY = re.compile(r"^([a-z]),(-?\d+),(-?\d+)$")
+_PAIR_REPLY = re.compile(r"^([a-z]),(-?\d{1,10}),(-?\d{1,10})$")
+_REPLY_LETTER = re.compile(r"^([a-z])(?:,|$)")
+
+#: Most characters of the robot's reply quoted in a ``DriverError`` (the rest is counted).
+REPLY_QUOTE_CHARS = 200
+#: Longest reply line read (a valid one is under 30 bytes): bounds memory and time on garbage.
+MAX_REPLY_BYTES = 256
+#: Most late bytes drained from a dirty link before a command.
+MAX_DRAIN_BYTES = 65536
+#: A reply later than this many timeouts after its command is taken as lost (not waited for).
+LATE_REPLY_TIMEOUTS = 2.0
 _LINK_ERRORS: tuple[type[Exception], ...] = (serial.SerialException, OSError)
 try:  # pyserial lets termios errors through on POSIX (e.g. flushing a vanished pty)
     import termios
@@ -102,6 +119,8 @@ class LinkStats:
     bad_replies: int = 0  # wrong, garbled or incomplete replies
     link_errors: int = 0  # serial exceptions (port gone, I/O error)
     reconnects: int = 0  # successful reopenings of the port
+    stale_replies: int = 0  # reply lines of an earlier command, skipped
+    drained_bytes: int = 0  # late bytes discarded from a dirty link before a command
 
 
 def speed_command(pulses: tuple[int, int]) -> bytes:
@@ -116,8 +135,12 @@ def speed_command(pulses: tuple[int, int]) -> bytes:
 class KheperaDriver:
     """Khepera II over a serial port: (v, w) -> ``D,l,r`` with the actuator's conversion.
 
-    Every command flushes the input buffer first, so a late reply to an earlier command
-    cannot be taken for the reply to this one. A serial exception (port gone) makes the
+    A late reply to an earlier command must never pass for the reply to this one: every
+    command flushes the input buffer; after a timeout or a bad reply the link is dirty and the
+    next command first drains late bytes (until the line is quiet and the missing reply is
+    ``LATE_REPLY_TIMEOUTS`` timeouts old, bounded in bytes); and a reply line whose letter is not
+    the command's is skipped as stale. A late reply of the *same* letter that arrives after that
+    horizon cannot be told apart on this protocol. A serial exception (port gone) makes the
     driver reopen the port up to ``reconnect_attempts`` times, resending the command.
     """
 
@@ -135,6 +158,10 @@ class KheperaDriver:
         self._stats = LinkStats()
         self._closed = False
         self._port: serial.SerialBase | None = None
+        self._dirty = False  # late bytes of an earlier exchange may still arrive
+        self._late_until = 0.0  # time.monotonic() until which a missing reply is waited for
+        # a quiet line: ~20 character times, at least 10 ms, at most the timeout
+        self._grace_s = min(settings.timeout_s, max(0.01, 20 * 11 / settings.baudrate))
         try:
             self._port = self._open()
         except (*_LINK_ERRORS, ValueError) as exc:
@@ -229,24 +256,91 @@ class KheperaDriver:
         raise DriverError(f"serial link to {self.port} lost: {detail}")
 
     def _exchange(self, port: serial.SerialBase, command: bytes) -> str:
-        port.reset_input_buffer()
+        """Drain a dirty link, write ``command``, return its reply line (stripped)."""
+        self._drain(port)
         port.write(command)
         self._stats.commands += 1
-        raw = port.read_until(b"\n")
-        if not raw:
-            self._stats.timeouts += 1
-            raise DriverError(
-                f"no reply from the Khepera on {self.port} within {1000 * self.settings.timeout_s:.0f} ms")
-        text = raw.decode("ascii", errors="replace").strip()
-        if not raw.endswith(b"\n"):
-            self._stats.bad_replies += 1
-            raise DriverError(
-                f"incomplete reply {text!r} from the Khepera on {self.port} to {_label(command)}")
+        # until a reply is read, the link is dirty: this command's reply may still come late
+        self._dirty = True
+        self._late_until = time.monotonic() + LATE_REPLY_TIMEOUTS * self.settings.timeout_s
+        text, stale = self._read_reply(port, command)
+        self._late_until = 0.0  # the command was answered: no reply of it is still due
+        self._dirty = stale > 0  # stale lines mean more may be on their way
         return text
 
-    def _bad_reply(self, reply: str, command: bytes) -> DriverError:
+    def _drain(self, port: serial.SerialBase) -> None:
+        """Discard what is buffered and, on a dirty link, the late bytes still arriving.
+
+        Waits until the line has been quiet for a grace period and an unanswered earlier
+        command's reply is older than the late-reply horizon (a complete line cuts that wait:
+        the late reply came), bounded by that horizon plus the grace and by ``MAX_DRAIN_BYTES``.
+        """
+        port.reset_input_buffer()
+        if not self._dirty:
+            return
+        start = time.monotonic()
+        limit = max(self._late_until, start) + self._grace_s
+        wait_until = max(self._late_until, start + self._grace_s)
+        drained, cut = 0, False
+        while drained < MAX_DRAIN_BYTES:
+            wait = min(wait_until, limit) - time.monotonic()
+            if wait <= 0:
+                break
+            port.timeout = wait
+            chunk = port.read(max(1, min(port.in_waiting, MAX_DRAIN_BYTES - drained)))
+            if not chunk:
+                break  # quiet
+            drained += len(chunk)
+            quiet_after = time.monotonic() + self._grace_s
+            wait_until = quiet_after if b"\n" in chunk else max(wait_until, quiet_after)
+            cut = not chunk.endswith(b"\n")
+        if drained and cut:  # still babbling: stop at a line end, or its tail looks like a reply
+            port.timeout = self._grace_s
+            drained += len(port.read_until(b"\n", MAX_REPLY_BYTES))
+        self._stats.drained_bytes += drained
+        self._dirty = False
+
+    def _read_reply(self, port: serial.SerialBase, command: bytes) -> tuple[str, int]:
+        """The first reply line not stale for ``command`` and the stale lines skipped before it.
+
+        The whole read is bounded by one timeout (each ``read_until`` gets what is left of it)
+        and each line by ``MAX_REPLY_BYTES``, so a flood cannot block or fill memory.
+        """
+        letter = command[:1].decode("ascii", errors="replace").lower()
+        deadline = time.monotonic() + self.settings.timeout_s
+        stale = 0
+        while (remaining := deadline - time.monotonic()) > 0:
+            port.timeout = remaining
+            raw = port.read_until(b"\n", MAX_REPLY_BYTES)
+            if not raw:
+                break
+            text = raw.decode("ascii", errors="replace").strip()
+            complete = raw.endswith(b"\n")
+            if len(raw) >= MAX_REPLY_BYTES and not complete:
+                raise self._broken_reply("overlong", raw, command, f" (over {MAX_REPLY_BYTES} bytes)")
+            if not _is_stale(text, letter):  # a cut stale line at the deadline is no reply either
+                if not complete:
+                    raise self._broken_reply("incomplete", raw, command)
+                return text, stale
+            stale += 1
+            self._stats.stale_replies += 1
+        self._stats.timeouts += 1
+        skipped = f" ({stale} stale replies skipped)" if stale else ""
+        raise DriverError(f"no reply from the Khepera on {self.port} within "
+                          f"{1000 * self.settings.timeout_s:.0f} ms{skipped}")
+
+    def _broken_reply(self, kind: str, raw: bytes, command: bytes, detail: str = "") -> DriverError:
+        """Count a reply cut by the deadline or the size bound; the link stays dirty."""
         self._stats.bad_replies += 1
-        return DriverError(f"unexpected reply {reply!r} from the Khepera on {self.port} to {_label(command)}")
+        return DriverError(f"{kind} reply {_quote(raw)}{detail} from the Khepera on {self.port} "
+                           f"to {_label(command)}")
+
+    def _bad_reply(self, reply: str, command: bytes) -> DriverError:
+        """Count a wrong reply and mark the link dirty: its real reply may still be coming."""
+        self._stats.bad_replies += 1
+        self._dirty = True
+        return DriverError(
+            f"unexpected reply {_quote(reply)} from the Khepera on {self.port} to {_label(command)}")
 
     def _expect_ack(self, command: bytes, ack: str) -> None:
         reply = self._transact(command)
@@ -265,6 +359,34 @@ class KheperaDriver:
 
 def _label(command: bytes) -> str:
     return command.decode("ascii", errors="replace").strip()
+
+
+def _is_stale(text: str, letter: str) -> bool:
+    """A reply line of another command: a lower-case letter other than ``letter`` (and not the
+    error reply ``z``, which answers this command), or an empty line."""
+    if not text:
+        return True
+    match = _REPLY_LETTER.match(text)
+    return match is not None and match.group(1) not in (letter, "z")
+
+
+def _quote(reply: bytes | str) -> str:
+    """``reply`` quoted for an error message: at most ``REPLY_QUOTE_CHARS`` characters of it
+    (escapes included), so a babbling robot cannot produce a huge message."""
+    text = reply.decode("ascii", errors="replace") if isinstance(reply, bytes) else reply
+    text = text.strip()
+    shown = repr(text)
+    if len(shown) <= REPLY_QUOTE_CHARS + 2:
+        return shown
+    pieces: list[str] = []
+    size = 0
+    for char in text:
+        piece = repr(char)[1:-1] if char != "'" else "\\'"
+        if size + len(piece) > REPLY_QUOTE_CHARS:
+            break
+        pieces.append(piece)
+        size += len(piece)
+    return f"'{''.join(pieces)}'...(+{len(text) - len(pieces)} bytes)"
 
 
 class SimulatedRobot:

@@ -3,6 +3,9 @@
 The emulator owns both ends of a pty; a driver opens ``port`` (the slave's device path)
 with pyserial like a real RS232 port. A daemon thread parses the ASCII commands on the
 master side and replies per the protocol; ``advance`` moves the robot (exact unicycle).
+Input is split into lines incrementally (only new bytes are searched for terminators) and an
+unterminated line is capped at ``MAX_LINE_BYTES``, so a babbling host cannot make the emulator
+slow (quadratic rescans) or big; an overlong line is answered ``z`` like any malformed command.
 """
 
 from __future__ import annotations
@@ -30,16 +33,59 @@ POSITION_PULSE_M = 8e-5
 #: Reply sent instead of the real one after ``corrupt_next_reply``.
 GARBAGE_REPLY = b"\x15#?\r\n"
 
-_COMMAND = re.compile(rb"^([A-Z])((?:,-?\d+)*)$")
+#: Longest command line kept (a valid one is under 30 bytes); the rest of a longer one is dropped.
+MAX_LINE_BYTES = 256
+#: The protocol's error reply: unknown, malformed, overlong or out-of-range command.
+ERROR_REPLY = b"z\r\n"
+
+_COMMAND = re.compile(rb"^([A-Z])((?:,-?\d{1,10})*)$")  # 10 digits: no absurd numbers
+_TERMINATOR = re.compile(rb"[\r\n]")
+_INT32 = 2**31  # the position counters are 32-bit
 _POLL_S = 0.02  # how often the thread checks for close()
+
+
+class _LineBuffer:
+    """Splits a byte stream into terminated lines in linear time and bounded memory.
+
+    Only the tail after the last terminator is kept, capped at ``MAX_LINE_BYTES``: the bytes of a
+    longer line are dropped up to its terminator, and the line is flagged overlong.
+    """
+
+    def __init__(self) -> None:
+        self._tail = bytearray()
+        self._overflow = False
+        self.peak = 0  # the most bytes ever held, for tests of the bound
+
+    def __len__(self) -> int:
+        return len(self._tail)
+
+    def feed(self, chunk: bytes) -> list[tuple[bytes, bool]]:
+        """The lines (terminator included, overlong ones cut) that ``chunk`` completes."""
+        lines: list[tuple[bytes, bool]] = []
+        start = 0
+        for match in _TERMINATOR.finditer(chunk):  # new bytes only: no rescans
+            line = bytes(self._tail) + chunk[start:match.end()]
+            overlong = self._overflow or len(line) > MAX_LINE_BYTES + 1
+            lines.append((line[:MAX_LINE_BYTES] + line[-1:] if overlong else line, overlong))
+            self._tail.clear()
+            self._overflow = False
+            start = match.end()
+        if not self._overflow:
+            self._tail += chunk[start:]
+            if len(self._tail) > MAX_LINE_BYTES:
+                del self._tail[MAX_LINE_BYTES:]
+                self._overflow = True
+        self.peak = max(self.peak, len(self._tail))
+        return lines
 
 
 class KheperaEmulator:
     """Emulated Khepera II on a pty: wheel speeds (pulses per 10 ms), posture, position counters.
 
     Fault injection: ``drop_link`` ignores commands (no reply) for a while,
-    ``corrupt_next_reply`` garbles one reply and ``delay_next_reply`` sends one late.
-    All state is guarded by a lock.
+    ``corrupt_next_reply`` garbles one reply, ``delay_next_reply`` sends one late and ``inject``
+    sends unsolicited bytes (a babbling robot). Wheel speeds beyond the actuator's maximum are
+    refused with ``z``, as the robot's firmware bounds them. All state is guarded by a lock.
     """
 
     def __init__(self, x0_m_rad: ArrayLike, actuator: KheperaActuator | None = None) -> None:
@@ -55,10 +101,13 @@ class KheperaEmulator:
         self._ignored = 0
         self._replies = 0
         self._drop_until = 0.0  # time.monotonic() until which the link is down
-        self._corrupt_next = False
+        self._corrupt_next: bytes | None = None
         self._delay_next_s = 0.0
+        self._lines = _LineBuffer()
+        self._write_lock = threading.Lock()  # replies and injected bytes are not interleaved
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
+        os.set_blocking(self._master, False)  # a host that stops reading must not hang the thread
         self._port = os.ttyname(self._slave)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name="khepera-emulator", daemon=True)
@@ -117,6 +166,21 @@ class KheperaEmulator:
             return self._replies
 
     @property
+    def max_pulses(self) -> int:
+        """Largest |wheel speed| ``D`` accepts, in whole pulses per 10 ms (the actuator's maximum)."""
+        return math.floor(self.actuator.wheel_max_mps / self.actuator.pulse_mps + 1e-9)
+
+    @property
+    def buffered_bytes(self) -> int:
+        """Bytes of an unterminated command line held now (at most ``MAX_LINE_BYTES``)."""
+        return len(self._lines)
+
+    @property
+    def peak_buffered_bytes(self) -> int:
+        """The most bytes of an unterminated line ever held: the input buffer's bound."""
+        return self._lines.peak
+
+    @property
     def link_up(self) -> bool:
         with self._lock:
             return time.monotonic() >= self._drop_until
@@ -144,10 +208,15 @@ class KheperaEmulator:
         with self._lock:
             self._drop_until = 0.0
 
-    def corrupt_next_reply(self) -> None:
-        """Send garbage (``GARBAGE_REPLY``) instead of the next reply."""
+    def corrupt_next_reply(self, garbage: bytes = GARBAGE_REPLY) -> None:
+        """Send ``garbage`` instead of the next reply (a noisy line, a confused robot)."""
         with self._lock:
-            self._corrupt_next = True
+            self._corrupt_next = bytes(garbage)
+
+    def inject(self, data: bytes) -> bool:
+        """Send ``data`` unsolicited now, as a babbling robot; blocks while the host does not
+        read. Returns False if the emulator closed before all of it was sent."""
+        return self._write(bytes(data))
 
     def delay_next_reply(self, delay_s: float) -> None:
         """Send the next reply ``delay_s`` s late (a slow robot: the reply arrives after a timeout)."""
@@ -184,25 +253,39 @@ class KheperaEmulator:
         return left, right
 
     def _serve(self) -> None:
-        pending = b""
         while not self._stop.is_set():
             try:
                 ready, _, _ = select.select([self._master], [], [], _POLL_S)
-                if not ready:
-                    continue
-                pending += os.read(self._master, 1024)
+                chunk = os.read(self._master, 1024) if ready else b""
+            except BlockingIOError:
+                continue
             except OSError:
                 return
-            *lines, pending = re.split(rb"(?<=[\r\n])", pending)
-            for line in lines:
-                reply, delay_s = self._handle(line)
+            for line, overlong in self._lines.feed(chunk):
+                reply, delay_s = self._handle(line, overlong)
                 if delay_s > 0 and self._stop.wait(delay_s):
                     return
-                if reply:
-                    with contextlib.suppress(OSError):
-                        os.write(self._master, reply)
+                if reply and not self._write(reply):
+                    return
 
-    def _handle(self, line: bytes) -> tuple[bytes, float]:
+    def _write(self, data: bytes) -> bool:
+        """Write all of ``data`` to the master, waiting for room; False once closed or gone."""
+        view = memoryview(data)
+        with self._write_lock:
+            while view:
+                if self._stop.is_set():
+                    return False
+                try:
+                    _, ready, _ = select.select([], [self._master], [], _POLL_S)
+                    if ready:
+                        view = view[os.write(self._master, view):]
+                except BlockingIOError:
+                    continue
+                except (OSError, ValueError):
+                    return False
+        return True
+
+    def _handle(self, line: bytes, overlong: bool = False) -> tuple[bytes, float]:
         """Reply to one command line (terminator included), b"" for none, and its delay in s."""
         body = line.rstrip(b"\r\n")
         if not body:
@@ -212,10 +295,9 @@ class KheperaEmulator:
             if time.monotonic() < self._drop_until:
                 self._ignored += 1
                 return b"", 0.0
-            reply = self._execute(body)
-            if self._corrupt_next:
-                self._corrupt_next = False
-                reply = GARBAGE_REPLY
+            reply = ERROR_REPLY if overlong else self._execute(body)
+            if self._corrupt_next is not None:
+                reply, self._corrupt_next = self._corrupt_next, None
             delay_s, self._delay_next_s = self._delay_next_s, 0.0
             self._replies += 1
             return reply, delay_s
@@ -223,10 +305,12 @@ class KheperaEmulator:
     def _execute(self, body: bytes) -> bytes:
         match = _COMMAND.match(body)
         if match is None:
-            return b"z\r\n"
+            return ERROR_REPLY
         letter = match.group(1).decode()
         args = [int(a) for a in match.group(2).split(b",")[1:]]
         if letter == "D" and len(args) == 2:
+            if any(abs(a) > self.max_pulses for a in args):
+                return ERROR_REPLY  # beyond the motors' range: refused, speeds unchanged
             self._speeds = (args[0], args[1])
             return b"d\r\n"
         if letter == "E" and not args:
@@ -235,6 +319,8 @@ class KheperaEmulator:
             left, right = self._counter_ints()
             return f"h,{left},{right}\r\n".encode()
         if letter == "G" and len(args) == 2:
+            if any(not -_INT32 <= a < _INT32 for a in args):
+                return ERROR_REPLY  # the counters are 32-bit
             self._counters = np.array(args, dtype=float)
             return b"g\r\n"
-        return b"z\r\n"
+        return ERROR_REPLY
