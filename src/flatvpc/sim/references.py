@@ -9,6 +9,9 @@ flatness maps to find the (v, w) the reference needs.
 from __future__ import annotations
 
 import csv
+import itertools
+import stat
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,10 +20,28 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import CubicSpline
 
 from flatvpc.models import flatness
-from flatvpc.models.camera import Camera
+from flatvpc.models.camera import MIN_DEPTH_M, Camera
 
 FloatArray = NDArray[np.float64]
 _DENSE = 2000
+
+#: Largest reference CSV file read (bytes), checked before and while reading.
+MAX_REFERENCE_BYTES = 50 * 1024 * 1024
+#: Longest line of a reference CSV file (characters, without the line end).
+MAX_LINE_CHARS = 1024
+#: Largest |u|, |v| of a reference CSV row (px) and |t| (s).
+MAX_ABS_PX = 1e6
+MAX_ABS_TIME_S = 1e6
+#: Most instants sampled by ``check_in_image`` besides the spline's knots.
+_MAX_CHECK_SAMPLES = 1_000_000
+
+
+class ReferenceParameterError(ValueError):
+    """A builder parameter that cannot be used; ``parameter`` names it (e.g. ``waypoints_m``)."""
+
+    def __init__(self, parameter: str, message: str) -> None:
+        super().__init__(message)
+        self.parameter = parameter
 
 
 @dataclass(frozen=True, eq=False)
@@ -131,15 +152,48 @@ def rounded_rectangle(center_px: ArrayLike, size_px: ArrayLike, corner_radius_px
     return _from_polyline(c + np.vstack(pts), speed_pxps, True, "rounded_rectangle")
 
 
+def _check_waypoints(waypoints_m: ArrayLike, closed: bool) -> FloatArray:
+    """Finite (K >= 2, 2) waypoints, consecutive ones distinct (for a closed path, a last
+    waypoint equal to the first is dropped)."""
+    wp = np.asarray(waypoints_m, dtype=float)
+    if wp.ndim != 2 or wp.shape[1] != 2 or wp.shape[0] < 2:
+        raise ReferenceParameterError(
+            "waypoints_m", f"waypoints must have shape (K >= 2, 2), got {wp.shape}")
+    if not np.isfinite(wp).all():
+        raise ReferenceParameterError("waypoints_m", "waypoints must be finite")
+    if closed and wp.shape[0] > 2 and np.array_equal(wp[0], wp[-1]):
+        wp = wp[:-1]
+    loop = np.vstack((wp, wp[:1])) if closed else wp
+    seg = np.linalg.norm(np.diff(loop, axis=0), axis=1)
+    if np.any(seg <= 1e-12):
+        i = int(np.argmax(seg <= 1e-12))
+        j = (i + 1) % wp.shape[0]
+        raise ReferenceParameterError(
+            "waypoints_m", f"waypoints {i + 1} and {j + 1} coincide at "
+            f"{np.round(wp[i], 6).tolist()} m; consecutive waypoints must differ")
+    return wp
+
+
+def _check_in_front(camera: Camera, points_m: FloatArray, t_s: FloatArray) -> None:
+    depth = camera.depth_m(points_m)
+    bad = ~(depth > MIN_DEPTH_M)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"above the horizon at t = {t_s[i]:.2f} s: floor point "
+                         f"{np.round(points_m[i], 6).tolist()} m is behind the camera")
+
+
 def floor_path(camera: Camera, waypoints_m: ArrayLike, speed_mps: float,
                closed: bool = False) -> ImageReference:
     """The image of a floor path through ``waypoints_m`` (K, 2), run at ``speed_mps`` on the
-    floor: a smooth spline through the waypoints, mapped by the camera."""
-    wp = np.asarray(waypoints_m, dtype=float)
-    if wp.ndim != 2 or wp.shape[1] != 2 or wp.shape[0] < 2:
-        raise ValueError(f"waypoints must have shape (K >= 2, 2), got {wp.shape}")
+    floor: a smooth spline through the waypoints, mapped by the camera.
+
+    Consecutive waypoints must differ (``ReferenceParameterError`` naming ``waypoints_m``);
+    a path that passes behind the camera raises ``ValueError`` with the first such instant.
+    """
+    wp = _check_waypoints(waypoints_m, closed)
     if not speed_mps > 0:
-        raise ValueError(f"floor speed must be > 0, got {speed_mps}")
+        raise ReferenceParameterError("speed_mps", f"floor speed must be > 0, got {speed_mps}")
     loop = np.vstack((wp, wp[:1])) if closed else wp
     s = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(loop, axis=0), axis=1))))
     path = CubicSpline(s, loop, bc_type="periodic" if closed else "natural", axis=0)
@@ -150,6 +204,7 @@ def floor_path(camera: Camera, waypoints_m: ArrayLike, speed_mps: float,
     length = np.concatenate(([0.0], np.cumsum(seg)))
     pts = np.vstack((dense, dense[:1])) if closed else dense
     t = length / speed_mps
+    _check_in_front(camera, pts, t)
     uv = camera.project(pts)
     spline = CubicSpline(t, uv, bc_type="periodic" if closed else "natural", axis=0)
     return ImageReference(spline, float(t[-1]), closed, "floor_path")
@@ -165,32 +220,134 @@ def floor_circle(camera: Camera, center_m: ArrayLike, radius_m: float, speed_mps
     return ImageReference(ref.spline, ref.duration_s, True, "floor_circle")
 
 
+def _csv_lines(path: Path) -> Iterator[tuple[int, str]]:
+    """``(line number, line without its end)`` of a UTF-8 text file, with the file size and
+    each line's length bounded while reading (a device or a file without line ends fails
+    fast); each line is decoded on its own, so a bad byte is reported on its line."""
+    info = path.stat()
+    if stat.S_ISREG(info.st_mode) and info.st_size > MAX_REFERENCE_BYTES:
+        raise ValueError(f"{path}: {info.st_size} bytes, larger than the limit of "
+                         f"{MAX_REFERENCE_BYTES} bytes")
+    total = 0
+    with path.open("rb") as fh:
+        for number in itertools.count(1):
+            raw = fh.readline(MAX_LINE_CHARS + 2)  # room for "\r\n"
+            if not raw:
+                return
+            body = raw.rstrip(b"\r\n")
+            if len(body) > MAX_LINE_CHARS:
+                raise ValueError(f"{path}: line {number} longer than {MAX_LINE_CHARS} characters")
+            total += len(raw)
+            if total > MAX_REFERENCE_BYTES:
+                raise ValueError(f"{path}: larger than the limit of {MAX_REFERENCE_BYTES} bytes")
+            try:
+                text = body.decode("utf-8-sig" if number == 1 else "utf-8")
+            except UnicodeDecodeError as exc:
+                raise ValueError(f"{path}: line {number}: not UTF-8 text (byte "
+                                 f"0x{body[exc.start]:02x} at column {exc.start + 1})") from None
+            yield number, text
+
+
+def _csv_row(path: Path, number: int, fields: list[str]) -> list[float] | None:
+    """The row's ``t, u, v`` checked finite and in range; None for a non-numeric row."""
+    if len(fields) < 3:
+        raise ValueError(f"{path}: line {number}: expected 3 columns t, u_px, v_px")
+    try:
+        row = [float(x) for x in fields[:3]]
+    except ValueError:
+        return None
+    t, u, v = row
+    if not (abs(t) <= MAX_ABS_TIME_S and abs(u) <= MAX_ABS_PX and abs(v) <= MAX_ABS_PX):
+        raise ValueError(f"{path}: line {number}: (t, u, v) = ({t:.10g}, {u:.10g}, {v:.10g}) out of range "
+                         f"(finite, |t| <= {MAX_ABS_TIME_S:g} s, |u|, |v| <= {MAX_ABS_PX:g} px)")
+    return row
+
+
 def from_csv(path: str | Path) -> ImageReference:
-    """Reference from a CSV file with columns t, u_px, v_px (header optional); its own time law."""
+    """Reference from a CSV file with columns t, u_px, v_px (header optional); its own time law.
+
+    The file is at most ``MAX_REFERENCE_BYTES`` and its lines ``MAX_LINE_CHARS`` long; values
+    are finite, ``|t| <= MAX_ABS_TIME_S`` and ``|u|, |v| <= MAX_ABS_PX``. Every error is a
+    one-line ``ValueError`` naming the file (and the line); a missing file an ``OSError``.
+    """
     path = Path(path)
     rows: list[list[float]] = []
+    numbers: list[int] = []
     seen_line = False
-    with path.open(newline="") as fh:
-        for i, row in enumerate(csv.reader(fh)):
-            if not row or not "".join(row).strip() or row[0].strip().startswith("#"):
-                continue
-            first, seen_line = not seen_line, True
-            if len(row) < 3:
-                raise ValueError(f"{path}: line {i + 1}: expected 3 columns t, u_px, v_px")
-            try:
-                rows.append([float(x) for x in row[:3]])
-            except ValueError:
-                if first and not rows:
-                    continue  # a header line
-                raise ValueError(f"{path}: line {i + 1}: expected numbers t, u_px, v_px") from None
+    for number, line in _csv_lines(path):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            fields = next(csv.reader([line]))
+        except csv.Error as exc:
+            raise ValueError(f"{path}: line {number}: {exc}") from None
+        first, seen_line = not seen_line, True
+        row = _csv_row(path, number, fields)
+        if row is None:
+            if first:
+                continue  # a header line
+            raise ValueError(f"{path}: line {number}: expected numbers t, u_px, v_px")
+        rows.append(row)
+        numbers.append(number)
     data = np.asarray(rows, dtype=float)
     if data.ndim != 2 or data.shape[0] < 2 or data.shape[1] != 3:
         raise ValueError(f"{path}: needs at least two rows of t, u_px, v_px")
     t = data[:, 0] - data[0, 0]
     if np.any(np.diff(t) <= 0):
-        raise ValueError(f"{path}: times must increase strictly")
+        i = int(np.argmax(np.diff(t) <= 0)) + 1
+        raise ValueError(f"{path}: line {numbers[i]}: times must increase strictly "
+                         f"({data[i, 0]:g} s after {data[i - 1, 0]:g} s)")
     return ImageReference(CubicSpline(t, data[:, 1:], bc_type="natural", axis=0), float(t[-1]),
                           False, path.stem)
+
+
+@dataclass(frozen=True)
+class Visibility:
+    """Where a sampled reference is first not seen: ``t_s`` None when it always is;
+    ``problem`` is ``"leaves the image"`` or ``"above the horizon"``."""
+
+    t_s: float | None
+    uv_px: FloatArray | None
+    problem: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.t_s is None
+
+
+def _check_times(reference: ImageReference, t_end_s: float, dt_s: float) -> FloatArray:
+    """Instants covering ``[0, t_end_s]``: every ``dt_s`` (at most ``_MAX_CHECK_SAMPLES``)
+    and every spline knot; past its end a reference waits or repeats, so its duration bounds
+    the span."""
+    span = max(0.0, min(float(t_end_s), reference.duration_s))
+    n = int(min(span / dt_s, _MAX_CHECK_SAMPLES)) + 2
+    knots = np.asarray(reference.spline.x, dtype=float)
+    return np.union1d(np.linspace(0.0, span, n), knots[(knots >= 0) & (knots <= span)])
+
+
+def check_in_image(reference: ImageReference, camera: Camera, t_end_s: float,
+                   dt_s: float = 0.02, horizon_only: bool = False) -> Visibility:
+    """The first sampled instant in ``[0, t_end_s]`` where the reference is outside the image
+    ``0 <= u <= width, 0 <= v <= height`` of ``camera`` or on/above its horizon (no finite
+    floor point in front of the camera is seen there). ``horizon_only``: skip the image box."""
+    if not dt_s > 0:
+        raise ValueError(f"dt_s must be > 0, got {dt_s}")
+    t = _check_times(reference, t_end_s, dt_s)
+    uv = reference(t)
+    w, h = camera.intrinsics.width_px, camera.intrinsics.height_px
+    with np.errstate(all="ignore"):
+        inside = np.isfinite(uv).all(axis=1)
+        if not horizon_only:
+            inside &= (uv[:, 0] >= 0) & (uv[:, 0] <= w) & (uv[:, 1] >= 0) & (uv[:, 1] <= h)
+        a, b, c = camera.horizon_line
+        floor = (a * uv[:, 0] + b * uv[:, 1] + c > 0)
+        floor &= np.isfinite(camera.back_project(uv, check=False)).all(axis=1)
+    bad = ~(inside & floor)
+    if not bad.any():
+        return Visibility(None, None)
+    i = int(np.argmax(bad))
+    return Visibility(float(t[i]), uv[i].copy(),
+                      "leaves the image" if not inside[i] else "above the horizon")
 
 
 @dataclass(frozen=True)

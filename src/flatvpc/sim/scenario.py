@@ -6,16 +6,21 @@ that names the file and the key. The shipped scenarios live in ``flatvpc/scenari
 
 from __future__ import annotations
 
+import math
 import tomllib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from flatvpc.control.config import (
+    MAX_NP,
+    MIN_TE_S,
     FlatTail,
     ImageBounds,
     InputPenalty,
@@ -25,12 +30,22 @@ from flatvpc.control.config import (
 )
 from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse, ForbiddenArea
 from flatvpc.models.camera import Camera, Intrinsics
+from flatvpc.models.checks import check_int
 from flatvpc.models.khepera import KheperaActuator
 from flatvpc.sim import references as refs
 from flatvpc.sim.process import MeasurementModel
 
 Pair = Annotated[list[float], Field(min_length=2, max_length=2)]
 Triple = Annotated[list[float], Field(min_length=3, max_length=3)]
+
+#: Default limit on the number of samples (duration_s / Te_s) of a scenario.
+MAX_STEPS_DEFAULT = 1_000_000
+#: Largest scenario file read (bytes).
+MAX_SCENARIO_BYTES = 1024 * 1024
+#: A scenario name is a safe file-name slug (it names output folders).
+NAME_PATTERN = r"^[A-Za-z0-9._-]+$"
+#: Step (s) of the sampled geometry checks of the reference (finer when Te_s is).
+CHECK_DT_S = 0.02
 
 
 class ScenarioError(ValueError):
@@ -150,9 +165,9 @@ class ForbiddenSpec(_Strict):
 
 class ControllerSpec(_Strict):
     model: Literal["flat", "nonlinear"] = "flat"
-    Np: int = Field(10, ge=1)
+    Np: int = Field(10, ge=1, le=MAX_NP)
     Nc: int = Field(1, ge=1)
-    Te_s: float = Field(0.1, gt=0)
+    Te_s: float = Field(0.1, ge=MIN_TE_S)
     Q: Annotated[list[Pair], Field(min_length=2, max_length=2)] = [[1.0, 0.0], [0.0, 1.0]]
     R: Pair | None = None
     penalty_on: Literal["u", "delta_u"] = "delta_u"
@@ -176,11 +191,11 @@ class ControllerSpec(_Strict):
 
 
 class ScenarioSpec(_Strict):
-    name: str
+    name: str = Field(pattern=NAME_PATTERN, max_length=128)
     description: str = ""
     duration_s: float = Field(gt=0)
     transient_s: float = Field(2.0, ge=0)
-    seed: int = 0
+    seed: int = Field(0, ge=0)
     camera: CameraSpec = CameraSpec()
     model_error: ModelErrorSpec = ModelErrorSpec()
     robot: RobotSpec = RobotSpec()
@@ -189,6 +204,13 @@ class ScenarioSpec(_Strict):
     reference: ReferenceSpec
     controller: ControllerSpec = ControllerSpec()
     forbidden: list[ForbiddenSpec] = []
+
+    @field_validator("name")
+    @classmethod
+    def _safe_name(cls, name: str) -> str:
+        if name in (".", ".."):
+            raise ValueError(f"'{name}' is not a usable name (letters, digits, '.', '_', '-')")
+        return name
 
 
 @dataclass(frozen=True, eq=False)
@@ -291,43 +313,110 @@ def _format(exc: ValidationError, source: str) -> str:
         msg = "unknown key"
     elif err["type"] == "missing":
         msg = "missing key"
-    return f"{source}: {loc}: {msg}"
+    elif err["type"] == "value_error" and "error" in err.get("ctx", {}):
+        msg = str(err["ctx"]["error"])
+    elif err["type"] == "string_pattern_mismatch":
+        msg = "must be letters, digits, '.', '_' or '-' only (a file-name slug)"
+    return _one_line(f"{source}: {loc}: {msg}")
 
 
-def build(data: dict, source: str, base: Path | None = None) -> Scenario:
-    """Validate ``data`` (a parsed TOML table) and build the scenario."""
+def _one_line(message: str) -> str:
+    return " ".join(str(message).split())
+
+
+def _error(source: str, key: str, message: object) -> ScenarioError:
+    """The one-line ``source: key: message`` error."""
+    return ScenarioError(_one_line(f"{source}: {key}: {message}"))
+
+
+@contextmanager
+def _stage(source: str, key: str,
+           errors: tuple[type[BaseException], ...] = (ValueError, ArithmeticError)
+           ) -> Iterator[None]:
+    """Turn the ``errors`` raised while building ``key`` into a ``ScenarioError`` naming the
+    file and the key (``key.parameter`` when the error names its parameter)."""
     try:
-        spec = ScenarioSpec.model_validate(data)
-    except ValidationError as exc:
-        raise ScenarioError(_format(exc, source)) from None
-    try:
-        true_cam = _camera(spec.camera)
-        model_cam = _camera(spec.camera, spec.model_error)
-    except ValueError as exc:
-        raise ScenarioError(f"{source}: camera: {exc}") from None
-    if round(spec.duration_s / spec.controller.Te_s) < 1:
-        raise ScenarioError(f"{source}: duration_s: shorter than one sample "
-                            f"(Te_s = {spec.controller.Te_s} s)")
+        yield
+    except ScenarioError:
+        raise
+    except errors as exc:
+        param = getattr(exc, "parameter", None)
+        raise _error(source, f"{key}.{param}" if param else key, exc) from None
+
+
+def _check_steps(spec: ScenarioSpec, source: str, max_steps: int) -> None:
+    ratio = spec.duration_s / spec.controller.Te_s
+    if ratio < 0.5:
+        raise _error(source, "duration_s",
+                     f"shorter than one sample (Te_s = {spec.controller.Te_s} s)")
+    if not ratio < max_steps + 0.5:
+        n = f"{round(ratio)}" if math.isfinite(ratio) and ratio < 1e15 else f"{ratio:.3g}"
+        raise _error(source, "duration_s", f"{n} steps exceeds the limit of {max_steps} "
+                     "(raise it with --max-steps)")
+
+
+def _start(spec: ScenarioSpec, source: str, true_cam: Camera,
+           model_cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """True and model initial postures; each must project inside its camera's image."""
     r = spec.robot
     x0 = np.array([*r.x0_m, np.deg2rad(r.theta0_deg)])
     mx0 = x0 + np.array([*r.model_x0_error_m, np.deg2rad(r.model_theta0_error_deg)])
+    for cam, x, image in ((true_cam, x0, "image"), (model_cam, mx0, "model camera's image")):
+        with _stage(source, "robot.x0_m"):
+            uv = cam.project(x[:2])
+        if not cam.sees(x[:2]):
+            raise _error(source, "robot.x0_m", f"the robot starts outside the {image} at "
+                         f"(u, v) = ({uv[0]:.1f}, {uv[1]:.1f}) px")
+    return x0, mx0
+
+
+def _check_reference(spec: ScenarioSpec, source: str, reference: refs.ImageReference,
+                     true_cam: Camera, model_cam: Camera) -> None:
+    """The reference, sampled over the run and the last horizon, lies in the true camera's
+    image and below both cameras' horizons."""
+    c = spec.controller
+    t_end = spec.duration_s + c.Np * c.Te_s
+    dt = min(CHECK_DT_S, c.Te_s)
+    for cam, what, horizon_only in ((true_cam, "", False), (model_cam, " of the model camera",
+                                                            True)):
+        vis = refs.check_in_image(reference, cam, t_end, dt, horizon_only)
+        if not vis.ok:
+            u, v = vis.uv_px
+            where = vis.problem + (what if vis.problem == "above the horizon" else "")
+            raise _error(source, "reference", f"{where} at t = {vis.t_s:.2f} s "
+                         f"(u, v) = ({u:.1f}, {v:.1f}) px")
+
+
+def _validate(data: Any, source: str) -> ScenarioSpec:
     try:
-        true_cam.project(x0[:2])
-        model_cam.project(mx0[:2])
-    except ValueError as exc:
-        raise ScenarioError(f"{source}: robot.x0_m: {exc}") from None
-    try:
+        return ScenarioSpec.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError(_format(exc, source)) from None
+
+
+def build(data: dict, source: str, base: Path | None = None, *,
+          max_steps: int = MAX_STEPS_DEFAULT) -> Scenario:
+    """Validate ``data`` (a parsed TOML table) and build the scenario.
+
+    ``base``: the folder a relative reference file is found in; ``max_steps``: the largest
+    accepted ``duration_s / Te_s``. Every problem raises a one-line ``ScenarioError``
+    ``source: key: message``.
+    """
+    max_steps = check_int("max_steps", max_steps, 1)
+    spec = _validate(data, source)
+    _check_steps(spec, source, max_steps)
+    with _stage(source, "camera"):
+        true_cam = _camera(spec.camera)
+    with _stage(source, "model_error"):
+        model_cam = _camera(spec.camera, spec.model_error)
+    x0, mx0 = _start(spec, source, true_cam, model_cam)
+    with _stage(source, "reference", (ValueError, ArithmeticError, OSError)):
         reference = _reference(spec.reference, true_cam, base)
-    except (ValueError, OSError) as exc:
-        raise ScenarioError(f"{source}: reference: {exc}") from None
-    try:
+    _check_reference(spec, source, reference, true_cam, model_cam)
+    with _stage(source, "forbidden"):
         forbidden = tuple(_forbidden(f) for f in spec.forbidden)
-    except ValueError as exc:
-        raise ScenarioError(f"{source}: forbidden: {exc}") from None
-    try:
+    with _stage(source, "controller"):
         config = _config(spec.controller, model_cam, forbidden)
-    except ValueError as exc:
-        raise ScenarioError(f"{source}: controller: {exc}") from None
     a = spec.actuator
     actuator = (KheperaActuator(a.wheel_base_m, a.pulse_mps, a.wheel_max_mps) if a.khepera else None)
     m = spec.measurement
@@ -336,24 +425,41 @@ def build(data: dict, source: str, base: Path | None = None) -> Scenario:
                     m.delay_steps, forbidden)
 
 
-def load(path: str | Path) -> Scenario:
+def _read_text(path: Path) -> str:
+    """The UTF-8 text of a scenario file of at most ``MAX_SCENARIO_BYTES``."""
+    try:
+        with path.open("rb") as fh:
+            raw = fh.read(MAX_SCENARIO_BYTES + 1)
+    except OSError as exc:
+        raise ScenarioError(_one_line(f"{path}: cannot read the scenario "
+                                      f"({exc.strerror or exc})")) from None
+    if len(raw) > MAX_SCENARIO_BYTES:
+        raise ScenarioError(f"{path}: larger than the limit of {MAX_SCENARIO_BYTES} bytes")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not UTF-8 text ({exc.reason}: byte "
+                            f"0x{raw[exc.start]:02x} at offset {exc.start})") from None
+
+
+def load(path: str | Path, *, max_steps: int = MAX_STEPS_DEFAULT) -> Scenario:
     """Load a scenario file, or a shipped scenario by name."""
     p = Path(path)
     if not p.exists() and p.suffix == "" and str(path) in shipped():
-        return load_shipped(str(path))
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read the scenario ({exc.strerror})") from None
-    return parse(text, str(p), p.parent)
+        return load_shipped(str(path), max_steps=max_steps)
+    return parse(_read_text(p), str(p), p.parent, max_steps=max_steps)
 
 
-def parse(text: str, source: str, base: Path | None = None) -> Scenario:
+def parse(text: str, source: str, base: Path | None = None, *,
+          max_steps: int = MAX_STEPS_DEFAULT) -> Scenario:
+    """Parse TOML ``text`` (from ``source``, for the messages) and build the scenario."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{source}: not valid TOML ({exc})") from None
-    return build(data, source, base)
+        raise ScenarioError(_one_line(f"{source}: not valid TOML ({exc})")) from None
+    except RecursionError:
+        raise ScenarioError(f"{source}: not valid TOML (nested too deeply)") from None
+    return build(data, source, base, max_steps=max_steps)
 
 
 def _shipped_dir():
@@ -377,5 +483,6 @@ def shipped_text(name: str) -> str:
     return entry.read_text()
 
 
-def load_shipped(name: str) -> Scenario:
-    return parse(shipped_text(name), f"{name}.toml")
+def load_shipped(name: str, *, max_steps: int = MAX_STEPS_DEFAULT) -> Scenario:
+    """A shipped scenario by name (``flatvpc scenarios`` lists them)."""
+    return parse(shipped_text(name), f"{name}.toml", max_steps=max_steps)
