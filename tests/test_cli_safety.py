@@ -250,7 +250,7 @@ def test_sighup_during_realtime_stops_the_robot_and_writes_the_metrics(tmp_path)
             break
         time.sleep(0.05)
     proc.send_signal(signal.SIGHUP)
-    out_text, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=60)
     assert proc.returncode == 129, err
     assert "Traceback" not in err
     m = strict_load(out / "metrics.json")
