@@ -199,3 +199,87 @@ def test_camera_from_files_matches_the_true_camera(tmp_path) -> None:
     print(f"\ncamera_from_files: floor projection error max {err:.3f} px over the "
           f"workspace (camera centre off by {centre_mm:.2f} mm)")
     assert err < 0.5
+
+
+# ----------------------------------------------------------------------------- every error names the file
+@pytest.mark.parametrize(("old", "new", "needle"), [
+    ("812.5, 0, 318.25", "-812.5, 0, 318.25",
+     "camera_matrix: focal lengths must be > 0 px, got alpha_u=-812.5, alpha_v=809.75"),
+    ("812.5, 0, 318.25", "812.5, 5, 318.25", "camera_matrix: K has skew 5.0"),
+    ("0, 0, 1]\ndistortion_model", "0, 0, 2]\ndistortion_model",
+     "camera_matrix: K's last row and lower triangle must be [0, 0, 1]"),
+    ("image_width: 640", "image_width: true", "malformed intrinsics (image_width and "
+                                              "image_height must be numbers, not booleans)"),
+    ("image_width: 640", "image_width: [[[[[[[[[[]]]]]]]]]]", "malformed intrinsics"),
+])
+def test_inconsistent_intrinsics_are_refused_naming_the_file(tmp_path, old, new, needle) -> None:
+    """Values that Intrinsics would refuse are refused when the file is read, with its name."""
+    path = tmp_path / "ros.yaml"
+    assert old in ROS_YAML
+    path.write_text(ROS_YAML.replace(old, new))
+    with pytest.raises(ValueError) as exc:
+        read_intrinsics(path)
+    assert str(exc.value).startswith(f"{path}: ")
+    assert needle in str(exc.value)
+
+
+def test_unparsable_opencv_file_names_the_file(tmp_path) -> None:
+    path = tmp_path / "ocv.yml"
+    path.write_text("%YAML:1.0\ncamera_matrix: !!opencv-matrix\n  rows: [\n")
+    with pytest.raises(ValueError, match=rf"^{path}: cannot be read by cv2\.FileStorage \("):
+        read_intrinsics(path)
+
+
+@pytest.mark.parametrize(("text", "needle"), [
+    ("rvec: [true, 0, 0]\ntvec: [0, 0, 1.5]\n", "rvec[0] must be a real number, got bool True"),
+    ("rvec: [0, 0, 0]\ntvec: 1.5\n", "tvec must be a list of 3 numbers, got 1.5"),
+    ("rvec: [0, 0, 0]\ntvec: [0, 0, '1.5']\n", "tvec[2] must be a real number, got str '1.5'"),
+    ("rvec: [0, 0, 0]\ntvec: [0, 0, .inf]\n", "tvec[2] must be finite, got inf"),
+    ("rvec: [0, 0, 0]\ntvec: [0, 0, 1]\nreprojection_error_px: [1]\n",
+     "reprojection_error_px must be a real number, got list [1]"),
+    ("rvec: [0, 0, 0]\ntvec: [0, 0, 1]\nreprojection_error_px: -1\n",
+     "reprojection_error_px must be >= 0, got -1.0"),
+    ("a: " + "[" * 20000 + "]" * 20000 + "\n", "not a YAML file ("),
+])
+def test_plane_file_errors_name_the_file(tmp_path, text, needle) -> None:
+    path = tmp_path / "plane.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError) as exc:
+        read_plane(path)
+    assert str(exc.value).startswith(f"{path}: ") and needle in str(exc.value)
+
+
+def test_plane_file_not_utf8_names_the_file(tmp_path) -> None:
+    path = tmp_path / "plane.yaml"
+    path.write_bytes("rvec: [0, 0, 0] # caf\u00e9\ntvec: [0, 0, 1.5]\n".encode("latin-1"))
+    with pytest.raises(ValueError) as exc:
+        read_plane(path)
+    assert str(exc.value) == f"{path}: not UTF-8 text (byte 0xe9 at offset 21)"
+
+
+def test_calibration_files_are_bounded(tmp_path) -> None:
+    with pytest.raises(ValueError, match=r"^/dev/zero: larger than the limit of 10485760 bytes$"):
+        read_plane("/dev/zero")
+    with pytest.raises(ValueError, match=r"^/dev/zero: larger than the limit"):
+        read_intrinsics("/dev/zero")
+    with pytest.raises(ValueError, match=r"cannot read plane file .*: Is a directory"):
+        read_plane(tmp_path)
+
+
+@pytest.mark.parametrize(("rvec", "tvec", "needle"), [
+    ([0.0, 0.0, 0.0], [0.0, 0.0, 1.5], "camera is below the floor plane (height -1.5 m)"),
+    ([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], "camera is in the floor plane"),
+    ([0.0, 0.0, 0.0], [0.0, 0.0, -1.5], "the camera does not see the floor"),
+])
+def test_plane_pose_the_camera_cannot_have_names_the_plane_file(tmp_path, rvec, tvec,
+                                                                needle) -> None:
+    """A pose that puts the camera under the floor (R = I: the optical axis is the floor's z,
+    so the camera is at z = -tvec_z) or looking away from it names the plane file."""
+    intr_path, plane_path = tmp_path / "camera.yml", tmp_path / "plane.yaml"
+    write_intrinsics_opencv(intr_path, K, None, 640, 480)
+    plane_path.write_text(f"rvec: {rvec}\ntvec: {tvec}\n")
+    with pytest.raises(ValueError) as exc:
+        camera_from_files(intr_path, plane_path)
+    msg = str(exc.value)
+    assert msg.startswith(f"{plane_path}: ") and needle in msg
+    assert msg.endswith(f"(with the intrinsics of {intr_path})")

@@ -17,7 +17,8 @@ import numpy as np
 import yaml
 from numpy.typing import ArrayLike, NDArray
 
-from flatvpc.models.camera import Camera
+from flatvpc.models.camera import Camera, Intrinsics
+from flatvpc.models.checks import check_real
 from flatvpc.realtime.vision import (
     _check_dist,
     _check_K,
@@ -29,13 +30,41 @@ from flatvpc.realtime.vision import (
 
 FloatArray = NDArray[np.float64]
 
+#: Largest calibration file read (bytes).
+MAX_CALIBRATION_BYTES = 10 * 1024 * 1024
+
+
+def _read_bytes(path: Path, what: str) -> bytes:
+    """The bytes of a calibration file of at most ``MAX_CALIBRATION_BYTES``."""
+    try:
+        with path.open("rb") as fh:
+            raw = fh.read(MAX_CALIBRATION_BYTES + 1)
+    except OSError as exc:
+        raise ValueError(f"cannot read {what} file {path}: {exc.strerror or exc}") from None
+    if len(raw) > MAX_CALIBRATION_BYTES:
+        raise ValueError(f"{path}: larger than the limit of {MAX_CALIBRATION_BYTES} bytes")
+    return raw
+
+
+def _load_yaml(path: Path, text: str) -> Any:
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{path}: not a YAML file ({str(exc).splitlines()[0]})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: not a YAML file (nested too deeply)") from None
+
 
 # ----------------------------------------------------------------------------- intrinsics
 def _intrinsics_checked(path: Path, K: Any, dist: Any, w: Any, h: Any
                         ) -> tuple[FloatArray, FloatArray, int, int]:
+    """The values read, checked as ``Intrinsics.from_matrix`` checks them; every error names
+    the file."""
     try:
         K = np.asarray(K, dtype=float).reshape(3, 3)
         dist = np.asarray(dist, dtype=float).reshape(-1)
+        if isinstance(w, bool) or isinstance(h, bool):
+            raise TypeError("image_width and image_height must be numbers, not booleans")
         wf, hf = float(w), float(h)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{path}: malformed intrinsics ({exc})") from None
@@ -47,14 +76,15 @@ def _intrinsics_checked(path: Path, K: Any, dist: Any, w: Any, h: Any
     if not (wf > 0 and hf > 0 and wf.is_integer() and hf.is_integer()):
         raise ValueError(f"{path}: image_width and image_height must be positive integers, "
                          f"got {w} and {h}")
+    try:
+        Intrinsics.from_matrix(K, int(wf), int(hf))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: camera_matrix: {exc}") from None
     return K, dist, int(wf), int(hf)
 
 
 def _read_ros(path: Path, text: str) -> tuple[FloatArray, FloatArray, int, int]:
-    try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ValueError(f"{path}: not a YAML file ({str(exc).splitlines()[0]})") from None
+    doc = _load_yaml(path, text)
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: not a ROS camera_info or OpenCV intrinsics YAML file")
 
@@ -74,6 +104,16 @@ def _read_ros(path: Path, text: str) -> tuple[FloatArray, FloatArray, int, int]:
 
 
 def _read_opencv(path: Path) -> tuple[FloatArray, FloatArray, int, int]:
+    try:
+        values = _read_opencv_nodes(path)
+    except (cv2.error, SystemError) as exc:
+        inner = exc.__cause__ or exc.__context__ or exc  # a SystemError wraps the cv2.error
+        detail = " ".join(str(inner).split()) or type(inner).__name__
+        raise ValueError(f"{path}: cannot be read by cv2.FileStorage ({detail})") from None
+    return _intrinsics_checked(path, *values)
+
+
+def _read_opencv_nodes(path: Path) -> list[Any]:
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_AUTO)
     try:
         if not fs.isOpened():
@@ -88,7 +128,7 @@ def _read_opencv(path: Path) -> tuple[FloatArray, FloatArray, int, int]:
                 raise ValueError(f"{path}: '{key}' is not an !!opencv-matrix")
     finally:
         fs.release()
-    return _intrinsics_checked(path, *values)
+    return values
 
 
 def read_intrinsics(path: str | Path) -> tuple[FloatArray, FloatArray, int, int]:
@@ -99,10 +139,7 @@ def read_intrinsics(path: str | Path) -> tuple[FloatArray, FloatArray, int, int]
     OpenCV's calibration sample writes it; OpenCV 5 writes ``%YAML 1.2``; XML and JSON
     too). An ``opencv-matrix`` type or a ``%YAML:``/XML header tells the OpenCV format."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8", errors="replace")
-    except OSError as exc:
-        raise ValueError(f"cannot read intrinsics file {path}: {exc.strerror}") from None
+    text = _read_bytes(path, "intrinsics").decode("utf-8", errors="replace")
     head = text.lstrip()
     if head.startswith(("%YAML:", "<?xml", "<opencv_storage")) or "opencv-matrix" in text:
         return _read_opencv(path)
@@ -197,24 +234,34 @@ def write_plane(path: str | Path, calib: PlaneCalibration) -> None:
     Path(path).write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
 
 
-def read_plane(path: str | Path) -> PlaneCalibration:
-    """The floor's pose written by ``write_plane``."""
-    path = Path(path)
+def _plane_vector(path: Path, doc: dict, key: str) -> FloatArray:
+    value = doc.get(key)
+    if value is None:
+        raise ValueError(f"{path}: missing key '{key}'")
+    if not isinstance(value, list):
+        raise ValueError(f"{path}: {key} must be a list of 3 numbers, got {value!r}")
     try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ValueError(f"cannot read plane file {path}: {exc.strerror}") from None
-    except yaml.YAMLError as exc:
-        raise ValueError(f"{path}: not a YAML file ({str(exc).splitlines()[0]})") from None
+        return np.array([check_real(f"{key}[{i}]", v) for i, v in enumerate(value)])
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
+def read_plane(path: str | Path) -> PlaneCalibration:
+    """The floor's pose written by ``write_plane``; every error names the file."""
+    path = Path(path)
+    raw = _read_bytes(path, "plane")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset "
+                         f"{exc.start})") from None
+    doc = _load_yaml(path, text)
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: not a plane calibration file")
-    for key in ("rvec", "tvec"):
-        if doc.get(key) is None:
-            raise ValueError(f"{path}: missing key '{key}'")
+    rvec, tvec = _plane_vector(path, doc, "rvec"), _plane_vector(path, doc, "tvec")
     try:
-        return PlaneCalibration(np.asarray(doc["rvec"], dtype=float),
-                                np.asarray(doc["tvec"], dtype=float),
-                                float(doc.get("reprojection_error_px", 0.0)))
+        err = check_real("reprojection_error_px", doc.get("reprojection_error_px", 0.0))
+        return PlaneCalibration(rvec, tvec, err)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{path}: {exc}") from None
 
@@ -229,4 +276,7 @@ def camera_from_files(intrinsics_path: str | Path, plane_path: str | Path) -> Ca
     """
     K, _, w, h = read_intrinsics(intrinsics_path)
     calib = read_plane(plane_path)
-    return Camera.from_opencv(K, calib.rvec, calib.tvec, w, h)
+    try:
+        return Camera.from_opencv(K, calib.rvec, calib.tvec, w, h)
+    except ValueError as exc:  # the intrinsics are valid: the pose is not (with them)
+        raise ValueError(f"{plane_path}: {exc} (with the intrinsics of {intrinsics_path})") from None
