@@ -10,10 +10,15 @@ from flatvpc.control.config import (
 )
 from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse, ForbiddenArea
 from flatvpc.control.solver import SolveStatus
-from flatvpc.control.vpc import StepResult, StepStatus, VisualPredictiveController
+from flatvpc.control.vpc import (
+    ModelLeftImageError,
+    StepResult,
+    StepStatus,
+    VisualPredictiveController,
+)
 
 __all__ = [
     "Circle", "ConvexPolygon", "Ellipse", "ForbiddenArea", "ImageBounds", "InputPenalty",
-    "InputTransform", "PredictionModel", "SolveStatus", "SolverKind", "StepResult", "StepStatus",
-    "VPCConfig", "VisualPredictiveController",
+    "InputTransform", "ModelLeftImageError", "PredictionModel", "SolveStatus", "SolverKind",
+    "StepResult", "StepStatus", "VPCConfig", "VisualPredictiveController",
 ]

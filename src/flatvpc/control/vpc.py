@@ -4,8 +4,10 @@ At each sample k, ``VisualPredictiveController.step`` takes the measured process
 ``y_p(k)`` and the reference ``image_d(k+1 .. k+Np)`` and returns the command ``u_k``:
 
 1. the internal model (exact unicycle + the controller's camera) gives ``y_m(k)``; it runs
-   in parallel to the process, driven only by the commands applied, never reset;
-2. ``d_k = y_p(k) - y_m(k)`` (kept from the last valid sample when the measurement is NaN);
+   in parallel to the process, driven only by the commands applied, and is only re-seeded
+   by an explicit ``reset(x0)`` (the way out of ``ModelLeftImageError``);
+2. ``d_k = y_p(k) - y_m(k)`` (kept from the last valid sample when the measurement is NaN
+   or None: not detected);
 3. the model's target is ``image_d(j) - d_k``; visibility constraints act on
    ``y_m(j) + d_k``, the predicted process point;
 4. the optimiser (SQP over DAQP, or the SLSQP reference) runs from the previous solution
@@ -24,8 +26,10 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -36,8 +40,45 @@ from flatvpc.control.problem import StepProblem
 from flatvpc.control.solver import SolveOutcome, SolveStatus, solve_slsqp, solve_sqp
 from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera
+from flatvpc.models.checks import check_real
 
 FloatArray = NDArray[np.float64]
+
+
+class ModelLeftImageError(ValueError):
+    """The internal model's posture left the camera's projection domain (it is behind the
+    camera): no prediction can start from it. ``reset(x0)`` with a measured posture
+    recovers the controller."""
+
+
+def _posture(camera: Camera, x0_m_rad: ArrayLike) -> FloatArray:
+    """``x0_m_rad`` as 3 finite numbers whose floor point projects in front of ``camera``."""
+    try:
+        x0 = np.asarray(x0_m_rad, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise ValueError(f"x0_m_rad (the model posture) must be 3 finite numbers, "
+                         f"got {x0_m_rad!r}") from None
+    if x0.shape != (3,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"x0_m_rad (the model posture) must be 3 finite numbers, "
+                         f"got {x0.tolist()}")
+    try:
+        camera.project(x0[:2])
+    except ValueError as exc:
+        raise ValueError(f"x0_m_rad: {exc}") from None
+    return x0
+
+
+def _pair_or_none(name: str, value: ArrayLike | None) -> FloatArray | None:
+    """``None`` or 2 numbers (any shape with 2 entries), else a ValueError naming ``name``."""
+    if value is None:
+        return None
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be 2 numbers, got {value!r}") from None
+    if arr.size != 2 or arr.ndim > 2:
+        raise ValueError(f"{name} must be 2 numbers, got shape {arr.shape}")
+    return arr.reshape(2)
 
 
 class StepStatus(Enum):
@@ -46,7 +87,7 @@ class StepStatus(Enum):
     OK = "ok"
     NOT_CONVERGED = "not_converged"  # iteration limit or stall: best iterate applied
     INFEASIBLE = "infeasible"  # visibility constraints could not all hold: softened
-    INVALID_MEASUREMENT = "invalid_measurement"  # NaN measurement: last disturbance kept
+    INVALID_MEASUREMENT = "invalid_measurement"  # NaN/None measurement: last disturbance kept
     SOLVER_FAILED = "solver_failed"  # no QP solution: the previous command, clipped
 
 
@@ -79,20 +120,6 @@ class VisualPredictiveController:
                  u_prev: ArrayLike = (0.0, 0.0)) -> None:
         self.config = config
         self.camera = camera
-        x0 = np.asarray(x0_m_rad, dtype=float).reshape(-1)
-        if x0.shape != (3,) or not np.all(np.isfinite(x0)):
-            raise ValueError(f"initial model posture must be 3 finite numbers, got {x0.tolist()}")
-        camera.project(x0[:2])  # raises if the robot is behind the camera
-        self._x = x0
-        self._u_prev = self._clip_amplitude(np.asarray(u_prev, dtype=float).reshape(2))
-        self._d = np.zeros(2)
-        self._d_rate = np.zeros(2)
-        self._d_seen = False
-        self._d_age = 1  # periods since the disturbance was last measured
-        self._x_prev: FloatArray | None = None  # where the last command took effect
-        self._lead_prev = 0.0
-        self._direction = 1.0  # flat model: the direction of motion (+1 forward)
-        self._theta: FloatArray | None = None
         self._chol = StepProblem.factors(config)
         if config.model is PredictionModel.NONLINEAR:
             tanh = ((config.u_min, config.u_max)
@@ -102,6 +129,30 @@ class VisualPredictiveController:
         else:
             self._nl = None
             self._flat = FlatPredictor(camera, config.Np, config.Nc, config.Te_s, config.flat_tail)
+        self.reset(x0_m_rad, u_prev)
+
+    def reset(self, x0_m_rad: ArrayLike, u_prev: ArrayLike = (0.0, 0.0)) -> None:
+        """Re-seed the internal model at the posture ``x0_m_rad`` (e.g. measured), with
+        ``u_prev`` the command running now: the warm start, the disturbance (and its rate)
+        and the direction of motion are cleared, as for a new controller.
+
+        ``x0_m_rad`` is checked as by the constructor (3 finite numbers, in front of the
+        camera); on an error nothing changes. This recovers from ``ModelLeftImageError``.
+        """
+        x0 = _posture(self.camera, x0_m_rad)
+        u = _pair_or_none("u_prev", u_prev)
+        if u is None:
+            raise ValueError("u_prev must be 2 numbers, got None")
+        self._x = x0
+        self._u_prev = self._clip_amplitude(u)
+        self._d = np.zeros(2)
+        self._d_rate = np.zeros(2)
+        self._d_seen = False
+        self._d_age = 1  # periods since the disturbance was last measured
+        self._x_prev: FloatArray | None = None  # where the last command took effect
+        self._lead_prev = 0.0
+        self._direction = 1.0  # flat model: the direction of motion (+1 forward)
+        self._theta: FloatArray | None = None
 
     # ------------------------------------------------------------------ state
     @property
@@ -134,6 +185,25 @@ class VisualPredictiveController:
             out.append(x)
         return np.array(out)
 
+    def _project_model(self, x: FloatArray, jacobian: bool = False) -> Any:
+        """The model's image point (and Jacobian) at posture ``x``; ``ModelLeftImageError``
+        when ``x`` is outside the camera's projection domain."""
+        try:
+            return self.camera.project_jacobian(x[:2]) if jacobian else self.camera.project(x[:2])
+        except ValueError as exc:
+            raise ModelLeftImageError(
+                f"the internal model left the camera's projection domain ({exc}); call "
+                "reset(x0) with a measured posture to go on") from None
+
+    def _target_ahead(self, x: FloatArray, target_px: FloatArray, heading: FloatArray) -> float:
+        """How far ahead of the robot (m, along ``heading``) the floor point seen at
+        ``target_px`` is; 0 (no preference) when the target is on or above the horizon."""
+        a, b, c = self.camera.horizon_line
+        if not a * target_px[0] + b * target_px[1] + c > 0:
+            return 0.0
+        p = self.camera.back_project(target_px, check=False)
+        return float((p - x[:2]) @ heading) if np.all(np.isfinite(p)) else 0.0
+
     # ------------------------------------------------------------------ per-step set-up
     def _flat_context(self, x: FloatArray, reference_model: FloatArray,
                       projected: tuple[FloatArray, FloatArray] | None = None) -> FlatContext:
@@ -144,13 +214,13 @@ class VisualPredictiveController:
         if abs(v0) < cfg.v_start_mps:
             # towards the target; keep the last direction unless the target is clearly
             # behind (more than one period of creeping), so noise cannot flip it back and forth
-            ahead = float((self.camera.back_project(reference_model[0]) - x[:2]) @ heading)
+            ahead = self._target_ahead(x, reference_model[0], heading)
             if ahead * self._direction < -cfg.v_start_mps * cfg.Te_s:
                 self._direction = -self._direction
             v0 = cfg.v_start_mps * self._direction
         else:
             self._direction = 1.0 if v0 > 0 else -1.0
-        z0, J = projected if projected is not None else self.camera.project_jacobian(x[:2])
+        z0, J = projected if projected is not None else self._project_model(x, jacobian=True)
         return self._flat.context(z0, J @ (v0 * heading), 1.0 if v0 > 0 else -1.0,
                                   reference_model)
 
@@ -193,46 +263,36 @@ class VisualPredictiveController:
                           0.0, 0.0, time.perf_counter() - t0, valid)
 
     # ------------------------------------------------------------------ the step
-    def step(self, y_measured_px: ArrayLike, reference_px: ArrayLike,
-             u_applied_prev: ArrayLike | None = None, lead_s: float = 0.0) -> StepResult:
-        """One sample of the IMC loop.
-
-        ``y_measured_px``: process image point y_p(k) (2,), NaN when not detected;
-        ``reference_px``: image_d(k+1), ..., at least Np rows (N, 2) — with ``lead_s``, the
-        reference at those instants plus ``lead_s``;
-        ``u_applied_prev``: the command the robot really executed over the last period if it
-        differs from the one returned (quantised, saturated): the internal model is then
-        advanced with it instead;
-        ``lead_s`` (delay compensation, ``0 <= lead_s < Te``): the command will only take
-        effect ``lead_s`` after the measurement. The internal model is predicted to that
-        instant with the command still running (``u_{k-1}``), the optimisation starts there,
-        and the model then runs ``Te - lead_s`` with the new command to the next measurement.
-        """
-        t0 = time.perf_counter()
+    def _check_step_inputs(self, y_measured_px: ArrayLike | None, reference_px: ArrayLike,
+                           u_applied_prev: ArrayLike | None, lead_s: float
+                           ) -> tuple[FloatArray | None, FloatArray, FloatArray | None, float]:
+        """All of ``step``'s arguments checked before anything changes: the measurement (None
+        when not detected), the reference's first Np rows, the applied command, the lead."""
         cfg = self.config
-        ref = np.asarray(reference_px, dtype=float)
+        try:
+            ref = np.asarray(reference_px, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError("reference_px must be numbers of shape (>= Np, 2)") from None
         if ref.ndim != 2 or ref.shape[1] != 2 or ref.shape[0] < cfg.Np:
             raise ValueError(f"reference must have shape (>= Np={cfg.Np}, 2), got {ref.shape}")
         ref = ref[: cfg.Np]
         if not np.isfinite(ref).all():
             raise ValueError("reference contains non-finite values")
+        lead_s = check_real("lead_s", lead_s)
         if not 0.0 <= lead_s < cfg.Te_s:
             raise ValueError(f"lead_s must be in [0, Te_s), got {lead_s}")
-        if u_applied_prev is not None:
-            ua = np.asarray(u_applied_prev, dtype=float).reshape(2)
-            if not np.all(np.isfinite(ua)):
-                raise ValueError(f"applied command must be finite, got {ua.tolist()}")
-            if self._x_prev is not None:  # before the first step there is nothing to redo
-                self._x = unicycle.step_exact(self._x_prev, ua, cfg.Te_s - self._lead_prev)
-            self._u_prev = ua
-        projected = None
-        if self._flat is not None and lead_s == 0.0:  # the flat context needs J there too
-            projected = self.camera.project_jacobian(self._x[:2])
-            y_m = projected[0]
-        else:
-            y_m = self.camera.project(self._x[:2])
-        y = np.asarray(y_measured_px, dtype=float).reshape(2)
-        valid = bool(np.all(np.isfinite(y)))
+        y = _pair_or_none("y_measured_px", y_measured_px)
+        ua = _pair_or_none("u_applied_prev", u_applied_prev)
+        if ua is not None and not np.all(np.isfinite(ua)):
+            raise ValueError(f"applied command must be finite, got {ua.tolist()}")
+        return y, ref, ua, lead_s
+
+    def _update_disturbance(self, y: FloatArray | None, y_m: FloatArray) -> tuple[bool, FloatArray]:
+        """IMC: ``d_k = y_p(k) - y_m(k)`` from a valid measurement (else the last one is kept),
+        and the disturbance over the horizon: constant (the paper), or extrapolated at its
+        rate from the last valid estimate (``d_age`` periods old)."""
+        cfg = self.config
+        valid = y is not None and bool(np.all(np.isfinite(y)))
         if valid:
             d_new = y - y_m
             if self._d_seen and cfg.disturbance_rate_gain is not None:
@@ -243,40 +303,81 @@ class VisualPredictiveController:
             self._d, self._d_seen, self._d_age = d_new, True, 1
         else:
             self._d_age += 1
-        # disturbance over the horizon: constant (the paper), or extrapolated at its rate from
-        # the last valid estimate (d_age periods old)
         d_h = self._d + (self._d_age - 1 + np.arange(1, cfg.Np + 1))[:, None] * self._d_rate
-        target = ref - d_h
+        return valid, d_h
+
+    def _evaluator(self, x_start: FloatArray, target: FloatArray,
+                   projected: tuple[FloatArray, FloatArray] | None
+                   ) -> tuple[Callable[[FloatArray, bool], Any], FlatContext | None]:
+        """The prediction ``evaluate(theta, jacobian)`` from ``x_start`` (and the flat context)."""
+        if self._nl is not None:
+            nl = self._nl
+            return (lambda theta, jacobian: nl.evaluate(x_start, theta, jacobian)), None
+        ctx = self._flat_context(x_start, target, projected)
+        flat = self._flat
+        return (lambda theta, jacobian: flat.evaluate(ctx, theta, jacobian)), ctx
+
+    def _solve(self, problem: StepProblem, theta0: FloatArray) -> SolveOutcome | None:
+        try:
+            return (solve_sqp(problem, theta0) if self.config.solver is SolverKind.SQP
+                    else solve_slsqp(problem, theta0))
+        except ValueError:
+            return None
+
+    def step(self, y_measured_px: ArrayLike | None, reference_px: ArrayLike,
+             u_applied_prev: ArrayLike | None = None, lead_s: float = 0.0) -> StepResult:
+        """One sample of the IMC loop.
+
+        ``y_measured_px``: process image point y_p(k) (2,), NaN or None when not detected
+        (``INVALID_MEASUREMENT``: the last disturbance is kept);
+        ``reference_px``: image_d(k+1), ..., at least Np rows (N, 2) — with ``lead_s``, the
+        reference at those instants plus ``lead_s``;
+        ``u_applied_prev``: the command the robot really executed over the last period if it
+        differs from the one returned (quantised, saturated): the internal model is then
+        advanced with it instead;
+        ``lead_s`` (delay compensation, ``0 <= lead_s < Te``): the command will only take
+        effect ``lead_s`` after the measurement. The internal model is predicted to that
+        instant with the command still running (``u_{k-1}``), the optimisation starts there,
+        and the model then runs ``Te - lead_s`` with the new command to the next measurement.
+
+        A bad argument raises ``ValueError`` naming it, and nothing changes. When the internal
+        model has left the camera's projection domain (behind the camera) the step raises
+        ``ModelLeftImageError``; ``reset(x0)`` recovers.
+        """
+        t0 = time.perf_counter()
+        cfg = self.config
+        y, ref, ua, lead_s = self._check_step_inputs(y_measured_px, reference_px,
+                                                     u_applied_prev, lead_s)
+        if ua is not None:
+            if self._x_prev is not None:  # before the first step there is nothing to redo
+                self._x = unicycle.step_exact(self._x_prev, ua, cfg.Te_s - self._lead_prev)
+            self._u_prev = ua
+        projected = None
+        if self._flat is not None and lead_s == 0.0:  # the flat context needs J there too
+            projected = self._project_model(self._x, jacobian=True)
+            y_m = projected[0]
+        else:
+            y_m = self._project_model(self._x)
         # where the robot will be when the command takes effect (the delay compensation)
         x_start = self._x if lead_s == 0.0 else unicycle.step_exact(self._x, self._u_prev, lead_s)
-
-        ctx = None
-        if self._nl is not None:
-            x0 = x_start
-            nl = self._nl
-
-            def evaluate(theta: FloatArray, jacobian: bool):
-                return nl.evaluate(x0, theta, jacobian)
-        else:
-            ctx = self._flat_context(x_start, target, projected)
-            flat = self._flat
-
-            def evaluate(theta: FloatArray, jacobian: bool):
-                return flat.evaluate(ctx, theta, jacobian)
-
+        if lead_s != 0.0:
+            self._project_model(x_start)
+        valid, d_h = self._update_disturbance(y, y_m)
+        target = ref - d_h
+        evaluate, ctx = self._evaluator(x_start, target, projected)
         if ctx is not None and self._at_rest_on_target(target, y_m):
             # Flat-MPC at v = 0 with the target reached: stay at rest (the flat inverse is
             # singular there and a tiny chord has no direction)
             return self._hold(t0, target, y_m, d_h, valid, x_start, lead_s)
         problem = StepProblem(cfg, evaluate, target, d_h, self._u_prev, self._chol)
-        theta0 = self._initial_guess(target, ctx)
-        outcome: SolveOutcome | None
-        try:
-            outcome = (solve_sqp(problem, theta0) if cfg.solver is SolverKind.SQP
-                       else solve_slsqp(problem, theta0))
-        except ValueError:
-            outcome = None
+        outcome = self._solve(problem, self._initial_guess(target, ctx))
+        return self._apply(t0, outcome, y_m, d_h, valid, x_start, lead_s)
 
+    def _apply(self, t0: float, outcome: SolveOutcome | None, y_m: FloatArray, d_h: FloatArray,
+               valid: bool, x_start: FloatArray, lead_s: float) -> StepResult:
+        """The first command of the solution (or the last command when no QP solved),
+        clipped, applied to the internal model and returned with the diagnostics."""
+        cfg = self.config
         if outcome is None or outcome.status is SolveStatus.QP_FAILED:
             u_raw = self._u_prev.copy()
             status, solver_status = StepStatus.SOLVER_FAILED, SolveStatus.QP_FAILED
