@@ -178,6 +178,7 @@ class VPCConfig:
         object.__setattr__(self, "forbidden", tuple(self.forbidden))
 
     def _set(self, name: str, value: object) -> None:
+        """Set a field of this frozen dataclass during validation."""
         object.__setattr__(self, name, value)
 
     def _check_scalars(self) -> None:

@@ -318,6 +318,7 @@ class VisualPredictiveController:
         return (lambda theta, jacobian: flat.evaluate(ctx, theta, jacobian)), ctx
 
     def _solve(self, problem: StepProblem, theta0: FloatArray) -> SolveOutcome | None:
+        """The optimiser's outcome; None when the prediction is undefined (``ValueError``)."""
         try:
             return (solve_sqp(problem, theta0) if self.config.solver is SolverKind.SQP
                     else solve_slsqp(problem, theta0))

@@ -47,6 +47,7 @@ def _read_bytes(path: Path, what: str) -> bytes:
 
 
 def _load_yaml(path: Path, text: str) -> Any:
+    """``yaml.safe_load`` with its errors (nesting too) as one ``ValueError`` naming the file."""
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -114,6 +115,7 @@ def _read_opencv(path: Path) -> tuple[FloatArray, FloatArray, int, int]:
 
 
 def _read_opencv_nodes(path: Path) -> list[Any]:
+    """K, dist, width, height as ``cv2.FileStorage`` reads them (may raise ``cv2.error``)."""
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_AUTO)
     try:
         if not fs.isOpened():
@@ -235,6 +237,7 @@ def write_plane(path: str | Path, calib: PlaneCalibration) -> None:
 
 
 def _plane_vector(path: Path, doc: dict, key: str) -> FloatArray:
+    """``doc[key]`` as a list of real numbers (bool and str refused), errors naming the file."""
     value = doc.get(key)
     if value is None:
         raise ValueError(f"{path}: missing key '{key}'")

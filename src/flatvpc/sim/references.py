@@ -175,6 +175,7 @@ def _check_waypoints(waypoints_m: ArrayLike, closed: bool) -> FloatArray:
 
 
 def _check_in_front(camera: Camera, points_m: FloatArray, t_s: FloatArray) -> None:
+    """Floor points (N, 2) at times ``t_s`` in front of the camera, else the first instant."""
     depth = camera.depth_m(points_m)
     bad = ~(depth > MIN_DEPTH_M)
     if bad.any():

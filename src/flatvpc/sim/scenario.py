@@ -12,6 +12,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib import resources
+from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -321,6 +322,7 @@ def _format(exc: ValidationError, source: str) -> str:
 
 
 def _one_line(message: str) -> str:
+    """``message`` with its whitespace (line ends included) collapsed: one line."""
     return " ".join(str(message).split())
 
 
@@ -345,6 +347,7 @@ def _stage(source: str, key: str,
 
 
 def _check_steps(spec: ScenarioSpec, source: str, max_steps: int) -> None:
+    """At least one and at most ``max_steps`` samples of ``Te_s`` in ``duration_s``."""
     ratio = spec.duration_s / spec.controller.Te_s
     if ratio < 0.5:
         raise _error(source, "duration_s",
@@ -388,6 +391,7 @@ def _check_reference(spec: ScenarioSpec, source: str, reference: refs.ImageRefer
 
 
 def _validate(data: Any, source: str) -> ScenarioSpec:
+    """The schema (pydantic): the first error as ``source: key: message``."""
     try:
         return ScenarioSpec.model_validate(data)
     except ValidationError as exc:
@@ -462,7 +466,7 @@ def parse(text: str, source: str, base: Path | None = None, *,
     return build(data, source, base, max_steps=max_steps)
 
 
-def _shipped_dir():
+def _shipped_dir() -> Traversable:
     return resources.files("flatvpc").joinpath("scenarios")
 
 
