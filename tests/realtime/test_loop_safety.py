@@ -27,7 +27,8 @@ def make_loop(tmp_path, world: World, steps: int = 30, clock: FakeClock | None =
     ref = floor_circle(CAM, (0.0, 0.5), 0.3, 0.15)
     return RealtimeLoop(controller, world, detector or world, driver or world, ref,
                         LoopConfig(Te_s=0.1, duration_s=steps * 0.1), tmp_path / "log.csv",
-                        world_tick=world.tick, clock=clock, sleep=clock.sleep)
+                        world_tick=world.tick, clock=clock, sleep=clock.sleep,
+                        truth=lambda: (CAM.project(world.x[:2]), world.x.copy()))
 
 
 class SignalAt(World):
@@ -142,3 +143,30 @@ def test_the_guard_raises_once_then_only_records():
         os.kill(os.getpid(), signal.SIGHUP)
     assert guard.received == ("SIGTERM", "SIGINT", "SIGHUP")
     assert guard.first is not None and guard.first.exit_code == 143
+
+
+def test_a_model_that_left_the_image_is_reseeded_from_the_measurement(tmp_path):
+    # before: the controller raised at every later step, unrecoverable
+    from flatvpc.control import ModelLeftImageError
+
+    world = World()
+    loop = make_loop(tmp_path, world, steps=40)
+    step, calls = loop.controller.step, {"n": 0}
+
+    def once_lost(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            loop.controller._x[:2] = [0.0, -5.0]  # behind the camera, as after a bad drift
+            raise ModelLeftImageError("the internal model left the image")
+        return step(*args, **kwargs)
+
+    loop.controller.step = once_lost  # type: ignore[method-assign]
+    result = loop.run()
+    assert result.ending is Ending.COMPLETED, result.error
+    rows = result.rows
+    assert "model_reset" in rows[3]["events"]
+    model = np.array([rows[3]["model_u_px"], rows[3]["model_v_px"]])
+    meas = np.array([rows[3]["meas_u_px"], rows[3]["meas_v_px"]])
+    assert np.linalg.norm(model - meas) < 1e-6  # re-seeded exactly where the robot is seen
+    assert max(np.hypot(r["ref_u_px"] - r["true_u_px"], r["ref_v_px"] - r["true_v_px"])
+               for r in rows[-5:]) < 5.0

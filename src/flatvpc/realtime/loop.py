@@ -35,7 +35,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from flatvpc.control.vpc import VisualPredictiveController
+from flatvpc.control.vpc import ModelLeftImageError, StepResult, VisualPredictiveController
 from flatvpc.realtime.signals import SignalGuard, interruption
 
 FloatArray = NDArray[np.float64]
@@ -226,6 +226,21 @@ class RealtimeLoop:
         self.sleep = sleep
 
     # ------------------------------------------------------------------ one period
+    def _control(self, uv: FloatArray | None, ref_h: FloatArray, u_robot: FloatArray, lead: float,
+                 events: list[str]) -> StepResult:
+        """The controller step; an internal model that left the image (behind the camera) is
+        re-seeded where the marker is seen, with its last heading. Without a detection
+        there is nothing to re-seed from: the error ends the run (and the robot is stopped)."""
+        try:
+            return self.controller.step(uv, ref_h, u_robot, lead_s=lead)
+        except ModelLeftImageError:
+            if uv is None:
+                raise
+        xy = self.controller.camera.back_project(uv)
+        self.controller.reset([xy[0], xy[1], self.controller.model_state[2]], u_robot)
+        events.append("model_reset")
+        return self.controller.step(uv, ref_h, None, lead_s=lead)
+
     def _tick(self, k: int, deadline: float, state: dict[str, Any]) -> dict[str, Any]:
         cfg = self.config
         Np = self.controller.config.Np
@@ -256,7 +271,7 @@ class RealtimeLoop:
         lead = min(state["lead_s"], 0.9 * cfg.Te_s) if cfg.compensate_delay else 0.0
         t = k * cfg.Te_s
         ref_h = self.reference(t + lead + cfg.Te_s * np.arange(1, Np + 1))
-        res = self.controller.step(uv, ref_h, state["u_robot"], lead_s=lead)
+        res = self._control(uv if found else None, ref_h, state["u_robot"], lead, events)
         t_ctl = self.clock()
 
         stop_for_marker = state["lost"] > cfg.max_lost_steps
