@@ -16,8 +16,10 @@ def test_version_and_help(capsys):
     assert "demo" in capsys.readouterr().out
 
 
-def test_demo_prints_image_of_path_and_flatness_check(capsys):
-    assert main(["demo"]) == 0
+def test_demo_prints_image_of_path_and_flatness_check(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the demo writes ./flatvpc-demo
+    assert main(["demo", "--quiet"]) == 0
+    assert (tmp_path / "flatvpc-demo" / "exp3" / "metrics.json").is_file()
     out = capsys.readouterr().out
     rows = [line.split() for line in out.splitlines() if line[:2].strip().isdigit()]
     assert len(rows) == 8
