@@ -170,3 +170,18 @@ def test_a_model_that_left_the_image_is_reseeded_from_the_measurement(tmp_path):
     assert np.linalg.norm(model - meas) < 1e-6  # re-seeded exactly where the robot is seen
     assert max(np.hypot(r["ref_u_px"] - r["true_u_px"], r["ref_v_px"] - r["true_v_px"])
                for r in rows[-5:]) < 5.0
+
+
+@pytest.mark.parametrize(("kwargs", "error", "name"), [
+    ({"duration_s": float("nan")}, ValueError, "duration_s"),  # before: accepted, ran forever
+    ({"duration_s": float("inf")}, ValueError, "duration_s"),
+    ({"max_lost_steps": 1.5}, TypeError, "max_lost_steps"),  # before: accepted
+    ({"Te_s": "0.1"}, TypeError, "Te_s"),  # before: "'>' not supported between str and int"
+    ({"Te_s": 1e-9}, ValueError, "Te_s"),
+    ({"speedup": True}, TypeError, "speedup"),
+    ({"compensate_delay": "yes"}, TypeError, "compensate_delay"),
+    ({"stop_deadline_s": 0.0}, ValueError, "stop_deadline_s"),
+])
+def test_loop_settings_are_checked_by_type_and_range(kwargs, error, name):
+    with pytest.raises(error, match=name):
+        LoopConfig(**kwargs)

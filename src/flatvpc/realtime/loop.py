@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -36,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from flatvpc.control.vpc import ModelLeftImageError, StepResult, VisualPredictiveController
+from flatvpc.models.checks import check_int, check_real
 from flatvpc.realtime.signals import SignalGuard, interruption
 
 FloatArray = NDArray[np.float64]
@@ -88,14 +88,17 @@ class LoopConfig:
     stop_deadline_s: float = 2.0  # the final stop is retried this long for its acknowledgement
 
     def __post_init__(self) -> None:
-        if not (self.Te_s > 0 and math.isfinite(self.Te_s)):
-            raise ValueError(f"Te_s must be > 0, got {self.Te_s}")
-        if not self.duration_s > 0:
-            raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
-        if not self.speedup > 0:
-            raise ValueError(f"speedup must be > 0, got {self.speedup}")
-        if self.max_lost_steps < 0 or self.resume_after_steps < 1:
-            raise ValueError("max_lost_steps must be >= 0 and resume_after_steps >= 1")
+        # every field checked by type and range here, so that a bad value fails at once,
+        # naming itself, and never halfway through a run
+        for name, low, strict in (("Te_s", 1e-3, False), ("duration_s", 0.0, True),
+                                  ("speedup", 0.0, True), ("stop_deadline_s", 0.0, True)):
+            object.__setattr__(self, name, check_real(name, getattr(self, name), low,
+                                                      strict_min=strict))
+        object.__setattr__(self, "max_lost_steps", check_int("max_lost_steps", self.max_lost_steps, 0))
+        object.__setattr__(self, "resume_after_steps",
+                           check_int("resume_after_steps", self.resume_after_steps, 1))
+        if not isinstance(self.compensate_delay, bool):
+            raise TypeError(f"compensate_delay must be a bool, got {self.compensate_delay!r}")
 
     @property
     def period_s(self) -> float:
