@@ -178,9 +178,12 @@ def test_a_late_reply_is_not_taken_for_the_next_one(emu):
         with pytest.raises(DriverError, match="no reply"):
             d.send(0.1, 0.0)
         time.sleep(0.25)  # the late "d" is now waiting in the input buffer
-        emu.corrupt_next_reply()
-        with pytest.raises(DriverError, match="unexpected reply"):  # not the stale "d"
-            d.send(0.1, 0.0)
+        emu.corrupt_next_reply()  # garbles the reply to the resync probe
+        with pytest.raises(DriverError, match="not resynchronised: no reply to the probe E"):
+            d.send(0.2, 0.0)  # not acknowledged by the stale "d": not even sent
+        assert emu.received[-1] == b"E\r" and emu.wheel_pulses == (12, 12)
+        assert np.allclose(d.send(0.2, 0.0), [0.2, 0.0])  # the next probe is answered
+        assert emu.received[-2:] == [b"H\r", b"D,25,25\r"]  # H: the reply to E may still come
 
 
 def test_a_lost_serial_link_is_reopened_and_the_command_resent(emu, driver, monkeypatch):

@@ -9,7 +9,14 @@ import pytest
 import serial
 
 from flatvpc.models import unicycle
-from flatvpc.realtime.emulator import ERROR_REPLY, GARBAGE_REPLY, MAX_LINE_BYTES, KheperaEmulator
+from flatvpc.realtime.emulator import (
+    ERROR_REPLY,
+    GARBAGE_REPLY,
+    MAX_LINE_BYTES,
+    RECEIVED_KEPT,
+    SOFTWARE_VERSION,
+    KheperaEmulator,
+)
 from flatvpc.sim.process import KheperaActuator
 
 B, P = 0.052, 0.008  # wheel base (m), speed pulse (m/s)
@@ -71,6 +78,11 @@ def test_H_reads_the_position_counters_after_advance_and_G_sets_them(emu, link):
     for _ in range(10):  # float round-off must not lose a pulse
         emu.advance(0.1)
     assert ask(link, b"H\r") == b"h,-993,-8\r\n"
+
+
+def test_B_reads_the_software_version(emu, link):
+    assert ask(link, b"B\r") == b"b,%d,%d\r\n" % SOFTWARE_VERSION
+    assert ask(link, b"B,1\r") == b"z\r\n"
 
 
 @pytest.mark.parametrize(
@@ -244,3 +256,18 @@ def test_close_does_not_hang_while_the_host_does_not_read():
     assert time.perf_counter() - t0 < 1.0 and not e._thread.is_alive()
     assert not e.inject(b"x")  # closed
     link.close()
+
+
+def test_received_keeps_a_bounded_tail_and_counts_every_command(emu, link):
+    # a 30-minute soak run sends 90,000 commands: the log of them must not grow without bound
+    assert ask(link, b"D,1,1\r") == b"d\r\n"
+    t0 = time.perf_counter()
+    for i in range(1, 19_999):  # straight to the handler: the pty round trip is too slow
+        assert emu._handle(b"G,%d,0\r" % i) == (b"g\r\n", 0.0)
+    assert time.perf_counter() - t0 < 3.0
+    assert ask(link, b"H\r") == b"h,19998,0\r\n"  # the round trip still works
+    received = emu.received
+    assert emu.commands_received == 20_000 and emu.replies_sent == 20_000
+    assert len(received) == RECEIVED_KEPT == 10_000
+    assert received[0] == b"G,%d,0\r" % (20_000 - RECEIVED_KEPT) and received[-1] == b"H\r"
+    assert isinstance(received, list) and len(emu._received) == RECEIVED_KEPT

@@ -9,8 +9,12 @@ and ``"\\r\\n"``. ``D,l,r`` sets the wheel speeds in pulses per 10 ms (1 pulse =
 The protocol has no sequence numbers, so the driver keeps replies matched to commands itself:
 a reply must carry the lower-case letter of its command (other letters are stale replies of
 earlier commands and are skipped), and after a timeout or a bad reply the link is "dirty": the
-next command first drains the late bytes. Reads are bounded in bytes and in total time, so a
-flooding or babbling robot gives a short ``DriverError`` within about the timeout.
+next command is preceded by a read-only *resync probe* whose letter no reply still due can
+carry, and is only sent once the probe's reply came (the robot answers in order, so every
+earlier reply has then been consumed). A late reply of the same letter as the next command
+(the ``d`` of a timed-out ``D`` before the final stop ``D,0,0``) thus never passes for its ack.
+Reads are bounded in bytes and in total time, so a flooding or babbling robot gives a short
+``DriverError`` within about the timeout (two with the probe).
 """
 
 from __future__ import annotations
@@ -42,10 +46,18 @@ _REPLY_LETTER = re.compile(r"^([a-z])(?:,|$)")
 REPLY_QUOTE_CHARS = 200
 #: Longest reply line read (a valid one is under 30 bytes): bounds memory and time on garbage.
 MAX_REPLY_BYTES = 256
-#: Most late bytes drained from a dirty link before a command.
+#: Most late bytes discarded while waiting for a resync probe's reply (a babbling robot).
 MAX_DRAIN_BYTES = 65536
-#: A reply later than this many timeouts after its command is taken as lost (not waited for).
-LATE_REPLY_TIMEOUTS = 2.0
+#: A reply not come this many timeouts after its line was written is taken as lost, so that its
+#: letter may serve as a resync probe again (a lost link would else use up the probe letters for
+#: good). Only a reply later than that could fool a probe.
+LATE_REPLY_TIMEOUTS = 6.0
+#: Read-only commands used as resync probes, in order of preference (``B``: software version).
+PROBE_COMMANDS = ("E", "H", "B")
+#: The end of a probe's reply line (a reply to ``E`` or ``H`` too): its letter and two integers.
+_PROBE_REPLY = {p.lower(): re.compile(rb"%s,-?\d{1,10},-?\d{1,10}$" % p.lower().encode())
+                for p in PROBE_COMMANDS}
+_PROBE_TAIL_BYTES = 32  # longer than any probe reply
 _LINK_ERRORS: tuple[type[Exception], ...] = (serial.SerialException, OSError)
 try:  # pyserial lets termios errors through on POSIX (e.g. flushing a vanished pty)
     import termios
@@ -120,7 +132,9 @@ class LinkStats:
     link_errors: int = 0  # serial exceptions (port gone, I/O error)
     reconnects: int = 0  # successful reopenings of the port
     stale_replies: int = 0  # reply lines of an earlier command, skipped
-    drained_bytes: int = 0  # late bytes discarded from a dirty link before a command
+    drained_bytes: int = 0  # bytes discarded from a dirty link before a command (probe's reply too)
+    resyncs: int = 0  # resync probes written (not counted in ``commands``)
+    resync_failures: int = 0  # dirty links not resynchronised: the command was not sent
 
 
 def speed_command(pulses: tuple[int, int]) -> bytes:
@@ -136,12 +150,12 @@ class KheperaDriver:
     """Khepera II over a serial port: (v, w) -> ``D,l,r`` with the actuator's conversion.
 
     A late reply to an earlier command must never pass for the reply to this one: every
-    command flushes the input buffer; after a timeout or a bad reply the link is dirty and the
-    next command first drains late bytes (until the line is quiet and the missing reply is
-    ``LATE_REPLY_TIMEOUTS`` timeouts old, bounded in bytes); and a reply line whose letter is not
-    the command's is skipped as stale. A late reply of the *same* letter that arrives after that
-    horizon cannot be told apart on this protocol. A serial exception (port gone) makes the
-    driver reopen the port up to ``reconnect_attempts`` times, resending the command.
+    command flushes the input buffer; a reply line whose letter is not the command's is skipped
+    as stale; and after a timeout or a bad reply the link is dirty: the next command is sent only
+    after a resync probe (see ``_resync``) was answered, else it raises ``DriverError`` unsent.
+    Only a reply more than ``LATE_REPLY_TIMEOUTS`` timeouts late, or a babbling robot, could
+    still fool the probe. A serial exception (port gone) makes the driver reopen the port up to
+    ``reconnect_attempts`` times, resending the command.
     """
 
     def __init__(self, settings: SerialSettings, actuator: KheperaActuator | None = None,
@@ -159,9 +173,9 @@ class KheperaDriver:
         self._closed = False
         self._port: serial.SerialBase | None = None
         self._dirty = False  # late bytes of an earlier exchange may still arrive
-        self._late_until = 0.0  # time.monotonic() until which a missing reply is waited for
-        # a quiet line: ~20 character times, at least 10 ms, at most the timeout
-        self._grace_s = min(settings.timeout_s, max(0.01, 20 * 11 / settings.baudrate))
+        # (reply letter, time.monotonic() written) of the lines whose reply has not come, oldest
+        # first; no two share a letter, so a reply of one of them is known for that one's
+        self._due: list[tuple[str, float]] = []
         try:
             self._port = self._open()
         except (*_LINK_ERRORS, ValueError) as exc:
@@ -190,7 +204,11 @@ class KheperaDriver:
         return self.actuator.executed(u)
 
     def stop(self) -> None:
-        """Set both wheel speeds to zero (``D,0,0``); raises DriverError if it cannot."""
+        """Set both wheel speeds to zero (``D,0,0``); raises DriverError if it cannot.
+
+        Returns only on the stop's own ``d``: on a dirty link the late ``d`` of an earlier
+        speed command is consumed by the resync probe before ``D,0,0`` is written.
+        """
         self._expect_ack(speed_command((0, 0)), "d")
 
     def read_odometry(self) -> tuple[int, int]:
@@ -256,49 +274,90 @@ class KheperaDriver:
         raise DriverError(f"serial link to {self.port} lost: {detail}")
 
     def _exchange(self, port: serial.SerialBase, command: bytes) -> str:
-        """Drain a dirty link, write ``command``, return its reply line (stripped)."""
-        self._drain(port)
-        port.write(command)
-        self._stats.commands += 1
+        """Resynchronise a dirty link, write ``command``, return its reply line (stripped)."""
+        letter = command[:1].decode("ascii", errors="replace").lower()
+        if self._dirty:
+            self._resync(port, letter)  # raises, with ``command`` unsent, if the link is not in step
+        else:
+            port.reset_input_buffer()  # unsolicited bytes
         # until a reply is read, the link is dirty: this command's reply may still come late
         self._dirty = True
-        self._late_until = time.monotonic() + LATE_REPLY_TIMEOUTS * self.settings.timeout_s
+        self._due.append((letter, time.monotonic()))
+        port.write(command)
+        self._stats.commands += 1
         text, stale = self._read_reply(port, command)
-        self._late_until = 0.0  # the command was answered: no reply of it is still due
+        answered = _REPLY_LETTER.match(text)
+        if answered is not None and answered.group(1) == letter:  # and so every earlier line too
+            self._due.clear()  # (not on "z": that may answer an earlier line, e.g. an unknown probe)
         self._dirty = stale > 0  # stale lines mean more may be on their way
         return text
 
-    def _drain(self, port: serial.SerialBase) -> None:
-        """Discard what is buffered and, on a dirty link, the late bytes still arriving.
+    def _resync(self, port: serial.SerialBase, letter: str) -> None:
+        """Bring a dirty link back in step before a command answered by ``letter``, or raise.
 
-        Waits until the line has been quiet for a grace period and an unanswered earlier
-        command's reply is older than the late-reply horizon (a complete line cuts that wait:
-        the late reply came), bounded by that horizon plus the grace and by ``MAX_DRAIN_BYTES``.
+        Writes a read-only probe whose letter is neither the command's nor that of a reply still
+        due, and discards lines until a reply of a line still due: the robot answers in order,
+        so every earlier line has then been answered or lost. The link is in step once no reply
+        of the command's letter is due any more (at once when the probe's reply comes). Letters
+        are never shared, as a late reply of an earlier unanswered probe of the same letter
+        could pass for the new one's; when all are due, no probe is written and the driver
+        only listens for their replies, until they are ``LATE_REPLY_TIMEOUTS`` timeouts old.
         """
-        port.reset_input_buffer()
-        if not self._dirty:
-            return
-        start = time.monotonic()
-        limit = max(self._late_until, start) + self._grace_s
-        wait_until = max(self._late_until, start + self._grace_s)
-        drained, cut = 0, False
-        while drained < MAX_DRAIN_BYTES:
-            wait = min(wait_until, limit) - time.monotonic()
-            if wait <= 0:
-                break
-            port.timeout = wait
-            chunk = port.read(max(1, min(port.in_waiting, MAX_DRAIN_BYTES - drained)))
-            if not chunk:
-                break  # quiet
-            drained += len(chunk)
-            quiet_after = time.monotonic() + self._grace_s
-            wait_until = quiet_after if b"\n" in chunk else max(wait_until, quiet_after)
-            cut = not chunk.endswith(b"\n")
-        if drained and cut:  # still babbling: stop at a line end, or its tail looks like a reply
-            port.timeout = self._grace_s
-            drained += len(port.read_until(b"\n", MAX_REPLY_BYTES))
-        self._stats.drained_bytes += drained
+        now = time.monotonic()
+        horizon = LATE_REPLY_TIMEOUTS * self.settings.timeout_s
+        self._due = [(due, written) for due, written in self._due if now - written < horizon]
+        busy = {due for due, _ in self._due} | {letter}
+        probe = next((p for p in PROBE_COMMANDS if p.lower() not in busy), None)
+        if probe is not None:
+            self._due.append((probe.lower(), now))
+            port.write(f"{probe}\r".encode("ascii"))
+            self._stats.resyncs += 1
+        if not self._await_due(port, letter):
+            self._stats.resync_failures += 1
+            awaited = ", ".join(sorted({due.upper() for due, _ in self._due if due in _PROBE_REPLY}))
+            what = f"the probe {probe}" if probe else f"{awaited}, still due (no probe letter is free)"
+            raise DriverError(f"link to the Khepera on {self.port} not resynchronised: no reply to "
+                              f"{what} within {1000 * self.settings.timeout_s:.0f} ms")
         self._dirty = False
+
+    def _await_due(self, port: serial.SerialBase, letter: str) -> bool:
+        """Discard lines until no reply of ``letter`` is due (see ``_settle``); False on timeout.
+
+        Reads what is buffered in one go (a byte-wise ``read_until`` is too slow for a 20 kB
+        garbage burst); lines after the settling one are unsolicited and dropped. A line *ending*
+        in a reply counts: the unterminated tail of a garbled reply runs into the next one.
+        Bounded by one timeout and ``MAX_DRAIN_BYTES`` (a babbling robot).
+        """
+        deadline = time.monotonic() + self.settings.timeout_s
+        discarded, tail = 0, b""
+        while (remaining := deadline - time.monotonic()) > 0 and discarded <= MAX_DRAIN_BYTES:
+            port.timeout = remaining
+            chunk = port.read(max(1, min(port.in_waiting, MAX_DRAIN_BYTES)))
+            if not chunk:
+                break
+            discarded += len(chunk)
+            *lines, rest = (tail + chunk).split(b"\n")
+            for line in lines:
+                if self._settle(line.rstrip(b"\r"), letter):
+                    if rest:  # babble cut mid-line: resume reading at a line end
+                        port.timeout = max(0.0, deadline - time.monotonic())
+                        discarded += len(port.read_until(b"\n", MAX_REPLY_BYTES))
+                    self._stats.drained_bytes += discarded
+                    return True
+                self._stats.stale_replies += 1
+            tail = rest[-_PROBE_TAIL_BYTES:]  # enough of an unterminated line to find a reply in
+        self._stats.drained_bytes += discarded
+        return False
+
+    def _settle(self, line: bytes, letter: str) -> bool:
+        """Account for ``line``: if it is the reply of a line still due (a probe, ``E`` or ``H``),
+        that line and all earlier ones are no longer due. True once no reply of ``letter`` is."""
+        for index, (due, _) in enumerate(self._due):
+            pattern = _PROBE_REPLY.get(due)
+            if pattern is not None and pattern.search(line):
+                del self._due[:index + 1]
+                return all(due != letter for due, _ in self._due)
+        return False
 
     def _read_reply(self, port: serial.SerialBase, command: bytes) -> tuple[str, int]:
         """The first reply line not stale for ``command`` and the stale lines skipped before it.

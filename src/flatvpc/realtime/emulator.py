@@ -6,6 +6,8 @@ master side and replies per the protocol; ``advance`` moves the robot (exact uni
 Input is split into lines incrementally (only new bytes are searched for terminators) and an
 unterminated line is capped at ``MAX_LINE_BYTES``, so a babbling host cannot make the emulator
 slow (quadratic rescans) or big; an overlong line is answered ``z`` like any malformed command.
+Per-command memory is bounded too: only the last ``RECEIVED_KEPT`` command lines are kept (a
+30-minute soak run sends 90,000), while ``commands_received`` counts them all.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import select
 import threading
 import time
 import tty
+from collections import deque
 from types import TracebackType
 
 import numpy as np
@@ -37,6 +40,10 @@ GARBAGE_REPLY = b"\x15#?\r\n"
 MAX_LINE_BYTES = 256
 #: The protocol's error reply: unknown, malformed, overlong or out-of-range command.
 ERROR_REPLY = b"z\r\n"
+#: Most recent command lines kept for ``received`` (older ones are dropped, still counted).
+RECEIVED_KEPT = 10_000
+#: (BIOS, protocol) versions that ``B`` reports (emulated values).
+SOFTWARE_VERSION = (5, 2)
 
 _COMMAND = re.compile(rb"^([A-Z])((?:,-?\d{1,10})*)$")  # 10 digits: no absurd numbers
 _TERMINATOR = re.compile(rb"[\r\n]")
@@ -82,6 +89,9 @@ class _LineBuffer:
 class KheperaEmulator:
     """Emulated Khepera II on a pty: wheel speeds (pulses per 10 ms), posture, position counters.
 
+    Commands: ``D,l,r`` / ``E`` set / read the wheel speeds, ``G,l,r`` / ``H`` set / read the
+    position counters, ``B`` reads the software version; anything else is answered ``z``.
+
     Fault injection: ``drop_link`` ignores commands (no reply) for a while,
     ``corrupt_next_reply`` garbles one reply, ``delay_next_reply`` sends one late and ``inject``
     sends unsolicited bytes (a babbling robot). Wheel speeds beyond the actuator's maximum are
@@ -97,7 +107,8 @@ class KheperaEmulator:
         self._x = x0
         self._speeds = (0, 0)  # pulses per 10 ms
         self._counters = np.zeros(2)  # position pulses, continuous
-        self._received: list[bytes] = []
+        self._received: deque[bytes] = deque(maxlen=RECEIVED_KEPT)
+        self._commands = 0  # every command line received, also those no longer kept
         self._ignored = 0
         self._replies = 0
         self._drop_until = 0.0  # time.monotonic() until which the link is down
@@ -145,14 +156,16 @@ class KheperaEmulator:
 
     @property
     def received(self) -> list[bytes]:
-        """Every command line received, with its terminator (e.g. ``b"D,3,-3\\r"``)."""
+        """The last ``RECEIVED_KEPT`` command lines received, oldest first, with their
+        terminator (e.g. ``b"D,3,-3\\r"``)."""
         with self._lock:
             return list(self._received)
 
     @property
     def commands_received(self) -> int:
+        """Every command line received (not only those kept in ``received``)."""
         with self._lock:
-            return len(self._received)
+            return self._commands
 
     @property
     def commands_ignored(self) -> int:
@@ -292,6 +305,7 @@ class KheperaEmulator:
             return b"", 0.0  # an empty line, e.g. the \n of \r\n
         with self._lock:
             self._received.append(line)
+            self._commands += 1
             if time.monotonic() < self._drop_until:
                 self._ignored += 1
                 return b"", 0.0
@@ -313,6 +327,8 @@ class KheperaEmulator:
                 return ERROR_REPLY  # beyond the motors' range: refused, speeds unchanged
             self._speeds = (args[0], args[1])
             return b"d\r\n"
+        if letter == "B" and not args:
+            return "b,{},{}\r\n".format(*SOFTWARE_VERSION).encode()
         if letter == "E" and not args:
             return f"e,{self._speeds[0]},{self._speeds[1]}\r\n".encode()
         if letter == "H" and not args:
