@@ -55,13 +55,16 @@ def test_none_measurement_is_a_lost_detection_like_nan(model):
     assert np.linalg.norm(d_before) > 1.0
 
 
-@pytest.mark.parametrize("bad", [[1.0, 2.0, 3.0], [1.0], [], [[1.0, 2.0], [3.0, 4.0]], "ab",
-                                 [[[1.0, 2.0]]], {"u": 1.0}])
-def test_wrong_measurement_names_y_measured_px_and_changes_nothing(bad):
+@pytest.mark.parametrize(("bad", "error"), [
+    ([1.0, 2.0, 3.0], ValueError), ([1.0], ValueError), ([], ValueError),
+    ([[1.0, 2.0], [3.0, 4.0]], ValueError), ([[[1.0, 2.0]]], ValueError),
+    ("ab", TypeError), ({"u": 1.0}, TypeError), ([True, False], TypeError),  # not numbers
+])
+def test_wrong_measurement_names_y_measured_px_and_changes_nothing(bad, error):
     ctrl = VisualPredictiveController(VPCConfig(), CAM, X0)
     ctrl.step(Y0, circle_reference(CAM, 0, 10))
     before = (ctrl.model_state, ctrl.last_command)
-    with pytest.raises(ValueError, match=r"^y_measured_px must be 2 numbers, got"):
+    with pytest.raises(error, match=r"^y_measured_px must be 2 numbers, got"):
         ctrl.step(bad, circle_reference(CAM, 1, 10), u_applied_prev=(0.1, 0.0))
     assert np.array_equal(ctrl.model_state, before[0])
     assert np.array_equal(ctrl.last_command, before[1])
@@ -98,15 +101,16 @@ def test_reset_makes_a_used_controller_equal_to_a_new_one(model):
     ([0.0, -5.0, 0.0], r"^x0_m_rad: floor point \[0.0, -5.0\] m is behind the camera"),
     ([0.0, np.nan, 0.0], r"^x0_m_rad \(the model posture\) must be 3 finite numbers"),
     ([0.0, 0.3], r"^x0_m_rad \(the model posture\) must be 3 finite numbers, got \[0.0, 0.3\]"),
-    ("abc", r"^x0_m_rad \(the model posture\) must be 3 finite numbers, got 'abc'"),
+    ("abc", r"^x0_m_rad \(the model posture\) must be 3 finite numbers, got str 'abc'"),
 ])
 def test_reset_validates_like_the_constructor_and_changes_nothing(x0, needle):
     ctrl = VisualPredictiveController(VPCConfig(), CAM, X0)
     _run(ctrl, 3)
     before = (ctrl.model_state, ctrl.last_command)
-    with pytest.raises(ValueError, match=needle):
+    error = TypeError if isinstance(x0, str) else ValueError  # a str is not numbers
+    with pytest.raises(error, match=needle):
         ctrl.reset(x0)
-    with pytest.raises(ValueError, match=needle):
+    with pytest.raises(error, match=needle):
         VisualPredictiveController(VPCConfig(), CAM, x0)
     assert np.array_equal(ctrl.model_state, before[0])
     assert np.array_equal(ctrl.last_command, before[1])

@@ -220,3 +220,67 @@ def test_process_rejects_bad_delay(delay):
 def test_process_rejects_a_start_behind_the_camera():
     with pytest.raises(ValueError, match="behind the camera"):
         Process(camera(), [0.0, -3.0, 0.0], TE)
+
+
+# ---------------------------------------------------------------- argument contract
+# A bad argument raises, at construction (or at the call), a TypeError (bool, str, None,
+# objects) or a ValueError (range, shape, NaN) naming the parameter. Rows marked "audit"
+# failed before the shared checks: a comparison of a str with a number ("'>=' not supported"),
+# numpy's "could not convert", an AttributeError later, or garbage silently stored.
+def _process(**kwargs):
+    return Process(**({"camera": camera(), "x0_m_rad": [0.0, 0.5, 0.0], "Te_s": TE} | kwargs))
+
+
+def _measure(**kwargs):
+    return MeasurementModel().measure(**({"uv_px": UV, "rng": np.random.default_rng(0)} | kwargs))
+
+
+def _advance(**kwargs):
+    return _process().advance(**kwargs)
+
+
+ARGUMENT_CASES = [
+    (MeasurementModel, {"noise_px": "1"}, TypeError, "noise_px"),  # audit
+    (MeasurementModel, {"noise_px": None}, TypeError, "noise_px"),  # audit
+    (MeasurementModel, {"noise_px": -1.0}, ValueError, "noise_px"),
+    (MeasurementModel, {"outlier_px": -1.0}, ValueError, "outlier_px"),
+    (MeasurementModel, {"outlier_px": float("inf")}, ValueError, "outlier_px"),  # audit
+    (MeasurementModel, {"outlier_prob": "0.1"}, TypeError, "outlier_prob"),  # audit
+    (MeasurementModel, {"outlier_prob": True}, TypeError, "outlier_prob"),  # audit: accepted
+    (MeasurementModel, {"dropout_prob": 1.5}, ValueError, "dropout_prob"),
+    (MeasurementModel, {"dropout_prob": math.nan}, ValueError, "dropout_prob"),
+    (_measure, {"rng": 0}, TypeError, "rng"),  # audit: AttributeError
+    (_measure, {"uv_px": "ab"}, TypeError, "uv_px"),  # audit
+    (_process, {"camera": None}, TypeError, "camera"),  # audit: AttributeError
+    (_process, {"x0_m_rad": "abc"}, TypeError, "x0_m_rad"),  # audit
+    (_process, {"x0_m_rad": [0.0, 0.5]}, ValueError, "x0_m_rad"),  # audit: numpy's reshape
+    (_process, {"x0_m_rad": [0.0, -3.0, 0.0]}, ValueError, "x0_m_rad"),  # audit: unnamed
+    (_process, {"Te_s": "0.1"}, TypeError, "Te_s"),  # audit: accepted, fails later
+    (_process, {"Te_s": 0.0}, ValueError, "Te_s"),  # audit: accepted
+    (_process, {"actuator": "khepera"}, TypeError, "actuator"),  # audit: accepted
+    (_process, {"measurement": object()}, TypeError, "measurement"),  # audit: accepted
+    (_process, {"delay_steps": "1"}, TypeError, "delay_steps"),  # audit: ValueError
+    (_process, {"delay_steps": 1.0}, TypeError, "delay_steps"),  # audit: accepted
+    (_process, {"delay_steps": 2}, ValueError, "delay_steps"),
+    (_advance, {"u_sent": "ab"}, TypeError, "u_sent"),  # audit
+    (_advance, {"u_sent": [0.1]}, ValueError, "u_sent"),  # audit: numpy's reshape
+]
+
+
+@pytest.mark.parametrize(("make", "bad", "error", "name"), ARGUMENT_CASES,
+                         ids=[f"{m.__name__}-{next(iter(b))}-{i}"
+                              for i, (m, b, _, _) in enumerate(ARGUMENT_CASES)])
+def test_bad_argument_raises_naming_the_parameter(make, bad, error, name):
+    with pytest.raises(Exception) as exc:
+        make(**bad)
+    assert isinstance(exc.value, error), repr(exc.value)
+    assert name in str(exc.value), str(exc.value)
+
+
+def test_good_arguments_are_kept():
+    m = MeasurementModel(np.float32(0.5), 0, np.int64(10), 0.25)
+    assert (m.noise_px, m.outlier_prob, m.outlier_px, m.dropout_prob) == (0.5, 0.0, 10.0, 0.25)
+    p = _process(actuator=KheperaActuator(), measurement=m, delay_steps=np.int64(1))
+    assert p.delay_steps == 1 and p.Te_s == TE
+    assert np.array_equal(p.advance(np.array([0.1, 0.0])), [0.0, 0.0])  # delayed
+    assert np.all(np.isfinite(_measure()))

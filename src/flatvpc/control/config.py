@@ -12,8 +12,14 @@ from enum import Enum
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from flatvpc.control.forbidden import ForbiddenArea
-from flatvpc.models.checks import check_int, check_optional_real, check_real
+from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse, ForbiddenArea
+from flatvpc.models.checks import (
+    check_array,
+    check_instance,
+    check_int,
+    check_optional_real,
+    check_real,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -62,7 +68,7 @@ class SolverKind(Enum):
 def _matrix(name: str, value: ArrayLike | None, default: FloatArray | None) -> FloatArray | None:
     if value is None:
         return default
-    M = np.asarray(value, dtype=float)
+    M = check_array(name, value)
     if M.shape != (2, 2) or not np.all(np.isfinite(M)):
         raise ValueError(f"{name} must be a finite 2x2 matrix, got shape {M.shape}")
     if not np.allclose(M, M.T, rtol=1e-12, atol=1e-12):
@@ -75,10 +81,19 @@ def _matrix(name: str, value: ArrayLike | None, default: FloatArray | None) -> F
 def _pair(name: str, value: ArrayLike | None) -> FloatArray | None:
     if value is None:
         return None
-    arr = np.asarray(value, dtype=float).reshape(-1)
+    arr = check_array(name, value, finite=False)
     if arr.shape != (2,) or np.any(np.isnan(arr)):
-        raise ValueError(f"{name} must be a pair (v, w), got {np.asarray(value).tolist()}")
+        raise ValueError(f"{name} must be a pair (v, w) (infinite: unbounded), got "
+                         f"{arr.tolist()}")
     return arr
+
+
+def _areas(value: object) -> tuple[ForbiddenArea, ...]:
+    """``forbidden``: a tuple or list of areas, every element checked."""
+    check_instance("forbidden", value, (tuple, list))
+    for i, area in enumerate(value):  # type: ignore[attr-defined]
+        check_instance(f"forbidden[{i}]", area, (Circle, Ellipse, ConvexPolygon))
+    return tuple(value)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,15 +106,19 @@ class ImageBounds:
     v_max_px: float
 
     def __post_init__(self) -> None:
+        for name in ("u_min_px", "v_min_px", "u_max_px", "v_max_px"):
+            object.__setattr__(self, name, check_real(name, getattr(self, name)))
         vals = (self.u_min_px, self.v_min_px, self.u_max_px, self.v_max_px)
-        if not np.all(np.isfinite(vals)):
-            raise ValueError(f"image bounds must be finite, got {vals}")
         if self.u_max_px <= self.u_min_px or self.v_max_px <= self.v_min_px:
-            raise ValueError(f"image bounds are empty: {vals}")
+            raise ValueError(f"image bounds are empty (u_max_px must be > u_min_px and "
+                             f"v_max_px > v_min_px): {vals}")
 
     @classmethod
     def image(cls, width_px: float, height_px: float, margin_px: float = 0.0) -> ImageBounds:
         """The whole image of ``width_px`` x ``height_px`` shrunk by ``margin_px``."""
+        width_px = check_real("width_px", width_px, 0.0, strict_min=True)
+        height_px = check_real("height_px", height_px, 0.0, strict_min=True)
+        margin_px = check_real("margin_px", margin_px)
         return cls(margin_px, margin_px, width_px - margin_px, height_px - margin_px)
 
     @property
@@ -175,7 +194,8 @@ class VPCConfig:
         self._check_input_bounds()
         if self.RV is not None and self.model is not PredictionModel.FLAT:
             raise ValueError("RV weighs the flat input V: use it with the flat prediction model")
-        object.__setattr__(self, "forbidden", tuple(self.forbidden))
+        check_instance("image_bounds", self.image_bounds, ImageBounds, allow_none=True)
+        object.__setattr__(self, "forbidden", _areas(self.forbidden))
 
     def _set(self, name: str, value: object) -> None:
         """Set a field of this frozen dataclass during validation."""

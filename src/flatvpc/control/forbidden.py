@@ -13,14 +13,18 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from flatvpc.models.checks import check_array, check_real
+
 FloatArray = NDArray[np.float64]
 
 
 def _as_xy(name: str, value: ArrayLike) -> FloatArray:
-    arr = np.asarray(value, dtype=float).reshape(-1)
-    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be two finite numbers (px), got {arr.tolist()}")
-    return arr
+    """Two finite numbers (px), any shape with 2 entries; errors name ``name``."""
+    return check_array(name, value, size=2)
+
+
+def _margin(margin_px: float) -> float:
+    return check_real("margin_px", margin_px)
 
 
 @dataclass(frozen=True, eq=False)
@@ -31,12 +35,17 @@ class Circle:
     radius_px: float
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "center_px", _as_xy("circle centre", self.center_px))
-        if not (np.isfinite(self.radius_px) and self.radius_px > 0):
-            raise ValueError(f"circle radius must be > 0 px, got {self.radius_px}")
+        object.__setattr__(self, "center_px", _as_xy("center_px", self.center_px))
+        object.__setattr__(self, "radius_px", check_real("radius_px", self.radius_px, 0.0,
+                                                         strict_min=True))
 
     def inflated(self, margin_px: float) -> Circle:
-        """The same area grown by ``margin_px`` (a safety margin for planning)."""
+        """The same area grown by ``margin_px`` (a safety margin for planning); a negative
+        margin shrinks it, down to (not including) a zero radius."""
+        margin_px = _margin(margin_px)
+        if not self.radius_px + margin_px > 0:
+            raise ValueError(f"margin_px {margin_px} would shrink the circle of radius "
+                             f"{self.radius_px} px to nothing")
         return Circle(self.center_px, self.radius_px + margin_px)
 
     def clearance(self, uv_px: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -57,14 +66,20 @@ class Ellipse:
     angle_rad: float = 0.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "center_px", _as_xy("ellipse centre", self.center_px))
-        axes = _as_xy("ellipse semi-axes", self.axes_px)
+        object.__setattr__(self, "center_px", _as_xy("center_px", self.center_px))
+        axes = _as_xy("axes_px", self.axes_px)
         if np.any(axes <= 0):
-            raise ValueError(f"ellipse semi-axes must be > 0 px, got {axes.tolist()}")
+            raise ValueError(f"axes_px (the semi-axes) must be > 0 px, got {axes.tolist()}")
         object.__setattr__(self, "axes_px", axes)
+        object.__setattr__(self, "angle_rad", check_real("angle_rad", self.angle_rad))
 
     def inflated(self, margin_px: float) -> Ellipse:
-        """The ellipse with both semi-axes grown by ``margin_px``."""
+        """The ellipse with both semi-axes grown by ``margin_px`` (negative: shrunk, while
+        both stay > 0)."""
+        margin_px = _margin(margin_px)
+        if np.any(self.axes_px + margin_px <= 0):
+            raise ValueError(f"margin_px {margin_px} would shrink the ellipse of semi-axes "
+                             f"{self.axes_px.tolist()} px to nothing")
         return Ellipse(self.center_px, self.axes_px + margin_px, self.angle_rad)
 
     def clearance(self, uv_px: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -86,14 +101,15 @@ class ConvexPolygon:
     vertices_px: FloatArray
 
     def __post_init__(self) -> None:
-        V = np.asarray(self.vertices_px, dtype=float)
-        if V.ndim != 2 or V.shape[1] != 2 or V.shape[0] < 3 or not np.all(np.isfinite(V)):
-            raise ValueError(f"a polygon needs >= 3 finite vertices (M, 2), got shape {V.shape}")
+        V = check_array("vertices_px", self.vertices_px, (None, 2))
+        if V.shape[0] < 3:
+            raise ValueError(f"vertices_px: a polygon needs >= 3 vertices (M, 2), "
+                             f"got shape {V.shape}")
         edges = np.roll(V, -1, axis=0) - V
         nxt = np.roll(edges, -1, axis=0)
         turn = edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0]
         if not (np.all(turn > 0) or np.all(turn < 0)):
-            raise ValueError("polygon vertices must describe a strictly convex polygon")
+            raise ValueError("vertices_px must describe a strictly convex polygon")
         if turn[0] < 0:  # make it counter-clockwise
             V = V[::-1].copy()
             edges = np.roll(V, -1, axis=0) - V
@@ -104,7 +120,12 @@ class ConvexPolygon:
         object.__setattr__(self, "_offsets", np.einsum("ij,ij->i", normals, V))
 
     def inflated(self, margin_px: float) -> ConvexPolygon:
-        """The polygon with every face moved out by ``margin_px`` (corners stay sharp)."""
+        """The polygon with every face moved out by ``margin_px`` (corners stay sharp).
+
+        A negative margin moves the faces in; it is refused once a face would vanish or the
+        polygon turn inside out (every edge must keep its direction).
+        """
+        margin_px = _margin(margin_px)
         normals: FloatArray = self._normals  # type: ignore[attr-defined]
         offsets = self._offsets + margin_px  # type: ignore[attr-defined]
         n = len(normals)
@@ -112,7 +133,12 @@ class ConvexPolygon:
         for i in range(n):  # vertex i joins faces i-1 and i
             A = np.vstack((normals[i - 1], normals[i]))
             verts.append(np.linalg.solve(A, [offsets[i - 1], offsets[i]]))
-        return ConvexPolygon(np.array(verts))
+        V = np.array(verts)
+        old, new = (np.roll(P, -1, axis=0) - P for P in (self.vertices_px, V))
+        if np.any(np.einsum("ij,ij->i", old, new) <= 1e-9 * np.einsum("ij,ij->i", old, old)):
+            raise ValueError(f"margin_px {margin_px} shrinks the polygon past its faces: a "
+                             "face would vanish or the polygon turn inside out")
+        return ConvexPolygon(V)
 
     def clearance(self, uv_px: FloatArray) -> tuple[FloatArray, FloatArray]:
         normals: FloatArray = self._normals  # type: ignore[attr-defined]

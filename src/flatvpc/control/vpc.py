@@ -40,7 +40,7 @@ from flatvpc.control.problem import StepProblem
 from flatvpc.control.solver import SolveOutcome, SolveStatus, solve_slsqp, solve_sqp
 from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera
-from flatvpc.models.checks import check_real
+from flatvpc.models.checks import check_array, check_instance, check_real
 
 FloatArray = NDArray[np.float64]
 
@@ -54,8 +54,11 @@ class ModelLeftImageError(ValueError):
 def _posture(camera: Camera, x0_m_rad: ArrayLike) -> FloatArray:
     """``x0_m_rad`` as 3 finite numbers whose floor point projects in front of ``camera``."""
     try:
-        x0 = np.asarray(x0_m_rad, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
+        x0 = check_array("x0_m_rad", x0_m_rad, finite=False).reshape(-1)
+    except TypeError:
+        raise TypeError(f"x0_m_rad (the model posture) must be 3 finite numbers, "
+                        f"got {type(x0_m_rad).__name__} {x0_m_rad!r}") from None
+    except ValueError:
         raise ValueError(f"x0_m_rad (the model posture) must be 3 finite numbers, "
                          f"got {x0_m_rad!r}") from None
     if x0.shape != (3,) or not np.all(np.isfinite(x0)):
@@ -69,12 +72,16 @@ def _posture(camera: Camera, x0_m_rad: ArrayLike) -> FloatArray:
 
 
 def _pair_or_none(name: str, value: ArrayLike | None) -> FloatArray | None:
-    """``None`` or 2 numbers (any shape with 2 entries), else a ValueError naming ``name``."""
+    """``None`` or 2 numbers (any shape with 2 entries), else a ValueError (a TypeError for
+    what are not numbers: str, bool, objects) naming ``name``."""
     if value is None:
         return None
     try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
+        arr = check_array(name, value, finite=False)
+    except TypeError:
+        raise TypeError(f"{name} must be 2 numbers, got {type(value).__name__} "
+                        f"{value!r}") from None
+    except ValueError:
         raise ValueError(f"{name} must be 2 numbers, got {value!r}") from None
     if arr.size != 2 or arr.ndim > 2:
         raise ValueError(f"{name} must be 2 numbers, got shape {arr.shape}")
@@ -118,8 +125,8 @@ class VisualPredictiveController:
 
     def __init__(self, config: VPCConfig, camera: Camera, x0_m_rad: ArrayLike,
                  u_prev: ArrayLike = (0.0, 0.0)) -> None:
-        self.config = config
-        self.camera = camera
+        self.config: VPCConfig = check_instance("config", config, VPCConfig)
+        self.camera: Camera = check_instance("camera", camera, Camera)
         self._chol = StepProblem.factors(config)
         if config.model is PredictionModel.NONLINEAR:
             tanh = ((config.u_min, config.u_max)
@@ -142,7 +149,7 @@ class VisualPredictiveController:
         x0 = _posture(self.camera, x0_m_rad)
         u = _pair_or_none("u_prev", u_prev)
         if u is None:
-            raise ValueError("u_prev must be 2 numbers, got None")
+            raise TypeError("u_prev must be 2 numbers, got None")
         self._x = x0
         self._u_prev = self._clip_amplitude(u)
         self._d = np.zeros(2)
@@ -270,14 +277,17 @@ class VisualPredictiveController:
         when not detected), the reference's first Np rows, the applied command, the lead."""
         cfg = self.config
         try:
-            ref = np.asarray(reference_px, dtype=float)
-        except (TypeError, ValueError):
+            ref = check_array("reference_px", reference_px, finite=False)
+        except TypeError:
+            raise TypeError("reference_px must be numbers of shape (>= Np, 2), got "
+                            f"{type(reference_px).__name__}") from None
+        except ValueError:
             raise ValueError("reference_px must be numbers of shape (>= Np, 2)") from None
         if ref.ndim != 2 or ref.shape[1] != 2 or ref.shape[0] < cfg.Np:
-            raise ValueError(f"reference must have shape (>= Np={cfg.Np}, 2), got {ref.shape}")
+            raise ValueError(f"reference_px must have shape (>= Np={cfg.Np}, 2), got {ref.shape}")
         ref = ref[: cfg.Np]
         if not np.isfinite(ref).all():
-            raise ValueError("reference contains non-finite values")
+            raise ValueError("reference_px contains non-finite values")
         lead_s = check_real("lead_s", lead_s)
         if not 0.0 <= lead_s < cfg.Te_s:
             raise ValueError(f"lead_s must be in [0, Te_s), got {lead_s}")

@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from flatvpc.models import homography
-from flatvpc.models.checks import check_int, check_real
+from flatvpc.models.checks import check_array, check_instance, check_int, check_real
 
 FloatArray = NDArray[np.float64]
 
@@ -31,11 +31,10 @@ _ORTHONORMAL_TOL = 1e-6
 MIN_DEPTH_M = 1e-9
 
 
-def _finite(name: str, value: ArrayLike) -> FloatArray:
-    arr = np.asarray(value, dtype=float)
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
-    return arr
+def _finite(name: str, value: ArrayLike, shape: tuple[Any, ...] | None = None, *,
+            size: int | None = None) -> FloatArray:
+    """``check_array``: real numbers, finite, of the given shape (or number of entries)."""
+    return check_array(name, value, shape, size=size)
 
 
 @dataclass(frozen=True)
@@ -94,7 +93,8 @@ class Intrinsics:
                    check_int("width_px", width_px), check_int("height_px", height_px))
 
     def scaled(self, factor: float) -> Intrinsics:
-        """The same camera with alpha_u, alpha_v, u0, v0 all multiplied by ``factor``."""
+        """The same camera with alpha_u, alpha_v, u0, v0 all multiplied by ``factor`` (> 0)."""
+        factor = check_real("factor", factor, 0.0, strict_min=True)
         return replace(
             self,
             alpha_u_px=self.alpha_u_px * factor,
@@ -142,10 +142,9 @@ class Camera:
     H_inv: FloatArray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        R = _finite("R_plane_to_cam", self.R_plane_to_cam).copy()
-        T = _finite("T_plane_to_cam_m", self.T_plane_to_cam_m).reshape(-1).copy()
-        if T.shape != (3,):
-            raise ValueError(f"T_plane_to_cam_m must have 3 entries, got {T.size}")
+        check_instance("intrinsics", self.intrinsics, Intrinsics)
+        R = _finite("R_plane_to_cam", self.R_plane_to_cam, (3, 3))
+        T = _finite("T_plane_to_cam_m", self.T_plane_to_cam_m, size=3)
         _check_rotation(R)
         height = float(-(R[:, 2] @ T))
         if height <= MIN_DEPTH_M:
@@ -170,8 +169,7 @@ class Camera:
     def from_pose(cls, intrinsics: Intrinsics, R_plane_to_cam: ArrayLike,
                   T_plane_to_cam_m: ArrayLike) -> Camera:
         """From the rotation and translation of eq. (3)."""
-        return cls(intrinsics, np.asarray(R_plane_to_cam, float),
-                   np.asarray(T_plane_to_cam_m, float))
+        return cls(intrinsics, R_plane_to_cam, T_plane_to_cam_m)
 
     @classmethod
     def from_look_at(cls, intrinsics: Intrinsics, position_m: ArrayLike,
@@ -185,13 +183,13 @@ class Camera:
         seen by the camera (the horizon is horizontal in the image); for a camera looking
         straight down, the image's ``u`` axis is the floor's ``x`` axis.
         """
-        C = _finite("position_m", position_m).reshape(-1)
-        target = _finite("look_at_m", look_at_m).reshape(-1)
-        if C.shape != (3,) or target.shape != (2,):
-            raise ValueError("position_m needs (x, y, z) and look_at_m needs (x, y)")
+        check_instance("intrinsics", intrinsics, Intrinsics)
+        C = _finite("position_m", position_m, size=3)
+        target = _finite("look_at_m", look_at_m, size=2)
+        roll_rad = check_real("roll_rad", roll_rad)
         if C[2] <= MIN_DEPTH_M:
-            raise ValueError(f"camera is below or in the floor plane (z = {C[2]:.6g} m)")
-        _finite("roll_rad", roll_rad)
+            raise ValueError(f"camera is below or in the floor plane (z = {C[2]:.6g} m): "
+                             "position_m must have z > 0")
         z_c = np.array([target[0], target[1], 0.0]) - C
         z_c /= np.linalg.norm(z_c)
         x_c = np.cross(z_c, [0.0, 0.0, 1.0])
@@ -209,12 +207,9 @@ class Camera:
                     width_px: int, height_px: int) -> Camera:
         """From an OpenCV/ROS calibration: camera matrix ``K`` and the floor's pose as
         ``cv2.solvePnP`` returns it (Rodrigues ``rvec``, ``tvec`` in metres)."""
-        rvec = _finite("rvec", rvec).reshape(-1)
-        if rvec.shape != (3,):
-            raise ValueError(f"rvec must have 3 entries, got {rvec.size}")
-        R = Rotation.from_rotvec(rvec).as_matrix()
-        return cls(Intrinsics.from_matrix(K, width_px, height_px), R,
-                   _finite("tvec", tvec).reshape(-1))
+        intrinsics = Intrinsics.from_matrix(K, width_px, height_px)
+        R = Rotation.from_rotvec(_finite("rvec", rvec, size=3)).as_matrix()
+        return cls(intrinsics, R, _finite("tvec", tvec, size=3))
 
     # ---------------------------------------------------------------- geometry
     @property
@@ -235,11 +230,13 @@ class Camera:
 
     def with_intrinsics(self, intrinsics: Intrinsics) -> Camera:
         """The same pose with other intrinsics (e.g. a miscalibrated model)."""
+        check_instance("intrinsics", intrinsics, Intrinsics)
         return Camera(intrinsics, self.R_plane_to_cam, self.T_plane_to_cam_m)
 
     def depth_m(self, xy_m: ArrayLike) -> FloatArray:
         """Depth ``z_c`` (eq. 11) of floor points (..., 2) in the camera frame."""
-        return homography.homogeneous_image(self.H, xy_m)[..., 2]
+        xy = check_array("xy_m", xy_m, (..., 2), finite=False)
+        return homography.homogeneous_image(self.H, xy)[..., 2]
 
     # ---------------------------------------------------------------- projection
     def _check_front(self, xy_m: FloatArray, depth: FloatArray) -> None:
@@ -254,9 +251,9 @@ class Camera:
                  derivative: Callable[..., tuple[FloatArray, ...]]) -> Any:
         """``derivative(M, points)`` of the floor-to-image homography (``forward``) or of its
         inverse, with the points' checks; the scale is dropped from the result."""
-        name, M, checker = (("floor points", self.H, self._check_front) if forward
-                            else ("pixels", self.H_inv, self._check_floor_pixels))
-        pts = _finite(name, points) if check else np.asarray(points, dtype=float)
+        name, M, checker = (("xy_m (floor points)", self.H, self._check_front) if forward
+                            else ("uv_px (pixels)", self.H_inv, self._check_floor_pixels))
+        pts = _finite(name, points, (..., 2)) if check else np.asarray(points, dtype=float)
         out = derivative(M, pts)
         if check:
             checker(pts, out[1])
@@ -306,8 +303,8 @@ class Camera:
 
     def check_workspace(self, xy_min_m: ArrayLike, xy_max_m: ArrayLike) -> None:
         """Raise ``ValueError`` unless the whole floor rectangle is in front of the camera."""
-        lo = _finite("xy_min_m", xy_min_m).reshape(2)
-        hi = _finite("xy_max_m", xy_max_m).reshape(2)
+        lo = _finite("xy_min_m", xy_min_m, size=2)
+        hi = _finite("xy_max_m", xy_max_m, size=2)
         if np.any(hi <= lo):
             raise ValueError(f"empty workspace: min {lo.tolist()} max {hi.tolist()}")
         corners = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
@@ -320,7 +317,7 @@ class Camera:
 
     def sees(self, xy_m: ArrayLike) -> NDArray[np.bool_]:
         """Mask (...) of floor points in front of the camera and inside the image."""
-        xy = np.asarray(xy_m, dtype=float)
+        xy = check_array("xy_m", xy_m, (..., 2), finite=False)
         uv, depth = homography.apply(self.H, xy)
         w, h = self.intrinsics.width_px, self.intrinsics.height_px
         with np.errstate(invalid="ignore"):

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flatvpc.models.camera import Camera
+from flatvpc.models.checks import check_array, check_instance, check_real
 
 FloatArray = NDArray[np.float64]
 
@@ -51,7 +52,7 @@ class FlatTrajectoryPoint:
 
 
 def _sign(direction: Direction | ArrayLike) -> FloatArray:
-    s = np.asarray(direction, dtype=float)
+    s = check_array("direction", direction, finite=False)
     if not np.all(np.abs(np.abs(s) - 1.0) == 0.0):
         raise ValueError(f"direction must be +1 (forward) or -1 (backward), got {s.tolist()}")
     return s
@@ -60,6 +61,15 @@ def _sign(direction: Direction | ArrayLike) -> FloatArray:
 def _quad(Hq: FloatArray, a: FloatArray) -> FloatArray:
     """``Hq[i, j, k] a_j a_k`` over leading dimensions."""
     return np.einsum("...ijk,...j,...k->...i", Hq, a, a)
+
+
+def _xy(name: str, value: ArrayLike) -> FloatArray:
+    """Image or floor vectors (..., 2), finite (errors name ``name``)."""
+    return check_array(name, value, (..., 2))
+
+
+def _v_eps(v_eps_mps: float) -> float:
+    return check_real("v_eps_mps", v_eps_mps, 0.0)
 
 
 def _raise_if_singular(speed_mps: FloatArray, v_eps_mps: float) -> None:
@@ -81,15 +91,13 @@ def floor_motion(camera: Camera, z_px: ArrayLike, dz_pxps: ArrayLike,
 
     Returns ``(p_m, dp_mps, ddp_mps2)``, each (..., 2); ``ddp`` is zeros if ``ddz`` is None.
     """
-    p, Jg, Hg = camera.back_project_derivatives(z_px)
-    dz = np.asarray(dz_pxps, dtype=float)
-    if not np.all(np.isfinite(dz)) or (ddz_pxps2 is not None
-                                       and not np.all(np.isfinite(ddz_pxps2))):
-        raise ValueError("flat output derivatives must be finite")
+    check_instance("camera", camera, Camera)
+    z, dz = _xy("z_px", z_px), _xy("dz_pxps", dz_pxps)
+    ddz = None if ddz_pxps2 is None else _xy("ddz_pxps2", ddz_pxps2)
+    p, Jg, Hg = camera.back_project_derivatives(z)
     dp = np.einsum("...ij,...j->...i", Jg, dz)
-    if ddz_pxps2 is None:
+    if ddz is None:
         return p, dp, np.zeros_like(dp)
-    ddz = np.asarray(ddz_pxps2, dtype=float)
     ddp = np.einsum("...ij,...j->...i", Jg, ddz) + _quad(Hg, dz)
     return p, dp, ddp
 
@@ -101,7 +109,7 @@ def state_from_flat(camera: Camera, z_px: ArrayLike, dz_pxps: ArrayLike,
 
     Raises ``FlatSingularityError`` where the floor speed is below ``v_eps_mps``.
     """
-    s = _sign(direction)
+    s, v_eps_mps = _sign(direction), _v_eps(v_eps_mps)
     p, dp, _ = floor_motion(camera, z_px, dz_pxps)
     _raise_if_singular(np.hypot(dp[..., 0], dp[..., 1]), v_eps_mps)
     return _posture(p, dp, s)
@@ -116,7 +124,9 @@ def inputs_from_flat(camera: Camera, z_px: ArrayLike, dz_pxps: ArrayLike, ddz_px
                      direction: Direction | ArrayLike = Direction.FORWARD,
                      v_eps_mps: float = DEFAULT_V_EPS_MPS) -> FlatTrajectoryPoint:
     """Eq. (13), (15), (16), (17): state, (v, w) and dv/dt from the flat output up to z''."""
-    s = _sign(direction)
+    s, v_eps_mps = _sign(direction), _v_eps(v_eps_mps)
+    if ddz_pxps2 is None:
+        raise TypeError("ddz_pxps2 must be an array of real numbers, got NoneType None")
     p, dp, ddp = floor_motion(camera, z_px, dz_pxps, ddz_pxps2)
     speed2 = dp[..., 0] ** 2 + dp[..., 1] ** 2
     speed = np.sqrt(speed2)
@@ -138,8 +148,10 @@ def _floor_derivatives(x: FloatArray, v: FloatArray, w: FloatArray,
 def flat_from_state(camera: Camera, x_m_rad: ArrayLike, v_mps: ArrayLike, w_radps: ArrayLike,
                     dv_mps2: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
     """The converse map: ``(z, z', z'')`` (each (..., 2)) from the posture, (v, w) and v'."""
-    x = np.asarray(x_m_rad, dtype=float)
-    v, w, dv = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (v_mps, w_radps, dv_mps2)))
+    check_instance("camera", camera, Camera)
+    x = check_array("x_m_rad", x_m_rad, (..., 3))
+    v, w, dv = np.broadcast_arrays(*(check_array(n, a) for n, a in (
+        ("v_mps", v_mps), ("w_radps", w_radps), ("dv_mps2", dv_mps2))))
     dp, ddp = _floor_derivatives(x, v, w, dv)
     z, Jh, Hh = camera.project_derivatives(x[..., :2])
     dz = np.einsum("...ij,...j->...i", Jh, dp)
@@ -154,8 +166,14 @@ def image_acceleration_affine(camera: Camera, x_m_rad: ArrayLike,
     Returns ``M`` (..., 2, 2) and ``c`` (..., 2) (px/s^2 per unit input, px/s^2).
     ``det M = v det J_H``: singular at v = 0.
     """
-    x = np.asarray(x_m_rad, dtype=float)
-    v = np.asarray(v_mps, dtype=float)
+    check_instance("camera", camera, Camera)
+    return _image_acceleration_affine(camera, check_array("x_m_rad", x_m_rad, (..., 3)),
+                                      check_array("v_mps", v_mps))
+
+
+def _image_acceleration_affine(camera: Camera, x: FloatArray,
+                               v: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``image_acceleration_affine`` of checked arguments."""
     c, s = np.cos(x[..., 2]), np.sin(x[..., 2])
     _, Jh, Hh = camera.project_derivatives(x[..., :2])
     dp = np.stack((v * c, v * s), axis=-1)
@@ -170,10 +188,13 @@ def linearising_feedback(camera: Camera, x_m_rad: ArrayLike, v_mps: ArrayLike,
 
     Raises ``FlatSingularityError`` where ``|v| <= v_eps_mps`` (M is singular there).
     """
-    v = np.asarray(v_mps, dtype=float)
-    _raise_if_singular(np.abs(v), v_eps_mps)
-    M, c = image_acceleration_affine(camera, x_m_rad, v)
-    sol = np.linalg.solve(M, (np.asarray(V_pxps2, dtype=float) - c)[..., None])[..., 0]
+    check_instance("camera", camera, Camera)
+    x = check_array("x_m_rad", x_m_rad, (..., 3))
+    v = check_array("v_mps", v_mps)
+    V = _xy("V_pxps2", V_pxps2)
+    _raise_if_singular(np.abs(v), _v_eps(v_eps_mps))
+    M, c = _image_acceleration_affine(camera, x, v)
+    sol = np.linalg.solve(M, (V - c)[..., None])[..., 0]
     return sol[..., 0], sol[..., 1]
 
 
@@ -188,8 +209,7 @@ def brunovsky_continuous() -> tuple[FloatArray, FloatArray]:
 
 def brunovsky_discrete(Te_s: float) -> tuple[FloatArray, FloatArray]:
     """Exact zero-order-hold discretisation of eq. (19): ``Z_{k+1} = Ad Z_k + Bd V_k``."""
-    if not (np.isfinite(Te_s) and Te_s > 0):
-        raise ValueError(f"sample time Te_s must be > 0 s, got {Te_s}")
+    Te_s = check_real("Te_s", Te_s, 0.0, strict_min=True)
     Ad = np.eye(4)
     Ad[0, 1] = Ad[2, 3] = Te_s
     Bd = np.zeros((4, 2))
@@ -200,16 +220,15 @@ def brunovsky_discrete(Te_s: float) -> tuple[FloatArray, FloatArray]:
 
 def flat_state(z_px: ArrayLike, dz_pxps: ArrayLike) -> FloatArray:
     """Brunovsky state ``Z = (u_p, u_p', v_p, v_p')`` (..., 4) from ``z`` and ``z'``."""
-    z = np.asarray(z_px, dtype=float)
-    dz = np.asarray(dz_pxps, dtype=float)
+    z, dz = _xy("z_px", z_px), _xy("dz_pxps", dz_pxps)
     return np.stack((z[..., 0], dz[..., 0], z[..., 1], dz[..., 1]), axis=-1)
 
 
 def brunovsky_rollout(Z0: ArrayLike, V: ArrayLike, Te_s: float) -> FloatArray:
     """Brunovsky states at samples 1..N (..., N, 4) for held inputs ``V`` (..., N, 2)."""
     Ad, Bd = brunovsky_discrete(Te_s)
-    Z = np.asarray(Z0, dtype=float)
-    V = np.asarray(V, dtype=float)
+    Z = check_array("Z0", Z0, (..., 4))
+    V = check_array("V", V, (..., None, 2))
     out = np.empty((*np.broadcast_shapes(Z.shape[:-1], V.shape[:-2]), V.shape[-2], 4))
     for j in range(V.shape[-2]):
         Z = Z @ Ad.T + V[..., j, :] @ Bd.T

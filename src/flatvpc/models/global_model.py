@@ -11,6 +11,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera
+from flatvpc.models.checks import check_array, check_instance, check_real
 
 FloatArray = NDArray[np.float64]
 
@@ -32,7 +33,11 @@ class Rollout:
 
 def output(camera: Camera, x: ArrayLike, check: bool = True) -> FloatArray:
     """Eq. (4): image point ``h(g(x))`` (..., 2) of the axle middle at posture ``x`` (..., 3)."""
-    return camera.project(np.asarray(x, dtype=float)[..., :2], check=check)
+    check_instance("camera", camera, Camera)
+    x = check_array("x", x, finite=check)
+    if x.ndim < 1 or x.shape[-1] != 3:
+        raise ValueError(f"x (the state) must have shape (..., 3), got shape {x.shape}")
+    return camera.project(x[..., :2], check=check)
 
 
 def step(camera: Camera, x: ArrayLike, u: ArrayLike, Te_s: float) -> tuple[FloatArray, FloatArray]:
@@ -41,13 +46,17 @@ def step(camera: Camera, x: ArrayLike, u: ArrayLike, Te_s: float) -> tuple[Float
     return x_next, output(camera, x_next)
 
 
-def _check_commands(x0: FloatArray, U: FloatArray, Te_s: float) -> None:
-    if not (np.isfinite(Te_s) and Te_s > 0):
-        raise ValueError(f"sample time Te_s must be > 0 s, got {Te_s}")
-    if x0.shape[-1] != 3:
-        raise ValueError(f"state must have 3 entries (x, y, theta), got shape {x0.shape}")
+def _checked(camera: Camera, x0: ArrayLike, U: ArrayLike, Te_s: float
+             ) -> tuple[FloatArray, FloatArray, float]:
+    """``rollout``'s arguments checked; every error names the parameter."""
+    check_instance("camera", camera, Camera)
+    Te_s = check_real("Te_s", Te_s, 0.0, strict_min=True)
+    x0, U = check_array("x0", x0), check_array("U", U)
+    if x0.ndim < 1 or x0.shape[-1] != 3:
+        raise ValueError(f"x0: the state must have 3 entries (x, y, theta), got shape {x0.shape}")
     if U.ndim < 2 or U.shape[-1] != 2:
-        raise ValueError(f"commands must have shape (..., Np, 2), got {U.shape}")
+        raise ValueError(f"U: the commands must have shape (..., Np, 2), got {U.shape}")
+    return x0, U, Te_s
 
 
 def rollout(camera: Camera, x0: ArrayLike, U: ArrayLike, Te_s: float,
@@ -65,9 +74,7 @@ def rollout(camera: Camera, x0: ArrayLike, U: ArrayLike, Te_s: float,
 
     and ``d uv_px[j] / dU = J_h(p_{j+1}) dp_{j+1}/dU``.
     """
-    x0 = np.asarray(x0, dtype=float)
-    U = np.asarray(U, dtype=float)
-    _check_commands(x0, U, Te_s)
+    x0, U, Te_s = _checked(camera, x0, U, Te_s)
     Np = U.shape[-2]
     v, w = U[..., 0], U[..., 1]
     half = 0.5 * Te_s * w
@@ -110,8 +117,8 @@ class GlobalModel:
     Te_s: float
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.Te_s) and self.Te_s > 0):
-            raise ValueError(f"sample time Te_s must be > 0 s, got {self.Te_s}")
+        check_instance("camera", self.camera, Camera)
+        object.__setattr__(self, "Te_s", check_real("Te_s", self.Te_s, 0.0, strict_min=True))
 
     def output(self, x: ArrayLike) -> FloatArray:
         return output(self.camera, x)

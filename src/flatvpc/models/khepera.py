@@ -8,6 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from flatvpc.models.checks import check_array, check_instance, check_real
+
 FloatArray = NDArray[np.float64]
 
 
@@ -27,12 +29,14 @@ class KheperaActuator:
 
     def __post_init__(self) -> None:
         for name in ("wheel_base_m", "pulse_mps", "wheel_max_mps"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+            object.__setattr__(self, name, check_real(name, getattr(self, name), 0.0,
+                                                      strict_min=True))
+        check_instance("quantise", self.quantise, bool | np.bool_)
+        object.__setattr__(self, "quantise", bool(self.quantise))
 
     def wheel_speeds(self, u: ArrayLike) -> FloatArray:
         """(left, right) wheel speeds in m/s for ``u = (v, w)``, saturated and quantised."""
-        v, w = (float(a) for a in np.asarray(u, dtype=float).reshape(2))
+        v, w = (float(a) for a in check_array("u", u, size=2))
         half = 0.5 * self.wheel_base_m * w
         wheels = np.array([v - half, v + half])
         peak = float(np.abs(wheels).max())

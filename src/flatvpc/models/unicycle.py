@@ -11,6 +11,8 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from flatvpc.models.checks import check_array, check_int, check_real
+
 FloatArray = NDArray[np.float64]
 
 #: Below this |a| the series of sin(a)/a and its derivative are used (error < 1e-20).
@@ -23,7 +25,7 @@ def sinc(a: ArrayLike) -> FloatArray:
     The quotient has no cancellation, so it is accurate to machine precision for any
     nonzero ``a``, however small; only ``a == 0`` needs its limit.
     """
-    a = np.asarray(a, dtype=float)
+    a = check_array("a", a, finite=False)
     zero = a == 0.0
     safe = np.where(zero, 1.0, a)
     return np.where(zero, 1.0, np.sin(safe) / safe)
@@ -31,7 +33,7 @@ def sinc(a: ArrayLike) -> FloatArray:
 
 def dsinc(a: ArrayLike) -> FloatArray:
     """d/da of sin(a)/a = (a cos a - sin a)/a^2, with its series near a = 0."""
-    a = np.asarray(a, dtype=float)
+    a = check_array("a", a, finite=False)
     small = np.abs(a) < _SINC_SERIES_BELOW
     a2 = a * a
     safe = np.where(small, 1.0, a)
@@ -46,7 +48,7 @@ def dsinc_over_sinc(a: ArrayLike) -> FloatArray:
     series of the cotangent to ``a^13`` (relative error < 2e-10, no cancellation);
     beyond, the closed form.
     """
-    a = np.asarray(a, dtype=float)
+    a = check_array("a", a, finite=False)
     a2 = a * a
     series = -a * (1.0 / 3.0 + a2 * (1.0 / 45.0 + a2 * (2.0 / 945.0 + a2 * (
         1.0 / 4725.0 + a2 * (2.0 / 93555.0 + a2 * (1382.0 / 638512875.0
@@ -58,10 +60,19 @@ def dsinc_over_sinc(a: ArrayLike) -> FloatArray:
     return np.where(small, series, 1.0 / np.tan(safe) - 1.0 / safe)
 
 
+def _state_and_input(x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """``x`` (..., 3) and ``u`` (..., 2) as finite float arrays (errors name them)."""
+    return check_array("x", x, (..., 3)), check_array("u", u, (..., 2))
+
+
 def dynamics(x: ArrayLike, u: ArrayLike) -> FloatArray:
     """Eq. (1)/(5): time derivative of the posture, ``(v cos th, v sin th, w)``, shape (..., 3)."""
-    x = np.asarray(x, dtype=float)
-    u = np.asarray(u, dtype=float)
+    x, u = _state_and_input(x, u)
+    return _dynamics(x, u)
+
+
+def _dynamics(x: FloatArray, u: FloatArray) -> FloatArray:
+    """``dynamics`` of checked arrays."""
     v, w = u[..., 0], u[..., 1]
     th = x[..., 2]
     return np.stack(np.broadcast_arrays(v * np.cos(th), v * np.sin(th), w), axis=-1)
@@ -73,8 +84,8 @@ def step_exact(x: ArrayLike, u: ArrayLike, Te_s: float) -> FloatArray:
     The robot follows a circular arc; its chord has length ``v Te sinc(w Te / 2)`` and
     direction ``theta + w Te / 2``, which stays exact as w -> 0 (straight line).
     """
-    x = np.asarray(x, dtype=float)
-    u = np.asarray(u, dtype=float)
+    x, u = _state_and_input(x, u)
+    Te_s = check_real("Te_s", Te_s)
     if x.shape == (3,) and u.shape == (2,):  # one posture: scalar maths is ~10x faster
         v_, w_ = float(u[0]), float(u[1])
         h = 0.5 * w_ * Te_s
@@ -99,8 +110,8 @@ def step_exact_jacobians(
     x: ArrayLike, u: ArrayLike, Te_s: float
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Exact step and its Jacobians: ``(x_next, dx_next/dx (...,3,3), dx_next/du (...,3,2))``."""
-    x = np.asarray(x, dtype=float)
-    u = np.asarray(u, dtype=float)
+    x, u = _state_and_input(x, u)
+    Te_s = check_real("Te_s", Te_s)
     v, w = np.broadcast_arrays(u[..., 0], u[..., 1])
     shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
     half = 0.5 * w * Te_s
@@ -131,20 +142,19 @@ def step_exact_jacobians(
 
 def step_rk4(x: ArrayLike, u: ArrayLike, Te_s: float, substeps: int = 1) -> FloatArray:
     """Classical Runge-Kutta 4 integration of eq. (1) over ``Te_s`` in ``substeps`` steps."""
-    if substeps < 1:
-        raise ValueError(f"substeps must be >= 1, got {substeps}")
-    x = np.asarray(x, dtype=float)
-    u = np.asarray(u, dtype=float)
+    substeps = check_int("substeps", substeps, 1)
+    x, u = _state_and_input(x, u)
+    Te_s = check_real("Te_s", Te_s)
     h = Te_s / substeps
     for _ in range(substeps):
-        k1 = dynamics(x, u)
-        k2 = dynamics(x + 0.5 * h * k1, u)
-        k3 = dynamics(x + 0.5 * h * k2, u)
-        k4 = dynamics(x + h * k3, u)
+        k1 = _dynamics(x, u)
+        k2 = _dynamics(x + 0.5 * h * k1, u)
+        k3 = _dynamics(x + 0.5 * h * k2, u)
+        k4 = _dynamics(x + h * k3, u)
         x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return x
 
 
 def wrap_angle(theta_rad: ArrayLike) -> FloatArray:
     """Angle wrapped to [-pi, pi)."""
-    return (np.asarray(theta_rad, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
+    return (check_array("theta_rad", theta_rad, finite=False) + np.pi) % (2.0 * np.pi) - np.pi

@@ -14,6 +14,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera
+from flatvpc.models.checks import check_array, check_instance, check_int, check_real
 from flatvpc.models.khepera import KheperaActuator
 
 FloatArray = NDArray[np.float64]
@@ -31,13 +32,15 @@ class MeasurementModel:
     dropout_prob: float = 0.0
 
     def __post_init__(self) -> None:
-        if not self.noise_px >= 0 or not self.outlier_px >= 0:
-            raise ValueError("noise_px and outlier_px must be >= 0")
+        for name in ("noise_px", "outlier_px"):
+            object.__setattr__(self, name, check_real(name, getattr(self, name), 0.0))
         for name in ("outlier_prob", "dropout_prob"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+            object.__setattr__(self, name, check_real(name, getattr(self, name), 0.0, 1.0))
 
-    def measure(self, uv_px: FloatArray, rng: np.random.Generator) -> FloatArray:
+    def measure(self, uv_px: ArrayLike, rng: np.random.Generator) -> FloatArray:
+        """The measurement of the true image point ``uv_px`` (2,), drawn from ``rng``."""
+        uv_px = check_array("uv_px", uv_px, (2,))
+        check_instance("rng", rng, np.random.Generator)
         # draw the same number of variates every sample so that runs stay aligned
         noise = rng.normal(0.0, 1.0, 2) * self.noise_px
         jump, angle, drop = rng.random(), rng.uniform(0.0, 2.0 * math.pi), rng.random()
@@ -55,15 +58,17 @@ class Process:
     def __init__(self, camera: Camera, x0_m_rad: ArrayLike, Te_s: float,
                  actuator: KheperaActuator | None = None,
                  measurement: MeasurementModel | None = None, delay_steps: int = 0) -> None:
-        if delay_steps not in (0, 1):
-            raise ValueError(f"delay_steps must be 0 or 1, got {delay_steps}")
-        self.camera = camera
-        self.x = np.asarray(x0_m_rad, dtype=float).reshape(3).copy()
-        camera.project(self.x[:2])
-        self.Te_s = Te_s
-        self.actuator = actuator
-        self.measurement = measurement or MeasurementModel()
-        self.delay_steps = delay_steps
+        self.camera: Camera = check_instance("camera", camera, Camera)
+        self.x = check_array("x0_m_rad", x0_m_rad, size=3)
+        try:
+            camera.project(self.x[:2])
+        except ValueError as exc:
+            raise ValueError(f"x0_m_rad: {exc}") from None
+        self.Te_s = check_real("Te_s", Te_s, 0.0, strict_min=True)
+        self.actuator = check_instance("actuator", actuator, KheperaActuator, allow_none=True)
+        self.measurement = check_instance("measurement", measurement, MeasurementModel,
+                                          allow_none=True) or MeasurementModel()
+        self.delay_steps = check_int("delay_steps", delay_steps, 0, 1)
         self._pending = np.zeros(2)  # command waiting one sample (delay)
 
     @property
@@ -72,11 +77,12 @@ class Process:
         return self.camera.project(self.x[:2])
 
     def measure(self, rng: np.random.Generator) -> FloatArray:
+        """The measured image point (noise, outliers, dropouts drawn from ``rng``)."""
         return self.measurement.measure(self.image_px, rng)
 
     def advance(self, u_sent: ArrayLike) -> FloatArray:
         """Apply the command sent at k over [k, k+1); returns what the robot executed."""
-        u = np.asarray(u_sent, dtype=float).reshape(2)
+        u = check_array("u_sent", u_sent, size=2)
         if self.delay_steps:
             u, self._pending = self._pending, u
         executed = self.actuator.executed(u) if self.actuator is not None else u
