@@ -278,3 +278,111 @@ def test_a_missing_extra_is_named_in_one_line(tmp_path):
                          text=True, timeout=120)
     one_line(res, 2, 'pip install "flatvpc[realtime]"')
     assert not (tmp_path / "rt").exists()
+
+
+# ------------------------------------------------------------------ found by the audit
+def test_overwrite_never_deletes_the_commands_own_inputs(tmp_path):
+    # before: `run o/my.toml --out o --overwrite` deleted o/my.toml and its reference CSV
+    out = tmp_path / "o"
+    assert flatvpc("run", short_exp1(tmp_path, 1.0), "--out", out, "--quiet",
+                   cwd=tmp_path).returncode == 0
+    mine = out / "my.toml"
+    mine.write_text((tmp_path / "short.toml").read_text())
+    one_line(flatvpc("run", mine, "--out", out, "--overwrite", "--quiet", cwd=tmp_path), 2,
+             "holds the input")
+    one_line(flatvpc("realtime", "--sim", mine, "--duration", "1", "--out", out, "--overwrite",
+                     cwd=tmp_path), 2, "holds the input")
+    assert mine.is_file()
+
+
+def test_a_folder_made_during_the_run_is_never_replaced(tmp_path, monkeypatch, capsys):
+    # before: the user's notes, put in the folder while the run was going, were deleted
+    import flatvpc.report.outputs as outputs
+
+    out = tmp_path / "o"
+    write_log = outputs.write_log
+
+    def user_meddles(log, path):
+        out.mkdir()
+        (out / "notes.txt").write_text("precious")
+        write_log(log, path)
+
+    monkeypatch.setattr(outputs, "write_log", user_meddles)
+    code = cli.main(["run", str(short_exp1(tmp_path, 1.0)), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "appeared during the run" in err and err.count("\n") == 1
+    assert (out / "notes.txt").read_text() == "precious" and len(list(out.iterdir())) == 1
+    kept = [p for p in tmp_path.iterdir() if p.name.startswith("o.new-")]
+    assert len(kept) == 1 and (kept[0] / "metrics.json").is_file()
+
+
+def test_an_interrupt_removes_the_parent_folders_it_made(tmp_path, monkeypatch):
+    import flatvpc.report.outputs as outputs
+
+    monkeypatch.setattr(outputs, "write_figures", lambda *a, **k: os.kill(os.getpid(), signal.SIGTERM))
+    deep = tmp_path / "p" / "q" / "o"
+    assert cli.main(["run", str(short_exp1(tmp_path, 1.0)), "--out", str(deep), "--quiet"]) == 143
+    assert [p.name for p in tmp_path.iterdir()] == ["short.toml"]
+
+
+def test_odd_output_places_are_one_line_errors(tmp_path):
+    (tmp_path / "loop").symlink_to(tmp_path / "loop")
+    one_line(flatvpc("run", "exp1", "--out", "loop", cwd=tmp_path), 2, "--out")
+    one_line(flatvpc("run", "exp1", "--out", "n" * 300, cwd=tmp_path), 2, "--out")
+    os.mkfifo(tmp_path / "fifo")
+    one_line(flatvpc("bench", "--steps", "10", "--json", "fifo", "--overwrite", cwd=tmp_path), 2,
+             "not a regular file")
+
+
+def test_calibrate_plane_never_writes_over_its_inputs(tmp_path):
+    import cv2
+    import numpy as np
+
+    from flatvpc.realtime.calibration import write_intrinsics_opencv
+    from tests.realtime.test_rig import Camera, Intrinsics, render_marker_on_floor
+
+    truth = Camera.from_look_at(Intrinsics(2500, 2500, 640, 480, 1280, 960), [0.25, -0.45, 0.8],
+                                [0.03, 0.01], 0.15)
+    cv2.imwrite(str(tmp_path / "floor.png"), render_marker_on_floor(truth, 0.2))
+    write_intrinsics_opencv(tmp_path / "cam.yaml", truth.intrinsics.K, np.zeros(5), 1280, 960)
+    before = (tmp_path / "cam.yaml").read_bytes()
+    res = flatvpc("calibrate-plane", "floor.png", "--intrinsics", "cam.yaml", "--marker-size", "0.2",
+                  "--out", "cam.yaml", "--overwrite", cwd=tmp_path)
+    one_line(res, 2, "is the input")
+    assert (tmp_path / "cam.yaml").read_bytes() == before
+
+
+def test_a_closed_stdout_ends_quietly(tmp_path):
+    # before: "flatvpc: error: [Errno 32] Broken pipe"
+    proc = subprocess.Popen([*PY, "scenario", "show", "exp1"], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader went away, like `| head -c 5`
+    err = proc.stderr.read().decode()
+    proc.wait(timeout=60)
+    assert "Traceback" not in err and "error" not in err
+    assert proc.returncode in (0, 141)
+
+
+@pytest.mark.parametrize("delay_s", [0.05, 0.2, 0.5])
+def test_a_signal_right_after_the_start_is_one_line(tmp_path, delay_s):
+    # before: a traceback (Interrupted escaped the argument parsing and the imports)
+    proc = subprocess.Popen([*PY, "run", "exp1", "--out", "o", "--quiet"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(delay_s)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err and err.count("\n") == 1
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_realtime_sim_options_and_windows_are_checked(tmp_path):
+    one_line(flatvpc("realtime", "--sim", "exp1", "--duration", "1", "--speedup", "0.5",
+                     "--drop-link", "0", "1e308", "--out", "o", cwd=tmp_path), 2, "--drop-link")
+    one_line(flatvpc("realtime", "--camera", "0", "--robot", "/dev/null", "--intrinsics", "x",
+                     "--plane", "y", "--trajectory", "z", "--hide-marker", "1", "1", "--out", "o",
+                     cwd=tmp_path), 2, "--hide-marker", "--sim")
+    # --duration decides the number of periods, not the scenario's own duration
+    res = flatvpc("realtime", "--sim", "exp1", "--duration", "1", "--speedup", "5",
+                  "--max-steps", "20", "--out", "o", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert list(tmp_path.iterdir()) == [tmp_path / "o"]

@@ -12,18 +12,19 @@ Every ending is one line and an exit code, never a traceback:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
+import signal
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from flatvpc import __version__
-from flatvpc.cli_common import UserError
-from flatvpc.realtime.signals import SignalGuard, interruption
+from flatvpc.cli_common import UserError, scenario_inputs
+from flatvpc.realtime.signals import TERMINATING, SignalGuard, interruption
 
 if TYPE_CHECKING:
     from flatvpc.control.config import PredictionModel
@@ -36,6 +37,8 @@ MESSAGE_CHARS = 400
 
 def _print_model_demo() -> None:
     """The image of a robot path under a tilted, rolled camera, and a flatness check."""
+    import numpy as np
+
     from flatvpc.models import flatness
     from flatvpc.models.camera import Camera, Intrinsics
     from flatvpc.models.global_model import rollout
@@ -102,9 +105,10 @@ def _run(args: argparse.Namespace, guard: SignalGuard) -> int:
 
     _check_seed(args.seed)
     scenario = load(args.scenario, max_steps=args.max_steps)
+    inputs = scenario_inputs(args.scenario, scenario)
     out = check_out(args.out if args.out is not None else Path("flatvpc-runs") / scenario.spec.name,
-                    args.overwrite)
-    with atomic_dir(out, args.overwrite, guard) as tmp:
+                    args.overwrite, inputs=inputs)
+    with atomic_dir(out, args.overwrite, guard, inputs) as tmp:
         sc, log = run_scenario(scenario, _controller(args.controller), args.seed,
                                progress=not args.quiet)
         m = report(sc, log, tmp, pdf=args.pdf)
@@ -186,16 +190,23 @@ def _bench(args: argparse.Namespace, guard: SignalGuard) -> int:
 
 def _calibrate_plane(args: argparse.Namespace, guard: SignalGuard) -> int:
     import cv2
+    import numpy as np
 
     from flatvpc.realtime.calibration import calibrate_plane, read_intrinsics, write_plane
     from flatvpc.report.atomic import atomic_file, check_out_file
 
-    out = check_out_file(args.out, args.overwrite, "--out")
+    out = check_out_file(args.out, args.overwrite, "--out",
+                         inputs=(Path(args.image), Path(args.intrinsics)))
+    if not Path(args.image).is_file():  # also keeps cv2 from blocking on a FIFO
+        raise UserError(f"{args.image}: not a readable image file")
     image = cv2.imread(args.image)
     if image is None:
-        raise UserError(f"cannot read the image {args.image}")
+        raise UserError(f"{args.image}: cannot be read as an image")
     K, dist, _, _ = read_intrinsics(args.intrinsics)
-    calib = calibrate_plane(image, K, dist, args.marker_size, marker_id=args.marker_id)
+    try:
+        calib = calibrate_plane(image, K, dist, args.marker_size, marker_id=args.marker_id)
+    except ValueError as exc:
+        raise UserError(f"{args.image}: {exc}") from None
     with atomic_file(out) as tmp:
         write_plane(tmp, calib)
     R = cv2.Rodrigues(np.asarray(calib.rvec, float))[0]
@@ -328,6 +339,10 @@ def _one_line(exc: BaseException) -> str:
 
 def _failure(exc: BaseException) -> int:
     """One line and the exit code for whatever ended a command early."""
+    if isinstance(exc, BrokenPipeError):  # the reader of stdout went away (`| head`): quietly
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     it = interruption(exc)
     if it is not None:
         print(f"flatvpc: interrupted by {it.name}: stopped before the outputs were complete, "
@@ -351,15 +366,15 @@ def _failure(exc: BaseException) -> int:
     raise exc  # SystemExit and the like keep their meaning
 
 
-def _dispatch(args: argparse.Namespace, guard: SignalGuard) -> int:
-    try:
-        code = int(args.func(args, guard))
-    except BaseException as exc:
-        guard.hold()  # a second signal must not break the clean-up
-        guard.record(exc)
-        if os.environ.get("FLATVPC_DEBUG") and interruption(exc) is None:
-            raise
-        return _failure(exc)
+def _dispatch(argv: Sequence[str] | None, guard: SignalGuard) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not hasattr(args, "func"):
+        parser.print_help()
+        return 0
+    if getattr(args, "max_steps", 1) < 1:
+        raise UserError(f"--max-steps must be >= 1, got {args.max_steps}")
+    code = int(args.func(args, guard))
     first = guard.first
     if first is not None and code == 0:  # a signal during the shutdown
         print(f"flatvpc: interrupted by {first.name} after the outputs were complete",
@@ -372,20 +387,34 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code (2 for a user error)."""
     # OpenCV prints its own [ WARN ] lines (a camera that cannot be opened) before our error
     os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
-    with SignalGuard() as guard:
+    with SignalGuard() as guard, warnings.catch_warnings():
+        # numpy's overflow notes are noise on a terminal: bad values are refused by the
+        # checks, and non-finite results are reported as such
+        warnings.simplefilter("ignore", RuntimeWarning)
         try:
-            parser = build_parser()
-            args = parser.parse_args(argv)
-        except Exception as exc:  # never a traceback, even here
+            return _dispatch(argv, guard)
+        except SystemExit:
+            raise
+        except BaseException as exc:
+            guard.hold()  # a second signal must not break the clean-up
+            guard.record(exc)
+            if os.environ.get("FLATVPC_DEBUG") and interruption(exc) is None:
+                raise
             return _failure(exc)
-        if not hasattr(args, "func"):
-            parser.print_help()
-            return 0
-        if getattr(args, "max_steps", 1) < 1:
-            print(f"flatvpc: error: --max-steps must be >= 1, got {args.max_steps}", file=sys.stderr)
-            return 2
-        return _dispatch(args, guard)
+
+
+def entry() -> None:
+    """The console script: ``main``, then the terminating signals ignored while the
+    interpreter exits, so that a late second Ctrl-C cannot turn a clean ending into a
+    traceback or another exit code."""
+    code = main()
+    for sig in TERMINATING:
+        with contextlib.suppress(ValueError, OSError):
+            signal.signal(sig, signal.SIG_IGN)
+    with contextlib.suppress(BrokenPipeError, ValueError):
+        sys.stdout.flush()
+    sys.exit(code)
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

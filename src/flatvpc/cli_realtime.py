@@ -15,13 +15,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from flatvpc.cli_common import UserError
-from flatvpc.realtime.signals import SignalGuard
+from flatvpc.cli_common import UserError, scenario_inputs
+from flatvpc.realtime.signals import Interrupted, SignalGuard
 
 #: Periods waited for the first detection on a bench before giving up.
 FIRST_MARKER_FRAMES = 50
+#: The longest fault window (s) of --hide-marker and --drop-link.
+MAX_WINDOW_S = 1e6
 
 
 def _positive(name: str, value: float | None, minimum: float = 0.0, strict: bool = True) -> None:
@@ -51,15 +51,18 @@ def check_options(args: argparse.Namespace) -> None:
         raise UserError(f"--baudrate must be > 0, got {args.baudrate}")
     for name in ("hide_marker", "drop_link"):
         window = getattr(args, name)
-        if window is not None and not (math.isfinite(window[0]) and math.isfinite(window[1])
-                                       and window[0] >= 0 and window[1] > 0):
-            raise UserError(f"--{name.replace('_', '-')} needs START_S >= 0 and DURATION_S > 0, "
-                            f"got {window[0]:g} {window[1]:g}")
+        option = f"--{name.replace('_', '-')}"
+        if window is not None and not args.sim:
+            raise UserError(f"{option} is a software-in-the-loop fault: use it with --sim")
+        if window is not None and not (0 <= window[0] <= MAX_WINDOW_S and 0 < window[1] <= MAX_WINDOW_S):
+            raise UserError(f"{option} needs 0 <= START_S <= {MAX_WINDOW_S:g} and "
+                            f"0 < DURATION_S <= {MAX_WINDOW_S:g}, got {window[0]:g} {window[1]:g}")
 
 
 def check_periods(duration_s: float, Te_s: float, max_steps: int) -> None:
-    n = round(duration_s / Te_s)
-    if n > max_steps:
+    ratio = duration_s / Te_s
+    if not ratio < max_steps + 0.5:
+        n = f"{ratio:.0f}" if math.isfinite(ratio) else "infinitely many"
         raise UserError(f"--duration: {n} periods of {Te_s:g} s exceed the limit of {max_steps} "
                         "(raise it with --max-steps)")
 
@@ -78,7 +81,9 @@ class RunInfo:
 def _sil(args: argparse.Namespace) -> tuple[Any, RunInfo, float]:
     from flatvpc.sim.scenario import load
 
-    scenario = load(args.sim, max_steps=args.max_steps)
+    # the scenario's own duration does not matter when --duration is given: the number of
+    # periods is checked below on the duration that will run
+    scenario = load(args.sim, max_steps=sys.maxsize)
     Te_s = args.te or scenario.config.Te_s
     duration = args.duration if args.duration is not None else scenario.spec.duration_s
     info = RunInfo(scenario.spec.name, scenario.config.model.value, Te_s, args.speedup,
@@ -169,7 +174,7 @@ def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, durat
         # the internal model starts where the marker is first seen, with the given heading
         xy = files.camera.back_project(first)
         controller = VisualPredictiveController(config, files.camera,
-                                                [xy[0], xy[1], np.deg2rad(args.theta0_deg)])
+                                                [xy[0], xy[1], math.radians(args.theta0_deg)])
         return RealtimeLoop(controller, source, detector, driver, files.reference, loop_config,
                             log).run(guard)
     finally:
@@ -197,6 +202,17 @@ def summary(m: dict[str, Any]) -> str:
             f"safe stops {m['safe_stops']}, {stop}{track}")
 
 
+def interrupted_before_connecting(log: Path, exc: Interrupted) -> Any:
+    """The result of a signal that came before the robot's port was open: no command was
+    sent, so there is no stop to send; the log is empty and the metrics say so."""
+    from flatvpc.realtime.loop import LOG_COLUMNS, Ending, LoopResult
+
+    log.write_text(",".join(LOG_COLUMNS) + "\n")
+    return LoopResult(Ending.INTERRUPTED, f"interrupted by {exc.name} during the start-up, "
+                      "before the robot was connected (no command was sent)", log,
+                      signal_name=exc.name, signal_code=exc.exit_code)
+
+
 def _late_signal(result: Any, guard: SignalGuard) -> None:
     """A signal that came during the shutdown, after the last period: the exit code says so."""
     from flatvpc.realtime.loop import Ending
@@ -209,20 +225,27 @@ def _late_signal(result: Any, guard: SignalGuard) -> None:
 
 
 def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
+    import flatvpc.realtime.rig  # noqa: F401  the extras, checked before anything is created
     from flatvpc.realtime.loop import loop_metrics
     from flatvpc.report.atomic import atomic_dir, check_out, write_json
 
     check_options(args)
-    out = check_out(args.out, args.overwrite)
+    check_out(args.out, args.overwrite)
     if args.sim:
         scenario, info, duration = _sil(args)
+        inputs = scenario_inputs(args.sim, scenario)
     else:
         files, info, duration = _bench_files(args)
+        inputs = tuple(Path(p) for p in (args.intrinsics, args.plane, args.trajectory))
     check_periods(duration, info.Te_s, args.max_steps)
-    with atomic_dir(out, args.overwrite, guard) as tmp:
+    out = check_out(args.out, args.overwrite, inputs=inputs)
+    with atomic_dir(out, args.overwrite, guard, inputs) as tmp:
         log = tmp / "log.csv"
-        result = (_run_sil(args, scenario, duration, log, guard) if args.sim
-                  else _run_bench(args, files, info, duration, log, guard))
+        try:
+            result = (_run_sil(args, scenario, duration, log, guard) if args.sim
+                      else _run_bench(args, files, info, duration, log, guard))
+        except Interrupted as exc:  # before the robot was connected: nothing was ever sent
+            result = interrupted_before_connecting(log, exc)
         _late_signal(result, guard)
         m = {"scenario": info.scenario, "controller": info.controller, "Te_s": info.Te_s,
              "speedup": info.speedup, **loop_metrics(result, info.transient_s)}

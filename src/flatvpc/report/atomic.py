@@ -32,17 +32,37 @@ class OutputError(ValueError):
     """An output place that cannot be used; one line naming the path."""
 
 
-def check_out(path: str | Path, overwrite: bool, option: str = "--out") -> Path:
-    """Validate an output path before anything is computed; nothing is created here."""
+def _inside(path: Path, folder: Path) -> bool:
+    try:
+        return path.resolve().is_relative_to(folder.resolve())
+    except (OSError, RuntimeError):
+        return False
+
+
+def check_out(path: str | Path, overwrite: bool, option: str = "--out",
+              inputs: tuple[Path, ...] = ()) -> Path:
+    """Validate an output folder before anything is computed; nothing is created here.
+
+    ``inputs``: the files the command reads; a folder holding one of them is never replaced
+    (``--overwrite`` would delete the command's own scenario).
+    """
     if str(path).strip() == "":
         raise OutputError(f"{option}: empty path")
     p = Path(path)
-    if p.exists() and not p.is_dir():
+    try:
+        resolved = p.resolve()
+        exists, is_dir = p.exists(), p.is_dir()
+        nonempty = is_dir and any(p.iterdir())
+    except (OSError, RuntimeError) as exc:  # a symlink loop, a name too long, no permission
+        raise OutputError(f"{option}: {p}: {getattr(exc, 'strerror', None) or exc}") from None
+    if exists and not is_dir:
         raise OutputError(f"{option}: {p} exists and is not a folder")
-    resolved = p.resolve()
     if resolved == Path(resolved.anchor) or resolved in (Path.cwd(), *Path.cwd().parents):
         raise OutputError(f"{option}: {p} is the current folder or one above it")
-    if p.is_dir() and any(p.iterdir()):
+    for f in inputs:
+        if _inside(f, p):
+            raise OutputError(f"{option}: {p} holds the input {f}: choose another folder")
+    if nonempty:
         if not overwrite:
             raise OutputError(f"{option}: {p} is not empty (give --overwrite to replace it whole)")
         if not (p / MARKER).is_file():
@@ -53,9 +73,19 @@ def check_out(path: str | Path, overwrite: bool, option: str = "--out") -> Path:
     return p
 
 
-def _swap_in(tmp: Path, final: Path) -> None:
+def _swap_in(tmp: Path, final: Path, overwrite: bool) -> None:
     """Rename ``tmp`` to ``final``; an existing ``final`` is moved aside first, and deleted
-    only once the new folder is in place (never leave the user with neither)."""
+    only once the new folder is in place (never leave the user with neither).
+
+    ``final`` is checked again here: a folder the user made during the run is never
+    replaced; the outputs then go beside it, and the error says where.
+    """
+    try:
+        check_out(final, overwrite)
+    except OutputError as exc:
+        kept = final.with_name(f"{final.name}.new-{tmp.name.rsplit('-', 1)[-1]}")
+        os.replace(tmp, kept)
+        raise OutputError(f"{exc} (it appeared during the run); the outputs are in {kept}") from None
     old: Path | None = None
     if final.exists():
         old = Path(tempfile.mkdtemp(prefix=f".{final.name}.old-", dir=final.parent))
@@ -70,36 +100,68 @@ def _swap_in(tmp: Path, final: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
+def _make_parents(folder: Path) -> Path | None:
+    """Create ``folder`` and its missing parents; returns the topmost one created."""
+    missing = [p for p in (folder, *folder.parents) if not p.exists()]
+    folder.mkdir(parents=True, exist_ok=True)
+    return missing[-1] if missing else None
+
+
+def _remove_created(top: Path | None, folder: Path) -> None:
+    """Remove the folders ``_make_parents`` created, bottom up, if they are still empty."""
+    if top is None:
+        return
+    for p in (folder, *folder.parents):
+        with contextlib.suppress(OSError):
+            p.rmdir()
+        if p == top:
+            return
+
+
 @contextlib.contextmanager
-def atomic_dir(final: str | Path, overwrite: bool = False,
-               guard: SignalGuard | None = None) -> Iterator[Path]:
+def atomic_dir(final: str | Path, overwrite: bool = False, guard: SignalGuard | None = None,
+               inputs: tuple[Path, ...] = (), option: str = "--out") -> Iterator[Path]:
     """Yield a temporary folder; on a normal exit it replaces ``final`` whole.
 
     On any exception (``KeyboardInterrupt`` and other interruptions included) the temporary
-    folder is deleted and ``final`` is left untouched. ``guard``: signals are deferred
-    during the swap, so that it is never torn.
+    folder and any parent folder made for it are deleted, and ``final`` is left untouched.
+    ``guard``: signals are deferred during the swap, so that it is never torn.
     """
-    final = check_out(final, overwrite).resolve()
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.partial-", dir=final.parent))
+    final = check_out(final, overwrite, option, inputs).resolve()
+    try:
+        top = _make_parents(final.parent)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.partial-", dir=final.parent))
+    except OSError as exc:
+        raise OutputError(f"{option}: {final}: {exc.strerror or exc}") from None
     try:
         (tmp / MARKER).write_text("written by flatvpc; --overwrite may replace this folder\n")
         yield tmp
         with guard.defer() if guard is not None else contextlib.nullcontext():
-            _swap_in(tmp, final)
+            _swap_in(tmp, final, overwrite)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        _remove_created(top, final.parent)
         raise
 
 
-def check_out_file(path: str | Path, overwrite: bool, option: str) -> Path:
-    """Validate an output file path before anything is computed."""
+def check_out_file(path: str | Path, overwrite: bool, option: str,
+                   inputs: tuple[Path, ...] = ()) -> Path:
+    """Validate an output file path before anything is computed: a regular file (never a
+    FIFO or a device), replaced only with ``overwrite``, and never one of the ``inputs``."""
     if str(path).strip() == "":
         raise OutputError(f"{option}: empty path")
     p = Path(path)
-    if p.is_dir():
-        raise OutputError(f"{option}: {p} is a folder")
-    if p.exists() and not overwrite:
+    try:
+        exists = p.exists()
+        special = exists and not p.is_file()
+        same = [f for f in inputs if exists and Path(f).exists() and p.samefile(f)]
+    except (OSError, RuntimeError) as exc:
+        raise OutputError(f"{option}: {p}: {getattr(exc, 'strerror', None) or exc}") from None
+    if special:
+        raise OutputError(f"{option}: {p} exists and is not a regular file")
+    if same:
+        raise OutputError(f"{option}: {p} is the input {same[0]}: choose another file")
+    if exists and not overwrite:
         raise OutputError(f"{option}: {p} exists (give --overwrite to replace it)")
     if p.parent.exists() and not p.parent.is_dir():
         raise OutputError(f"{option}: {p.parent} is not a folder")
