@@ -386,3 +386,22 @@ def test_realtime_sim_options_and_windows_are_checked(tmp_path):
                   "--max-steps", "20", "--out", "o", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     assert list(tmp_path.iterdir()) == [tmp_path / "o"]
+
+
+def test_a_robot_driven_behind_the_camera_ends_the_run_as_a_fault(tmp_path):
+    # before: exit 2 "floor point ... is behind the camera", no file or key, no log
+    path = scenario_file(tmp_path, duration_s=40.0, model_error__roll_deg=150.0)
+    res = flatvpc("run", path, "--out", "o", "--quiet", cwd=tmp_path)
+    one_line(res, 1, "went behind the camera")
+    m = strict_load(tmp_path / "o" / "metrics.json")
+    assert m["ending"] == "fault" and 0 < m["steps"] < 400
+    assert len((tmp_path / "o" / "log.csv").read_text().splitlines()) == m["steps"] + 1
+
+
+def test_a_controller_slower_than_its_period_is_flagged_early(tmp_path):
+    # before: Np = 5000 ran 0.3 s per step against 0.1 s without a word
+    path = scenario_file(tmp_path, duration_s=0.05, controller__Te_s=0.001, controller__Np=200,
+                         controller__Nc=20, controller__model="nonlinear")
+    res = flatvpc("run", path, "--out", "o", "--quiet", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert "not real-time" in res.stderr or "cannot run in real time" in res.stderr

@@ -93,6 +93,16 @@ def _warn_slow(m: dict[str, Any]) -> None:
               file=sys.stderr)
 
 
+def _fault(*runs: dict[str, Any]) -> int:
+    """Exit code 1, with one line, when a run ended early (the robot left the view)."""
+    for m in runs:
+        if m.get("ending", "completed") != "completed":
+            print(f"flatvpc: fault: {m['scenario']}: {m['error']} (the outputs hold the "
+                  f"{m['steps']} steps before)", file=sys.stderr)
+            return 1
+    return 0
+
+
 def _check_seed(seed: int | None) -> None:
     if seed is not None and seed < 0:
         raise UserError(f"--seed must be >= 0, got {seed}")
@@ -115,7 +125,7 @@ def _run(args: argparse.Namespace, guard: SignalGuard) -> int:
     print(_summary(m))
     _warn_slow(m)
     print(f"wrote {out}/metrics.json, log.csv and figures")
-    return 0
+    return _fault(m)
 
 
 def _scenarios(_: argparse.Namespace, guard: SignalGuard) -> int:
@@ -163,7 +173,7 @@ def _demo(args: argparse.Namespace, guard: SignalGuard) -> int:
         _warn_slow(m)
         print(f"  figures: {out / name}/image_plane.png, pixel_error.png, commands.png, "
               "cost.png, floor_path.png")
-    return 0
+    return _fault(*(m for _, m in summaries))
 
 
 def _bench(args: argparse.Namespace, guard: SignalGuard) -> int:

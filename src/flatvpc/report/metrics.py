@@ -73,12 +73,14 @@ def metrics(log: ClosedLoopLog, config: VPCConfig, scenario: str, controller: st
     out: dict[str, Any] = {
         "scenario": scenario,
         "controller": controller,
+        "ending": "completed" if log.completed else "fault",
+        "error": log.ended_early,
         "steps": len(log.t_s),
         "Te_s": config.Te_s,
         "Np": config.Np,
         "Nc": config.Nc,
         "rms_px": _rms(e),
-        "max_px": float(e.max()),
+        "max_px": float(e.max()) if e.size else float("nan"),
         "criterion_px": log.criterion_px,
         "transient_s": transient_s,
         "rms_px_after_transient": _rms(e[after]),
@@ -91,7 +93,8 @@ def metrics(log: ClosedLoopLog, config: VPCConfig, scenario: str, controller: st
         "not_converged_steps": sum(r.solver_status is not SolveStatus.CONVERGED for r in log.results),
         "invalid_measurements": sum(not r.measurement_valid for r in log.results),
         "solve_ms": _stats(log.solve_ms),
-        "mean_iterations": float(np.mean([r.iterations for r in log.results])),
+        "mean_iterations": (float(np.mean([r.iterations for r in log.results])) if log.results
+                            else float("nan")),
     }
     if forbidden:
         clear = np.min([a.clearance(log.reference_px)[0] for a in forbidden], axis=0)

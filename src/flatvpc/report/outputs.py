@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -17,13 +18,30 @@ from flatvpc.sim.closed_loop import ClosedLoopLog
 from flatvpc.sim.runner import simulate
 from flatvpc.sim.scenario import Scenario, load
 
+#: Steps timed at the start of a run to tell early whether it can run in real time.
+EARLY_STEPS = 5
+
+
+def _early_warning(state: dict[str, Any], k: int, Te_s: float, label: str) -> None:
+    """After the first steps: a controller slower than its period is said at once, with the
+    time the whole run will take, rather than after hours."""
+    if k != EARLY_STEPS:
+        return
+    per_step_s = (time.monotonic() - state["t0"]) / (EARLY_STEPS + 1)
+    if per_step_s > Te_s:
+        total_s = per_step_s * state["total"]
+        print(f"flatvpc: warning: {label}: a step takes about {1e3 * per_step_s:.0f} ms, longer "
+              f"than Te_s = {1e3 * Te_s:g} ms (not real-time); the run will take about "
+              f"{total_s / 60:.1f} min", file=sys.stderr)
+
 
 @contextmanager
-def _progress(total: int, label: str, enabled: bool):
+def _progress(total: int, label: str, enabled: bool, Te_s: float = float("inf")):
     """A rich progress bar that only appears once the run has taken more than a second."""
-    state: dict[str, Any] = {"t0": time.monotonic(), "bar": None, "task": None}
+    state: dict[str, Any] = {"t0": time.monotonic(), "bar": None, "task": None, "total": total}
 
     def on_step(k: int) -> None:
+        _early_warning(state, k, Te_s, label)
         if not enabled:
             return
         if state["bar"] is None and time.monotonic() - state["t0"] > 1.0:
@@ -46,7 +64,7 @@ def run_scenario(scenario: Scenario, controller: PredictionModel | None = None,
     if controller is not None:
         scenario = scenario.with_model(controller)
     with _progress(scenario.steps, f"{scenario.spec.name} ({scenario.config.model.value})",
-                   progress) as on_step:
+                   progress, scenario.config.Te_s) as on_step:
         log = simulate(scenario, seed, on_step)
     return scenario, log
 

@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flatvpc.control.vpc import StepResult, VisualPredictiveController
-from flatvpc.models.camera import Camera
+from flatvpc.models.camera import MIN_DEPTH_M, Camera
 from flatvpc.sim.process import Process
 
 FloatArray = NDArray[np.float64]
@@ -29,6 +29,11 @@ class ClosedLoopLog:
     u: FloatArray  # (N, 2) command sent over [k, k+1)
     u_executed: FloatArray  # (N, 2) what the robot executed (actuator, delay)
     results: tuple[StepResult, ...]
+    ended_early: str | None = None  # why the run stopped before its last step, if it did
+
+    @property
+    def completed(self) -> bool:
+        return self.ended_early is None
 
     @property
     def error_px(self) -> FloatArray:
@@ -66,8 +71,12 @@ def run_closed_loop(controller: VisualPredictiveController, process: Process | C
     Te, Np = controller.config.Te_s, controller.config.Np
     cols: dict[str, list] = {k: [] for k in ("ref", "proc", "meas", "model", "x", "u", "ue", "res")}
     executed = None
+    ended = None
     for k in range(steps):
         t = k * Te
+        ended = _left_the_view(process, t, k)
+        if ended is not None:  # nothing can be measured or drawn from behind the camera
+            break
         y_true = process.image_px
         y = process.measure(rng)
         res = controller.step(y, reference(t + Te * np.arange(1, Np + 1)), executed)
@@ -84,6 +93,19 @@ def run_closed_loop(controller: VisualPredictiveController, process: Process | C
         executed = ue if process.actuator is not None and process.delay_steps == 0 else None
         if on_step is not None:
             on_step(k)
-    return ClosedLoopLog(np.arange(steps) * Te, np.array(cols["ref"]), np.array(cols["proc"]),
-                         np.array(cols["meas"]), np.array(cols["model"]), np.array(cols["x"]),
-                         np.array(cols["u"]), np.array(cols["ue"]), tuple(cols["res"]))
+    n = len(cols["res"])
+    return ClosedLoopLog(np.arange(n) * Te, np.array(cols["ref"]).reshape(n, 2),
+                         np.array(cols["proc"]).reshape(n, 2), np.array(cols["meas"]).reshape(n, 2),
+                         np.array(cols["model"]).reshape(n, 2), np.array(cols["x"]).reshape(n, 3),
+                         np.array(cols["u"]).reshape(n, 2), np.array(cols["ue"]).reshape(n, 2),
+                         tuple(cols["res"]), ended)
+
+
+def _left_the_view(process: Process, t_s: float, k: int) -> str | None:
+    """Why the run must end at step ``k``: the true robot went behind the camera (a
+    controller driving it out of the view, a camera error that hides the workspace)."""
+    depth = float(process.camera.depth_m(process.x[:2]))
+    if depth > MIN_DEPTH_M:
+        return None
+    return (f"the robot went behind the camera at t = {t_s:.2f} s (step {k}, floor point "
+            f"{np.round(process.x[:2], 3).tolist()} m)")
