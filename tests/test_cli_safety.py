@@ -405,3 +405,18 @@ def test_a_controller_slower_than_its_period_is_flagged_early(tmp_path):
     res = flatvpc("run", path, "--out", "o", "--quiet", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     assert "not real-time" in res.stderr or "cannot run in real time" in res.stderr
+
+
+def test_realtime_refuses_options_it_would_ignore(tmp_path):
+    # before: --camera/--robot were silently ignored with --sim, 0.01 s ran one 0.1 s period
+    one_line(flatvpc("realtime", "--sim", "exp1", "--robot", "/dev/ttyUSB0", "--out", "o",
+                     cwd=tmp_path), 2, "--robot", "--sim")
+    one_line(flatvpc("realtime", "--sim", "exp1", "--duration", "0.01", "--out", "o",
+                     cwd=tmp_path), 2, "--duration", "half a period")
+    os.mkfifo(tmp_path / "cam.fifo")
+    files = bench_files(tmp_path)
+    res = flatvpc("realtime", "--camera", "cam.fifo", "--robot", "/dev/null-robot", "--intrinsics",
+                  files["intrinsics"], "--plane", files["plane"], "--trajectory",
+                  files["trajectory"], "--out", "o", cwd=tmp_path, timeout=60)
+    one_line(res, 2, "--camera")  # before: OpenCV blocked on the FIFO forever
+    assert not (tmp_path / "o").exists()

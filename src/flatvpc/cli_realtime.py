@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import stat
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +51,12 @@ def check_options(args: argparse.Namespace) -> None:
         raise UserError(f"--max-lost-steps must be >= 0, got {args.max_lost_steps}")
     if args.baudrate <= 0:
         raise UserError(f"--baudrate must be > 0, got {args.baudrate}")
+    if args.sim:
+        given = [f"--{n}" for n in ("camera", "robot", "intrinsics", "plane", "trajectory")
+                 if getattr(args, n) is not None]
+        if given:
+            raise UserError(f"{', '.join(given)}: real-bench options, not used with --sim")
+    _check_camera(args.camera)
     for name in ("hide_marker", "drop_link"):
         window = getattr(args, name)
         option = f"--{name.replace('_', '-')}"
@@ -61,10 +69,26 @@ def check_options(args: argparse.Namespace) -> None:
 
 def check_periods(duration_s: float, Te_s: float, max_steps: int) -> None:
     ratio = duration_s / Te_s
+    if ratio < 0.5:
+        raise UserError(f"--duration: {duration_s:g} s is shorter than half a period "
+                        f"(Te_s = {Te_s:g} s)")
     if not ratio < max_steps + 0.5:
         n = f"{ratio:.0f}" if math.isfinite(ratio) else "infinitely many"
         raise UserError(f"--duration: {n} periods of {Te_s:g} s exceed the limit of {max_steps} "
                         "(raise it with --max-steps)")
+
+
+def _check_camera(camera: str | None) -> None:
+    """A camera path that is a FIFO would block OpenCV forever: refuse it. Device indices,
+    device files (/dev/video0) and stream URLs pass."""
+    if camera is None or str(camera).isdigit():
+        return
+    try:
+        mode = os.stat(camera).st_mode
+    except OSError:
+        return  # a URL or a capture pattern (frames/%03d.png): OpenCV tells
+    if stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode) or stat.S_ISDIR(mode):
+        raise UserError(f"--camera: {camera} is not a camera, video or image file")
 
 
 @dataclass(frozen=True)
@@ -84,6 +108,11 @@ def _sil(args: argparse.Namespace) -> tuple[Any, RunInfo, float]:
     # the scenario's own duration does not matter when --duration is given: the number of
     # periods is checked below on the duration that will run
     scenario = load(args.sim, max_steps=sys.maxsize)
+    m = scenario.spec.measurement
+    if m.outlier_prob > 0 or m.dropout_prob > 0 or m.delay_steps > 0:
+        print(f"flatvpc: warning: {args.sim}: measurement: outliers, dropouts and delay are not "
+              "simulated by the software-in-the-loop rig (use --hide-marker for lost frames)",
+              file=sys.stderr)
     Te_s = args.te or scenario.config.Te_s
     duration = args.duration if args.duration is not None else scenario.spec.duration_s
     info = RunInfo(scenario.spec.name, scenario.config.model.value, Te_s, args.speedup,
