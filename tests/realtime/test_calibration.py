@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import threading
+
 import numpy as np
 import pytest
 
@@ -128,7 +132,7 @@ def test_intrinsics_errors_name_the_file_and_key(tmp_path) -> None:
     bad.write_text("just a string")
     with pytest.raises(ValueError, match=r"bad\.yaml: not a ROS camera_info"):
         read_intrinsics(bad)
-    with pytest.raises(ValueError, match="cannot read intrinsics file"):
+    with pytest.raises(ValueError, match=r"missing\.yaml: no such intrinsics file$"):
         read_intrinsics(tmp_path / "missing.yaml")
 
 
@@ -258,12 +262,20 @@ def test_plane_file_not_utf8_names_the_file(tmp_path) -> None:
 
 
 def test_calibration_files_are_bounded(tmp_path) -> None:
-    with pytest.raises(ValueError, match=r"^/dev/zero: larger than the limit of 10485760 bytes$"):
+    # a device or a directory is refused before it is opened (before: /dev/zero was read up
+    # to the size limit)
+    with pytest.raises(ValueError, match=r"^/dev/zero: not a regular file \(a character device\)$"):
         read_plane("/dev/zero")
-    with pytest.raises(ValueError, match=r"^/dev/zero: larger than the limit"):
+    with pytest.raises(ValueError, match=r"^/dev/zero: not a regular file \(a character device\)$"):
         read_intrinsics("/dev/zero")
-    with pytest.raises(ValueError, match=r"cannot read plane file .*: Is a directory"):
+    with pytest.raises(ValueError, match=r": not a regular file \(a directory\)$"):
         read_plane(tmp_path)
+    big = tmp_path / "big.yaml"
+    with big.open("wb") as fh:
+        fh.truncate(10485761)
+    with pytest.raises(ValueError, match=r"big\.yaml: 10485761 bytes, larger than the limit of "
+                                         r"10485760 bytes$"):
+        read_plane(big)
 
 
 @pytest.mark.parametrize(("rvec", "tvec", "needle"), [
@@ -283,3 +295,66 @@ def test_plane_pose_the_camera_cannot_have_names_the_plane_file(tmp_path, rvec, 
     msg = str(exc.value)
     assert msg.startswith(f"{plane_path}: ") and needle in msg
     assert msg.endswith(f"(with the intrinsics of {intr_path})")
+
+
+# ----------------------------------------------------------------------------- special files
+def _finishes(call, fifo, join_s: float = 5.0):
+    """Run ``call`` in a thread that must end within ``join_s`` s; return what it raised or
+    returned. A call stuck in ``open()`` on ``fifo`` is released (a writer opens and closes
+    the FIFO, or a reader for a writer) before the test fails, so the run never hangs."""
+    result: list = []
+
+    def target() -> None:
+        try:
+            result.append(call())
+        except BaseException as exc:  # handed to the test
+            result.append(exc)
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    thread.join(join_s)
+    hung = thread.is_alive()
+    if hung:
+        for flags in (os.O_WRONLY | os.O_NONBLOCK, os.O_RDONLY | os.O_NONBLOCK):
+            with contextlib.suppress(OSError):
+                os.close(os.open(fifo, flags))
+        thread.join(join_s)
+    assert not hung, f"the call did not return within {join_s} s (blocked in open()?)"
+    return result[0]
+
+
+@pytest.mark.parametrize("reader", ["intrinsics", "plane", "camera_from_files", "image"])
+def test_a_fifo_given_as_a_calibration_input_is_refused_at_once(tmp_path, reader) -> None:
+    # before: read_intrinsics, read_plane and calibrate_plane (cv2.imread) blocked forever in
+    # open() on a FIFO with no writer
+    fifo = tmp_path / "pipe.yaml"
+    os.mkfifo(fifo)
+    intr = tmp_path / "camera.yml"
+    write_intrinsics_opencv(intr, K, None, 640, 480)
+    call = {"intrinsics": lambda: read_intrinsics(fifo), "plane": lambda: read_plane(fifo),
+            "camera_from_files": lambda: camera_from_files(intr, fifo),
+            "image": lambda: calibrate_plane(fifo, K, None, 0.05)}[reader]
+    result = _finishes(call, fifo)
+    assert isinstance(result, ValueError), result
+    assert str(result) == f"{fifo}: not a regular file (a FIFO)"
+
+
+@pytest.mark.parametrize("writer", ["plane", "intrinsics"])
+def test_a_fifo_given_as_a_calibration_output_is_refused_at_once(tmp_path, writer) -> None:
+    # before: write_plane and write_intrinsics_opencv blocked in open() waiting for a reader
+    fifo = tmp_path / "out.yaml"
+    os.mkfifo(fifo)
+    call = {"plane": lambda: write_plane(fifo, PlaneCalibration(np.zeros(3), np.ones(3), 0.1)),
+            "intrinsics": lambda: write_intrinsics_opencv(fifo, K, None, 640, 480)}[writer]
+    result = _finishes(call, fifo)
+    assert isinstance(result, ValueError), result
+    assert str(result) == f"{fifo}: not a regular file (a FIFO)"
+
+
+def test_missing_calibration_files_name_what_they_are(tmp_path) -> None:
+    with pytest.raises(ValueError, match=r"^.*plane\.yaml: no such plane file$"):
+        read_plane(tmp_path / "plane.yaml")
+    with pytest.raises(ValueError, match=r"^.*floor\.png: no such image file$"):
+        calibrate_plane(tmp_path / "floor.png", K, None, 0.05)
+    with pytest.raises(ValueError, match=r": not a regular file \(a directory\)$"):
+        calibrate_plane(tmp_path, K, None, 0.05)

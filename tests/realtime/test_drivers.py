@@ -3,6 +3,7 @@
 import re
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -237,7 +238,6 @@ def test_serial_settings_defaults_are_9600_8N2_50ms():
     [
         ("port", ""),
         ("baudrate", 0),
-        ("baudrate", 9600.0),
         ("bytesize", 9),
         ("parity", "X"),
         ("stopbits", 3),
@@ -250,6 +250,60 @@ def test_serial_settings_validation(field, value):
     kwargs = {"port": "/dev/ttyS0", field: value}
     with pytest.raises(ValueError, match=field):
         SerialSettings(**kwargs)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("timeout_s", True),  # before: accepted (a bool is an int)
+        ("write_timeout_s", False),
+        ("timeout_s", "0.05"),
+        ("baudrate", 9600.0),
+        ("baudrate", True),
+        ("bytesize", 8.0),  # before: accepted (8.0 == 8)
+        ("bytesize", [8]),
+        ("stopbits", 2.0),
+        ("parity", ["N"]),  # before: an unhashable value raised a TypeError naming nothing
+        ("port", Path("/dev/ttyS0")),
+        ("port", None),
+    ],
+)
+def test_serial_settings_wrong_types_raise_type_error_naming_the_field(field, value):
+    kwargs = {"port": "/dev/ttyS0", field: value}
+    with pytest.raises(TypeError, match=rf"^{field} must be "):
+        SerialSettings(**kwargs)
+
+
+def test_serial_settings_keep_plain_numbers():
+    s = SerialSettings("/dev/ttyS0", baudrate=np.int64(19200), timeout_s=np.float32(0.25))
+    assert type(s.baudrate) is int and type(s.timeout_s) is float
+    assert (s.baudrate, s.timeout_s) == (19200, 0.25)
+
+
+def test_driver_arguments_of_the_wrong_type_raise_type_error_naming_them(emu):
+    # before: KheperaDriver("/dev/ttyUSB0") raised AttributeError ('str' has no 'port')
+    with pytest.raises(TypeError, match=r"^settings must be a SerialSettings, got str "
+                                        r"'/dev/ttyUSB0' \(SerialSettings\('/dev/ttyUSB0'\)\)$"):
+        KheperaDriver("/dev/ttyUSB0")
+    with pytest.raises(TypeError, match=r"^actuator must be a KheperaActuator or None, got str"):
+        KheperaDriver(SerialSettings(emu.port), "khepera")
+    with pytest.raises(TypeError, match=r"^actuator must be a KheperaActuator or None"):
+        KheperaDriver(SerialSettings(emu.port), 0)  # before: a falsy actuator was replaced
+    with pytest.raises(TypeError, match=r"^reconnect_attempts must be an integer"):
+        KheperaDriver(SerialSettings(emu.port), reconnect_attempts=True)
+    assert emu.commands_received == 0
+
+
+def test_commands_of_the_wrong_type_raise_type_error_naming_them(emu, driver):
+    for v, w, name in ((True, 0.0, "v_mps"), ("0.1", 0.0, "v_mps"), (0.1, [1.0], "w_radps")):
+        with pytest.raises(TypeError, match=rf"^{name} must be a real number"):
+            driver.send(v, w)  # before: True and "0.1" were sent as 1 m/s and 0.1 m/s
+    with pytest.raises(TypeError, match=r"^left must be an integer"):
+        driver.reset_odometry(1.7, 0)  # before: truncated to 1
+    assert emu.commands_received == 0
+    robot = SimulatedRobot(process(None))
+    with pytest.raises(TypeError, match=r"^w_radps must be a real number"):
+        robot.send(0.1, "1")
 
 
 # ---------------------------------------------------------------- simulated robot

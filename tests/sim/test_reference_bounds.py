@@ -5,6 +5,7 @@ import os
 import re
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,10 +21,11 @@ def camera() -> Camera:
 
 
 # ---------------------------------------------------------------- CSV size and lines
-def test_dev_zero_fails_fast_on_its_first_line():
+def test_dev_zero_is_refused_before_it_is_opened():
+    # a device is no longer read at all (before: refused on its first 1 kB line)
     assert os.stat("/dev/zero").st_size == 0  # a device: no size to check beforehand
     t0 = time.perf_counter()
-    with pytest.raises(ValueError, match=r"^/dev/zero: line 1 longer than 1024 characters$"):
+    with pytest.raises(ValueError, match=r"^/dev/zero: not a regular file \(a character device\)$"):
         refs.from_csv("/dev/zero")
     assert time.perf_counter() - t0 < 1.0
 
@@ -46,22 +48,41 @@ def test_a_file_larger_than_the_bound_is_refused_before_reading(tmp_path):
         refs.from_csv(path)
 
 
-def test_a_stream_is_bounded_while_reading(tmp_path, monkeypatch):
-    monkeypatch.setattr(refs, "MAX_REFERENCE_BYTES", 100)
+def test_a_fifo_is_refused_even_with_a_writer(tmp_path):
+    # before: a FIFO was read as a stream (and, with no writer, open() blocked forever)
     fifo = tmp_path / "pipe.csv"
     os.mkfifo(fifo)
 
-    def write() -> None:
-        with fifo.open("w") as fh:
-            fh.write("".join(f"{i},1,2\n" for i in range(40)))  # 240 bytes
+    def write() -> None:  # a writer that gives up: nobody opens the FIFO to read
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            try:
+                fd = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)
+            except OSError:  # ENXIO: no reader yet
+                time.sleep(0.01)
+                continue
+            os.close(fd)
+            return
 
-    writer = threading.Thread(target=write)
+    writer = threading.Thread(target=write, daemon=True)
     writer.start()
     try:
-        with pytest.raises(ValueError, match=r"pipe\.csv: larger than the limit of 100 bytes"):
+        with pytest.raises(ValueError, match=r"^.*pipe\.csv: not a regular file \(a FIFO\)$"):
             refs.from_csv(fifo)
     finally:
-        writer.join(timeout=5)
+        writer.join(timeout=6)
+
+
+def test_a_growing_file_is_bounded_while_reading(tmp_path, monkeypatch):
+    path = tmp_path / "grow.csv"
+    path.write_text("".join(f"{i},1,2\n" for i in range(40)))  # 240 bytes
+    real_stat = Path.stat
+    monkeypatch.setattr(refs, "MAX_REFERENCE_BYTES", 100)
+    # the size seen before reading is small (the file grew after the check)
+    monkeypatch.setattr(Path, "stat", lambda self, **kw: os.stat_result(
+        (*real_stat(self, **kw)[:6], 10, *real_stat(self, **kw)[7:])))
+    with pytest.raises(ValueError, match=r"grow\.csv: larger than the limit of 100 bytes"):
+        refs.from_csv(path)
 
 
 def test_a_non_utf8_byte_is_reported_on_its_line(tmp_path):
@@ -179,3 +200,42 @@ def test_a_circle_is_seen_iff_its_box_is_in_the_image(radius, start):
         assert not vis.ok
     if not vis.ok:
         assert np.allclose(ref(vis.t_s), vis.uv_px)
+
+
+# ---------------------------------------------------------------- a bench trajectory's check
+def test_check_reference_in_image_raises_with_the_file_and_the_instant(tmp_path):
+    # new public API for the CLI's bench trajectory (before: only check_in_image's Visibility)
+    path = tmp_path / "traj.csv"
+    path.write_text("t,u,v\n0,300,250\n5,700,250\n")  # u = 640 at 4.25 s
+    ref = refs.from_csv(path)
+    with pytest.raises(ValueError) as exc:
+        refs.check_reference_in_image(ref, camera(), 10.0, "traj.csv")
+    msg = str(exc.value)
+    assert re.fullmatch(r"traj\.csv: leaves the image at t = 4\.2\d s \(u, v\) = "
+                        r"\(64\d\.\d, 250\.0\) px", msg), msg
+    refs.check_reference_in_image(ref, camera(), 4.2, "traj.csv")  # only the span asked
+    refs.check_reference_in_image(ref, camera(), 0.0, "traj.csv")
+
+
+def test_check_reference_in_image_reports_the_horizon():
+    cam = Camera.from_look_at(Intrinsics(800, 800, 320, 240), [0.0, -1.2, 1.5], [0.0, 8.0])
+    ref = refs.line([320.0, 300.0], [320.0, 10.0], 50.0)
+    with pytest.raises(ValueError, match=r"^bench: above the horizon at t = \d+\.\d\d s "
+                                         r"\(u, v\) = \(320\.0, "):
+        refs.check_reference_in_image(ref, cam, 10.0, "bench")
+
+
+@pytest.mark.parametrize(("kwargs", "error", "needle"), [
+    ({"t_end_s": -1.0}, ValueError, "t_end_s must be >= 0.0"),
+    ({"t_end_s": float("inf")}, ValueError, "t_end_s must be finite"),
+    ({"t_end_s": True}, TypeError, "t_end_s must be a real number"),
+    ({"dt_s": 0.0}, ValueError, "dt_s must be > 0.0"),
+    ({"what": 3}, TypeError, "what must be a str"),
+    ({"camera": "cam"}, TypeError, "camera must be a Camera"),
+    ({"reference": [[0, 0]]}, TypeError, "reference must be an ImageReference"),
+])
+def test_check_reference_in_image_checks_its_arguments(kwargs, error, needle):
+    args = {"reference": refs.circle([320.0, 250.0], 50.0, 40.0), "camera": camera(),
+            "t_end_s": 5.0, "what": "traj.csv"} | kwargs
+    with pytest.raises(error, match=needle):
+        refs.check_reference_in_image(**args)

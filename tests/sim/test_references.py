@@ -211,8 +211,9 @@ def test_from_csv_short_row_names_the_file(tmp_path):
         refs.from_csv(path)
 
 
-def test_from_csv_missing_file_raises_oserror(tmp_path):
-    with pytest.raises(OSError):
+def test_from_csv_missing_file_raises_a_value_error_naming_it(tmp_path):
+    # a missing file is a ValueError naming it, like every other reader error (was an OSError)
+    with pytest.raises(ValueError, match=r"nope\.csv: no such reference file$"):
         refs.from_csv(tmp_path / "nope.csv")
 
 

@@ -120,7 +120,7 @@ def test_error_names_the_file_it_was_loaded_from(tmp_path):
     path.write_text("name = \n")
     with pytest.raises(S.ScenarioError, match=r"mine\.toml: not valid TOML"):
         S.load(path)
-    with pytest.raises(S.ScenarioError, match=r"nope\.toml: cannot read"):
+    with pytest.raises(S.ScenarioError, match=r"nope\.toml: no such scenario file$"):
         S.load(tmp_path / "nope.toml")
     with pytest.raises(S.ScenarioError, match="no shipped scenario named 'nope'"):
         S.shipped_text("nope")
@@ -137,7 +137,8 @@ def test_csv_reference_is_found_next_to_the_scenario_file(tmp_path):
     assert sc.reference.duration_s == 10.0
     assert np.allclose(sc.reference(5.0), [350, 250])
     (tmp_path / "path.csv").unlink()
-    with pytest.raises(S.ScenarioError, match=r"csv\.toml: reference: "):
+    with pytest.raises(S.ScenarioError, match=r"csv\.toml: reference\.file: .*path\.csv: no such "
+                                              r"reference file$"):
         S.load(tmp_path / "csv.toml")
 
 

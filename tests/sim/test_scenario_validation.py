@@ -221,11 +221,19 @@ def test_latin1_file_is_not_utf8(tmp_path):
 
 
 def test_oversized_or_unreadable_scenario_files(tmp_path):
-    with pytest.raises(S.ScenarioError, match=r"^/dev/zero: larger than the limit of 1048576 "
-                                              r"bytes$"):
+    # a device or a directory is refused before it is opened (before: /dev/zero was read up
+    # to the size limit, a directory failed in open())
+    with pytest.raises(S.ScenarioError, match=r"^/dev/zero: not a regular file \(a character "
+                                              r"device\)$"):
         S.load("/dev/zero")
-    with pytest.raises(S.ScenarioError, match=r": cannot read the scenario \(Is a directory\)$"):
+    with pytest.raises(S.ScenarioError, match=r": not a regular file \(a directory\)$"):
         S.load(tmp_path)
+    big = tmp_path / "big.toml"
+    with big.open("wb") as fh:
+        fh.truncate(S.MAX_SCENARIO_BYTES + 1)
+    with pytest.raises(S.ScenarioError, match=r"big\.toml: 1048577 bytes, larger than the "
+                                              r"limit of 1048576 bytes$"):
+        S.load(big)
     with pytest.raises(S.ScenarioError, match=r"^deep\.toml: not valid TOML"):
         S.parse("a = " + "[" * 50_000 + "]" * 50_000, "deep.toml")
 

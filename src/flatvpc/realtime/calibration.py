@@ -17,6 +17,7 @@ import numpy as np
 import yaml
 from numpy.typing import ArrayLike, NDArray
 
+from flatvpc.files import check_output_file, check_regular_file, read_bytes_bounded
 from flatvpc.models.camera import Camera, Intrinsics
 from flatvpc.models.checks import check_real
 from flatvpc.realtime.vision import (
@@ -35,15 +36,11 @@ MAX_CALIBRATION_BYTES = 10 * 1024 * 1024
 
 
 def _read_bytes(path: Path, what: str) -> bytes:
-    """The bytes of a calibration file of at most ``MAX_CALIBRATION_BYTES``."""
-    try:
-        with path.open("rb") as fh:
-            raw = fh.read(MAX_CALIBRATION_BYTES + 1)
-    except OSError as exc:
-        raise ValueError(f"cannot read {what} file {path}: {exc.strerror or exc}") from None
-    if len(raw) > MAX_CALIBRATION_BYTES:
-        raise ValueError(f"{path}: larger than the limit of {MAX_CALIBRATION_BYTES} bytes")
-    return raw
+    """The bytes of the regular calibration file ``path`` of at most ``MAX_CALIBRATION_BYTES``:
+    a FIFO, a device, a directory or a missing path raises a ``ValueError`` naming the file
+    before anything is opened (``flatvpc.files``), e.g. ``"{path}: not a regular file (a
+    FIFO)"``, ``"{path}: no such plane file"``."""
+    return read_bytes_bounded(path, MAX_CALIBRATION_BYTES, f"{what} file")
 
 
 def _load_yaml(path: Path, text: str) -> Any:
@@ -150,7 +147,9 @@ def read_intrinsics(path: str | Path) -> tuple[FloatArray, FloatArray, int, int]
 
 def write_intrinsics_opencv(path: str | Path, K: ArrayLike, dist: ArrayLike | None,
                             width_px: int, height_px: int) -> None:
-    """Write intrinsics as an OpenCV FileStorage YAML file (what ``read_intrinsics`` reads)."""
+    """Write intrinsics as an OpenCV FileStorage YAML file (what ``read_intrinsics`` reads);
+    an existing ``path`` that is not a regular file (a FIFO, a device) raises ``ValueError``."""
+    path = check_output_file(path, "intrinsics file")
     K = _check_K(K)
     d = np.zeros(5) if dist is None else np.asarray(dist, dtype=float).reshape(-1)
     _check_dist(d)
@@ -211,7 +210,7 @@ def calibrate_plane(image: np.ndarray | str | Path, K: ArrayLike, dist: ArrayLik
         raise ValueError(f"marker_size_m must be > 0, got {marker_size_m}")
     name = "the image"
     if isinstance(image, str | Path):
-        name = str(image)
+        name = str(check_regular_file(image, "image file"))  # cv2.imread would block on a FIFO
         image = cv2.imread(name, cv2.IMREAD_COLOR)
         if image is None:
             raise ValueError(f"cannot read the image {name}")
@@ -230,10 +229,12 @@ def calibrate_plane(image: np.ndarray | str | Path, K: ArrayLike, dist: ArrayLik
 
 
 def write_plane(path: str | Path, calib: PlaneCalibration) -> None:
-    """Write the floor's pose as YAML: ``rvec``, ``tvec`` lists and ``reprojection_error_px``."""
+    """Write the floor's pose as YAML: ``rvec``, ``tvec`` lists and ``reprojection_error_px``;
+    an existing ``path`` that is not a regular file (a FIFO, a device) raises ``ValueError``."""
+    path = check_output_file(path, "plane file")
     doc = {"rvec": [float(v) for v in calib.rvec], "tvec": [float(v) for v in calib.tvec],
            "reprojection_error_px": float(calib.reprojection_error_px)}
-    Path(path).write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
+    path.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
 
 
 def _plane_vector(path: Path, doc: dict, key: str) -> FloatArray:

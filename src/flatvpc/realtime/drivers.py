@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import math
 import re
 import time
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ import numpy as np
 import serial
 from numpy.typing import NDArray
 
+from flatvpc.models.checks import check_int, check_real
 from flatvpc.models.khepera import KheperaActuator
 
 if TYPE_CHECKING:  # the simulated robot only needs the process's interface
@@ -94,7 +94,11 @@ class RobotDriver(Protocol):
 
 @dataclass(frozen=True)
 class SerialSettings:
-    """RS232 link to the Khepera II: 9600 baud, 8N2 by default; timeouts in s."""
+    """RS232 link to the Khepera II: 9600 baud, 8N2 by default; timeouts in s.
+
+    A value of the wrong type (a ``bool`` or a ``str`` for a number, a ``float`` for an
+    integer) raises ``TypeError``, one out of range ``ValueError``; both name the field.
+    """
 
     port: str
     baudrate: int = 9600
@@ -105,20 +109,25 @@ class SerialSettings:
     write_timeout_s: float = 0.05
 
     def __post_init__(self) -> None:
-        if not isinstance(self.port, str) or not self.port:
+        for name in ("port", "parity"):
+            if not isinstance(getattr(self, name), str):
+                raise TypeError(f"{name} must be a str, got {_type_of(getattr(self, name))}")
+        if not self.port:
             raise ValueError(f"port must be a non-empty string, got {self.port!r}")
-        if isinstance(self.baudrate, bool) or not isinstance(self.baudrate, int) or self.baudrate <= 0:
-            raise ValueError(f"baudrate must be a positive integer, got {self.baudrate!r}")
-        if self.bytesize not in (5, 6, 7, 8):
+        object.__setattr__(self, "baudrate", check_int("baudrate", self.baudrate, 1))
+        if check_int("bytesize", self.bytesize) not in (5, 6, 7, 8):
             raise ValueError(f"bytesize must be 5, 6, 7 or 8, got {self.bytesize!r}")
         if self.parity not in serial.PARITY_NAMES:
             raise ValueError(f"parity must be one of {''.join(serial.PARITY_NAMES)}, got {self.parity!r}")
-        if self.stopbits not in (1, 2):
+        if check_int("stopbits", self.stopbits) not in (1, 2):
             raise ValueError(f"stopbits must be 1 or 2, got {self.stopbits!r}")
+        for name in ("bytesize", "stopbits"):
+            object.__setattr__(self, name, int(getattr(self, name)))
         for name in ("timeout_s", "write_timeout_s"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            value = check_real(name, getattr(self, name))  # bool, str: TypeError naming it
+            if not value > 0:
                 raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+            object.__setattr__(self, name, value)
 
 
 @dataclass
@@ -160,10 +169,13 @@ class KheperaDriver:
 
     def __init__(self, settings: SerialSettings, actuator: KheperaActuator | None = None,
                  reconnect_attempts: int = 1) -> None:
-        if isinstance(reconnect_attempts, bool) or not isinstance(reconnect_attempts, int) \
-                or reconnect_attempts < 0:
-            raise ValueError(f"reconnect_attempts must be an integer >= 0, got {reconnect_attempts!r}")
-        actuator = actuator or KheperaActuator()
+        if not isinstance(settings, SerialSettings):
+            hint = f" (SerialSettings({settings!r}))" if isinstance(settings, str) else ""
+            raise TypeError(f"settings must be a SerialSettings, got {_type_of(settings)}{hint}")
+        if actuator is not None and not isinstance(actuator, KheperaActuator):
+            raise TypeError(f"actuator must be a KheperaActuator or None, got {_type_of(actuator)}")
+        reconnect_attempts = check_int("reconnect_attempts", reconnect_attempts, 0)
+        actuator = KheperaActuator() if actuator is None else actuator
         if not actuator.quantise:
             raise ValueError("the Khepera takes whole speed pulses: the actuator must quantise")
         self.settings = settings
@@ -197,9 +209,7 @@ class KheperaDriver:
 
     def send(self, v_mps: float, w_radps: float) -> FloatArray:
         """Send (v [m/s], w [rad/s]); returns the (v, w) the robot executes (whole pulses)."""
-        u = np.array([v_mps, w_radps], dtype=float)
-        if not np.all(np.isfinite(u)):
-            raise ValueError(f"command (v, w) must be finite, got ({v_mps}, {w_radps})")
+        u = _command(v_mps, w_radps)
         self._expect_ack(speed_command(self.actuator.pulses(u)), "d")
         return self.actuator.executed(u)
 
@@ -220,8 +230,9 @@ class KheperaDriver:
         return self._expect_pair(b"E\r", "e")
 
     def reset_odometry(self, left: int = 0, right: int = 0) -> None:
-        """Set the position counters (``G,l,r``), in pulses of 0.08 mm."""
-        self._expect_ack(f"G,{int(left)},{int(right)}\r".encode("ascii"), "g")
+        """Set the position counters (``G,l,r``), in pulses of 0.08 mm (integers)."""
+        left, right = check_int("left", left), check_int("right", right)
+        self._expect_ack(f"G,{left},{right}\r".encode("ascii"), "g")
 
     def close(self) -> None:
         """Try to stop the robot, then close the port; idempotent."""
@@ -416,6 +427,17 @@ class KheperaDriver:
         return int(match.group(2)), int(match.group(3))
 
 
+def _type_of(value: object) -> str:
+    """``value``'s type and a short repr, for a ``TypeError``."""
+    return f"{type(value).__name__} {repr(value)[:60]}"
+
+
+def _command(v_mps: float, w_radps: float) -> FloatArray:
+    """``(v, w)`` as a finite float array; a bool, a str or an array raises ``TypeError``
+    naming ``v_mps`` or ``w_radps``."""
+    return np.array([check_real("v_mps", v_mps), check_real("w_radps", w_radps)])
+
+
 def _label(command: bytes) -> str:
     return command.decode("ascii", errors="replace").strip()
 
@@ -468,9 +490,7 @@ class SimulatedRobot:
     def send(self, v_mps: float, w_radps: float) -> FloatArray:
         if self._closed:
             raise DriverError("the simulated robot is closed")
-        u = np.array([v_mps, w_radps], dtype=float)
-        if not np.all(np.isfinite(u)):
-            raise ValueError(f"command (v, w) must be finite, got ({v_mps}, {w_radps})")
+        u = _command(v_mps, w_radps)
         self._command = u
         actuator = self.process.actuator
         return actuator.executed(u) if actuator is not None else u.copy()

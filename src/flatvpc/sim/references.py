@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import csv
 import itertools
-import stat
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,8 +18,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import CubicSpline
 
+from flatvpc.files import check_regular_file, open_regular
 from flatvpc.models import flatness
 from flatvpc.models.camera import MIN_DEPTH_M, Camera
+from flatvpc.models.checks import check_real
 
 FloatArray = NDArray[np.float64]
 _DENSE = 2000
@@ -34,6 +35,8 @@ MAX_ABS_PX = 1e6
 MAX_ABS_TIME_S = 1e6
 #: Most instants sampled by ``check_in_image`` besides the spline's knots.
 _MAX_CHECK_SAMPLES = 1_000_000
+#: The reference file in the messages of ``flatvpc.files`` ("no such reference file").
+READ_WHAT = "reference file"
 
 
 class ReferenceParameterError(ValueError):
@@ -223,14 +226,16 @@ def floor_circle(camera: Camera, center_m: ArrayLike, radius_m: float, speed_mps
 
 def _csv_lines(path: Path) -> Iterator[tuple[int, str]]:
     """``(line number, line without its end)`` of a UTF-8 text file, with the file size and
-    each line's length bounded while reading (a device or a file without line ends fails
-    fast); each line is decoded on its own, so a bad byte is reported on its line."""
-    info = path.stat()
-    if stat.S_ISREG(info.st_mode) and info.st_size > MAX_REFERENCE_BYTES:
-        raise ValueError(f"{path}: {info.st_size} bytes, larger than the limit of "
+    each line's length bounded while reading (a file without line ends, or one that grows,
+    fails fast); each line is decoded on its own, so a bad byte is reported on its line.
+    Only a regular file is opened (``flatvpc.files``): a FIFO, a device or a directory is
+    refused before ``open()``, which could block."""
+    size = check_regular_file(path, READ_WHAT).stat().st_size
+    if size > MAX_REFERENCE_BYTES:
+        raise ValueError(f"{path}: {size} bytes, larger than the limit of "
                          f"{MAX_REFERENCE_BYTES} bytes")
     total = 0
-    with path.open("rb") as fh:
+    with open_regular(path, READ_WHAT) as fh:
         for number in itertools.count(1):
             raw = fh.readline(MAX_LINE_CHARS + 2)  # room for "\r\n"
             if not raw:
@@ -267,9 +272,12 @@ def _csv_row(path: Path, number: int, fields: list[str]) -> list[float] | None:
 def from_csv(path: str | Path) -> ImageReference:
     """Reference from a CSV file with columns t, u_px, v_px (header optional); its own time law.
 
-    The file is at most ``MAX_REFERENCE_BYTES`` and its lines ``MAX_LINE_CHARS`` long; values
-    are finite, ``|t| <= MAX_ABS_TIME_S`` and ``|u|, |v| <= MAX_ABS_PX``. Every error is a
-    one-line ``ValueError`` naming the file (and the line); a missing file an ``OSError``.
+    The file is a regular file (a FIFO, a device, a directory or a missing path raises
+    before anything is opened), at most ``MAX_REFERENCE_BYTES`` and its lines
+    ``MAX_LINE_CHARS`` long; values are finite, ``|t| <= MAX_ABS_TIME_S`` and
+    ``|u|, |v| <= MAX_ABS_PX``. Every error is a one-line ``ValueError`` naming the file
+    (and the line): ``"traj.csv: not a regular file (a FIFO)"``, ``"traj.csv: no such
+    reference file"``, ``"traj.csv: line 3: ..."``.
     """
     path = Path(path)
     rows: list[list[float]] = []
@@ -315,6 +323,15 @@ class Visibility:
     def ok(self) -> bool:
         return self.t_s is None
 
+    def describe(self, camera_name: str = "") -> str:
+        """``"leaves the image at t = 4.25 s (u, v) = (640.2, 250.0) px"`` (``camera_name``,
+        e.g. ``" of the model camera"``, follows ``"above the horizon"``); ``""`` when ok."""
+        if self.t_s is None or self.uv_px is None:
+            return ""
+        u, v = self.uv_px
+        where = self.problem + (camera_name if self.problem == "above the horizon" else "")
+        return f"{where} at t = {self.t_s:.2f} s (u, v) = ({u:.1f}, {v:.1f}) px"
+
 
 def _check_times(reference: ImageReference, t_end_s: float, dt_s: float) -> FloatArray:
     """Instants covering ``[0, t_end_s]``: every ``dt_s`` (at most ``_MAX_CHECK_SAMPLES``)
@@ -349,6 +366,30 @@ def check_in_image(reference: ImageReference, camera: Camera, t_end_s: float,
     i = int(np.argmax(bad))
     return Visibility(float(t[i]), uv[i].copy(),
                       "leaves the image" if not inside[i] else "above the horizon")
+
+
+def check_reference_in_image(reference: ImageReference, camera: Camera, t_end_s: float,
+                             what: str, *, dt_s: float = 0.02) -> None:
+    """Raise ``ValueError`` unless ``reference`` stays in ``camera``'s image, below its
+    horizon, over ``[0, t_end_s]`` (sampled every ``dt_s`` s and at every spline knot, as
+    ``check_in_image`` does; past its end a reference waits or repeats).
+
+    The one-line message starts with ``what`` (the file, e.g. ``"traj.csv"``) and gives the
+    first instant: ``"traj.csv: leaves the image at t = 4.25 s (u, v) = (640.2, 250.0) px"``
+    or ``"traj.csv: above the horizon at t = ..."``. For a bench trajectory, ``t_end_s`` is
+    the run's duration plus the controller's horizon ``Np * Te_s``.
+    """
+    if not isinstance(reference, ImageReference):
+        raise TypeError(f"reference must be an ImageReference, got {type(reference).__name__}")
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera must be a Camera, got {type(camera).__name__}")
+    if not isinstance(what, str):
+        raise TypeError(f"what must be a str, got {type(what).__name__} {what!r}")
+    t_end_s = check_real("t_end_s", t_end_s, 0.0)
+    dt_s = check_real("dt_s", dt_s, 0.0, strict_min=True)
+    vis = check_in_image(reference, camera, t_end_s, dt_s)
+    if not vis.ok:
+        raise ValueError(" ".join(f"{what}: {vis.describe()}".split()))
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,7 @@ that names the file and the key. The shipped scenarios live in ``flatvpc/scenari
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -30,14 +31,12 @@ from flatvpc.control.config import (
     VPCConfig,
 )
 from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse, ForbiddenArea
+from flatvpc.files import read_bytes_bounded
 from flatvpc.models.camera import Camera, Intrinsics
 from flatvpc.models.checks import check_int
 from flatvpc.models.khepera import KheperaActuator
 from flatvpc.sim import references as refs
 from flatvpc.sim.process import MeasurementModel
-
-Pair = Annotated[list[float], Field(min_length=2, max_length=2)]
-Triple = Annotated[list[float], Field(min_length=3, max_length=3)]
 
 #: Default limit on the number of samples (duration_s / Te_s) of a scenario.
 MAX_STEPS_DEFAULT = 1_000_000
@@ -47,6 +46,68 @@ MAX_SCENARIO_BYTES = 1024 * 1024
 NAME_PATTERN = r"^[A-Za-z0-9._-]+$"
 #: Step (s) of the sampled geometry checks of the reference (finer when Te_s is).
 CHECK_DT_S = 0.02
+
+# Bounds of every number of the schema: physically sane (far beyond any bench), and small
+# enough that numpy computes every derived quantity without overflow or underflow warnings.
+#: Floor and camera positions, floor offsets and radii (m): |x| <= 1 km.
+MAX_ABS_M = 1e3
+#: Angles (deg): |a| <= 3600 (ten turns).
+MAX_ABS_DEG = 3600.0
+#: Image coordinates, sizes and radii (px): |u| <= 1e5 px; radii and sizes >= 0.1 px.
+MAX_ABS_PX = 1e5
+MIN_SIZE_PX = 0.1
+#: Focal lengths (px): 1 px to 1e6 px (also for the model camera, errors applied).
+MIN_FOCAL_PX = 1.0
+MAX_FOCAL_PX = 1e6
+#: Image width and height (px).
+MAX_IMAGE_PX = 100_000
+#: Relative errors of the model camera's intrinsics: |e| <= 100.
+MAX_ABS_REL = 100.0
+#: Measurement noise (px, standard deviation) and outlier size (px).
+MAX_NOISE_PX = 1e3
+MAX_OUTLIER_PX = 1e4
+#: Reference speeds: 1e-3 to 1e5 px/s in the image, 1e-5 to 100 m/s on the floor.
+MIN_SPEED_PXPS, MAX_SPEED_PXPS = 1e-3, 1e5
+MIN_SPEED_MPS, MAX_SPEED_MPS = 1e-5, 100.0
+#: Floor circle radius (m): 0.1 mm to MAX_ABS_M.
+MIN_RADIUS_M = 1e-4
+#: Entries of the controller weights Q and R: |q| <= 1e12.
+MAX_WEIGHT = 1e12
+#: Controller margins (px): 0 to 1e4 px.
+MAX_MARGIN_PX = 1e4
+#: Input bounds: speeds 1e-6 to 100 m/s, turn rates 1e-6 to 1e3 rad/s.
+MIN_INPUT, MAX_V_MPS, MAX_W_RADPS = 1e-6, 100.0, 1e3
+#: Sampling period (s): MIN_TE_S to 60 s; transient (s): up to 1e7 s. ``duration_s`` is
+#: bounded by ``max_steps * Te_s``.
+MAX_TE_S = 60.0
+MAX_TIME_S = 1e7
+#: Khepera actuator: wheel base 1 mm to 10 m, pulse 1e-6 to 1 m/s, wheel speed <= 100 m/s.
+WHEEL_BASE_M = (1e-3, 10.0)
+PULSE_MPS = (1e-6, 1.0)
+#: Most polygon vertices, floor waypoints and forbidden areas.
+MAX_VERTICES = 1000
+MAX_WAYPOINTS = 10_000
+MAX_FORBIDDEN = 100
+#: Longest reference file name (characters).
+MAX_FILE_CHARS = 4096
+
+Meters = Annotated[float, Field(ge=-MAX_ABS_M, le=MAX_ABS_M)]
+Degrees = Annotated[float, Field(ge=-MAX_ABS_DEG, le=MAX_ABS_DEG)]
+Pixels = Annotated[float, Field(ge=-MAX_ABS_PX, le=MAX_ABS_PX)]
+Weight = Annotated[float, Field(ge=-MAX_WEIGHT, le=MAX_WEIGHT)]
+PairM = Annotated[list[Meters], Field(min_length=2, max_length=2)]
+TripleM = Annotated[list[Meters], Field(min_length=3, max_length=3)]
+PairPx = Annotated[list[Pixels], Field(min_length=2, max_length=2)]
+#: Semi-axes and sizes (px): MIN_SIZE_PX to MAX_ABS_PX.
+SizesPx = Annotated[list[Annotated[float, Field(ge=MIN_SIZE_PX, le=MAX_ABS_PX)]],
+                    Field(min_length=2, max_length=2)]
+PairW = Annotated[list[Weight], Field(min_length=2, max_length=2)]
+Rel = Annotated[float, Field(ge=-MAX_ABS_REL, le=MAX_ABS_REL)]
+
+
+def _size_px(default: float | None = None) -> Any:
+    """A radius or a half-width (px): MIN_SIZE_PX to MAX_ABS_PX."""
+    return Field(default, ge=MIN_SIZE_PX, le=MAX_ABS_PX)
 
 
 class ScenarioError(ValueError):
@@ -58,75 +119,99 @@ class _Strict(BaseModel):
 
 
 class IntrinsicsSpec(_Strict):
-    alpha_u_px: float = Field(800.0, gt=0)
-    alpha_v_px: float = Field(800.0, gt=0)
-    u0_px: float = 320.0
-    v0_px: float = 240.0
-    width_px: int = Field(640, gt=0)
-    height_px: int = Field(480, gt=0)
+    """Focal lengths MIN_FOCAL_PX..MAX_FOCAL_PX px, principal point |.| <= MAX_ABS_PX px,
+    image 1..MAX_IMAGE_PX px."""
+
+    alpha_u_px: float = Field(800.0, ge=MIN_FOCAL_PX, le=MAX_FOCAL_PX)
+    alpha_v_px: float = Field(800.0, ge=MIN_FOCAL_PX, le=MAX_FOCAL_PX)
+    u0_px: Pixels = 320.0
+    v0_px: Pixels = 240.0
+    width_px: int = Field(640, gt=0, le=MAX_IMAGE_PX)
+    height_px: int = Field(480, gt=0, le=MAX_IMAGE_PX)
 
 
 class CameraSpec(_Strict):
-    """The true camera: intrinsics and a look-at pose above the floor."""
+    """The true camera: intrinsics and a look-at pose above the floor (positions |.| <=
+    MAX_ABS_M m, roll |.| <= MAX_ABS_DEG deg)."""
 
     intrinsics: IntrinsicsSpec = IntrinsicsSpec()
-    position_m: Triple = [0.0, -1.2, 1.5]
-    look_at_m: Pair = [0.0, 0.5]
-    roll_deg: float = 0.0
+    position_m: TripleM = [0.0, -1.2, 1.5]
+    look_at_m: PairM = [0.0, 0.5]
+    roll_deg: Degrees = 0.0
 
 
 class ModelErrorSpec(_Strict):
-    """How the controller's camera differs from the true one (bench calibration errors)."""
+    """How the controller's camera differs from the true one (bench calibration errors):
+    relative intrinsics errors |.| <= MAX_ABS_REL (the resulting focal lengths must still be
+    MIN_FOCAL_PX..MAX_FOCAL_PX), offsets |.| <= MAX_ABS_M m, roll |.| <= MAX_ABS_DEG deg."""
 
-    intrinsics_rel: Annotated[list[float], Field(min_length=4, max_length=4)] = [0.0, 0.0, 0.0, 0.0]
-    position_m: Triple = [0.0, 0.0, 0.0]
-    look_at_m: Pair = [0.0, 0.0]
-    roll_deg: float = 0.0
+    intrinsics_rel: Annotated[list[Rel], Field(min_length=4, max_length=4)] = [0.0, 0.0, 0.0, 0.0]
+    position_m: TripleM = [0.0, 0.0, 0.0]
+    look_at_m: PairM = [0.0, 0.0]
+    roll_deg: Degrees = 0.0
 
 
 class RobotSpec(_Strict):
-    x0_m: Pair = [0.25, 0.35]
-    theta0_deg: float = 60.0
-    model_x0_error_m: Pair = [0.0, 0.0]
-    model_theta0_error_deg: float = 0.0
+    """Initial posture and the model's error on it: |.| <= MAX_ABS_M m, MAX_ABS_DEG deg."""
+
+    x0_m: PairM = [0.25, 0.35]
+    theta0_deg: Degrees = 60.0
+    model_x0_error_m: PairM = [0.0, 0.0]
+    model_theta0_error_deg: Degrees = 0.0
 
 
 class ActuatorSpec(_Strict):
+    """Khepera wheels: base WHEEL_BASE_M m, pulse PULSE_MPS m/s, wheel speed <= MAX_V_MPS."""
+
     khepera: bool = True
-    wheel_base_m: float = Field(0.052, gt=0)
-    pulse_mps: float = Field(0.008, gt=0)
-    wheel_max_mps: float = Field(1.0, gt=0)
+    wheel_base_m: float = Field(0.052, ge=WHEEL_BASE_M[0], le=WHEEL_BASE_M[1])
+    pulse_mps: float = Field(0.008, ge=PULSE_MPS[0], le=PULSE_MPS[1])
+    wheel_max_mps: float = Field(1.0, gt=0, le=MAX_V_MPS)
 
 
 class MeasurementSpec(_Strict):
-    noise_px: float = Field(0.0, ge=0)
+    """Noise 0..MAX_NOISE_PX px, outliers 0..MAX_OUTLIER_PX px, probabilities 0..1."""
+
+    noise_px: float = Field(0.0, ge=0, le=MAX_NOISE_PX)
     outlier_prob: float = Field(0.0, ge=0, le=1)
-    outlier_px: float = Field(30.0, ge=0)
+    outlier_px: float = Field(30.0, ge=0, le=MAX_OUTLIER_PX)
     dropout_prob: float = Field(0.0, ge=0, le=1)
     delay_steps: int = Field(0, ge=0, le=1)
 
 
 class ReferenceSpec(_Strict):
+    """The reference: image points |.| <= MAX_ABS_PX px, radii, semi-axes and sizes
+    MIN_SIZE_PX..MAX_ABS_PX px, speeds MIN_SPEED_PXPS..MAX_SPEED_PXPS px/s or
+    MIN_SPEED_MPS..MAX_SPEED_MPS m/s, floor points |.| <= MAX_ABS_M m, angles |.| <=
+    MAX_ABS_DEG deg."""
+
     kind: Literal["circle", "ellipse", "lemniscate", "line", "rounded_rectangle",
                   "floor_path", "floor_circle", "csv"]
-    center_px: Pair | None = None
-    radius_px: float | None = Field(None, gt=0)
-    axes_px: Pair | None = None
-    angle_deg: float = 0.0
-    half_width_px: float | None = Field(None, gt=0)
-    size_px: Pair | None = None
-    corner_radius_px: float | None = Field(None, gt=0)
-    start_px: Pair | None = None
-    end_px: Pair | None = None
-    speed_pxps: float | None = Field(None, gt=0)
-    waypoints_m: list[Pair] | None = None
+    center_px: PairPx | None = None
+    radius_px: float | None = _size_px()
+    axes_px: SizesPx | None = None
+    angle_deg: Degrees = 0.0
+    half_width_px: float | None = _size_px()
+    size_px: SizesPx | None = None
+    corner_radius_px: float | None = _size_px()
+    start_px: PairPx | None = None
+    end_px: PairPx | None = None
+    speed_pxps: float | None = Field(None, ge=MIN_SPEED_PXPS, le=MAX_SPEED_PXPS)
+    waypoints_m: Annotated[list[PairM], Field(max_length=MAX_WAYPOINTS)] | None = None
     closed: bool = False
-    center_m: Pair | None = None
-    radius_m: float | None = Field(None, gt=0)
-    speed_mps: float | None = Field(None, gt=0)
-    start_deg: float = 0.0
+    center_m: PairM | None = None
+    radius_m: float | None = Field(None, ge=MIN_RADIUS_M, le=MAX_ABS_M)
+    speed_mps: float | None = Field(None, ge=MIN_SPEED_MPS, le=MAX_SPEED_MPS)
+    start_deg: Degrees = 0.0
     clockwise: bool = False
-    file: str | None = None
+    file: str | None = Field(None, max_length=MAX_FILE_CHARS)
+
+    @field_validator("file")
+    @classmethod
+    def _file_named(cls, file: str | None) -> str | None:
+        if file is not None and not file.strip():
+            raise ValueError("an empty file name (give the path of a CSV file t, u_px, v_px)")
+        return file
 
     @model_validator(mode="after")
     def _needs(self) -> ReferenceSpec:
@@ -146,13 +231,55 @@ class ReferenceSpec(_Strict):
         return self
 
 
+def convexity_problem(vertices: Any) -> str | None:
+    """Why the polygon ``vertices`` (M, 2) is not strictly convex, or None if it is: fewer
+    than 3 vertices, a repeated vertex, three consecutive vertices in a line or turning the
+    other way (the cross products of consecutive edges must all have one sign), or vertices
+    that wind around more than once (a star, whose turns all have one sign)."""
+    V = np.asarray(vertices, dtype=float)
+    n = len(V)
+    if n < 3:
+        return f"a polygon needs at least 3 vertices, got {n}"
+    seen: dict[tuple[float, ...], int] = {}
+    for i, vertex in enumerate(map(tuple, V.tolist())):
+        if vertex in seen:
+            return f"vertices {seen[vertex]} and {i} coincide at {list(vertex)}"
+        seen[vertex] = i
+    edges = np.roll(V, -1, axis=0) - V
+    nxt = np.roll(edges, -1, axis=0)
+    turn = edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0]
+    sign = 1.0 if np.count_nonzero(turn > 0) >= np.count_nonzero(turn < 0) else -1.0
+    bad = ~(sign * turn > 0)
+    if bad.any():
+        k = int(np.argmax(bad))
+        corner = [k, (k + 1) % n, (k + 2) % n]
+        how = "are in a line" if turn[k] == 0 else "turn the other way"
+        return f"vertices {corner[0]}, {corner[1]}, {corner[2]} {how}"
+    winding = abs(float(np.sum(np.arctan2(turn, np.einsum("ij,ij->i", edges, nxt))))) / (2 * np.pi)
+    if round(winding) != 1:
+        return f"the vertices wind {round(winding)} times around (a star, self-intersecting)"
+    return None
+
+
 class ForbiddenSpec(_Strict):
+    """A forbidden area: centres and vertices |.| <= MAX_ABS_PX px (at most MAX_VERTICES, a
+    strictly convex polygon), radii and semi-axes MIN_SIZE_PX..MAX_ABS_PX px, angle |.| <=
+    MAX_ABS_DEG deg."""
+
     kind: Literal["circle", "ellipse", "polygon"]
-    center_px: Pair | None = None
-    radius_px: float | None = Field(None, gt=0)
-    axes_px: Pair | None = None
-    angle_deg: float = 0.0
-    vertices_px: list[Pair] | None = None
+    center_px: PairPx | None = None
+    radius_px: float | None = _size_px()
+    axes_px: SizesPx | None = None
+    angle_deg: Degrees = 0.0
+    vertices_px: Annotated[list[PairPx], Field(max_length=MAX_VERTICES)] | None = None
+
+    @field_validator("vertices_px")
+    @classmethod
+    def _convex(cls, vertices: list[list[float]] | None) -> list[list[float]] | None:
+        problem = None if vertices is None else convexity_problem(vertices)
+        if problem is not None:
+            raise ValueError(f"not convex ({problem})")
+        return vertices
 
     @model_validator(mode="after")
     def _needs(self) -> ForbiddenSpec:
@@ -165,20 +292,24 @@ class ForbiddenSpec(_Strict):
 
 
 class ControllerSpec(_Strict):
+    """The controller: Q, R entries |.| <= MAX_WEIGHT, Te_s MIN_TE_S..MAX_TE_S s, input
+    bounds MIN_INPUT..MAX_V_MPS m/s and MIN_INPUT..MAX_W_RADPS rad/s, margins
+    0..MAX_MARGIN_PX px."""
+
     model: Literal["flat", "nonlinear"] = "flat"
     Np: int = Field(10, ge=1, le=MAX_NP)
     Nc: int = Field(1, ge=1)
-    Te_s: float = Field(0.1, ge=MIN_TE_S)
-    Q: Annotated[list[Pair], Field(min_length=2, max_length=2)] = [[1.0, 0.0], [0.0, 1.0]]
-    R: Pair | None = None
+    Te_s: float = Field(0.1, ge=MIN_TE_S, le=MAX_TE_S)
+    Q: Annotated[list[PairW], Field(min_length=2, max_length=2)] = [[1.0, 0.0], [0.0, 1.0]]
+    R: PairW | None = None
     penalty_on: Literal["u", "delta_u"] = "delta_u"
-    v_max_mps: float = Field(0.5, gt=0)
-    w_max_radps: float = Field(4.0, gt=0)
-    dv_max_mps: float | None = Field(None, gt=0)
-    dw_max_radps: float | None = Field(None, gt=0)
+    v_max_mps: float = Field(0.5, ge=MIN_INPUT, le=MAX_V_MPS)
+    w_max_radps: float = Field(4.0, ge=MIN_INPUT, le=MAX_W_RADPS)
+    dv_max_mps: float | None = Field(None, ge=MIN_INPUT, le=MAX_V_MPS)
+    dw_max_radps: float | None = Field(None, ge=MIN_INPUT, le=MAX_W_RADPS)
     image_bounds: bool = True
-    image_margin_px: float = Field(0.0, ge=0)
-    forbidden_margin_px: float = Field(0.0, ge=0)
+    image_margin_px: float = Field(0.0, ge=0, le=MAX_MARGIN_PX)
+    forbidden_margin_px: float = Field(0.0, ge=0, le=MAX_MARGIN_PX)
     input_transform: Literal["none", "tanh"] = "none"
     flat_tail: Literal["hold", "reference", "reference_velocity"] = "reference_velocity"
     max_iter: int = Field(30, ge=1)
@@ -192,10 +323,13 @@ class ControllerSpec(_Strict):
 
 
 class ScenarioSpec(_Strict):
+    """A whole scenario (see the bounds of each table); ``duration_s`` is bounded by
+    ``max_steps * Te_s`` (``build``), ``transient_s`` by MAX_TIME_S s."""
+
     name: str = Field(pattern=NAME_PATTERN, max_length=128)
     description: str = ""
     duration_s: float = Field(gt=0)
-    transient_s: float = Field(2.0, ge=0)
+    transient_s: float = Field(2.0, ge=0, le=MAX_TIME_S)
     seed: int = Field(0, ge=0)
     camera: CameraSpec = CameraSpec()
     model_error: ModelErrorSpec = ModelErrorSpec()
@@ -204,7 +338,7 @@ class ScenarioSpec(_Strict):
     measurement: MeasurementSpec = MeasurementSpec()
     reference: ReferenceSpec
     controller: ControllerSpec = ControllerSpec()
-    forbidden: list[ForbiddenSpec] = []
+    forbidden: Annotated[list[ForbiddenSpec], Field(max_length=MAX_FORBIDDEN)] = []
 
     @field_validator("name")
     @classmethod
@@ -246,6 +380,13 @@ def _camera(spec: CameraSpec, err: ModelErrorSpec | None = None) -> Camera:
     rel = np.zeros(4) if err is None else np.asarray(err.intrinsics_rel)
     intr = Intrinsics(i.alpha_u_px * (1 + rel[0]), i.alpha_v_px * (1 + rel[1]),
                       i.u0_px * (1 + rel[2]), i.v0_px * (1 + rel[3]), i.width_px, i.height_px)
+    focal = (intr.alpha_u_px, intr.alpha_v_px)
+    if not all(MIN_FOCAL_PX <= f <= MAX_FOCAL_PX for f in focal):
+        raise ValueError(f"focal lengths must be {MIN_FOCAL_PX:g} to {MAX_FOCAL_PX:g} px, got "
+                         f"alpha_u={focal[0]:.6g}, alpha_v={focal[1]:.6g}")
+    if not all(abs(c) <= MAX_ABS_PX for c in (intr.u0_px, intr.v0_px)):
+        raise ValueError(f"the principal point must be within {MAX_ABS_PX:g} px, got "
+                         f"({intr.u0_px:.6g}, {intr.v0_px:.6g})")
     pos = np.asarray(spec.position_m) + (0 if err is None else np.asarray(err.position_m))
     look = np.asarray(spec.look_at_m) + (0 if err is None else np.asarray(err.look_at_m))
     roll = spec.roll_deg + (0 if err is None else err.roll_deg)
@@ -276,7 +417,10 @@ def _reference(spec: ReferenceSpec, camera: Camera, base: Path | None) -> refs.I
     path = Path(spec.file)
     if not path.is_absolute() and base is not None:
         path = base / path
-    return refs.from_csv(path)
+    try:
+        return refs.from_csv(path)  # a FIFO or a device is refused before it is opened
+    except (ValueError, OSError) as exc:
+        raise refs.ReferenceParameterError("file", str(exc)) from None
 
 
 def _forbidden(spec: ForbiddenSpec) -> ForbiddenArea:
@@ -384,10 +528,30 @@ def _check_reference(spec: ScenarioSpec, source: str, reference: refs.ImageRefer
                                                             True)):
         vis = refs.check_in_image(reference, cam, t_end, dt, horizon_only)
         if not vis.ok:
-            u, v = vis.uv_px
-            where = vis.problem + (what if vis.problem == "above the horizon" else "")
-            raise _error(source, "reference", f"{where} at t = {vis.t_s:.2f} s "
-                         f"(u, v) = ({u:.1f}, {v:.1f}) px")
+            raise _error(source, "reference", vis.describe(what))
+
+
+def _check_start_clear(spec: ScenarioSpec, source: str, true_cam: Camera, x0: np.ndarray,
+                       forbidden: tuple[ForbiddenArea, ...], config: VPCConfig) -> None:
+    """The robot's start (its image point in the true camera) lies outside every forbidden
+    area, and outside every area the controller plans with (grown by
+    ``forbidden_margin_px``), none of which may cover the whole image either."""
+    uv = np.asarray(true_cam.project(x0[:2]), dtype=float).reshape(1, 2)
+    at = f"at (u, v) = ({uv[0, 0]:.1f}, {uv[0, 1]:.1f}) px"
+    for index, area in enumerate(forbidden):
+        if area.clearance(uv)[0][0] < 0:
+            raise _error(source, "robot.x0_m", f"the robot starts inside forbidden area {index} {at}")
+    margin = spec.controller.forbidden_margin_px
+    i = true_cam.intrinsics
+    corners = np.array([[0.0, 0.0], [i.width_px, 0.0], [i.width_px, i.height_px],
+                        [0.0, i.height_px]])
+    for index, area in enumerate(config.forbidden):
+        grown = f"forbidden area {index} grown by {margin:g} px"
+        if np.all(area.clearance(corners)[0] < 0):  # a convex area: the whole image
+            raise _error(source, "controller.forbidden_margin_px", f"{grown} covers the whole image")
+        if area.clearance(uv)[0][0] < 0:
+            raise _error(source, "controller.forbidden_margin_px",
+                         f"{grown} covers the robot's start {at}")
 
 
 def _validate(data: Any, source: str) -> ScenarioSpec:
@@ -417,28 +581,28 @@ def build(data: dict, source: str, base: Path | None = None, *,
     with _stage(source, "reference", (ValueError, ArithmeticError, OSError)):
         reference = _reference(spec.reference, true_cam, base)
     _check_reference(spec, source, reference, true_cam, model_cam)
-    with _stage(source, "forbidden"):
-        forbidden = tuple(_forbidden(f) for f in spec.forbidden)
+    forbidden = []
+    for index, area in enumerate(spec.forbidden):
+        with _stage(source, f"forbidden.{index}"):
+            forbidden.append(_forbidden(area))
     with _stage(source, "controller"):
-        config = _config(spec.controller, model_cam, forbidden)
+        config = _config(spec.controller, model_cam, tuple(forbidden))
+    _check_start_clear(spec, source, true_cam, x0, tuple(forbidden), config)
     a = spec.actuator
     actuator = (KheperaActuator(a.wheel_base_m, a.pulse_mps, a.wheel_max_mps) if a.khepera else None)
     m = spec.measurement
     meas = MeasurementModel(m.noise_px, m.outlier_prob, m.outlier_px, m.dropout_prob)
     return Scenario(spec, source, true_cam, model_cam, x0, mx0, reference, config, actuator, meas,
-                    m.delay_steps, forbidden)
+                    m.delay_steps, tuple(forbidden))
 
 
 def _read_text(path: Path) -> str:
-    """The UTF-8 text of a scenario file of at most ``MAX_SCENARIO_BYTES``."""
+    """The UTF-8 text of a regular scenario file of at most ``MAX_SCENARIO_BYTES``; a FIFO, a
+    device, a directory or a missing path is refused before anything is opened."""
     try:
-        with path.open("rb") as fh:
-            raw = fh.read(MAX_SCENARIO_BYTES + 1)
-    except OSError as exc:
-        raise ScenarioError(_one_line(f"{path}: cannot read the scenario "
-                                      f"({exc.strerror or exc})")) from None
-    if len(raw) > MAX_SCENARIO_BYTES:
-        raise ScenarioError(f"{path}: larger than the limit of {MAX_SCENARIO_BYTES} bytes")
+        raw = read_bytes_bounded(path, MAX_SCENARIO_BYTES, "scenario file")
+    except ValueError as exc:
+        raise ScenarioError(_one_line(str(exc))) from None
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -447,10 +611,14 @@ def _read_text(path: Path) -> str:
 
 
 def load(path: str | Path, *, max_steps: int = MAX_STEPS_DEFAULT) -> Scenario:
-    """Load a scenario file, or a shipped scenario by name."""
+    """Load a scenario file, or a shipped scenario when ``path`` is exactly one of the names
+    ``shipped()`` lists and no such file exists."""
+    if not isinstance(path, str | os.PathLike):
+        raise TypeError(f"path must be a str or a path, got {type(path).__name__} {path!r}")
+    name = os.fspath(path)
+    if isinstance(name, str) and name in shipped() and not os.path.lexists(name):
+        return load_shipped(name, max_steps=max_steps)
     p = Path(path)
-    if not p.exists() and p.suffix == "" and str(path) in shipped():
-        return load_shipped(str(path), max_steps=max_steps)
     return parse(_read_text(p), str(p), p.parent, max_steps=max_steps)
 
 
@@ -481,10 +649,13 @@ def shipped() -> dict[str, str]:
 
 
 def shipped_text(name: str) -> str:
-    entry = _shipped_dir().joinpath(f"{name}.toml")
-    if not entry.is_file():
-        raise ScenarioError(f"no shipped scenario named '{name}' (see 'flatvpc scenarios')")
-    return entry.read_text()
+    """The TOML text of the shipped scenario ``name``: exactly one of the names ``shipped()``
+    lists (never a path: ``"../x"`` is refused), else ``ScenarioError``."""
+    if not isinstance(name, str) or name not in shipped():
+        shown = repr(name[:100]) + ("..." if len(name) > 100 else "") if isinstance(name, str) \
+            else f"{name!r:.100}"
+        raise ScenarioError(f"no shipped scenario named {shown} (see 'flatvpc scenarios')")
+    return _shipped_dir().joinpath(f"{name}.toml").read_text(encoding="utf-8")
 
 
 def load_shipped(name: str, *, max_steps: int = MAX_STEPS_DEFAULT) -> Scenario:
