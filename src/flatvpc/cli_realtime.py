@@ -143,7 +143,7 @@ class BenchFiles:
 
 def _bench_files(args: argparse.Namespace) -> tuple[BenchFiles, RunInfo, float]:
     from flatvpc.realtime.calibration import camera_from_files, read_intrinsics
-    from flatvpc.sim.references import from_csv
+    from flatvpc.sim.references import check_reference_in_image, from_csv
 
     missing = [name for name in ("camera", "robot", "intrinsics", "plane", "trajectory")
                if getattr(args, name) is None]
@@ -154,6 +154,8 @@ def _bench_files(args: argparse.Namespace) -> tuple[BenchFiles, RunInfo, float]:
     reference = from_csv(args.trajectory)
     Te_s = args.te or 0.1
     duration = args.duration if args.duration is not None else reference.duration_s
+    # the whole horizon of the last period must be seen too
+    check_reference_in_image(reference, camera, duration + 10 * Te_s, str(args.trajectory))
     info = RunInfo("bench", args.controller or "flat", Te_s, 1.0, 2.0)
     return BenchFiles(camera, K, dist, reference), info, duration
 
