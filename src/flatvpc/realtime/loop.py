@@ -16,8 +16,16 @@ Safety:
   every period until the robot answers again, and resumes tracking only after
   ``resume_after_steps`` good periods; the internal model is told what the robot really
   executes (the last command it acknowledged);
-* Ctrl-C, SIGTERM or any exception: the robot is sent a stop, the log is flushed (each row
-  is flushed as it is written), and ``LoopResult.exit_code`` says how the loop ended.
+* SIGINT (Ctrl-C), SIGTERM, SIGHUP, SIGQUIT or any exception: the robot is sent a stop,
+  retried until it is acknowledged or ``stop_deadline_s`` passes; a second signal cannot
+  break that stop (``realtime/signals.py``); the log is flushed (each row is flushed as it
+  is written) and ``LoopResult.exit_code`` says how the loop ended (128 + signal);
+* a run in which the robot never acknowledged a command, whose final stop was not
+  acknowledged, or whose marker was never seen ends as a fault, never "completed";
+* an internal model that went behind the camera is re-seeded where the marker is seen.
+
+The loop keeps no per-period rows in memory: ``log.csv`` is the record, and the metrics
+are computed from it.
 """
 
 from __future__ import annotations
