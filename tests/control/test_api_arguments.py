@@ -20,6 +20,7 @@ from flatvpc.control import VisualPredictiveController, VPCConfig
 from flatvpc.control.config import ImageBounds
 from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse
 from tests.control.common import X0, circle_reference, typical_camera
+from tests.helpers import contract_tests
 
 CAM = typical_camera()
 NAN = float("nan")
@@ -138,20 +139,8 @@ CASES: list[tuple[str, dict[str, Any], type[Exception], str]] = [
 ]
 
 
-@pytest.mark.parametrize("target", sorted(TARGETS))
-def test_good_arguments_are_accepted(target):
-    func, good = TARGETS[target]
-    func(**good)
-
-
-@pytest.mark.parametrize(("target", "bad", "error", "name"), CASES,
-                         ids=[f"{t}-{next(iter(b))}-{i}" for i, (t, b, _, _) in enumerate(CASES)])
-def test_bad_argument_raises_naming_the_parameter(target, bad, error, name):
-    func, good = TARGETS[target]
-    with pytest.raises(Exception) as exc:
-        func(**(good | bad))
-    assert isinstance(exc.value, error), repr(exc.value)
-    assert name in str(exc.value), str(exc.value)
+test_good_arguments_are_accepted, test_bad_argument_raises_naming_the_parameter = \
+    contract_tests(TARGETS, CASES)
 
 
 def test_polygon_shrinks_while_its_faces_keep_their_direction():

@@ -13,12 +13,12 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-import pytest
 
 from flatvpc.models import flatness as F
 from flatvpc.models import global_model, unicycle
 from flatvpc.models.camera import Camera, Intrinsics
 from flatvpc.models.khepera import KheperaActuator
+from tests.helpers import contract_tests
 
 INTR = Intrinsics(800.0, 800.0, 320.0, 240.0)
 CAM = Camera.from_look_at(INTR, [0.0, -1.5, 1.5], [0.0, 0.3])
@@ -151,17 +151,5 @@ CASES: list[tuple[str, dict[str, Any], type[Exception], str]] = [
 ]
 
 
-@pytest.mark.parametrize("target", sorted(TARGETS))
-def test_good_arguments_are_accepted(target):
-    func, good = TARGETS[target]
-    func(**good)
-
-
-@pytest.mark.parametrize(("target", "bad", "error", "name"), CASES,
-                         ids=[f"{t}-{next(iter(b))}-{i}" for i, (t, b, _, _) in enumerate(CASES)])
-def test_bad_argument_raises_naming_the_parameter(target, bad, error, name):
-    func, good = TARGETS[target]
-    with pytest.raises(Exception) as exc:
-        func(**(good | bad))
-    assert type(exc.value) is error or isinstance(exc.value, error), repr(exc.value)
-    assert name in str(exc.value), str(exc.value)
+test_good_arguments_are_accepted, test_bad_argument_raises_naming_the_parameter = \
+    contract_tests(TARGETS, CASES)

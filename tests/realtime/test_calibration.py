@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
-import threading
 
 import numpy as np
 import pytest
@@ -24,6 +22,7 @@ from flatvpc.realtime.calibration import (  # noqa: E402
     write_plane,
 )
 from flatvpc.realtime.vision import render_marker_on_floor  # noqa: E402
+from tests.helpers import finishes  # noqa: E402
 
 K = np.array([[812.5, 0.0, 318.25], [0.0, 809.75, 241.5], [0.0, 0.0, 1.0]])
 DIST = np.array([-0.21, 0.047, 0.0012, -0.0008, 0.0])
@@ -298,29 +297,6 @@ def test_plane_pose_the_camera_cannot_have_names_the_plane_file(tmp_path, rvec, 
 
 
 # ----------------------------------------------------------------------------- special files
-def _finishes(call, fifo, join_s: float = 5.0):
-    """Run ``call`` in a thread that must end within ``join_s`` s; return what it raised or
-    returned. A call stuck in ``open()`` on ``fifo`` is released (a writer opens and closes
-    the FIFO, or a reader for a writer) before the test fails, so the run never hangs."""
-    result: list = []
-
-    def target() -> None:
-        try:
-            result.append(call())
-        except BaseException as exc:  # handed to the test
-            result.append(exc)
-
-    thread = threading.Thread(target=target, daemon=True)
-    thread.start()
-    thread.join(join_s)
-    hung = thread.is_alive()
-    if hung:
-        for flags in (os.O_WRONLY | os.O_NONBLOCK, os.O_RDONLY | os.O_NONBLOCK):
-            with contextlib.suppress(OSError):
-                os.close(os.open(fifo, flags))
-        thread.join(join_s)
-    assert not hung, f"the call did not return within {join_s} s (blocked in open()?)"
-    return result[0]
 
 
 @pytest.mark.parametrize("reader", ["intrinsics", "plane", "camera_from_files", "image"])
@@ -334,7 +310,7 @@ def test_a_fifo_given_as_a_calibration_input_is_refused_at_once(tmp_path, reader
     call = {"intrinsics": lambda: read_intrinsics(fifo), "plane": lambda: read_plane(fifo),
             "camera_from_files": lambda: camera_from_files(intr, fifo),
             "image": lambda: calibrate_plane(fifo, K, None, 0.05)}[reader]
-    result = _finishes(call, fifo)
+    result = finishes(call, fifo)
     assert isinstance(result, ValueError), result
     assert str(result) == f"{fifo}: not a regular file (a FIFO)"
 
@@ -346,7 +322,7 @@ def test_a_fifo_given_as_a_calibration_output_is_refused_at_once(tmp_path, write
     os.mkfifo(fifo)
     call = {"plane": lambda: write_plane(fifo, PlaneCalibration(np.zeros(3), np.ones(3), 0.1)),
             "intrinsics": lambda: write_intrinsics_opencv(fifo, K, None, 640, 480)}[writer]
-    result = _finishes(call, fifo)
+    result = finishes(call, fifo)
     assert isinstance(result, ValueError), result
     assert str(result) == f"{fifo}: not a regular file (a FIFO)"
 

@@ -7,9 +7,7 @@ from __future__ import annotations
 
 import os
 import socket
-import threading
 import tomllib
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,32 +16,7 @@ import pytest
 from flatvpc import files
 from flatvpc.sim import references as refs
 from flatvpc.sim import scenario as S
-
-JOIN_S = 5.0
-
-
-def finishes(call: Callable[[], Any], fifo: Path | None = None) -> BaseException | Any:
-    """Run ``call`` in a thread; it must end within ``JOIN_S`` s. Returns what it raised (or
-    returned). A call stuck in ``open()`` on ``fifo`` is released (a writer opens and closes
-    the FIFO) before the test fails, so the test run itself never hangs."""
-    result: list[Any] = []
-
-    def target() -> None:
-        try:
-            result.append(call())
-        except BaseException as exc:  # handed to the test
-            result.append(exc)
-
-    thread = threading.Thread(target=target, daemon=True)
-    thread.start()
-    thread.join(JOIN_S)
-    hung = thread.is_alive()
-    if hung and fifo is not None:
-        fd = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)  # a reader waits: this succeeds
-        os.close(fd)
-        thread.join(JOIN_S)
-    assert not hung, f"the call did not return within {JOIN_S} s (blocked in open()?)"
-    return result[0]
+from tests.helpers import finishes
 
 
 def one_line_error(result: Any, cls: type[BaseException] = ValueError) -> str:

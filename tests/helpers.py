@@ -1,0 +1,70 @@
+"""Helpers shared by several test modules: calls that may block on a FIFO, and the
+argument-contract test body."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+JOIN_S = 5.0
+
+
+def finishes(call: Callable[[], Any], fifo: Path | None = None, join_s: float = JOIN_S) -> Any:
+    """Run ``call`` in a thread that must end within ``join_s`` s; return what it raised or
+    returned. A call stuck in ``open()`` on ``fifo`` is released (a writer opens and closes
+    the FIFO, or a reader for a writer) before the test fails, so the run never hangs."""
+    result: list[Any] = []
+
+    def target() -> None:
+        try:
+            result.append(call())
+        except BaseException as exc:  # handed to the test
+            result.append(exc)
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    thread.join(join_s)
+    hung = thread.is_alive()
+    if hung and fifo is not None:
+        for flags in (os.O_WRONLY | os.O_NONBLOCK, os.O_RDONLY | os.O_NONBLOCK):
+            with contextlib.suppress(OSError):
+                os.close(os.open(fifo, flags))
+        thread.join(join_s)
+    assert not hung, f"the call did not return within {join_s} s (blocked in open()?)"
+    return result[0]
+
+
+def assert_bad_argument(func: Callable[..., Any], good: dict[str, Any], bad: dict[str, Any],
+                        error: type[BaseException], name: str) -> None:
+    """``func(**good)`` with ``bad`` merged in raises ``error`` whose message names ``name``."""
+    with pytest.raises(Exception) as exc:
+        func(**(good | bad))
+    assert isinstance(exc.value, error), repr(exc.value)
+    assert name in str(exc.value), str(exc.value)
+
+
+def contract_tests(targets: dict[str, tuple[Callable[..., Any], dict[str, Any]]],
+                   cases: list[tuple[str, dict[str, Any], type[BaseException], str]]
+                   ) -> tuple[Callable[..., None], Callable[..., None]]:
+    """The two argument-contract tests of a module, over its table: every target accepts its
+    good arguments, and each bad case raises the right error naming the parameter. Bind
+    them to module names starting with ``test_``."""
+
+    @pytest.mark.parametrize("target", sorted(targets))
+    def good(target: str) -> None:
+        func, kwargs = targets[target]
+        func(**kwargs)
+
+    @pytest.mark.parametrize(("target", "bad", "error", "name"), cases,
+                             ids=[f"{t}-{next(iter(b))}-{i}" for i, (t, b, _, _) in enumerate(cases)])
+    def bad(target: str, bad: dict[str, Any], error: type[BaseException], name: str) -> None:
+        func, kwargs = targets[target]
+        assert_bad_argument(func, kwargs, bad, error, name)
+
+    return good, bad
