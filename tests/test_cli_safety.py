@@ -433,3 +433,19 @@ def test_a_bench_trajectory_outside_the_image_is_refused_before_any_device(tmp_p
                   files["trajectory"], "--out", "o", cwd=tmp_path)
     one_line(res, 2, "traj.csv", "leaves the image")
     assert not (tmp_path / "o").exists()
+
+
+def test_a_full_disk_names_the_output_and_leaves_nothing(tmp_path, monkeypatch, capsys):
+    import errno
+
+    import flatvpc.report.outputs as outputs
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(outputs, "write_figures", full)
+    out = tmp_path / "o"
+    assert cli.main(["run", str(short_exp1(tmp_path, 1.0)), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and str(out) in err and "No space left" in err
+    assert [p.name for p in tmp_path.iterdir()] == ["short.toml"]

@@ -12,6 +12,7 @@ numbers, never ``NaN``.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
 import os
@@ -26,6 +27,10 @@ from flatvpc.realtime.signals import SignalGuard
 #: Written into every output folder; ``--overwrite`` only ever replaces a folder holding it,
 #: so that a mistyped ``--out ~`` cannot delete a home folder.
 MARKER = ".flatvpc-output"
+
+
+#: Errors of a full or read-only disk while the outputs are written.
+_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
 
 
 class OutputError(ValueError):
@@ -138,6 +143,12 @@ def atomic_dir(final: str | Path, overwrite: bool = False, guard: SignalGuard | 
         yield tmp
         with guard.defer() if guard is not None else contextlib.nullcontext():
             _swap_in(tmp, final, overwrite)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        _remove_created(top, final.parent)
+        if exc.errno in _FULL:  # the disk, not the input: name the output
+            raise OutputError(f"{option}: {final}: {exc.strerror}; nothing was written") from None
+        raise
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         _remove_created(top, final.parent)
