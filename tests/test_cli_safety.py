@@ -157,18 +157,22 @@ def test_an_interrupted_run_exits_with_the_signal_code_and_leaves_no_folder(tmp_
     assert not out.exists() and not list(tmp_path.glob(".out.*"))
 
 
-def test_an_interrupt_while_the_report_is_written_leaves_no_folder(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("command", ["run", "demo", "table1"])
+def test_an_interrupt_while_the_report_is_written_leaves_no_folder(tmp_path, monkeypatch, capsys,
+                                                                   command):
+    # before: a traceback, and a folder whose metrics.json said 400 steps beside a short log
     import flatvpc.report.outputs as outputs
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(outputs, "write_figures", interrupted)
+    monkeypatch.setattr(outputs, "write_log", interrupted)
     out = tmp_path / "out"
-    assert cli.main(["run", str(short_exp1(tmp_path, 1.0)), "--out", str(out), "--quiet"]) == 130
+    head = ["run", str(short_exp1(tmp_path, 1.0))] if command == "run" else [command]
+    assert cli.main([*head, "--out", str(out), "--quiet"]) == 130
     err = capsys.readouterr().err
     assert "SIGINT" in err and err.count("\n") == 1
-    assert not out.exists() and [p.name for p in tmp_path.iterdir()] == ["short.toml"]
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 
 # ------------------------------------------------------------------ bounds
@@ -449,3 +453,14 @@ def test_a_full_disk_names_the_output_and_leaves_nothing(tmp_path, monkeypatch, 
     err = capsys.readouterr().err
     assert "--out" in err and str(out) in err and "No space left" in err
     assert [p.name for p in tmp_path.iterdir()] == ["short.toml"]
+
+
+def test_a_robot_that_never_answers_ends_realtime_as_a_fault(tmp_path):
+    # before: exit 0 "completed" with every period in link_down
+    res = flatvpc("realtime", "--sim", "exp1", "--duration", "1", "--speedup", "2",
+                  "--drop-link", "0", "100", "--out", "o", cwd=tmp_path)
+    assert res.returncode == 1 and "never acknowledged a command" in res.stderr
+    assert "Traceback" not in res.stderr and res.stderr.count("\n") == 1
+    m = strict_load(tmp_path / "o" / "metrics.json")
+    assert m["ending"] == "fault" and m["acknowledged_commands"] == 0
+    assert m["stop_acknowledged"] is False and m["modes"]["link_down"] == m["steps"] == 10
