@@ -213,6 +213,11 @@ def test_every_json_the_cli_writes_is_strict(tmp_path):
     assert strict_load(tmp_path / "bench.json")["rows"]
     one_line(flatvpc("bench", "--steps", "10", "--json", tmp_path / "bench.json", cwd=tmp_path),
              2, "--overwrite")
+    assert flatvpc("table1", "--out", tmp_path / "t1", "--quiet", cwd=tmp_path).returncode == 0
+    written = sorted(tmp_path.rglob("*.json"))
+    assert len(written) == 1 + 1 + 6 + 1 + 1  # run, realtime, six table1 runs, table1, bench
+    for path in written:
+        strict_load(path)
 
 
 def bench_files(tmp_path: Path) -> dict[str, Path]:
