@@ -181,3 +181,12 @@ def test_load_falls_back_to_a_shipped_name_only_when_exact(tmp_path, monkeypatch
         S.load("exp1")
     with pytest.raises(TypeError, match="path must be a str or a path"):
         S.load(None)  # type: ignore[arg-type]
+
+
+def test_a_scenario_saved_with_a_bom_loads(tmp_path):
+    # before: "Invalid statement (at line 1, column 1)" without saying why
+    from flatvpc.sim import scenario as S
+
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + S.shipped_text("exp1").encode())
+    assert S.load(path).spec == S.load_shipped("exp1").spec

@@ -604,7 +604,7 @@ def _read_text(path: Path) -> str:
     except ValueError as exc:
         raise ScenarioError(_one_line(str(exc))) from None
     try:
-        return raw.decode("utf-8")
+        return raw.decode("utf-8-sig")  # a BOM (Windows editors) is not part of the TOML
     except UnicodeDecodeError as exc:
         raise ScenarioError(f"{path}: not UTF-8 text ({exc.reason}: byte "
                             f"0x{raw[exc.start]:02x} at offset {exc.start})") from None
