@@ -190,3 +190,12 @@ def test_a_scenario_saved_with_a_bom_loads(tmp_path):
     path = tmp_path / "bom.toml"
     path.write_bytes(b"\xef\xbb\xbf" + S.shipped_text("exp1").encode())
     assert S.load(path).spec == S.load_shipped("exp1").spec
+
+
+def test_a_folder_named_like_a_shipped_scenario_does_not_hide_it(tmp_path, monkeypatch):
+    # before: "exp1: not a regular file (a directory)" after an earlier `--out exp1`
+    from flatvpc.sim import scenario as S
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "exp1").mkdir()
+    assert S.load("exp1").spec == S.load_shipped("exp1").spec

@@ -612,11 +612,12 @@ def _read_text(path: Path) -> str:
 
 def load(path: str | Path, *, max_steps: int = MAX_STEPS_DEFAULT) -> Scenario:
     """Load a scenario file, or a shipped scenario when ``path`` is exactly one of the names
-    ``shipped()`` lists and no such file exists."""
+    ``shipped()`` lists and no such file exists (a folder of that name, e.g. the output of
+    ``--out exp1``, does not hide the shipped scenario)."""
     if not isinstance(path, str | os.PathLike):
         raise TypeError(f"path must be a str or a path, got {type(path).__name__} {path!r}")
     name = os.fspath(path)
-    if isinstance(name, str) and name in shipped() and not os.path.lexists(name):
+    if isinstance(name, str) and name in shipped() and not os.path.isfile(name):
         return load_shipped(name, max_steps=max_steps)
     p = Path(path)
     return parse(_read_text(p), str(p), p.parent, max_steps=max_steps)
