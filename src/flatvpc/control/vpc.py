@@ -255,7 +255,7 @@ class VisualPredictiveController:
     def _advance(self, x_start: FloatArray, u: FloatArray, lead_s: float) -> None:
         """The internal model from the instant u takes effect to the next measurement."""
         self._x_prev, self._lead_prev = x_start, lead_s
-        self._x = unicycle.step_exact(x_start, u, self.config.Te_s - lead_s)
+        self._x = unicycle.step_exact(x_start, u, self.config.Te_s - lead_s, check=False)
 
     def _hold(self, t0: float, target: FloatArray, y_m: FloatArray, d_h: FloatArray,
               valid: bool, x_start: FloatArray, lead_s: float) -> StepResult:
@@ -361,7 +361,8 @@ class VisualPredictiveController:
                                                      u_applied_prev, lead_s)
         if ua is not None:
             if self._x_prev is not None:  # before the first step there is nothing to redo
-                self._x = unicycle.step_exact(self._x_prev, ua, cfg.Te_s - self._lead_prev)
+                self._x = unicycle.step_exact(self._x_prev, ua, cfg.Te_s - self._lead_prev,
+                                              check=False)
             self._u_prev = ua
         projected = None
         if self._flat is not None and lead_s == 0.0:  # the flat context needs J there too
@@ -370,7 +371,8 @@ class VisualPredictiveController:
         else:
             y_m = self._project_model(self._x)
         # where the robot will be when the command takes effect (the delay compensation)
-        x_start = self._x if lead_s == 0.0 else unicycle.step_exact(self._x, self._u_prev, lead_s)
+        x_start = (self._x if lead_s == 0.0
+                   else unicycle.step_exact(self._x, self._u_prev, lead_s, check=False))
         if lead_s != 0.0:
             self._project_model(x_start)
         valid, d_h = self._update_disturbance(y, y_m)

@@ -78,7 +78,8 @@ def rollout(camera: Camera, x0: ArrayLike, U: ArrayLike, Te_s: float,
     Np = U.shape[-2]
     v, w = U[..., 0], U[..., 1]
     half = 0.5 * Te_s * w
-    s = unicycle.sinc(half)
+    # the arguments are checked once above; the inner calls skip the checks (hot path)
+    s = unicycle._sinc(half)
     turn = Te_s * w
     theta_end = x0[..., 2:3] + np.cumsum(turn, axis=-1)  # theta_{j+1}
     phi = theta_end - turn + half
@@ -94,9 +95,9 @@ def rollout(camera: Camera, x0: ArrayLike, U: ArrayLike, Te_s: float,
     states[..., 1:, 1] = py
     states[..., 1:, 2] = theta_end
     if not jacobian:
-        return Rollout(states, output(camera, states[..., 1:, :]))
+        return Rollout(states, camera.project(states[..., 1:, :2]))
     uv, Jh = camera.project_jacobian(states[..., 1:, :2])
-    dchord_dw = v * Te_s * unicycle.dsinc(half) * 0.5 * Te_s
+    dchord_dw = v * Te_s * unicycle._dsinc(half) * 0.5 * Te_s
     causal = np.tril(np.ones((Np, Np)))  # [j, i] = 1 for i <= j
     dp = np.zeros((*batch, Np, 2, Np, 2))  # d p_{j+1}[a] / d U_i[b]
     dp[..., :, 0, :, 0] = causal * (Te_s * s * c)[..., None, :]

@@ -25,7 +25,11 @@ def sinc(a: ArrayLike) -> FloatArray:
     The quotient has no cancellation, so it is accurate to machine precision for any
     nonzero ``a``, however small; only ``a == 0`` needs its limit.
     """
-    a = check_array("a", a, finite=False)
+    return _sinc(check_array("a", a, finite=False))
+
+
+def _sinc(a: FloatArray) -> FloatArray:
+    """``sinc`` of a float array (no argument checks: the hot path's own arrays)."""
     zero = a == 0.0
     safe = np.where(zero, 1.0, a)
     return np.where(zero, 1.0, np.sin(safe) / safe)
@@ -33,7 +37,11 @@ def sinc(a: ArrayLike) -> FloatArray:
 
 def dsinc(a: ArrayLike) -> FloatArray:
     """d/da of sin(a)/a = (a cos a - sin a)/a^2, with its series near a = 0."""
-    a = check_array("a", a, finite=False)
+    return _dsinc(check_array("a", a, finite=False))
+
+
+def _dsinc(a: FloatArray) -> FloatArray:
+    """``dsinc`` of a float array (no argument checks: the hot path's own arrays)."""
     small = np.abs(a) < _SINC_SERIES_BELOW
     a2 = a * a
     safe = np.where(small, 1.0, a)
@@ -78,14 +86,17 @@ def _dynamics(x: FloatArray, u: FloatArray) -> FloatArray:
     return np.stack(np.broadcast_arrays(v * np.cos(th), v * np.sin(th), w), axis=-1)
 
 
-def step_exact(x: ArrayLike, u: ArrayLike, Te_s: float) -> FloatArray:
+def step_exact(x: ArrayLike, u: ArrayLike, Te_s: float, check: bool = True) -> FloatArray:
     """Exact discretisation of eq. (1) over ``Te_s`` with (v, w) held constant.
 
     The robot follows a circular arc; its chord has length ``v Te sinc(w Te / 2)`` and
     direction ``theta + w Te / 2``, which stays exact as w -> 0 (straight line).
+    ``check=False`` (like ``Camera.project``): ``x`` and ``u`` are already float arrays of
+    the right shapes, as in the controller's own step, so the argument checks are skipped.
     """
-    x, u = _state_and_input(x, u)
-    Te_s = check_real("Te_s", Te_s)
+    if check:
+        x, u = _state_and_input(x, u)
+        Te_s = check_real("Te_s", Te_s)
     if x.shape == (3,) and u.shape == (2,):  # one posture: scalar maths is ~10x faster
         v_, w_ = float(u[0]), float(u[1])
         h = 0.5 * w_ * Te_s
