@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, cast, overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -25,6 +25,10 @@ from flatvpc.models import homography
 from flatvpc.models.checks import check_array, check_instance, check_int, check_real
 
 FloatArray = NDArray[np.float64]
+#: A homography function of ``homography``: ``(M, points) -> (image, scale, *derivatives)``.
+_Image = Callable[[FloatArray, ArrayLike], tuple[FloatArray, FloatArray]]
+_Image1 = Callable[[FloatArray, ArrayLike], tuple[FloatArray, FloatArray, FloatArray]]
+_Image2 = Callable[[FloatArray, ArrayLike], tuple[FloatArray, FloatArray, FloatArray, FloatArray]]
 
 _ORTHONORMAL_TOL = 1e-6
 #: Smallest accepted camera height above the floor and depth of a floor point (m).
@@ -153,7 +157,7 @@ class Camera:
                 f"camera is {where} the floor plane (height {height:.6g} m); it must be above it"
             )
         H = self.intrinsics.K @ np.column_stack((R[:, 0], R[:, 1], T))
-        H_inv = np.linalg.inv(H)
+        H_inv = cast(FloatArray, np.linalg.inv(H))  # numpy's stubs widen to floating[Any]
         for name, arr in (("R_plane_to_cam", R), ("T_plane_to_cam_m", T), ("H", H),
                           ("H_inv", H_inv)):
             arr.setflags(write=False)
@@ -169,7 +173,8 @@ class Camera:
     def from_pose(cls, intrinsics: Intrinsics, R_plane_to_cam: ArrayLike,
                   T_plane_to_cam_m: ArrayLike) -> Camera:
         """From the rotation and translation of eq. (3)."""
-        return cls(intrinsics, R_plane_to_cam, T_plane_to_cam_m)
+        return cls(intrinsics, _finite("R_plane_to_cam", R_plane_to_cam, (3, 3)),
+                   _finite("T_plane_to_cam_m", T_plane_to_cam_m, size=3))
 
     @classmethod
     def from_look_at(cls, intrinsics: Intrinsics, position_m: ArrayLike,
@@ -208,14 +213,15 @@ class Camera:
         """From an OpenCV/ROS calibration: camera matrix ``K`` and the floor's pose as
         ``cv2.solvePnP`` returns it (Rodrigues ``rvec``, ``tvec`` in metres)."""
         intrinsics = Intrinsics.from_matrix(K, width_px, height_px)
-        R = Rotation.from_rotvec(_finite("rvec", rvec, size=3)).as_matrix()
+        R: FloatArray = Rotation.from_rotvec(_finite("rvec", rvec, size=3)).as_matrix()
         return cls(intrinsics, R, _finite("tvec", tvec, size=3))
 
     # ---------------------------------------------------------------- geometry
     @property
     def center_m(self) -> FloatArray:
         """Camera centre in the plane frame (3,)."""
-        return -self.R_plane_to_cam.T @ self.T_plane_to_cam_m
+        center: FloatArray = -self.R_plane_to_cam.T @ self.T_plane_to_cam_m
+        return center
 
     @property
     def height_m(self) -> float:
@@ -226,7 +232,7 @@ class Camera:
     def horizon_line(self) -> FloatArray:
         """Coefficients ``(a, b, c)`` of the horizon ``a u + b v + c = 0`` in the image;
         the floor is where ``a u + b v + c > 0``."""
-        return self.H_inv[2].copy()
+        return self.H_inv[2, :].copy()
 
     def with_intrinsics(self, intrinsics: Intrinsics) -> Camera:
         """The same pose with other intrinsics (e.g. a miscalibrated model)."""
@@ -247,8 +253,21 @@ class Camera:
                 f"camera (depth {float(np.reshape(depth, -1)[i]):.6g} m)"
             )
 
+    @overload
     def _through(self, forward: bool, points: ArrayLike, check: bool,
-                 derivative: Callable[..., tuple[FloatArray, ...]]) -> Any:
+                 derivative: _Image) -> FloatArray: ...
+
+    @overload
+    def _through(self, forward: bool, points: ArrayLike, check: bool,
+                 derivative: _Image1) -> tuple[FloatArray, FloatArray]: ...
+
+    @overload
+    def _through(self, forward: bool, points: ArrayLike, check: bool,
+                 derivative: _Image2) -> tuple[FloatArray, FloatArray, FloatArray]: ...
+
+    def _through(self, forward: bool, points: ArrayLike, check: bool,
+                 derivative: Callable[[FloatArray, ArrayLike], tuple[FloatArray, ...]]
+                 ) -> FloatArray | tuple[FloatArray, ...]:
         """``derivative(M, points)`` of the floor-to-image homography (``forward``) or of its
         inverse, with the points' checks; the scale is dropped from the result."""
         name, M, checker = (("xy_m (floor points)", self.H, self._check_front) if forward

@@ -14,6 +14,9 @@ import typing
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
 
 
 def _type_name(value: Any) -> str:
@@ -106,23 +109,23 @@ def _shape_ok(actual: tuple[int, ...], shape: tuple[Any, ...]) -> bool:
     return all(d is None or d == a for a, d in zip(actual, shape, strict=True))
 
 
-def _all_finite(arr: np.ndarray) -> bool:
+def _all_finite(arr: FloatArray) -> bool:
     if arr.size <= 32:  # a Python loop is faster than numpy's for the small arrays here
         return all(map(math.isfinite, arr.ravel().tolist()))
     return bool(np.isfinite(arr).all())
 
 
-def _not_real(name: str, value: Any, dtype: np.dtype | None = None) -> TypeError:
+def _not_real(name: str, value: Any, dtype: np.dtype[Any] | None = None) -> TypeError:
     of = "" if dtype is None else f" of dtype {dtype}"
     return TypeError(f"{name} must be an array of real numbers, got {_type_name(value)}{of} "
                      f"{_short_repr(value)}")
 
 
-def _real_array(name: str, value: Any) -> np.ndarray:
+def _real_array(name: str, value: Any) -> FloatArray:
     """``value`` as a new float64 array; bool, str, None, complex and objects that are not
     real numbers raise a ``TypeError`` naming ``name``, a ragged nesting a ``ValueError``."""
     if type(value) is np.ndarray and value.dtype.kind in "iuf":  # the fast path
-        return value.astype(float)
+        return value.astype(np.float64)
     if value is None or isinstance(value, str | bytes | bool | np.bool_ | dict | set):
         raise _not_real(name, value)
     try:
@@ -139,14 +142,14 @@ def _real_array(name: str, value: Any) -> np.ndarray:
     elif raw.dtype.kind not in "iuf":
         raise _not_real(name, value, raw.dtype)
     try:
-        return np.array(raw, dtype=float)
+        return np.array(raw, dtype=np.float64)
     except (TypeError, ValueError, OverflowError):
         raise _not_real(name, value) from None
 
 
 def check_array(name: str, value: Any, shape: tuple[Any, ...] | None = None, *,
                 size: int | None = None, finite: bool = True,
-                allow_inf: bool = False) -> np.ndarray:
+                allow_inf: bool = False) -> FloatArray:
     """``value`` as a new float64 array, checked: a ``TypeError`` for bool, str, None,
     complex, dicts or objects that are not real numbers, a ``ValueError`` for a ragged
     nesting, a wrong shape or non-finite entries; both messages name ``name``.

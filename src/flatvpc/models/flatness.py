@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -60,7 +61,8 @@ def _sign(direction: Direction | ArrayLike) -> FloatArray:
 
 def _quad(Hq: FloatArray, a: FloatArray) -> FloatArray:
     """``Hq[i, j, k] a_j a_k`` over leading dimensions."""
-    return np.einsum("...ijk,...j,...k->...i", Hq, a, a)
+    quad: FloatArray = np.einsum("...ijk,...j,...k->...i", Hq, a, a)
+    return quad
 
 
 def _xy(name: str, value: ArrayLike) -> FloatArray:
@@ -194,7 +196,7 @@ def linearising_feedback(camera: Camera, x_m_rad: ArrayLike, v_mps: ArrayLike,
     V = _xy("V_pxps2", V_pxps2)
     _raise_if_singular(np.abs(v), _v_eps(v_eps_mps))
     M, c = _image_acceleration_affine(camera, x, v)
-    sol = np.linalg.solve(M, (V - c)[..., None])[..., 0]
+    sol = cast(FloatArray, np.linalg.solve(M, (V - c)[..., None]))[..., 0]  # stubs: floating[Any]
     return sol[..., 0], sol[..., 1]
 
 

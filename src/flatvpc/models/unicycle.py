@@ -7,6 +7,7 @@ State ``x = (x_m, y_m, theta_rad)`` (shape ``(..., 3)``), input ``u = (v_mps, w_
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -95,23 +96,25 @@ def step_exact(x: ArrayLike, u: ArrayLike, Te_s: float, check: bool = True) -> F
     the right shapes, as in the controller's own step, so the argument checks are skipped.
     """
     if check:
-        x, u = _state_and_input(x, u)
+        xa, ua = _state_and_input(x, u)
         Te_s = check_real("Te_s", Te_s)
-    if x.shape == (3,) and u.shape == (2,):  # one posture: scalar maths is ~10x faster
-        v_, w_ = float(u[0]), float(u[1])
+    else:  # the caller's promise, as documented: float arrays of the right shapes
+        xa, ua = cast(FloatArray, x), cast(FloatArray, u)
+    if xa.shape == (3,) and ua.shape == (2,):  # one posture: scalar maths is ~10x faster
+        v_, w_ = float(ua[0]), float(ua[1])
         h = 0.5 * w_ * Te_s
         c = v_ * Te_s * (math.sin(h) / h if h != 0.0 else 1.0)
-        ph = float(x[2]) + h
-        return np.array([x[0] + c * math.cos(ph), x[1] + c * math.sin(ph), x[2] + w_ * Te_s])
-    v, w = u[..., 0], u[..., 1]
+        ph = float(xa[2]) + h
+        return np.array([xa[0] + c * math.cos(ph), xa[1] + c * math.sin(ph), xa[2] + w_ * Te_s])
+    v, w = ua[..., 0], ua[..., 1]
     half = 0.5 * w * Te_s
     chord = v * Te_s * sinc(half)
-    phi = x[..., 2] + half
+    phi = xa[..., 2] + half
     return np.stack(
         np.broadcast_arrays(
-            x[..., 0] + chord * np.cos(phi),
-            x[..., 1] + chord * np.sin(phi),
-            x[..., 2] + w * Te_s,
+            xa[..., 0] + chord * np.cos(phi),
+            xa[..., 1] + chord * np.sin(phi),
+            xa[..., 2] + w * Te_s,
         ),
         axis=-1,
     )
