@@ -6,22 +6,14 @@ and constraints are linearised analytically, and the dense QP
     min_p,sigma  1/2 p' (B + lambda I) p + 2 r'Jr p + rho sigma + 1/2 eps sigma^2
     s.t.         g_hard + G_hard p <= 0,   g_soft + G_soft p <= sigma,   sigma >= 0
 
-with ``B = 2 Jr'Jr`` (Gauss-Newton) and ``lambda`` a small floor relative to B's mean
-diagonal, is solved by DAQP (a dual active-set solver written for embedded MPC). The step
-is accepted by backtracking on the exact-penalty merit ``F + mu sum max(0, g_hard) + nu max(0, g_soft)``
-(``mu``, ``nu`` kept above the multipliers), with a second-order correction.
-
-The Gauss-Newton Hessian ignores the curvature of the constraints. Where the cost is nearly
-flat along a direction that only the constraints pin (Flat-MPC with Nc >= 3 and no smoothing:
-alternating image accelerations move the image little and the commands a lot), that
-curvature decides the solution and Gauss-Newton steps cycle around it. So after
-``_BFGS_AFTER`` iterations without convergence the QP Hessian B becomes a damped BFGS
-approximation of the Lagrangian's Hessian, started from the Gauss-Newton one (a step of the
-closed loop rarely gets there: 2 iterations is typical). Not with the tanh transform (eq. 21):
-it leaves only linear box rows hard, and there the solver stays plain Gauss-Newton with a
-monotone line search (measured in ``flatvpc bench``: with BFGS a start from rest went from
-16 iterations to the limit; with the non-monotone search one stopped at the limit after
-wandering to 15 times the best cost).
+with ``B = 2 Jr'Jr`` (``HessianApprox.GAUSS_NEWTON``) and ``lambda`` a small floor relative
+to B's mean diagonal, is solved by the QP adapter the options name (DAQP by default). With
+``Globalization.MERIT_BACKTRACKING`` the step is accepted by backtracking on the
+exact-penalty merit ``F + mu sum max(0, g_hard) + nu max(0, g_soft)`` (``mu``, ``nu`` kept
+above the multipliers), after one second-order correction when the options ask for it;
+``FIXED_STEP`` takes every full step. The V smoothing of Flat-MPC (``FlatModel.RV``) is
+what lets plain Gauss-Newton reach SLSQP's optimum on the optimality sweep
+(``docs/solver.md``), so no BFGS phase or non-monotone search is needed.
 
 ``solve_slsqp``: scipy's SLSQP on the same cost and constraints (visibility hard), the
 reference against which the fast solver is checked (the analogue of the paper's fmincon).
@@ -31,26 +23,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from enum import Enum
+from typing import Any
 
-import daqp
 import numpy as np
-from numpy.typing import NDArray
 from scipy.optimize import minimize
 
-from flatvpc.control.config import InputTransform
+from flatvpc.control.options import Globalization, SolverOptions
 from flatvpc.control.problem import Linearisation, StepProblem
+from flatvpc.control.qp import QP, QPSolver, QPStatus
+from flatvpc.types import FloatArray, Theta
 
-FloatArray = NDArray[np.float64]
-
-_INF = 1e30  # same as problem._BIG
 _EPS_SLACK = 1e-6
 _MU0 = 1e4  # initial merit weight of actuator violations (px^2 per unit)
 _LM = 1e-9  # Levenberg-Marquardt floor on the QP Hessian (relative to its mean diagonal) ...
-_LM_RETRY = 1e-5  # ... and when DAQP fails on a nearly singular Hessian (e.g. w at v = 0)
-_NONMONOTONE = 10  # merits remembered by the non-monotone line search ...
-_NONMONOTONE_AFTER = 8  # ... which starts after this many iterations
-_BFGS_AFTER = 8  # Gauss-Newton iterations before the QP Hessian turns to BFGS
-_POWELL = 0.2  # Powell's damping: keep s'y >= _POWELL s'Bs so that B stays positive definite
+_LM_RETRY = 1e-5  # ... and when the QP fails on a nearly singular Hessian (e.g. w at v = 0)
 _HALVINGS = 20  # backtracking halvings before STALLED (down to a step of 1e-6 of the QP's)
 
 
@@ -65,7 +51,7 @@ class SolveStatus(Enum):
 
 @dataclass(frozen=True, slots=True)
 class SolveOutcome:
-    theta: FloatArray
+    theta: Theta
     status: SolveStatus
     iterations: int
     lin: Linearisation  # at theta
@@ -77,8 +63,9 @@ def _merit(lin: Linearisation, mu: float, nu: float) -> float:
     return lin.cost + mu * hard + nu * lin.soft_violation
 
 
-def _safe_linearise(problem: StepProblem, theta: FloatArray,
-                    jacobian: bool = True) -> Linearisation | None:
+def safe_linearise(problem: StepProblem, theta: Theta,
+                   jacobian: bool = True) -> Linearisation | None:
+    """``problem.linearise``, or None where the prediction is undefined or not finite."""
     try:
         lin = problem.linearise(theta, jacobian)
     except (ValueError, FloatingPointError):  # e.g. a trial point above the horizon
@@ -88,58 +75,48 @@ def _safe_linearise(problem: StepProblem, theta: FloatArray,
     return lin
 
 
-def _gauss_newton(lin: Linearisation) -> FloatArray:
-    """``2 Jr'Jr``, the Gauss-Newton Hessian of the cost."""
-    return 2.0 * (lin.Jr.T @ lin.Jr)
+@dataclass(frozen=True, slots=True)
+class _Step:
+    """A solved QP: the step in theta and the multipliers of the hard and soft rows."""
+
+    p: FloatArray
+    lam_hard: FloatArray
+    lam_soft: FloatArray
+    softened: bool  # the actuator rows had to be softened too
 
 
-def _qp(lin: Linearisation, B: FloatArray, rho: float, soften_hard: bool,
-        lm: float = _LM) -> tuple[FloatArray, float, int, FloatArray]:
-    """One QP at ``lin`` with the Hessian ``B`` plus a Levenberg-Marquardt floor ``lm``
-    (relative to the mean diagonal of B / 2, i.e. of Jr'Jr for Gauss-Newton)."""
+def _qp(lin: Linearisation, rho: float, soften_hard: bool, lm: float) -> QP:
+    """The QP at ``lin`` (see the module docstring) with the floor ``lm``."""
+    assert lin.Jr is not None and lin.G_hard is not None and lin.G_soft is not None
     n = lin.Jr.shape[1]
+    B = 2.0 * (lin.Jr.T @ lin.Jr)
     H = np.zeros((n + 1, n + 1))
     H[:n, :n] = B + (lm * max(1.0, 0.5 * float(B.trace()) / n)) * np.eye(n)
     H[n, n] = max(_EPS_SLACK, 1e-8 * rho)  # well scaled against the linear penalty rho
-    f = np.zeros(n + 1)
-    f[:n] = 2.0 * (lin.r @ lin.Jr)
-    f[n] = rho
-    ph, ps = lin.g_hard.size, lin.g_soft.size
-    A = np.zeros((ph + ps, n + 1))
+    f = np.append(2.0 * (lin.r @ lin.Jr), rho)
+    ph = lin.g_hard.size
+    A = np.zeros((ph + lin.g_soft.size, n + 1))
     A[:ph, :n] = lin.G_hard
     A[ph:, :n] = lin.G_soft
     A[ph:, n] = -1.0
     if soften_hard:
         A[:ph, n] = -1.0
-    bu = np.concatenate((np.full(n, _INF), [_INF], -lin.g_hard, -lin.g_soft))
-    bl = np.concatenate((np.full(n, -_INF), [0.0], np.full(ph + ps, -_INF)))
-    sense = np.zeros(bu.size, dtype=np.int32)
-    x, _, flag, info = daqp.solve(H, f, A, bu, bl, sense)
-    lam = info["lam"] if isinstance(info, dict) and "lam" in info else np.zeros(bu.size)
-    return np.asarray(x, float), float(x[n]) if flag == 1 else np.inf, int(flag), np.asarray(lam)
+    lower = np.full(n + 1, -np.inf)
+    lower[n] = 0.0
+    return QP(H, f, A, -np.concatenate((lin.g_hard, lin.g_soft)), lower, np.full(n + 1, np.inf))
 
 
-def _lagrangian_gradient(lin: Linearisation, lam: FloatArray) -> FloatArray:
-    """Gradient of ``F + lam' g`` (hard rows, then soft rows) at ``lin``."""
-    ph = lin.g_hard.size
-    return 2.0 * (lin.r @ lin.Jr) + lin.G_hard.T @ lam[:ph] + lin.G_soft.T @ lam[ph:]
-
-
-def _bfgs(B: FloatArray, s: FloatArray, y: FloatArray) -> FloatArray:
-    """Powell-damped BFGS update of ``B`` for the step ``s`` and gradient change ``y``: ``y``
-    is pulled towards ``B s`` until ``s'y >= _POWELL s'Bs``, so ``B`` stays positive
-    definite (Nocedal and Wright, procedure 18.2). A pair that is not finite, or a step
-    with ``s'Bs = 0``, leaves ``B`` as it is."""
-    Bs = B @ s
-    sBs = float(s @ Bs)
-    if not (sBs > 0.0 and np.isfinite(sBs) and np.all(np.isfinite(y))):
-        return B
-    sy = float(s @ y)
-    if sy < _POWELL * sBs:
-        t = (1.0 - _POWELL) * sBs / (sBs - sy)
-        y = t * y + (1.0 - t) * Bs
-        sy = float(s @ y)
-    return B + np.outer(y, y) / sy - np.outer(Bs, Bs) / sBs
+def _solve_qp(solver: QPSolver, lin: Linearisation, rho: float) -> _Step | None:
+    """The QP step, retried with more regularisation, then with the actuator rows softened
+    (the linearised rows can be inconsistent far from the solution); None if all fail."""
+    assert lin.Jr is not None
+    n, ph = lin.Jr.shape[1], lin.g_hard.size
+    for lm, soften, weight in ((_LM, False, rho), (_LM_RETRY, False, rho), (_LM_RETRY, True, _MU0)):
+        sol = solver.solve(_qp(lin, weight, soften, lm))
+        if sol.status is QPStatus.SOLVED:
+            lam = sol.row_multipliers
+            return _Step(sol.x[:n], lam[:ph], lam[ph:], soften)
+    return None
 
 
 def _better(a: Linearisation, b: Linearisation, tol: float = 1e-9) -> bool:
@@ -151,100 +128,109 @@ def _better(a: Linearisation, b: Linearisation, tol: float = 1e-9) -> bool:
     return a.cost < b.cost
 
 
-def solve_sqp(problem: StepProblem, theta0: FloatArray) -> SolveOutcome:
-    """Gauss-Newton SQP over DAQP from ``theta0`` (see the module docstring)."""
-    cfg = problem.config
-    rho = cfg.soft_penalty
+class _Search:
+    """The globalisation of one solve: the merit weights and the step acceptance."""
+
+    def __init__(self, problem: StepProblem, solver: QPSolver, options: SolverOptions) -> None:
+        self.problem, self.solver, self.options = problem, solver, options
+        self.mu = self.nu = _MU0
+
+    def raise_weights(self, step: _Step) -> None:
+        """Keep the merit weights above twice the QP's multipliers (the QP's own exact
+        penalty rho only caps the visibility multipliers)."""
+        if not step.softened:
+            self.mu = max(self.mu, 2.0 * float(np.abs(step.lam_hard).max(initial=0.0)))
+            self.nu = max(self.nu, 2.0 * float(np.abs(step.lam_soft).sum()))
+
+    def accept(self, theta: Theta, lin: Linearisation, p: FloatArray
+               ) -> tuple[Theta, Linearisation] | None:
+        """The next iterate from ``theta`` along ``p``; None when no step decreases the
+        merit. The full step is linearised with derivatives first (reused when taken)."""
+        trial = safe_linearise(self.problem, theta + p)
+        if self.options.globalization is Globalization.FIXED_STEP:
+            return None if trial is None else (theta + p, trial)
+        m0 = _merit(lin, self.mu, self.nu)
+        if trial is not None and _merit(trial, self.mu, self.nu) < m0:
+            return theta + p, trial
+        if trial is not None and self.options.second_order_correction:
+            corrected = self._corrected(theta, lin, p, trial, m0)
+            if corrected is not None:
+                return corrected
+        return self._backtrack(theta, p, m0)
+
+    def _corrected(self, theta: Theta, lin: Linearisation, p: FloatArray,
+                   trial: Linearisation, m0: float) -> tuple[Theta, Linearisation] | None:
+        """Second-order correction: the QP re-solved with the constraint values seen at
+        ``theta + p`` (the full step often lands next to the solution but outside a curved
+        constraint: the Maratos effect), tried once."""
+        assert lin.G_hard is not None and lin.G_soft is not None
+        shifted = replace(lin, g_hard=trial.g_hard - lin.G_hard @ p,
+                          g_soft=trial.g_soft - lin.G_soft @ p)
+        sol = self.solver.solve(_qp(shifted, self.options.soft_penalty, False, _LM))
+        if sol.status is not QPStatus.SOLVED:
+            return None
+        pc = sol.x[:p.size]
+        soc = safe_linearise(self.problem, theta + pc)
+        if soc is not None and _merit(soc, self.mu, self.nu) < m0:
+            return theta + pc, soc
+        return None
+
+    def _backtrack(self, theta: Theta, p: FloatArray,
+                   m0: float) -> tuple[Theta, Linearisation] | None:
+        """Halve the step until the merit decreases (probes with values only)."""
+        alpha = 1.0
+        for _ in range(_HALVINGS):
+            alpha *= 0.5
+            probe = safe_linearise(self.problem, theta + alpha * p, jacobian=False)
+            if probe is not None and _merit(probe, self.mu, self.nu) < m0:
+                full = safe_linearise(self.problem, theta + alpha * p)
+                return None if full is None else (theta + alpha * p, full)
+        return None
+
+
+def _start(problem: StepProblem, theta0: Theta) -> tuple[Theta, Linearisation]:
+    """The initial iterate: ``theta0``, or zero where ``theta0`` predicts nothing."""
     theta = np.asarray(theta0, dtype=float).copy()
-    lin = _safe_linearise(problem, theta)
+    lin = safe_linearise(problem, theta)
     if lin is None:
         theta = np.zeros_like(theta)
-        lin = _safe_linearise(problem, theta)
+        lin = safe_linearise(problem, theta)
         if lin is None:
             raise ValueError("the prediction is undefined at the initial guess")
-    # merit weights, raised above twice the multipliers the QPs report (the QP's own exact
-    # penalty rho only caps the visibility multipliers)
-    mu = nu = _MU0
-    # with the tanh transform only linear box rows remain hard: plain Gauss-Newton with a
-    # monotone search (measured: the non-monotone search and BFGS made starts from rest slower)
-    plain = cfg.input_transform is InputTransform.TANH
-    B: FloatArray | None = None  # BFGS Hessian of the Lagrangian, after _BFGS_AFTER
-    recent: list[float] = []
+    return theta, lin
+
+
+def solve_sqp(problem: StepProblem, theta0: Theta, options: SolverOptions,
+              solver: QPSolver) -> SolveOutcome:
+    """Gauss-Newton SQP from ``theta0`` (see the module docstring); the best iterate seen
+    (least infeasible, then cheapest) is returned when it does not converge."""
+    theta, lin = _start(problem, theta0)
+    search = _Search(problem, solver, options)
     best = (theta, lin)
-    n = theta.size
-    status = SolveStatus.MAX_ITER
-    it = 0
-    for it in range(1, cfg.max_iter + 1):
-        H = _gauss_newton(lin) if B is None else B  # this iteration's QP Hessian
-        x, _, flag, lam = _qp(lin, H, rho, False)
-        if flag != 1:  # a nearly singular Hessian: regularise more
-            x, _, flag, lam = _qp(lin, H, rho, False, _LM_RETRY)
-        if flag != 1 and B is not None:  # BFGS may have gone astray: restart from Gauss-Newton
-            B, H = None, _gauss_newton(lin)
-            x, _, flag, lam = _qp(lin, H, rho, False, _LM_RETRY)
-        softened = flag != 1
-        if softened:  # the linearised actuator rows are inconsistent: soften them this once
-            x, _, flag, lam = _qp(lin, H, _MU0, True, _LM_RETRY)
-            if flag != 1:
-                status = SolveStatus.QP_FAILED if it == 1 else SolveStatus.STALLED
-                break
-        p = x[:n]
-        if not softened and lam.size > n + 1:
-            ph = lin.g_hard.size
-            mu = max(mu, 2.0 * float(np.abs(lam[n + 1:n + 1 + ph]).max(initial=0.0)))
-            nu = max(nu, 2.0 * float(np.abs(lam[n + 1 + ph:]).sum()))
-        small = float(np.abs(p).max(initial=0.0)) <= cfg.tol_step * (1.0 + float(np.abs(theta).max()))
-        if small:  # converged: theta is within tol_step of the stationary point
-            status = SolveStatus.CONVERGED
+    status, it = SolveStatus.MAX_ITER, 0
+    for it in range(1, options.max_iter + 1):
+        step = _solve_qp(solver, lin, options.soft_penalty)
+        if step is None:
+            status = SolveStatus.QP_FAILED if it == 1 else SolveStatus.STALLED
             break
-        m_now = _merit(lin, mu, nu)
-        recent.append(m_now)
-        # after _NONMONOTONE_AFTER the search becomes non-monotone (the largest of the last
-        # few merits): a monotone search crawls along strongly curved constraints
-        m0 = m_now if plain or it <= _NONMONOTONE_AFTER else max(recent[-_NONMONOTONE:])
-        # full step first, with derivatives (reused by the next iteration when accepted)
-        trial = _safe_linearise(problem, theta + p)
-        alpha = 1.0
-        step = p
-        if trial is not None and _merit(trial, mu, nu) >= m0:
-            # second-order correction: the full step often lands next to the solution but
-            # outside a curved constraint (Maratos effect); re-solve the QP with the
-            # constraint values seen at theta + p and try the corrected step once
-            corrected = replace(lin, g_hard=trial.g_hard - lin.G_hard @ p,
-                                g_soft=trial.g_soft - lin.G_soft @ p)
-            xc, _, flag_c, _ = _qp(corrected, H, rho, False)  # same Jr: same Hessian
-            if flag_c == 1:
-                soc = _safe_linearise(problem, theta + xc[:n])
-                if soc is not None and _merit(soc, mu, nu) < m0:
-                    trial, step = soc, xc[:n]
-                else:
-                    trial = None
-            else:
-                trial = None
-        if trial is None:
-            for _ in range(_HALVINGS):
-                alpha *= 0.5
-                probe = _safe_linearise(problem, theta + alpha * p, jacobian=False)
-                if probe is not None and _merit(probe, mu, nu) < m0:
-                    trial = _safe_linearise(problem, theta + alpha * p)
-                    break
-        if trial is None:
+        search.raise_weights(step)
+        scale = 1.0 + float(np.abs(theta).max())
+        if float(np.abs(step.p).max(initial=0.0)) <= options.tol_step * scale:
+            status = SolveStatus.CONVERGED  # theta is within tol_step of a stationary point
+            break
+        nxt = search.accept(theta, lin, step.p)
+        if nxt is None:
             status = SolveStatus.STALLED
             break
-        if B is None and it >= _BFGS_AFTER and not plain:
-            B = H  # BFGS starts from this iteration's Gauss-Newton Hessian
-        if B is not None and not softened:  # secant pair of the Lagrangian, this QP's multipliers
-            B = _bfgs(B, alpha * step, _lagrangian_gradient(trial, lam[n + 1:])
-                      - _lagrangian_gradient(lin, lam[n + 1:]))
-        theta, lin = theta + alpha * step, trial
+        theta, lin = nxt
         if _better(lin, best[1]):
             best = (theta, lin)
     if status is not SolveStatus.CONVERGED and best[1] is not lin and _better(best[1], lin):
-        theta, lin = best  # the non-monotone search may end above the best point it saw
+        theta, lin = best
     return SolveOutcome(theta, status, it, lin)
 
 
-def solve_slsqp(problem: StepProblem, theta0: FloatArray, maxiter: int = 500) -> SolveOutcome:
+def solve_slsqp(problem: StepProblem, theta0: Theta, maxiter: int = 500) -> SolveOutcome:
     """Reference: scipy SLSQP on the exact cost with all constraints hard.
 
     The cost is divided by its value at ``theta0`` (same minimisers): SLSQP's stopping test
@@ -257,13 +243,27 @@ def solve_slsqp(problem: StepProblem, theta0: FloatArray, maxiter: int = 500) ->
         key = t.tobytes()
         if key not in cache:
             cache.clear()
-            cache[key] = _safe_linearise(problem, np.array(t))
+            cache[key] = safe_linearise(problem, np.array(t))
         return cache[key]
 
     lin0 = lin_at(np.asarray(theta0, float))
-    if lin0 is None:
+    if lin0 is None or lin0.Jr is None:
         raise ValueError("the prediction is undefined at the initial guess")
     scale = 1.0 / max(lin0.cost, 1e-12)
+    fun, constraints = _slsqp_functions(lin_at, lin0, scale)
+    res = minimize(fun, np.asarray(theta0, float), jac=True, method="SLSQP",
+                   constraints=constraints, options={"maxiter": maxiter, "ftol": 1e-15})
+    theta = np.asarray(res.x, float)
+    lin = safe_linearise(problem, theta)
+    if lin is None:
+        theta, lin = np.asarray(theta0, float), lin0
+    status = SolveStatus.CONVERGED if res.success else SolveStatus.MAX_ITER
+    return SolveOutcome(theta, status, int(res.nit), lin)
+
+
+def _slsqp_functions(lin_at: Any, lin0: Linearisation, scale: float) -> tuple[Any, list[dict[str, Any]]]:
+    """SLSQP's cost (with gradient) and constraints ``-g >= 0`` from the linearisations."""
+    assert lin0.Jr is not None
     n_rows = lin0.g_hard.size + lin0.g_soft.size
     n = lin0.Jr.shape[1]
 
@@ -275,22 +275,10 @@ def solve_slsqp(problem: StepProblem, theta0: FloatArray, maxiter: int = 500) ->
 
     def cons(t: FloatArray) -> FloatArray:
         lin = lin_at(t)
-        if lin is None:
-            return np.full(n_rows, -1e6)
-        return -np.concatenate((lin.g_hard, lin.g_soft))
+        return np.full(n_rows, -1e6) if lin is None else -np.concatenate((lin.g_hard, lin.g_soft))
 
     def cons_jac(t: FloatArray) -> FloatArray:
         lin = lin_at(t)
-        if lin is None:
-            return np.zeros((n_rows, n))
-        return -np.concatenate((lin.G_hard, lin.G_soft))
+        return np.zeros((n_rows, n)) if lin is None else -np.concatenate((lin.G_hard, lin.G_soft))
 
-    constraints = [{"type": "ineq", "fun": cons, "jac": cons_jac}] if n_rows else []
-    res = minimize(fun, np.asarray(theta0, float), jac=True, method="SLSQP", constraints=constraints,
-                   options={"maxiter": maxiter, "ftol": 1e-15})
-    theta = np.asarray(res.x, float)
-    lin = _safe_linearise(problem, theta)
-    if lin is None:
-        theta, lin = np.asarray(theta0, float), lin0
-    status = SolveStatus.CONVERGED if res.success else SolveStatus.MAX_ITER
-    return SolveOutcome(theta, status, int(res.nit), lin)
+    return fun, ([{"type": "ineq", "fun": cons, "jac": cons_jac}] if n_rows else [])

@@ -9,32 +9,28 @@ from pathlib import Path
 
 import numpy as np
 
-from flatvpc.control.config import (
-    InputPenalty,
-    InputTransform,
-    PredictionModel,
-    SolverKind,
-)
+from flatvpc.control.config import VPCConfig
+from flatvpc.control.options import CostWeights, Horizon, InputPenalty, SolverKind
+from flatvpc.control.predictors import FlatModel, InputTransform, ModelSpec, NonlinearModel
 from flatvpc.control.solver import SolveStatus
 from flatvpc.report.atomic import dumps, write_file_atomic
 from flatvpc.sim.runner import simulate
-from flatvpc.sim.scenario import load_shipped
+from flatvpc.sim.scenario import Scenario, load_shipped
 
-#: (label, prediction model, input transform)
-CONTROLLERS = (
-    ("flat", PredictionModel.FLAT, InputTransform.NONE),
-    ("nonlinear", PredictionModel.NONLINEAR, InputTransform.NONE),
-    ("nonlinear-tanh", PredictionModel.NONLINEAR, InputTransform.TANH),
+#: (label, prediction model, whether the model carries its own smoothing of the moves)
+CONTROLLERS: tuple[tuple[str, ModelSpec, bool], ...] = (
+    ("flat", FlatModel(), True),
+    ("nonlinear", NonlinearModel(), False),
+    ("nonlinear-tanh", NonlinearModel(InputTransform.TANH), False),
 )
 HORIZONS = ((10, 1), (10, 10), (20, 5))
 #: The general NLP reference (the analogue of the paper's fmincon), at the paper's settings.
-REFERENCE_ROWS = (("flat-slsqp", PredictionModel.FLAT), ("nonlinear-slsqp", PredictionModel.NONLINEAR))
-#: Smoothing for Nc > 1, each model with its own natural form. Without it, heading wiggles
-#: that leave the sampled image points unchanged are free, and the moves zigzag.
-#: NL-MPC: weight on du (px^2 per (m/s)^2 and per (rad/s)^2);
-#: Flat-MPC: weight on dV (px^2 per (px/s^2)^2), which keeps its cost exactly quadratic.
+REFERENCE_ROWS: tuple[tuple[str, ModelSpec], ...] = (
+    ("flat-slsqp", FlatModel()), ("nonlinear-slsqp", NonlinearModel()))
+#: Smoothing for Nc > 1 of the models without their own. Without it, heading wiggles that
+#: leave the sampled image points unchanged are free, and the moves zigzag. NL-MPC: weight
+#: on du (px^2 per (m/s)^2 and per (rad/s)^2); Flat-MPC smooths V itself (``FlatModel.RV``).
 R_DELTA_U = np.diag([10.0, 0.1])
-RV_FLAT = 1e-3
 
 
 @dataclass(frozen=True)
@@ -69,20 +65,12 @@ def run_bench(steps: int = 300, horizons: tuple[tuple[int, int], ...] = HORIZONS
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
     base = load_shipped(BENCH_SCENARIO)
-    plan = [(Np, Nc, label, model, transform, SolverKind.SQP)
-            for Np, Nc in horizons for label, model, transform in CONTROLLERS]
+    plan = [(Np, Nc, label, model, smooths, SolverKind.SQP)
+            for Np, Nc in horizons for label, model, smooths in CONTROLLERS]
     if reference_solver:
-        plan += [(10, 1, label, model, InputTransform.NONE, SolverKind.SLSQP)
-                 for label, model in REFERENCE_ROWS]
-    scenarios = []
-    for Np, Nc, _, model, transform, solver in plan:
-        smooth = Nc > 1
-        flat = model is PredictionModel.FLAT
-        cfg = replace(base.config, Np=Np, Nc=Nc, model=model, input_transform=transform,
-                      solver=solver, R=R_DELTA_U if smooth and not flat else None,
-                      RV=RV_FLAT if smooth and flat else None, input_penalty=InputPenalty.DELTA_U)
-        scenarios.append(replace(base, config=cfg, spec=base.spec.model_copy(
-            update={"duration_s": steps * cfg.Te_s})))
+        plan += [(10, 1, label, model, True, SolverKind.SLSQP) for label, model in REFERENCE_ROWS]
+    scenarios = [_variant(base, steps, Np, Nc, model, smooths, method)
+                 for Np, Nc, _, model, smooths, method in plan]
     times: list[list[np.ndarray]] = [[] for _ in plan]
     logs = []
     for rep in range(repeats):
@@ -101,6 +89,18 @@ def run_bench(steps: int = 300, horizons: tuple[tuple[int, int], ...] = HORIZONS
                              float(ms.max()), len(log.solve_ms), nc,
                              float(np.mean([r.iterations for r in log.results])), repeats))
     return rows
+
+
+def _variant(base: Scenario, steps: int, Np: int, Nc: int, model: ModelSpec, smooths: bool,
+             method: SolverKind) -> Scenario:
+    """The bench scenario with one row's controller, cut to ``steps``."""
+    cfg = base.config
+    R = R_DELTA_U if Nc > 1 and not smooths else None
+    config = VPCConfig(horizon=Horizon(Np, Nc, cfg.Te_s), model=model,
+                       cost=CostWeights(cfg.cost.Q, R, InputPenalty.DELTA_U),
+                       limits=cfg.limits, solver=replace(cfg.solver, method=method), imc=cfg.imc)
+    return replace(base, config=config,
+                   spec=base.spec.model_copy(update={"duration_s": steps * cfg.Te_s}))
 
 
 def machine() -> str:

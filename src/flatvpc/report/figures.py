@@ -91,7 +91,7 @@ def commands(log: ClosedLoopLog, config: VPCConfig, title: str) -> plt.Figure:
     fig, axes = plt.subplots(2, 1, figsize=(7.5, 5), sharex=True)
     for i, (ax, label) in enumerate(zip(axes, ("v (m/s)", "w (rad/s)"), strict=True)):
         ax.step(log.t_s, log.u[:, i], where="post", color=BLUE, lw=1.2, label="command")
-        for bound in (config.u_min, config.u_max):
+        for bound in (config.limits.u_min, config.limits.u_max):
             if bound is not None and np.isfinite(bound[i]):
                 ax.axhline(bound[i], color=RED, ls="--", lw=1)
         ax.set_ylabel(label)

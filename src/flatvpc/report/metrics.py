@@ -37,19 +37,19 @@ def violations(log: ClosedLoopLog, config: VPCConfig, tol_forbidden_px: float,
     u = log.u
     eps = 1e-9
     act = np.zeros(len(u), bool)
-    if config.u_min is not None:
-        act |= np.any(u < config.u_min - eps, axis=1)
-    if config.u_max is not None:
-        act |= np.any(u > config.u_max + eps, axis=1)
+    if config.limits.u_min is not None:
+        act |= np.any(u < config.limits.u_min - eps, axis=1)
+    if config.limits.u_max is not None:
+        act |= np.any(u > config.limits.u_max + eps, axis=1)
     du = np.diff(u, axis=0, prepend=np.zeros((1, 2)))
     rate = np.zeros(len(u), bool)
-    if config.du_min is not None:
-        rate |= np.any(du < config.du_min - eps, axis=1)
-    if config.du_max is not None:
-        rate |= np.any(du > config.du_max + eps, axis=1)
+    if config.limits.du_min is not None:
+        rate |= np.any(du < config.limits.du_min - eps, axis=1)
+    if config.limits.du_max is not None:
+        rate |= np.any(du > config.limits.du_max + eps, axis=1)
     img = np.zeros(len(u), bool)
-    if config.image_bounds is not None:
-        b = config.image_bounds
+    if config.limits.image_bounds is not None:
+        b = config.limits.image_bounds
         p = log.process_px
         img = np.any(p < b.lower - eps, axis=1) | np.any(p > b.upper + eps, axis=1)
     forb = np.zeros(len(u), bool)
@@ -65,7 +65,7 @@ def metrics(log: ClosedLoopLog, config: VPCConfig, scenario: str, controller: st
             forbidden: tuple[ForbiddenArea, ...] | None = None) -> dict[str, Any]:
     """Everything ``metrics.json`` holds; ``forbidden``: the true areas (default: the
     controller's)."""
-    forbidden = config.forbidden if forbidden is None else forbidden
+    forbidden = config.limits.forbidden if forbidden is None else forbidden
     e = log.error_px
     after = log.t_s >= transient_s - 1e-9
     em = log.model_error_px
@@ -77,8 +77,8 @@ def metrics(log: ClosedLoopLog, config: VPCConfig, scenario: str, controller: st
         "error": log.ended_early,
         "steps": len(log.t_s),
         "Te_s": config.Te_s,
-        "Np": config.Np,
-        "Nc": config.Nc,
+        "Np": config.horizon.Np,
+        "Nc": config.horizon.Nc,
         "rms_px": _rms(e),
         "max_px": float(e.max()) if e.size else float("nan"),
         "criterion_px": log.criterion_px,

@@ -20,16 +20,21 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from flatvpc.control.config import (
+from flatvpc.control.config import VPCConfig
+from flatvpc.control.options import (
     MAX_NP,
     MIN_TE_S,
-    FlatTail,
+    CostWeights,
+    Horizon,
     ImageBounds,
+    IMCOptions,
     InputPenalty,
-    InputTransform,
-    PredictionModel,
-    VPCConfig,
+    Limits,
+    SolverOptions,
+    default_of,
 )
+from flatvpc.control.predictors import build_model, model_names
+from flatvpc.control.qp import QPSolverKind
 from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse, ForbiddenArea
 from flatvpc.files import read_bytes_bounded
 from flatvpc.models.camera import Camera, Intrinsics
@@ -291,35 +296,56 @@ class ForbiddenSpec(_Strict):
         return self
 
 
+_U_MAX = default_of(Limits, "u_max")
+#: The options of the prediction models: unset (None), each takes its model's own default.
+MODEL_OPTIONS = ("input_transform", "flat_tail", "RV")
+
+
 class ControllerSpec(_Strict):
     """The controller: Q, R entries |.| <= MAX_WEIGHT, Te_s MIN_TE_S..MAX_TE_S s, input
     bounds MIN_INPUT..MAX_V_MPS m/s and MIN_INPUT..MAX_W_RADPS rad/s, margins
-    0..MAX_MARGIN_PX px."""
+    0..MAX_MARGIN_PX px. Every default is the Python API's (``control.options``,
+    ``control.predictors``); the model options left out take their model's default."""
 
-    model: Literal["flat", "nonlinear"] = "flat"
-    Np: int = Field(10, ge=1, le=MAX_NP)
-    Nc: int = Field(1, ge=1)
-    Te_s: float = Field(0.1, ge=MIN_TE_S, le=MAX_TE_S)
-    Q: Annotated[list[PairW], Field(min_length=2, max_length=2)] = [[1.0, 0.0], [0.0, 1.0]]
+    model: str = default_of(VPCConfig, "model").name
+    Np: int = Field(default_of(Horizon, "Np"), ge=1, le=MAX_NP)
+    Nc: int = Field(default_of(Horizon, "Nc"), ge=1)
+    Te_s: float = Field(default_of(Horizon, "Te_s"), ge=MIN_TE_S, le=MAX_TE_S)
+    Q: Annotated[list[PairW], Field(min_length=2, max_length=2)] | None = None
     R: PairW | None = None
-    penalty_on: Literal["u", "delta_u"] = "delta_u"
-    v_max_mps: float = Field(0.5, ge=MIN_INPUT, le=MAX_V_MPS)
-    w_max_radps: float = Field(4.0, ge=MIN_INPUT, le=MAX_W_RADPS)
+    penalty_on: Literal["u", "delta_u"] = default_of(CostWeights, "penalty_on").value
+    v_max_mps: float = Field(float(_U_MAX[0]), ge=MIN_INPUT, le=MAX_V_MPS)
+    w_max_radps: float = Field(float(_U_MAX[1]), ge=MIN_INPUT, le=MAX_W_RADPS)
     dv_max_mps: float | None = Field(None, ge=MIN_INPUT, le=MAX_V_MPS)
     dw_max_radps: float | None = Field(None, ge=MIN_INPUT, le=MAX_W_RADPS)
     image_bounds: bool = True
     image_margin_px: float = Field(0.0, ge=0, le=MAX_MARGIN_PX)
     forbidden_margin_px: float = Field(0.0, ge=0, le=MAX_MARGIN_PX)
-    input_transform: Literal["none", "tanh"] = "none"
-    flat_tail: Literal["hold", "reference", "reference_velocity"] = "reference_velocity"
-    max_iter: int = Field(30, ge=1)
-    disturbance_rate_gain: float | None = Field(None, gt=0, le=1)
+    input_transform: Literal["none", "tanh"] | None = None
+    flat_tail: Literal["hold", "reference", "reference_velocity"] | None = None
+    RV: float | None = Field(None, gt=0, le=MAX_WEIGHT)
+    qp_solver: Literal["daqp", "proxqp"] = default_of(SolverOptions, "qp_solver").value
+    max_iter: int = Field(default_of(SolverOptions, "max_iter"), ge=1)
+    disturbance_rate_gain: float | None = Field(default_of(IMCOptions, "disturbance_rate_gain"),
+                                                gt=0, le=1)
+
+    @field_validator("model")
+    @classmethod
+    def _known_model(cls, name: str) -> str:
+        if name not in model_names():
+            raise ValueError(f"unknown model '{name}' (known: {', '.join(model_names())})")
+        return name
 
     @model_validator(mode="after")
     def _horizons(self) -> ControllerSpec:
         if self.Nc > self.Np:
             raise ValueError(f"Nc ({self.Nc}) must not exceed Np ({self.Np})")
+        build_model(self.model, self.model_options())  # an option of another model: named
         return self
+
+    def model_options(self) -> dict[str, object]:
+        """The model options the file sets."""
+        return {k: getattr(self, k) for k in MODEL_OPTIONS if getattr(self, k) is not None}
 
 
 class ScenarioSpec(_Strict):
@@ -369,9 +395,12 @@ class Scenario:
     def steps(self) -> int:
         return round(self.spec.duration_s / self.config.Te_s)
 
-    def with_model(self, model: PredictionModel) -> Scenario:
+    def with_model(self, name: str) -> Scenario:
+        """The scenario run with the registered prediction model ``name``; the file's model
+        options that ``name`` does not have are left out."""
         from dataclasses import replace as dc_replace
 
+        model = build_model(name, self.spec.controller.model_options(), strict=False)
         return dc_replace(self, config=dc_replace(self.config, model=model))
 
 
@@ -436,18 +465,22 @@ def _config(c: ControllerSpec, camera: Camera, forbidden: tuple[ForbiddenArea, .
     if c.dv_max_mps is not None or c.dw_max_radps is not None:
         du_max = np.array([c.dv_max_mps or np.inf, c.dw_max_radps or np.inf])
     i = camera.intrinsics
-    return VPCConfig(
-        Np=c.Np, Nc=c.Nc, Te_s=c.Te_s, model=PredictionModel(c.model), Q=np.asarray(c.Q),
-        R=None if c.R is None else np.diag(c.R), input_penalty=InputPenalty(c.penalty_on),
-        u_min=np.array([-c.v_max_mps, -c.w_max_radps]), u_max=np.array([c.v_max_mps, c.w_max_radps]),
-        du_min=None if du_max is None else -du_max, du_max=du_max,
+    u_max = np.array([c.v_max_mps, c.w_max_radps])
+    limits = Limits(
+        u_min=-u_max, u_max=u_max, du_min=None if du_max is None else -du_max, du_max=du_max,
         image_bounds=(ImageBounds.image(i.width_px, i.height_px, c.image_margin_px)
                       if c.image_bounds else None),
         forbidden=tuple(f.inflated(c.forbidden_margin_px) if c.forbidden_margin_px else f
-                        for f in forbidden),
-        input_transform=InputTransform(c.input_transform),
-        flat_tail=FlatTail(c.flat_tail), max_iter=c.max_iter,
-        disturbance_rate_gain=c.disturbance_rate_gain)
+                        for f in forbidden))
+    return VPCConfig(
+        horizon=Horizon(c.Np, c.Nc, c.Te_s),
+        model=build_model(c.model, c.model_options()),
+        cost=CostWeights(Q=None if c.Q is None else np.asarray(c.Q),
+                         R=None if c.R is None else np.diag(c.R),
+                         penalty_on=InputPenalty(c.penalty_on)),
+        limits=limits,
+        solver=SolverOptions(qp_solver=QPSolverKind(c.qp_solver), max_iter=c.max_iter),
+        imc=IMCOptions(c.disturbance_rate_gain))
 
 
 def _format(exc: ValidationError, source: str) -> str:
@@ -545,7 +578,7 @@ def _check_start_clear(spec: ScenarioSpec, source: str, true_cam: Camera, x0: np
     i = true_cam.intrinsics
     corners = np.array([[0.0, 0.0], [i.width_px, 0.0], [i.width_px, i.height_px],
                         [0.0, i.height_px]])
-    for index, area in enumerate(config.forbidden):
+    for index, area in enumerate(config.limits.forbidden):
         grown = f"forbidden area {index} grown by {margin:g} px"
         if np.all(area.clearance(corners)[0] < 0):  # a convex area: the whole image
             raise _error(source, "controller.forbidden_margin_px", f"{grown} covers the whole image")

@@ -1,0 +1,101 @@
+"""The predictor interface: what NL-MPC, Flat-MPC and any new prediction model implement.
+
+A *model spec* (a frozen dataclass of the model's own options, e.g. ``FlatModel``) builds a
+``Predictor`` for a camera, a ``Horizon`` and the ``Limits``. The predictor owns the
+internal model of the IMC loop (its state, how a command moves it, what the camera sees of
+it) and, at every sample, turns the loop's ``StepState`` into a ``Prediction``: the map
+``evaluate(theta, jacobian) -> Evaluation`` that the costs and constraints read, with the
+initial guess of the decision vector. Nothing outside a predictor's module knows which
+model it is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar, Protocol
+
+import numpy as np
+
+from flatvpc.control.constraints import Constraint
+from flatvpc.control.costs import Cost
+from flatvpc.control.options import Horizon, Limits
+from flatvpc.control.rows import Evaluation
+from flatvpc.models.camera import Camera
+from flatvpc.types import Command, FloatArray, Posture, Px2, PxN2, Theta
+
+
+@dataclass(frozen=True, slots=True)
+class StepState:
+    """What the IMC loop knows when it chooses the command of sample k."""
+
+    x: FloatArray  # the internal model's state where the new command takes effect
+    y_m_px: Px2  # the internal model's image point at sample k
+    u_prev: Command  # the command running now
+    target_px: PxN2  # (Np, 2) the model's target r_j - d_j at samples k+1..k+Np
+
+
+class Prediction(Protocol):
+    """One sample's prediction: the decision vector's map to what the costs read."""
+
+    def evaluate(self, theta: Theta, jacobian: bool) -> Evaluation:
+        """Eq. (4)/(19): the predicted image points and commands (and their Jacobians)."""
+        ...
+
+    def initial_guess(self, previous: Theta | None) -> Theta:
+        """The start of the optimisation: ``previous`` (the last solution) shifted by one
+        sample, or a cold start when it is None."""
+        ...
+
+
+class Predictor(Protocol):
+    """The internal model and its prediction over the horizon (see the module docstring).
+
+    ``initial_state``/``advance``/``posture`` run the internal model; ``output`` is what
+    the camera sees of it (``ValueError`` behind the camera); ``prepare`` gives the
+    sample's ``Prediction``, or None when there is nothing to optimise (the command is
+    then zero, within the bounds). ``costs``/``constraints`` are the terms the model adds
+    to the problem; ``bounds_amplitude`` says whether its commands cannot leave the
+    amplitude bounds by construction (then those rows are left out).
+    """
+
+    horizon: Horizon
+
+    def initial_state(self, posture: Posture, u_prev: Command) -> FloatArray: ...
+
+    def advance(self, x: FloatArray, u: Command, dt_s: float) -> FloatArray: ...
+
+    def posture(self, x: FloatArray) -> Posture: ...
+
+    def output(self, x: FloatArray) -> Px2: ...
+
+    def reset(self) -> None: ...
+
+    def prepare(self, state: StepState) -> Prediction | None: ...
+
+    def costs(self) -> list[Cost]: ...
+
+    def constraints(self, limits: Limits) -> list[Constraint]: ...
+
+    @property
+    def bounds_amplitude(self) -> bool: ...
+
+
+class ModelSpec(Protocol):
+    """A prediction model's options; ``name`` is how scenarios and the CLI call it."""
+
+    name: ClassVar[str]
+
+    def build(self, camera: Camera, horizon: Horizon, limits: Limits) -> Predictor: ...
+
+
+def blocking_matrix(Np: int, Nc: int) -> FloatArray:
+    """(Np, Nc) matrix that holds the last of Nc free moves up to sample Np-1."""
+    B = np.zeros((Np, Nc))
+    B[np.arange(Np), np.minimum(np.arange(Np), Nc - 1)] = 1.0
+    return B
+
+
+def shifted(previous: Theta, Nc: int) -> Theta:
+    """The free moves of the last solution shifted by one sample, the last one repeated."""
+    t = previous.reshape(Nc, -1)
+    return np.vstack((t[1:], t[-1:])).reshape(-1)
