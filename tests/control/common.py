@@ -7,7 +7,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flatvpc.control import StepResult, VisualPredictiveController, VPCConfig
+from flatvpc.control import (
+    CostWeights,
+    FlatModel,
+    Horizon,
+    IMCOptions,
+    Limits,
+    ModelSpec,
+    SolverOptions,
+    StepResult,
+    VisualPredictiveController,
+    VPCConfig,
+)
 from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera, Intrinsics
 from tests.numerics import fd_jacobian  # noqa: F401  (re-exported for the control tests)
@@ -16,6 +27,15 @@ TE = 0.1
 X0 = np.array([0.25, 0.35, 1.0])
 CIRCLE_CENTRE_M = np.array([0.0, 0.5])
 CIRCLE_RADIUS_M = 0.3
+
+
+def config(Np: int = 10, Nc: int = 1, model: ModelSpec | None = None, *, Te_s: float = TE,
+           cost: CostWeights | None = None, limits: Limits | None = None,
+           solver: SolverOptions | None = None, imc: IMCOptions | None = None) -> VPCConfig:
+    """A ``VPCConfig`` with the test defaults (Te = TE) and any part replaced."""
+    return VPCConfig(horizon=Horizon(Np, Nc, Te_s), model=model or FlatModel(),
+                     cost=cost or CostWeights(), limits=limits or Limits(),
+                     solver=solver or SolverOptions(), imc=imc or IMCOptions())
 
 
 def typical_camera() -> Camera:
@@ -76,7 +96,7 @@ def closed_loop(config: VPCConfig, steps: int, camera: Camera | None = None,
     xs, ys, refs, results = [x], [], [], []
     for k in range(steps):
         y = cam.project(x[:2])
-        res = ctrl.step(y, reference(k, config.Np))
+        res = ctrl.step(y, reference(k, config.horizon.Np))
         ys.append(y)
         refs.append(reference(k - 1, 1)[0])
         results.append(res)
