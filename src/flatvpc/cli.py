@@ -20,14 +20,15 @@ import sys
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from flatvpc import __version__
 from flatvpc.cli_common import UserError, scenario_inputs
 from flatvpc.realtime.signals import TERMINATING, SignalGuard, interruption
 
 if TYPE_CHECKING:
-    from flatvpc.control.config import PredictionModel
+    #: The ``add_subparsers`` action of ``build_parser``: its ``add_parser`` makes a ``_Parser``.
+    _Commands = argparse._SubParsersAction["_Parser"]
 
 #: Modules of the optional extras, and the extra that brings each.
 EXTRAS = {"cv2": "realtime", "serial": "realtime", "yaml": "realtime"}
@@ -62,10 +63,13 @@ def _print_model_demo() -> None:
           f"w = {float(back.w_radps):.6f} rad/s from the image point alone")
 
 
-def _controller(name: str | None) -> PredictionModel | None:
-    from flatvpc.control.config import PredictionModel
+def _controller(name: str | None) -> str | None:
+    """The registered prediction model ``--controller`` names (None: the scenario's)."""
+    from flatvpc.control.predictors import model_names
 
-    return None if name is None else PredictionModel(name)
+    if name is not None and name not in model_names():
+        raise UserError(f"--controller: unknown model '{name}' (known: {', '.join(model_names())})")
+    return name
 
 
 def _f(x: Any, fmt: str = ".2f") -> str:
@@ -228,7 +232,7 @@ def _calibrate_plane(args: argparse.Namespace, guard: SignalGuard) -> int:
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, exit code 2
+    def error(self, message: str) -> NoReturn:  # one line, exit code 2
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
@@ -244,7 +248,7 @@ def _overwrite(parser: argparse.ArgumentParser) -> None:
                         help="replace an existing output (an earlier flatvpc output) whole")
 
 
-def _sim_commands(sub: Any) -> None:
+def _sim_commands(sub: _Commands) -> None:
     demo = sub.add_parser("demo", help="run Experiments 1-3 and write their reports")
     demo.add_argument("--out", default="flatvpc-demo", help="output folder (default ./flatvpc-demo)")
     demo.add_argument("--pdf", action="store_true", help="also write PDF figures")
@@ -279,7 +283,7 @@ def _sim_commands(sub: Any) -> None:
     t1.set_defaults(func=_table1)
 
 
-def _realtime_command(sub: Any) -> None:
+def _realtime_command(sub: _Commands) -> None:
     from flatvpc.cli_realtime import realtime
 
     rt = sub.add_parser("realtime", help="the fixed-rate loop: software-in-the-loop or a real bench")
@@ -311,7 +315,7 @@ def _realtime_command(sub: Any) -> None:
     rt.set_defaults(func=realtime)
 
 
-def _tool_commands(sub: Any) -> None:
+def _tool_commands(sub: _Commands) -> None:
     cp = sub.add_parser("calibrate-plane", help="floor pose from an image of an ArUco marker")
     cp.add_argument("image")
     cp.add_argument("--intrinsics", required=True, help="ROS camera_info or OpenCV YAML")

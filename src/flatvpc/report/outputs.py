@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeRemainingColumn
 
-from flatvpc.control.config import PredictionModel
+from flatvpc.control.predictors import model_names
 from flatvpc.report.atomic import write_json
 from flatvpc.report.figures import write_figures
 from flatvpc.report.metrics import metrics, write_log, write_metrics, write_timing
@@ -22,48 +24,72 @@ from flatvpc.sim.scenario import Scenario, load
 EARLY_STEPS = 5
 
 
-def _early_warning(state: dict[str, Any], k: int, Te_s: float, label: str) -> None:
+class Table1Row(TypedDict):
+    """One row of ``table1.json``: a simulation run by one controller."""
+
+    simulation: str
+    controller: str
+    criterion_px: float
+    mean_ms: float
+    median_ms: float
+    p95_ms: float
+    max_ms: float
+    not_converged_steps: int
+
+
+@dataclass
+class _ProgressState:
+    """The progress of a run: when it began, its length, and the bar once shown."""
+
+    total: int
+    t0: float = field(default_factory=time.monotonic)
+    bar: Progress | None = None
+    task: TaskID | None = None
+
+
+def _early_warning(state: _ProgressState, k: int, Te_s: float, label: str) -> None:
     """After the first steps: a controller slower than its period is said at once, with the
     time the whole run will take, rather than after hours."""
     if k != EARLY_STEPS:
         return
-    per_step_s = (time.monotonic() - state["t0"]) / (EARLY_STEPS + 1)
+    per_step_s = (time.monotonic() - state.t0) / (EARLY_STEPS + 1)
     if per_step_s > Te_s:
-        total_s = per_step_s * state["total"]
+        total_s = per_step_s * state.total
         print(f"flatvpc: warning: {label}: a step takes about {1e3 * per_step_s:.0f} ms, longer "
               f"than Te_s = {1e3 * Te_s:g} ms (not real-time); the run will take about "
               f"{total_s / 60:.1f} min", file=sys.stderr)
 
 
 @contextmanager
-def _progress(total: int, label: str, enabled: bool, Te_s: float = float("inf")):
+def _progress(total: int, label: str, enabled: bool,
+              Te_s: float = float("inf")) -> Iterator[Callable[[int], None]]:
     """A rich progress bar that only appears once the run has taken more than a second."""
-    state: dict[str, Any] = {"t0": time.monotonic(), "bar": None, "task": None, "total": total}
+    state = _ProgressState(total)
 
     def on_step(k: int) -> None:
         _early_warning(state, k, Te_s, label)
         if not enabled:
             return
-        if state["bar"] is None and time.monotonic() - state["t0"] > 1.0:
+        if state.bar is None and time.monotonic() - state.t0 > 1.0:
             bar = Progress(TextColumn(label), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                            TimeRemainingColumn(), transient=True)
             bar.start()
-            state["bar"], state["task"] = bar, bar.add_task(label, total=total)
-        if state["bar"] is not None:
-            state["bar"].update(state["task"], completed=k + 1)
+            state.bar, state.task = bar, bar.add_task(label, total=total)
+        if state.bar is not None and state.task is not None:
+            state.bar.update(state.task, completed=k + 1)
 
     try:
         yield on_step
     finally:
-        if state["bar"] is not None:
-            state["bar"].stop()
+        if state.bar is not None:
+            state.bar.stop()
 
 
-def run_scenario(scenario: Scenario, controller: PredictionModel | None = None,
+def run_scenario(scenario: Scenario, controller: str | None = None,
                  seed: int | None = None, progress: bool = True) -> tuple[Scenario, ClosedLoopLog]:
     if controller is not None:
         scenario = scenario.with_model(controller)
-    with _progress(scenario.steps, f"{scenario.spec.name} ({scenario.config.model.value})",
+    with _progress(scenario.steps, f"{scenario.spec.name} ({scenario.config.model.name})",
                    progress, scenario.config.Te_s) as on_step:
         log = simulate(scenario, seed, on_step)
     return scenario, log
@@ -76,28 +102,28 @@ def report(scenario: Scenario, log: ClosedLoopLog, out: Path, pdf: bool = False,
     # the log first: metrics and figures are derived from it
     write_log(log, out / "log.csv")
     write_timing(log, out / "timing.csv")
-    m = metrics(log, scenario.config, scenario.spec.name, scenario.config.model.value,
+    m = metrics(log, scenario.config, scenario.spec.name, scenario.config.model.name,
                 scenario.spec.transient_s, scenario.spec.measurement.noise_px, scenario.forbidden)
     write_metrics(m, out / "metrics.json")
     if figures:
         write_figures(log, scenario.config, scenario.true_camera, scenario.forbidden,
                       scenario.spec.transient_s, out,
-                      f"{scenario.spec.name} ({scenario.config.model.value})", pdf)
+                      f"{scenario.spec.name} ({scenario.config.model.name})", pdf)
     return m
 
 
 TABLE1 = ("table1-sim1", "table1-sim2", "table1-sim3")
 
 
-def table1(out: Path, progress: bool = True) -> list[dict[str, Any]]:
+def table1(out: Path, progress: bool = True) -> list[Table1Row]:
     """The three Table 1 simulations with both controllers and the same solver."""
-    rows = []
+    rows: list[Table1Row] = []
     for name in TABLE1:
         sc = load(name)
-        for model in (PredictionModel.NONLINEAR, PredictionModel.FLAT):
+        for model in model_names():
             s2, log = run_scenario(sc, model, progress=progress)
-            m = report(s2, log, out / name / model.value, figures=False)
-            rows.append({"simulation": name, "controller": model.value,
+            m = report(s2, log, out / name / model, figures=False)
+            rows.append({"simulation": name, "controller": model,
                          "criterion_px": m["criterion_px"], "mean_ms": m["solve_ms"]["mean"],
                          "median_ms": m["solve_ms"]["median"], "p95_ms": m["solve_ms"]["p95"],
                          "max_ms": m["solve_ms"]["max"],
@@ -108,7 +134,7 @@ def table1(out: Path, progress: bool = True) -> list[dict[str, Any]]:
     return rows
 
 
-def table1_markdown(rows: list[dict[str, Any]]) -> str:
+def table1_markdown(rows: list[Table1Row]) -> str:
     by = {(r["simulation"], r["controller"]): r for r in rows}
     lines = ["| Comparison | NL-MPC | Flat-MPC | Flat/NL criterion | NL/Flat time |",
              "|---|---|---|---|---|"]

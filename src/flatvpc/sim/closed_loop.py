@@ -38,12 +38,14 @@ class ClosedLoopLog:
     @property
     def error_px(self) -> FloatArray:
         """|image_d(k) - y_p(k)| (N,) on the true process image point."""
-        return np.linalg.norm(self.reference_px - self.process_px, axis=1)
+        err: FloatArray = np.linalg.norm(self.reference_px - self.process_px, axis=1)
+        return err
 
     @property
     def model_error_px(self) -> FloatArray:
         """|image_d(k) - y_m(k)| (N,): how far the internal model is from the reference."""
-        return np.linalg.norm(self.reference_px - self.model_px, axis=1)
+        err: FloatArray = np.linalg.norm(self.reference_px - self.model_px, axis=1)
+        return err
 
     @property
     def criterion_px(self) -> float:
@@ -56,7 +58,7 @@ class ClosedLoopLog:
 
 
 def run_closed_loop(controller: VisualPredictiveController, process: Process | Camera,
-                    x0_m_rad: ArrayLike | None, reference: Callable[[FloatArray], FloatArray],
+                    x0_m_rad: ArrayLike | None, reference: Callable[[ArrayLike], FloatArray],
                     steps: int, rng: np.random.Generator | None = None,
                     on_step: Callable[[int], None] | None = None) -> ClosedLoopLog:
     """Simulate ``steps`` samples.
@@ -66,9 +68,11 @@ def run_closed_loop(controller: VisualPredictiveController, process: Process | C
     over each period; the controller is told the command the robot executed.
     """
     if isinstance(process, Camera):
+        if x0_m_rad is None:
+            raise TypeError("x0_m_rad must be given when process is a Camera, got None")
         process = Process(process, x0_m_rad, controller.config.Te_s)
     rng = rng if rng is not None else np.random.default_rng(0)
-    Te, Np = controller.config.Te_s, controller.config.Np
+    Te, Np = controller.config.Te_s, controller.config.horizon.Np
     cols: dict[str, list] = {k: [] for k in ("ref", "proc", "meas", "model", "x", "u", "ue", "res")}
     executed = None
     ended = None
@@ -94,7 +98,7 @@ def run_closed_loop(controller: VisualPredictiveController, process: Process | C
         if on_step is not None:
             on_step(k)
     n = len(cols["res"])
-    return ClosedLoopLog(np.arange(n) * Te, np.array(cols["ref"]).reshape(n, 2),
+    return ClosedLoopLog(np.arange(n, dtype=np.float64) * Te, np.array(cols["ref"]).reshape(n, 2),
                          np.array(cols["proc"]).reshape(n, 2), np.array(cols["meas"]).reshape(n, 2),
                          np.array(cols["model"]).reshape(n, 2), np.array(cols["x"]).reshape(n, 3),
                          np.array(cols["u"]).reshape(n, 2), np.array(cols["ue"]).reshape(n, 2),

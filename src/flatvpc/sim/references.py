@@ -61,18 +61,19 @@ class ImageReference:
     name: str = "reference"
 
     def _t(self, t_s: ArrayLike) -> FloatArray:
-        t = np.asarray(t_s, dtype=float)
+        t = np.asarray(t_s, dtype=np.float64)
         if self.periodic:
             return np.mod(t, self.duration_s)
         return np.clip(t, 0.0, self.duration_s)
 
     def __call__(self, t_s: ArrayLike) -> FloatArray:
-        return self.spline(self._t(t_s))
+        uv: FloatArray = self.spline(self._t(t_s))
+        return uv
 
     def derivative(self, t_s: ArrayLike, order: int = 1) -> FloatArray:
         """Time derivative of the reference (px/s, px/s^2); zero where it waits."""
-        t = np.asarray(t_s, dtype=float)
-        d = self.spline(self._t(t), order)
+        t = np.asarray(t_s, dtype=np.float64)
+        d: FloatArray = self.spline(self._t(t), order)
         if not self.periodic:
             d = np.where(((t < 0) | (t > self.duration_s))[..., None], 0.0, d)
         return d
@@ -354,7 +355,7 @@ def check_in_image(reference: ImageReference, camera: Camera, t_end_s: float,
     uv = reference(t)
     w, h = camera.intrinsics.width_px, camera.intrinsics.height_px
     with np.errstate(all="ignore"):
-        inside = np.isfinite(uv).all(axis=1)
+        inside: NDArray[np.bool_] = np.all(np.isfinite(uv), axis=1)
         if not horizon_only:
             inside &= (uv[:, 0] >= 0) & (uv[:, 0] <= w) & (uv[:, 1] >= 0) & (uv[:, 1] <= h)
         a, b, c = camera.horizon_line
