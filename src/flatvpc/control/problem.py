@@ -10,9 +10,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flatvpc.control.constraints import Constraint
-from flatvpc.control.costs import Cost
-from flatvpc.control.predictors.base import Prediction
+from flatvpc.control.config import VPCConfig
+from flatvpc.control.constraints import Constraint, constraints_for
+from flatvpc.control.costs import Cost, costs_for
+from flatvpc.control.predictors.base import Prediction, Predictor
 from flatvpc.control.rows import Evaluation, Rows, StepData
 from flatvpc.types import FloatArray, Jacobian, Theta
 
@@ -46,6 +47,17 @@ def _stack(rows: list[Rows], n: int, jacobian: bool) -> tuple[FloatArray, Jacobi
         return values, None
     jacs = [r.jacobian if r.jacobian is not None else np.zeros((r.values.size, n)) for r in rows]
     return values, (np.concatenate(jacs) if jacs else np.zeros((0, n)))
+
+
+def terms_for(config: VPCConfig, predictor: Predictor
+              ) -> tuple[tuple[Cost, ...], tuple[Constraint, ...]]:
+    """The cost terms and constraints of ``config`` for ``predictor``: those the options ask
+    for, then the predictor's own (the amplitude rows are left out when its commands cannot
+    leave them)."""
+    costs = (*costs_for(config.cost), *predictor.costs())
+    rows = (*constraints_for(config.limits, amplitude=not predictor.bounds_amplitude),
+            *predictor.constraints(config.limits))
+    return costs, rows
 
 
 class StepProblem:

@@ -19,18 +19,20 @@ short sequence of phases, each a small function:
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from enum import Enum
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from flatvpc.control.config import VPCConfig
-from flatvpc.control.constraints import Constraint, constraints_for
-from flatvpc.control.costs import Cost, costs_for
+from flatvpc.control.constraints import Constraint
+from flatvpc.control.costs import Cost
 from flatvpc.control.options import SolverKind
 from flatvpc.control.predictors import Predictor, StepState
-from flatvpc.control.problem import StepProblem
+from flatvpc.control.problem import StepProblem, terms_for
 from flatvpc.control.qp import qp_solver
 from flatvpc.control.rows import StepData
 from flatvpc.control.solver import SolveOutcome, SolveStatus, solve_slsqp, solve_sqp
@@ -153,6 +155,15 @@ def _checked_posture(x0_m_rad: ArrayLike) -> Posture:
     return x0
 
 
+def _terms(name: str, terms: Sequence[Any], method: str) -> tuple[Any, ...]:
+    """The caller's extra terms, each checked to have ``method``."""
+    seq = tuple(check_instance(name, terms, (tuple, list)))
+    for i, term in enumerate(seq):
+        if not callable(getattr(term, method, None)):
+            raise TypeError(f"{name}[{i}] must have a {method}() method, got {term!r}")
+    return seq
+
+
 @dataclass(frozen=True, slots=True)
 class _Inputs:
     """``step``'s arguments, checked."""
@@ -185,14 +196,17 @@ class VisualPredictiveController:
     """NL-MPC, Flat-MPC or any registered model in an IMC loop; build once, then ``step``."""
 
     def __init__(self, config: VPCConfig, camera: Camera, x0_m_rad: ArrayLike,
-                 u_prev: ArrayLike = (0.0, 0.0)) -> None:
+                 u_prev: ArrayLike = (0.0, 0.0), *, extra_costs: Sequence[Cost] = (),
+                 extra_constraints: Sequence[Constraint] = ()) -> None:
+        """``extra_costs`` / ``extra_constraints``: terms of the caller's own, added to
+        those the configuration and the predictor give (see ``docs/extending.md``)."""
         self.config: VPCConfig = check_instance("config", config, VPCConfig)
         self.camera: Camera = check_instance("camera", camera, Camera)
         self.predictor: Predictor = config.model.build(camera, config.horizon, config.limits)
-        self.costs: tuple[Cost, ...] = (*costs_for(config.cost), *self.predictor.costs())
+        costs, constraints = terms_for(config, self.predictor)
+        self.costs: tuple[Cost, ...] = (*costs, *_terms("extra_costs", extra_costs, "residuals"))
         self.constraints: tuple[Constraint, ...] = (
-            *constraints_for(config.limits, amplitude=not self.predictor.bounds_amplitude),
-            *self.predictor.constraints(config.limits))
+            *constraints, *_terms("extra_constraints", extra_constraints, "rows"))
         self.qp = qp_solver(config.solver.qp_solver)
         self.reset(x0_m_rad, u_prev)
 
