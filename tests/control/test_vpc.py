@@ -4,29 +4,48 @@ and the tanh input transform (eq. 21)."""
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from flatvpc.control import (
     Circle,
     ConvexPolygon,
+    CostWeights,
     Ellipse,
+    FlatModel,
+    Horizon,
     ImageBounds,
+    IMCOptions,
     InputTransform,
-    PredictionModel,
+    Limits,
+    NonlinearModel,
+    SolverOptions,
     StepStatus,
     VisualPredictiveController,
-    VPCConfig,
+    build_model,
 )
+from flatvpc.control.vpc import Disturbance
 from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera
-from tests.control.common import TE, X0, circle_floor, circle_reference, closed_loop, typical_camera
+from tests.control.common import (
+    TE,
+    X0,
+    circle_floor,
+    circle_reference,
+    closed_loop,
+    config,
+    typical_camera,
+)
 
 CAM = typical_camera()
 Y0 = CAM.project(X0[:2])
 V_MAX, W_MAX = 0.5, 4.0
-MODELS = list(PredictionModel)
-#: A penalty on the visibility slack above the constraints' multipliers in these runs (the
-#: default 1e4 is not: see test_default_soft_penalty_keeps_a_feasible_image_bound).
+MODELS = [pytest.param(NonlinearModel(), id="nonlinear"), pytest.param(FlatModel(), id="flat")]
+#: A penalty on the visibility slack above the constraints' multipliers in these runs, set
+#: explicitly (it is also SolverOptions' default: see
+#: test_default_soft_penalty_keeps_a_feasible_image_bound).
 RHO = 1e6
+SOFT = SolverOptions(soft_penalty=RHO)
 
 
 def _assert_commands_bounded(log):
@@ -45,17 +64,17 @@ def _statuses(log):
 @pytest.mark.parametrize("model", MODELS)
 def test_amplitude_bounds_hold_exactly_and_bind(model):
     """A reference at 0.6 m/s (the circle at 2 rad/s) saturates the speed."""
-    log = closed_loop(VPCConfig(model=model), 100, rate_radps=2.0)
+    log = closed_loop(config(model=model), 100, rate_radps=2.0)
     _assert_commands_bounded(log)
     assert np.abs(log.u[:, 0]).max() == V_MAX
-    if model is PredictionModel.FLAT:  # the first arcs turn as fast as allowed
+    if model.name == "flat":  # the first arcs turn as fast as allowed
         assert np.abs(log.u[:, 1]).max() == W_MAX
 
 
 @pytest.mark.parametrize("model", MODELS)
 def test_rate_bounds_hold_exactly_and_bind(model):
     du_min, du_max = np.array([-0.02, -0.3]), np.array([0.02, 0.3])
-    log = closed_loop(VPCConfig(model=model, du_min=du_min, du_max=du_max), 150)
+    log = closed_loop(config(model=model, limits=Limits(du_min=du_min, du_max=du_max)), 150)
     _assert_commands_bounded(log)
     prev = np.vstack(([0.0, 0.0], log.u[:-1]))  # the controller starts from u_prev = (0, 0)
     assert np.all(log.u <= prev + du_max) and np.all(log.u >= prev + du_min)  # no tolerance
@@ -69,7 +88,7 @@ def test_rate_bounds_hold_exactly_and_bind(model):
 def test_image_bounds_hold_on_the_prediction_and_bind(model):
     """u >= 250 px cuts the left of the reference circle (its image spans u = 214..426)."""
     bounds = ImageBounds(250.0, 0.0, 640.0, 480.0)
-    log = closed_loop(VPCConfig(model=model, image_bounds=bounds, soft_penalty=RHO), 150)
+    log = closed_loop(config(model=model, limits=Limits(image_bounds=bounds), solver=SOFT), 150)
     _assert_commands_bounded(log)
     pred = np.array([r.predicted_uv_px for r in log.results])
     assert pred[..., 0].min() >= 250.0 - 1e-3
@@ -92,7 +111,7 @@ def _area(kind):
 @pytest.mark.parametrize("kind", ["circle", "ellipse", "polygon"])
 def test_forbidden_area_holds_on_the_prediction_and_binds(model, kind):
     area = _area(kind)
-    log = closed_loop(VPCConfig(model=model, forbidden=(area,), soft_penalty=RHO), 100)
+    log = closed_loop(config(model=model, limits=Limits(forbidden=(area,)), solver=SOFT), 100)
     _assert_commands_bounded(log)
     clear_pred = np.array([area.clearance(r.predicted_uv_px)[0] for r in log.results])
     assert clear_pred.min() >= -1e-3
@@ -103,22 +122,22 @@ def test_forbidden_area_holds_on_the_prediction_and_binds(model, kind):
 
 def test_default_soft_penalty_keeps_a_feasible_image_bound():
     bounds = ImageBounds(250.0, 0.0, 640.0, 480.0)
-    log = closed_loop(VPCConfig(model=PredictionModel.NONLINEAR, image_bounds=bounds), 80)
+    log = closed_loop(config(model=NonlinearModel(), limits=Limits(image_bounds=bounds)), 80)
     assert log.y[:, 0].min() >= 250.0 - 1e-3 and "i" not in _statuses(log)
 
 
 @pytest.mark.parametrize("model", MODELS)
 def test_default_soft_penalty_keeps_out_of_a_forbidden_ellipse(model):
     area = _area("ellipse")
-    log = closed_loop(VPCConfig(model=model, forbidden=(area,)), 100)
+    log = closed_loop(config(model=model, limits=Limits(forbidden=(area,))), 100)
     assert area.clearance(log.y)[0].min() >= -1e-3
 
 
 # --------------------------------------------------------------------------- tracking
 def test_nl_and_flat_mpc_track_the_circle_alike():
     """The paper's criterion sqrt(sum |error|^2) over 15 s, from the same initial posture."""
-    nl = closed_loop(VPCConfig(model=PredictionModel.NONLINEAR), 150)
-    flat = closed_loop(VPCConfig(model=PredictionModel.FLAT), 150)
+    nl = closed_loop(config(model=NonlinearModel()), 150)
+    flat = closed_loop(config(model=FlatModel()), 150)
     a, b = nl.criterion_px, flat.criterion_px
     assert abs(a - b) <= 0.2 * min(a, b), (a, b)
     for log in (nl, flat):
@@ -134,13 +153,13 @@ def test_nl_and_flat_mpc_track_the_circle_alike():
 @pytest.mark.parametrize("kind", ["image", "forbidden"])
 def test_infeasible_start_is_flagged_bounded_and_recovers(model, kind):
     if kind == "image":  # the start point (u = 413 px) lies 13 px outside u <= 400
-        cfg = VPCConfig(model=model, image_bounds=ImageBounds(0.0, 0.0, 400.0, 480.0))
+        cfg = config(model=model, limits=Limits(image_bounds=ImageBounds(0.0, 0.0, 400.0, 480.0)))
 
         def clearance(uv):
             return 400.0 - uv[..., 0]
     else:  # a forbidden disc centred on the start point
         area = Circle(Y0, 30.0)
-        cfg = VPCConfig(model=model, forbidden=(area,))
+        cfg = config(model=model, limits=Limits(forbidden=(area,)))
 
         def clearance(uv):
             return area.clearance(uv)[0]
@@ -154,7 +173,7 @@ def test_infeasible_start_is_flagged_bounded_and_recovers(model, kind):
     # rows (conservative) meet the bound: flagged.
     first_ok = st.index("o")
     assert first_ok <= 10
-    nl = model is PredictionModel.NONLINEAR
+    nl = model.name == "nonlinear"
     allowed = {"o", "n"} if nl else {"o", "n", "i"}
     assert set(st[first_ok:]) <= allowed, st
     assert st[first_ok:].count("o") >= 0.8 * len(st[first_ok:]), st
@@ -166,14 +185,14 @@ def test_infeasible_start_is_flagged_bounded_and_recovers(model, kind):
 
 
 def test_robot_stopped_on_the_edge_of_a_forbidden_area_keeps_getting_solutions():
-    log = closed_loop(VPCConfig(model=PredictionModel.NONLINEAR, forbidden=(Circle(Y0, 30.0),),
-                                soft_penalty=RHO), 10)
+    log = closed_loop(config(model=NonlinearModel(), limits=Limits(forbidden=(Circle(Y0, 30.0),)),
+                             solver=SOFT), 10)
     assert "s" not in _statuses(log)
 
 
 # --------------------------------------------------------------------------- start, warm start
 def test_flat_mpc_starts_from_rest():
-    log = closed_loop(VPCConfig(model=PredictionModel.FLAT), 20, u_prev=(0.0, 0.0))
+    log = closed_loop(config(model=FlatModel()), 20, u_prev=(0.0, 0.0))
     _assert_commands_bounded(log)
     assert abs(log.u[0, 0]) > 0.005  # it moves at once
     assert np.linalg.norm(log.x[-1, :2] - X0[:2]) > 0.1  # 2 s later it has gone 10 cm at least
@@ -184,34 +203,41 @@ def test_flat_mpc_starts_from_rest():
 
 @pytest.mark.parametrize("model", MODELS)
 def test_warm_start_needs_fewer_iterations(model):
-    log = closed_loop(VPCConfig(model=model), 10)
+    log = closed_loop(config(model=model), 10)
     it = [r.iterations for r in log.results]
     assert it[1] <= it[0], it
     assert max(it[2:]) <= it[0], it
 
 
 # --------------------------------------------------------------------------- validation
-@pytest.mark.parametrize("kwargs", [
-    dict(Np=3, Nc=4),
-    dict(Np=0, Nc=1),
-    dict(Np=-2),
-    dict(Np=10, Nc=0),
-    dict(Q=[[1.0, 2.0], [2.0, 1.0]]),  # symmetric, indefinite
-    dict(Q=[[1.0, 0.0], [0.0, 0.0]]),  # semi-definite
-    dict(Q=[[1.0, 0.5], [0.0, 1.0]]),  # not symmetric
-    dict(R=-np.eye(2)),
-    dict(u_min=(0.1, -4.0), u_max=(0.0, 4.0)),
-    dict(u_min=(-0.5, 5.0), u_max=(0.5, 4.0)),
-    dict(Te_s=0.0),
-    dict(input_transform=InputTransform.TANH, model=PredictionModel.FLAT),
+@pytest.mark.parametrize("make", [
+    lambda: Horizon(Np=3, Nc=4),
+    lambda: Horizon(Np=0, Nc=1),
+    lambda: Horizon(Np=-2),
+    lambda: Horizon(Np=10, Nc=0),
+    lambda: Horizon(Te_s=0.0),
+    lambda: CostWeights(Q=[[1.0, 2.0], [2.0, 1.0]]),  # symmetric, indefinite
+    lambda: CostWeights(Q=[[1.0, 0.0], [0.0, 0.0]]),  # semi-definite
+    lambda: CostWeights(Q=[[1.0, 0.5], [0.0, 1.0]]),  # not symmetric
+    lambda: CostWeights(R=-np.eye(2)),
+    lambda: Limits(u_min=(0.1, -4.0), u_max=(0.0, 4.0)),
+    lambda: Limits(u_min=(-0.5, 5.0), u_max=(0.5, 4.0)),
+    # the tanh transform (eq. 21) is NL-MPC's option only ...
+    lambda: build_model("flat", {"input_transform": "tanh"}),
+    # ... and needs finite amplitude bounds (checked when the predictor is built)
+    lambda: VisualPredictiveController(
+        config(model=NonlinearModel(InputTransform.TANH), limits=Limits(u_min=None)), CAM, X0),
+    lambda: VisualPredictiveController(
+        config(model=NonlinearModel(InputTransform.TANH),
+               limits=Limits(u_max=(np.inf, 4.0))), CAM, X0),
 ])
-def test_degenerate_configurations_are_rejected(kwargs):
+def test_degenerate_configurations_are_rejected(make):
     with pytest.raises(ValueError):
-        VPCConfig(**kwargs)
+        make()
 
 
 def test_short_or_bad_references_are_rejected():
-    ctrl = VisualPredictiveController(VPCConfig(Np=10), CAM, X0)
+    ctrl = VisualPredictiveController(config(Np=10), CAM, X0)
     with pytest.raises(ValueError):
         ctrl.step(Y0, circle_reference(CAM, 0, 9))
     bad = circle_reference(CAM, 0, 10)
@@ -228,9 +254,9 @@ def test_short_or_bad_references_are_rejected():
 
 def test_posture_behind_the_camera_is_rejected():
     with pytest.raises(ValueError):
-        VisualPredictiveController(VPCConfig(), CAM, [0.0, -5.0, 0.0])
+        VisualPredictiveController(config(), CAM, [0.0, -5.0, 0.0])
     with pytest.raises(ValueError):
-        VisualPredictiveController(VPCConfig(), CAM, [0.0, np.nan, 0.0])
+        VisualPredictiveController(config(), CAM, [0.0, np.nan, 0.0])
 
 
 # --------------------------------------------------------------------------- measurements
@@ -238,7 +264,7 @@ def test_posture_behind_the_camera_is_rejected():
 def test_nan_measurement_keeps_the_disturbance_and_runs_the_model(model):
     """Model camera 5 % off (so the IMC disturbance d is not zero); one lost detection."""
     model_cam = CAM.with_intrinsics(CAM.intrinsics.scaled(1.05))
-    ctrl = VisualPredictiveController(VPCConfig(model=model), model_cam, X0)
+    ctrl = VisualPredictiveController(config(model=model), model_cam, X0)
     x = X0.copy()
     for k in range(20):
         res = ctrl.step(CAM.project(x[:2]), circle_reference(CAM, k, 10))
@@ -261,7 +287,7 @@ def test_nan_measurement_keeps_the_disturbance_and_runs_the_model(model):
 
 
 def test_applied_command_advances_the_internal_model():
-    ctrl = VisualPredictiveController(VPCConfig(model=PredictionModel.NONLINEAR), CAM, X0)
+    ctrl = VisualPredictiveController(config(model=NonlinearModel()), CAM, X0)
     first = ctrl.step(Y0, circle_reference(CAM, 0, 10))
     applied = 0.5 * first.u
     ctrl.step(CAM.project(unicycle.step_exact(X0, applied, TE)[:2]), circle_reference(CAM, 1, 10),
@@ -272,7 +298,7 @@ def test_applied_command_advances_the_internal_model():
 
 
 def test_applied_command_on_the_first_step_is_handled():
-    ctrl = VisualPredictiveController(VPCConfig(), CAM, X0)
+    ctrl = VisualPredictiveController(config(), CAM, X0)
     try:
         res = ctrl.step(Y0, circle_reference(CAM, 0, 10), u_applied_prev=(0.1, 0.0))
     except ValueError:
@@ -282,13 +308,13 @@ def test_applied_command_on_the_first_step_is_handled():
 
 # --------------------------------------------------------------------------- tanh transform
 def test_tanh_transform_keeps_commands_strictly_inside_and_tracks():
-    cfg = VPCConfig(model=PredictionModel.NONLINEAR, input_transform=InputTransform.TANH)
+    cfg = config(model=NonlinearModel(InputTransform.TANH))
     fast = closed_loop(cfg, 60, rate_radps=2.0)  # the speed bound would bind here
     assert np.all(np.isfinite(fast.u))
     assert np.all(np.abs(fast.u[:, 0]) < V_MAX) and np.all(np.abs(fast.u[:, 1]) < W_MAX)
     assert np.abs(fast.u[:, 0]).max() > 0.49  # pushed against the bound, not beyond
     log = closed_loop(cfg, 150)
-    plain = closed_loop(VPCConfig(model=PredictionModel.NONLINEAR), 150)
+    plain = closed_loop(config(model=NonlinearModel()), 150)
     assert np.all(np.abs(log.u[:, 0]) < V_MAX) and np.all(np.abs(log.u[:, 1]) < W_MAX)
     assert np.linalg.norm(log.y[-50:] - log.ref_now[-50:], axis=1).max() < 0.5
     assert abs(log.criterion_px - plain.criterion_px) <= 0.2 * plain.criterion_px
@@ -298,17 +324,17 @@ def test_controller_camera_must_see_the_robot():
     """A camera the robot is behind cannot be used for the internal model."""
     cam = Camera.from_look_at(CAM.intrinsics, [0.0, 2.0, 0.5], [0.0, 5.0])  # X0 is behind it
     with pytest.raises(ValueError):
-        VisualPredictiveController(VPCConfig(), cam, X0)
+        VisualPredictiveController(config(), cam, X0)
 
 
 def test_delay_compensation_predicts_to_the_instant_the_command_takes_effect():
     from flatvpc.models import unicycle as uni
 
     cam = typical_camera()
-    cfg = VPCConfig(model=PredictionModel.NONLINEAR)
+    cfg = config(model=NonlinearModel())
     a = VisualPredictiveController(cfg, cam, X0, u_prev=(0.1, 0.2))
     b = VisualPredictiveController(cfg, cam, X0, u_prev=(0.1, 0.2))
-    ref = circle_reference(cam, 0, cfg.Np)
+    ref = circle_reference(cam, 0, cfg.horizon.Np)
     ra = a.step(cam.project(X0[:2]), ref)
     assert np.allclose(a.model_state, uni.step_exact(X0, ra.u, cfg.Te_s))
     lead = 0.03
@@ -323,26 +349,62 @@ def test_delay_compensation_predicts_to_the_instant_the_command_takes_effect():
 
 
 def test_disturbance_rate_spans_a_measurement_gap():
-    """With the rate extension, a gap of NaN measurements must not inflate the rate."""
+    """With the rate extension, a gap of NaN measurements must not inflate the rate: seen
+    on the predicted process points ``y_m(j) + d_k + j r_k`` of the step after the gap."""
     cam = typical_camera()
-    cfg = VPCConfig(model=PredictionModel.NONLINEAR, disturbance_rate_gain=1.0, u_min=None,
-                    u_max=None)
+    cfg = config(model=NonlinearModel(), limits=Limits(u_min=None, u_max=None),
+                 imc=IMCOptions(disturbance_rate_gain=1.0))
     ctl = VisualPredictiveController(cfg, cam, X0)
-    ref = circle_reference(cam, 0, cfg.Np)
+    Np = cfg.horizon.Np
+    ref = circle_reference(cam, 0, Np)
     rate = np.array([1.0, -0.5])  # px per period, the true drift of the disturbance
     for k in range(12):
-        y_m = cam.project(ctl.model_state[:2])
+        x = ctl.model_state
+        y_m = cam.project(x[:2])
         y = np.full(2, np.nan) if 5 <= k <= 8 else y_m + k * rate
         res = ctl.step(y, ref)
         if k in (6, 7):  # during the gap: extrapolated from the last estimate at the same rate
             assert np.allclose(res.disturbance_px, 4 * rate)
-        if k >= 10:
-            assert np.allclose(ctl._d_rate, rate, atol=1e-9)
+        if k >= 10:  # the model path of the held command (Nc = 1), plus d_k + j r_k
+            xs = [x]
+            for _ in range(Np):
+                xs.append(unicycle.step_exact(xs[-1], res.u, TE))
+            y_model = cam.project(np.array(xs[1:])[:, :2])
+            j = np.arange(1, Np + 1)[:, None]
+            assert np.allclose(res.predicted_uv_px - y_model - res.disturbance_px, j * rate,
+                               atol=1e-6)
+
+
+@given(rate=st.tuples(st.floats(-50, 50), st.floats(-50, 50)).map(np.array),
+       d0=st.tuples(st.floats(-100, 100), st.floats(-100, 100)).map(np.array),
+       seen_before=st.integers(2, 5), gap=st.integers(0, 6), Np=st.integers(1, 20))
+def test_disturbance_rate_is_the_drift_per_period_across_any_gap(rate, d0, seen_before, gap,
+                                                                   Np):
+    """``Disturbance`` (gain 1) on a linear drift ``d0 + k rate``, with ``gap`` lost
+    measurements: during the gap ``d`` is kept and extrapolated from where it was last
+    seen; after it the rate is exactly the drift per period, whatever the gap."""
+    d = Disturbance(np.zeros(2), np.zeros(2))
+    y_m = np.array([300.0, 200.0])
+    k = 0
+    for k in range(seen_before):
+        d = d.update(y_m + d0 + k * rate, y_m, 1.0)
+    last = d.d_px
+    assert np.allclose(last, d0 + k * rate, atol=1e-9)
+    for i in range(gap):
+        d = d.update(None, y_m, 1.0)
+        assert np.array_equal(d.d_px, last) and d.age == i + 2
+        assert np.allclose(d.over_horizon(Np),
+                           last + (i + 1 + np.arange(1, Np + 1))[:, None] * rate, atol=1e-6)
+    k += gap + 1
+    d = d.update(y_m + d0 + k * rate, y_m, 1.0)
+    assert np.allclose(d.rate_px, rate, atol=1e-9) and d.age == 1 and d.seen
+    assert np.allclose(d.over_horizon(Np), d0 + (k + np.arange(1, Np + 1))[:, None] * rate,
+                       atol=1e-6)
 
 
 def test_a_rejected_step_changes_nothing():
     cam = typical_camera()
-    ctl = VisualPredictiveController(VPCConfig(), cam, X0)
+    ctl = VisualPredictiveController(config(), cam, X0)
     ref = circle_reference(cam, 0, 10)
     ctl.step(cam.project(X0[:2]), ref)
     before = (ctl.model_state, ctl.last_command)

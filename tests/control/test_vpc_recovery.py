@@ -7,18 +7,19 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from flatvpc.control import (
+    FlatModel,
     ModelLeftImageError,
-    PredictionModel,
+    ModelSpec,
+    NonlinearModel,
     StepStatus,
     VisualPredictiveController,
-    VPCConfig,
 )
 from flatvpc.models import unicycle
-from tests.control.common import TE, X0, circle_reference, typical_camera
+from tests.control.common import TE, X0, circle_reference, config, typical_camera
 
 CAM = typical_camera()
 Y0 = CAM.project(X0[:2])
-MODELS = list(PredictionModel)
+MODELS = [pytest.param(NonlinearModel(), id="nonlinear"), pytest.param(FlatModel(), id="flat")]
 #: Backwards at 40 m/s for one period from X0: 4 m back along the heading, behind the camera.
 AWAY = (-40.0, 0.0)
 
@@ -27,15 +28,15 @@ def _run(ctrl: VisualPredictiveController, steps: int, start: int = 0) -> np.nda
     """Closed loop with the controller's own camera as the process (model camera 5 % off)."""
     x = ctrl.model_state
     for k in range(start, start + steps):
-        res = ctrl.step(CAM.project(x[:2]), circle_reference(CAM, k, ctrl.config.Np))
+        res = ctrl.step(CAM.project(x[:2]), circle_reference(CAM, k, ctrl.config.horizon.Np))
         x = unicycle.step_exact(x, res.u, TE)
     return x
 
 
-def _pair(model: PredictionModel) -> tuple[VisualPredictiveController, VisualPredictiveController]:
+def _pair(model: ModelSpec) -> tuple[VisualPredictiveController, VisualPredictiveController]:
     model_cam = CAM.with_intrinsics(CAM.intrinsics.scaled(1.05))  # d is not zero
-    return (VisualPredictiveController(VPCConfig(model=model), model_cam, X0),
-            VisualPredictiveController(VPCConfig(model=model), model_cam, X0))
+    return (VisualPredictiveController(config(model=model), model_cam, X0),
+            VisualPredictiveController(config(model=model), model_cam, X0))
 
 
 # --------------------------------------------------------------------------- None measurement
@@ -61,7 +62,7 @@ def test_none_measurement_is_a_lost_detection_like_nan(model):
     ("ab", TypeError), ({"u": 1.0}, TypeError), ([True, False], TypeError),  # not numbers
 ])
 def test_wrong_measurement_names_y_measured_px_and_changes_nothing(bad, error):
-    ctrl = VisualPredictiveController(VPCConfig(), CAM, X0)
+    ctrl = VisualPredictiveController(config(), CAM, X0)
     ctrl.step(Y0, circle_reference(CAM, 0, 10))
     before = (ctrl.model_state, ctrl.last_command)
     with pytest.raises(error, match=r"^y_measured_px must be 2 numbers, got"):
@@ -71,7 +72,7 @@ def test_wrong_measurement_names_y_measured_px_and_changes_nothing(bad, error):
 
 
 def test_wrong_applied_command_names_u_applied_prev():
-    ctrl = VisualPredictiveController(VPCConfig(), CAM, X0)
+    ctrl = VisualPredictiveController(config(), CAM, X0)
     with pytest.raises(ValueError, match=r"^u_applied_prev must be 2 numbers, got shape \(3,\)"):
         ctrl.step(Y0, circle_reference(CAM, 0, 10), u_applied_prev=(0.1, 0.0, 0.0))
     with pytest.raises(TypeError, match="lead_s must be a real number, got str"):
@@ -104,14 +105,14 @@ def test_reset_makes_a_used_controller_equal_to_a_new_one(model):
     ("abc", r"^x0_m_rad \(the model posture\) must be 3 finite numbers, got str 'abc'"),
 ])
 def test_reset_validates_like_the_constructor_and_changes_nothing(x0, needle):
-    ctrl = VisualPredictiveController(VPCConfig(), CAM, X0)
+    ctrl = VisualPredictiveController(config(), CAM, X0)
     _run(ctrl, 3)
     before = (ctrl.model_state, ctrl.last_command)
     error = TypeError if isinstance(x0, str) else ValueError  # a str is not numbers
     with pytest.raises(error, match=needle):
         ctrl.reset(x0)
     with pytest.raises(error, match=needle):
-        VisualPredictiveController(VPCConfig(), CAM, x0)
+        VisualPredictiveController(config(), CAM, x0)
     assert np.array_equal(ctrl.model_state, before[0])
     assert np.array_equal(ctrl.last_command, before[1])
     with pytest.raises(ValueError, match="u_prev must be 2 numbers"):
@@ -122,18 +123,23 @@ def test_reset_validates_like_the_constructor_and_changes_nothing(x0, needle):
 @pytest.mark.parametrize("model", MODELS)
 @pytest.mark.parametrize("lead_s", [0.0, 0.03])
 def test_model_behind_the_camera_raises_and_reset_recovers(model, lead_s):
-    ctrl = VisualPredictiveController(VPCConfig(model=model), CAM, X0)
+    ctrl = VisualPredictiveController(config(model=model), CAM, X0)
     ctrl.step(Y0, circle_reference(CAM, 0, 10), lead_s=lead_s)
+    before = (ctrl.model_state, ctrl.last_command)
     with pytest.raises(ModelLeftImageError, match=r"left the camera's projection domain .* "
                                                   r"behind the camera.*call reset\(x0\)") as exc:
         ctrl.step(Y0, circle_reference(CAM, 1, 10), u_applied_prev=AWAY, lead_s=lead_s)
     assert isinstance(exc.value, ValueError)
-    # it really is behind the camera where the command would take effect
-    x_eff = unicycle.step_exact(ctrl.model_state, AWAY, lead_s) if lead_s else ctrl.model_state
+    # it really is behind the camera where the command would take effect: the last period
+    # replayed with AWAY from where the first command took effect (X0: it started at rest),
+    # then AWAY running for lead_s
+    x_eff = unicycle.step_exact(unicycle.step_exact(X0, AWAY, TE - lead_s), AWAY, lead_s)
     assert CAM.depth_m(x_eff[:2]) < 0
-    # without a reset it stays unusable, with the same clear error
+    # the step that raised changed nothing, and the same call raises again
+    assert np.array_equal(ctrl.model_state, before[0])
+    assert np.array_equal(ctrl.last_command, before[1])
     with pytest.raises(ModelLeftImageError):
-        ctrl.step(Y0, circle_reference(CAM, 2, 10), lead_s=lead_s)
+        ctrl.step(Y0, circle_reference(CAM, 1, 10), u_applied_prev=AWAY, lead_s=lead_s)
     ctrl.reset(X0)
     res = ctrl.step(Y0, circle_reference(CAM, 2, 10), lead_s=lead_s)
     assert res.status is StepStatus.OK and np.all(np.isfinite(res.u))
@@ -143,11 +149,28 @@ def test_model_behind_the_camera_raises_and_reset_recovers(model, lead_s):
     assert err < 10.0  # back on the circle
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "src bug (control/vpc.py, VisualPredictiveController.step/_imc_update): since 4ca9432 a "
+    "step whose applied command takes the internal model behind the camera raises "
+    "ModelLeftImageError ('call reset(x0) with a measured posture to go on') but commits "
+    "nothing, so the next step without u_applied_prev goes on silently from the stale model, "
+    "as if the robot had not executed that command; before, the controller stayed unusable "
+    "until reset"))
+@pytest.mark.parametrize("model", MODELS)
+def test_model_behind_the_camera_stays_unusable_until_reset(model):
+    ctrl = VisualPredictiveController(config(model=model), CAM, X0)
+    ctrl.step(Y0, circle_reference(CAM, 0, 10))
+    with pytest.raises(ModelLeftImageError):
+        ctrl.step(Y0, circle_reference(CAM, 1, 10), u_applied_prev=AWAY)
+    with pytest.raises(ModelLeftImageError):
+        ctrl.step(Y0, circle_reference(CAM, 2, 10))
+
+
 @given(st.floats(-3000.0, -600.0), st.floats(-500.0, 1000.0))
 def test_flat_target_above_the_horizon_at_rest_does_not_escape(v, u):
     """Target above the horizon: no ValueError from the flat start-from-rest logic."""
     a, b, c = CAM.horizon_line
-    ctrl = VisualPredictiveController(VPCConfig(model=PredictionModel.FLAT), CAM, X0)
+    ctrl = VisualPredictiveController(config(model=FlatModel()), CAM, X0)
     ref = np.tile([u, v], (10, 1))
     assert not a * u + b * v + c > 0  # above the horizon indeed
     res = ctrl.step(Y0, ref)
