@@ -16,8 +16,16 @@ from typing import Any
 import numpy as np
 import pytest
 
-from flatvpc.control import VisualPredictiveController, VPCConfig
-from flatvpc.control.config import ImageBounds
+from flatvpc.control import (
+    CostWeights,
+    FlatModel,
+    ImageBounds,
+    IMCOptions,
+    Limits,
+    SolverOptions,
+    VisualPredictiveController,
+    VPCConfig,
+)
 from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse
 from tests.control.common import X0, circle_reference, typical_camera
 from tests.helpers import contract_tests
@@ -42,6 +50,11 @@ def _reset(**kwargs: Any) -> None:
 #: name -> (callable, good keyword arguments)
 TARGETS: dict[str, tuple[Callable[..., Any], dict[str, Any]]] = {
     "VPCConfig": (VPCConfig, {}),
+    "CostWeights": (CostWeights, {}),
+    "Limits": (Limits, {}),
+    "SolverOptions": (SolverOptions, {}),
+    "FlatModel": (FlatModel, {}),
+    "IMCOptions": (IMCOptions, {}),
     "ImageBounds": (ImageBounds, dict(u_min_px=0.0, v_min_px=0.0, u_max_px=640.0,
                                       v_max_px=480.0)),
     "ImageBounds.image": (ImageBounds.image, dict(width_px=640, height_px=480, margin_px=5.0)),
@@ -62,36 +75,42 @@ TARGETS: dict[str, tuple[Callable[..., Any], dict[str, Any]]] = {
 T, V = TypeError, ValueError
 #: (target, bad keyword arguments, exception, parameter named in the message)
 CASES: list[tuple[str, dict[str, Any], type[Exception], str]] = [
-    ("VPCConfig", {"Q": "eye"}, T, "Q"),  # audit
-    ("VPCConfig", {"Q": object()}, T, "Q"),  # audit
-    ("VPCConfig", {"Q": [[1.0, 0.0], [0.0]]}, V, "Q"),  # audit: numpy's ragged message
-    ("VPCConfig", {"Q": np.eye(2, dtype=bool)}, T, "Q"),  # audit: accepted as 1.0
-    ("VPCConfig", {"R": "eye"}, T, "R"),  # audit
-    ("VPCConfig", {"Q_terminal": [[NAN, 0.0], [0.0, 1.0]]}, V, "Q_terminal"),
-    ("VPCConfig", {"Q_terminal": {"a": 1}}, T, "Q_terminal"),  # audit
-    ("VPCConfig", {"u_min": "ab"}, T, "u_min"),  # audit
-    ("VPCConfig", {"u_min": (-0.5, -4.0, 0.0)}, V, "u_min"),
-    ("VPCConfig", {"u_min": [[-0.5], [-4.0]]}, V, "u_min"),  # audit: flattened, accepted
-    ("VPCConfig", {"u_max": [[0.5, 4.0], [1.0]]}, V, "u_max"),  # audit: numpy's message
-    ("VPCConfig", {"u_max": (True, True)}, T, "u_max"),  # audit: accepted as 1.0
-    ("VPCConfig", {"du_min": (None, -1.0)}, T, "du_min"),  # audit: accepted as NaN -> unnamed
-    ("VPCConfig", {"du_max": object()}, T, "du_max"),  # audit
-    ("VPCConfig", {"du_max": (NAN, 1.0)}, V, "du_max"),
-    ("VPCConfig", {"image_bounds": (0, 0, 640, 480)}, T, "image_bounds"),  # audit: accepted
-    ("VPCConfig", {"image_bounds": "all"}, T, "image_bounds"),  # audit: accepted
-    ("VPCConfig", {"forbidden": None}, T, "forbidden"),  # audit: numpy-free TypeError, unnamed
-    ("VPCConfig", {"forbidden": ["garbage"]}, T, "forbidden"),  # audit: accepted
-    ("VPCConfig", {"forbidden": [Circle([1.0, 1.0], 1.0), None]}, T, "forbidden"),  # audit
-    ("VPCConfig", {"forbidden": Circle([1.0, 1.0], 1.0)}, T, "forbidden"),  # audit: unnamed
-    ("VPCConfig", {"tol_step": "1e-6"}, T, "tol_step"),
-    ("VPCConfig", {"soft_penalty": NAN}, V, "soft_penalty"),
-    ("VPCConfig", {"v_start_mps": True}, T, "v_start_mps"),
-    ("VPCConfig", {"rest_tolerance_px": -1.0}, V, "rest_tolerance_px"),
-    ("VPCConfig", {"visibility_tol_px": None}, T, "visibility_tol_px"),
-    ("VPCConfig", {"RV": "1"}, T, "RV"),
-    ("VPCConfig", {"terminal_tol_px": NAN}, V, "terminal_tol_px"),
-    ("VPCConfig", {"disturbance_rate_gain": 2.0}, V, "disturbance_rate_gain"),
-    ("VPCConfig", {"max_iter": 3.0}, T, "max_iter"),
+    ("CostWeights", {"Q": "eye"}, T, "Q"),  # audit
+    ("CostWeights", {"Q": object()}, T, "Q"),  # audit
+    ("CostWeights", {"Q": [[1.0, 0.0], [0.0]]}, V, "Q"),  # audit: numpy's ragged message
+    ("CostWeights", {"Q": np.eye(2, dtype=bool)}, T, "Q"),  # audit: accepted as 1.0
+    ("CostWeights", {"R": "eye"}, T, "R"),  # audit
+    ("CostWeights", {"Q_terminal": [[NAN, 0.0], [0.0, 1.0]]}, V, "Q_terminal"),
+    ("CostWeights", {"Q_terminal": {"a": 1}}, T, "Q_terminal"),  # audit
+    ("Limits", {"u_min": "ab"}, T, "u_min"),  # audit
+    ("Limits", {"u_min": (-0.5, -4.0, 0.0)}, V, "u_min"),
+    ("Limits", {"u_min": [[-0.5], [-4.0]]}, V, "u_min"),  # audit: flattened, accepted
+    ("Limits", {"u_max": [[0.5, 4.0], [1.0]]}, V, "u_max"),  # audit: numpy's message
+    ("Limits", {"u_max": (True, True)}, T, "u_max"),  # audit: accepted as 1.0
+    ("Limits", {"du_min": (None, -1.0)}, T, "du_min"),  # audit: accepted as NaN -> unnamed
+    ("Limits", {"du_max": object()}, T, "du_max"),  # audit
+    ("Limits", {"du_max": (NAN, 1.0)}, V, "du_max"),
+    ("Limits", {"image_bounds": (0, 0, 640, 480)}, T, "image_bounds"),  # audit: accepted
+    ("Limits", {"image_bounds": "all"}, T, "image_bounds"),  # audit: accepted
+    ("Limits", {"forbidden": None}, T, "forbidden"),  # audit: numpy-free TypeError, unnamed
+    ("Limits", {"forbidden": ["garbage"]}, T, "forbidden"),  # audit: accepted
+    ("Limits", {"forbidden": [Circle([1.0, 1.0], 1.0), None]}, T, "forbidden"),  # audit
+    ("Limits", {"forbidden": Circle([1.0, 1.0], 1.0)}, T, "forbidden"),  # audit: unnamed
+    ("SolverOptions", {"tol_step": "1e-6"}, T, "tol_step"),
+    ("SolverOptions", {"soft_penalty": NAN}, V, "soft_penalty"),
+    ("FlatModel", {"v_start_mps": True}, T, "v_start_mps"),
+    ("FlatModel", {"rest_tolerance_px": -1.0}, V, "rest_tolerance_px"),
+    ("SolverOptions", {"visibility_tol_px": None}, T, "visibility_tol_px"),
+    ("FlatModel", {"RV": "1"}, T, "RV"),
+    ("Limits", {"terminal_tol_px": NAN}, V, "terminal_tol_px"),
+    ("IMCOptions", {"disturbance_rate_gain": 2.0}, V, "disturbance_rate_gain"),
+    ("SolverOptions", {"max_iter": 3.0}, T, "max_iter"),
+    ("VPCConfig", {"horizon": (10, 1, 0.1)}, T, "horizon"),
+    ("VPCConfig", {"model": "nonlinear"}, T, "model"),
+    ("VPCConfig", {"cost": None}, T, "cost"),
+    ("VPCConfig", {"limits": {"u_min": None}}, T, "limits"),
+    ("VPCConfig", {"solver": "sqp"}, T, "solver"),
+    ("VPCConfig", {"imc": None}, T, "imc"),
     ("ImageBounds", {"u_min_px": "0"}, T, "u_min_px"),  # audit
     ("ImageBounds", {"v_max_px": None}, T, "v_max_px"),  # audit
     ("ImageBounds", {"u_max_px": True}, T, "u_max_px"),  # audit: accepted as 1.0
@@ -153,12 +172,14 @@ def test_polygon_shrinks_while_its_faces_keep_their_direction():
 
 
 def test_config_keeps_good_inputs_and_normalises_them():
-    cfg = VPCConfig(u_min=(-0.5, -4.0), u_max=[0.5, 4.0], du_min=None, du_max=None,
-                    Q=np.eye(2, dtype=int), forbidden=[Circle([300.0, 200.0], 10.0)],
+    limits = Limits(u_min=(-0.5, -4.0), u_max=[0.5, 4.0], du_min=None, du_max=None,
+                    forbidden=[Circle([300.0, 200.0], 10.0)],
                     image_bounds=ImageBounds.image(640, 480))
-    assert cfg.u_min.tolist() == [-0.5, -4.0] and cfg.u_max.tolist() == [0.5, 4.0]
-    assert cfg.Q.dtype == float and isinstance(cfg.forbidden, tuple)
-    unbounded = VPCConfig(u_min=(-np.inf, -np.inf), u_max=(np.inf, np.inf))
-    assert np.all(np.isinf(unbounded.u_max))
+    cost = CostWeights(Q=np.eye(2, dtype=int))
+    cfg = VPCConfig(cost=cost, limits=limits)
+    assert cfg.limits.u_min.tolist() == [-0.5, -4.0] and cfg.limits.u_max.tolist() == [0.5, 4.0]
+    assert cfg.cost.Q.dtype == float and isinstance(cfg.limits.forbidden, tuple)
+    unbounded = Limits(u_min=(-np.inf, -np.inf), u_max=(np.inf, np.inf))
+    assert np.all(np.isinf(unbounded.u_max)) and not unbounded.finite_box
     bounds = ImageBounds(np.int64(0), 0, np.float32(640.0), 480)
     assert type(bounds.u_min_px) is float and bounds.u_max_px == 640.0
