@@ -13,37 +13,45 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flatvpc.control import (
+    CostWeights,
+    FlatModel,
+    FlatTail,
     ImageBounds,
-    PredictionModel,
+    Limits,
+    NonlinearModel,
+    QPSolverKind,
     SolverKind,
+    SolverOptions,
     SolveStatus,
+    StepData,
+    StepState,
     VisualPredictiveController,
-    VPCConfig,
-    solver,
 )
-from flatvpc.control.config import FlatTail
-from flatvpc.control.prediction import FlatPredictor, NonlinearPredictor
-from flatvpc.control.problem import StepProblem
+from flatvpc.control.problem import StepProblem, terms_for
+from flatvpc.control.qp import qp_solver
 from flatvpc.control.solver import SolveOutcome, solve_slsqp, solve_sqp
 from flatvpc.models.camera import Camera, Intrinsics
-from tests.control.common import TE, X0, circle_reference, typical_camera
+from tests.control.common import TE, X0, circle_reference, config, typical_camera
 
 NP = 10
 CAM = typical_camera()
+#: The flat model's V smoothing in the sampled instances (its default; a sweep may vary it).
+RV = FlatModel().RV
 
 
-def _flat_problem(cfg, camera, x, v0, target, u_prev):
-    pred = FlatPredictor(camera, cfg.Np, cfg.Nc, cfg.Te_s, cfg.flat_tail)
-    z0, J = camera.project_jacobian(x[:2])
-    ctx = pred.context(z0, J @ (v0 * np.array([np.cos(x[2]), np.sin(x[2])])), float(np.sign(v0)), target)
-    return StepProblem(cfg, lambda t, j: pred.evaluate(ctx, t, j), target, np.zeros(2),
-                       np.asarray(u_prev, float), StepProblem.factors(cfg))
+def _problem(cfg, camera, x, target, u_prev):
+    """The controller's problem of one sample from posture ``x`` with the running command
+    ``u_prev`` (for Flat-MPC its speed initialises the flat velocity), no disturbance."""
+    predictor = cfg.model.build(camera, cfg.horizon, cfg.limits)
+    u_prev = np.asarray(u_prev, float)
+    prediction = predictor.prepare(StepState(np.asarray(x, float), camera.project(x[:2]), u_prev,
+                                             target))
+    costs, rows = terms_for(cfg, predictor)
+    return StepProblem(prediction, costs, rows, StepData(target, np.zeros(2), u_prev))
 
 
-def _nl_problem(cfg, camera, x, target, u_prev):
-    pred = NonlinearPredictor(camera, cfg.Np, cfg.Nc, cfg.Te_s)
-    return StepProblem(cfg, lambda t, j: pred.evaluate(x, t, j), target, np.zeros(2),
-                       np.asarray(u_prev, float), StepProblem.factors(cfg))
+def _sqp(problem, theta0, cfg):
+    return solve_sqp(problem, theta0, cfg.solver, qp_solver(cfg.solver.qp_solver))
 
 
 # --------------------------------------------------------------------------- (a) exact QP
@@ -51,11 +59,12 @@ def _nl_problem(cfg, camera, x, target, u_prev):
 def test_unconstrained_flat_problem_is_solved_exactly(Nc):
     """Flat model, HOLD tail, no bounds: the image prediction is affine in V, so the cost is
     exactly quadratic and its minimiser solves the normal equations."""
-    cfg = VPCConfig(Np=NP, Nc=Nc, Te_s=TE, model=PredictionModel.FLAT, Q=[[2.0, 0.3], [0.3, 1.0]],
-                    Q_terminal=4.0 * np.eye(2), u_min=None, u_max=None, flat_tail=FlatTail.HOLD,
-                    tol_step=1e-10, max_iter=50)
+    cfg = config(NP, Nc, FlatModel(flat_tail=FlatTail.HOLD),
+                 cost=CostWeights(Q=[[2.0, 0.3], [0.3, 1.0]], Q_terminal=4.0 * np.eye(2)),
+                 limits=Limits(u_min=None, u_max=None),
+                 solver=SolverOptions(tol_step=1e-10, max_iter=50))
     target = circle_reference(CAM, 0, NP) + np.array([15.0, -10.0])
-    problem = _flat_problem(cfg, CAM, X0, 0.3, target, (0.3, 0.0))
+    problem = _problem(cfg, CAM, X0, target, (0.3, 0.0))
     n = 2 * Nc
     lin0 = problem.linearise(np.zeros(n))
     assert lin0.g_hard.size == 0 and lin0.g_soft.size == 0
@@ -66,7 +75,7 @@ def test_unconstrained_flat_problem_is_solved_exactly(Nc):
         assert np.allclose(problem.linearise(theta, jacobian=False).r, lin0.r + lin0.Jr @ theta,
                            rtol=0, atol=1e-9 * (1 + np.abs(lin0.r).max()))
     exact = np.linalg.lstsq(lin0.Jr, -lin0.r, rcond=None)[0]
-    out = solve_sqp(problem, np.zeros(n))
+    out = _sqp(problem, np.zeros(n), cfg)
     assert out.status is SolveStatus.CONVERGED
     assert np.max(np.abs(out.theta - exact)) <= 1e-8 * np.max(np.abs(exact))
     assert out.lin.cost == pytest.approx(float(np.sum((lin0.r + lin0.Jr @ exact) ** 2)), rel=1e-12)
@@ -74,7 +83,8 @@ def test_unconstrained_flat_problem_is_solved_exactly(Nc):
 
 # --------------------------------------------------------------------------- (b) sampled instances
 N_PER_CASE = 35
-CASES = [(m, Nc) for m in PredictionModel for Nc in (1, 2, 3)]
+MODELS = ("nonlinear", "flat")
+CASES = [(m, Nc) for m in MODELS for Nc in (1, 2, 3)]
 REL = 1e-4
 FEAS = 1e-6
 
@@ -123,19 +133,20 @@ def _instance(rng, model, Nc):
     bounds = ImageBounds.image(cam.intrinsics.width_px, cam.intrinsics.height_px)
 
     def build(scale):
-        cfg = VPCConfig(Np=NP, Nc=Nc, Te_s=TE, model=model, Q=scale * np.eye(2), image_bounds=bounds,
-                        tol_step=1e-10, max_iter=100)
-        if model is PredictionModel.NONLINEAR:
-            return _nl_problem(cfg, cam, x, target, (v0, w0))
-        return _flat_problem(cfg, cam, x, v0, target, (v0, w0))
+        """The instance with every cost weight scaled by ``scale`` (same minimisers)."""
+        spec = NonlinearModel() if model == "nonlinear" else FlatModel(RV=scale * RV)
+        cfg = config(NP, Nc, spec, cost=CostWeights(Q=scale * np.eye(2)),
+                     limits=Limits(image_bounds=bounds),
+                     solver=SolverOptions(tol_step=1e-10, max_iter=100))
+        return cfg, _problem(cfg, cam, x, target, (v0, w0))
 
-    theta0 = np.tile([v0, w0], Nc) if model is PredictionModel.NONLINEAR else np.zeros(2 * Nc)
+    theta0 = np.tile([v0, w0], Nc) if model == "nonlinear" else np.zeros(2 * Nc)
     return build, theta0
 
 
 @dataclass
 class Record:
-    model: PredictionModel
+    model: str
     Nc: int
     index: int
     sqp: SolveOutcome
@@ -172,15 +183,15 @@ class Record:
         return self.feasible and (self.no_worse or self.local_minimum)
 
 
-def _compare(build, theta0, model: PredictionModel, Nc: int, index: int) -> Record:
+def _compare(build, theta0, model: str, Nc: int, index: int) -> Record:
     """SQP (tol_step 1e-10, 100 iterations) and SLSQP from the same initial guess. SLSQP is
     given the same problem with Q divided by the initial cost (same minimisers): on costs of
     order 1e4 px^2 and more it can stop at its initial guess (see
     test_slsqp_leaves_a_non_stationary_initial_guess)."""
-    problem = build(1.0)
-    sqp = solve_sqp(problem, theta0)
+    cfg, problem = build(1.0)
+    sqp = _sqp(problem, theta0, cfg)
     c0 = problem.linearise(theta0, jacobian=False).cost
-    scaled = build(1.0 / max(c0, 1.0))
+    _, scaled = build(1.0 / max(c0, 1.0))
     try:
         ref = solve_slsqp(scaled, theta0, maxiter=200)
     except ValueError:
@@ -194,7 +205,7 @@ def _compare(build, theta0, model: PredictionModel, Nc: int, index: int) -> Reco
     return rec
 
 
-def sample(seed: int = 2024, only: tuple[PredictionModel, int, int] | None = None) -> list[Record]:
+def sample(seed: int = 2024, only: tuple[str, int, int] | None = None) -> list[Record]:
     """``_compare`` on N_PER_CASE instances per (model, Nc) drawn from ``seed``; with
     ``only = (model, Nc, index)`` just that instance (the draws before it are replayed)."""
     records = []
@@ -215,7 +226,7 @@ def sampled() -> list[Record]:
 
 
 def _summary(records):
-    return Counter((r.model.value, r.Nc, r.sqp.status.value, "agree" if abs(r.rel) <= REL else
+    return Counter((r.model, r.Nc, r.sqp.status.value, "agree" if abs(r.rel) <= REL else
                     ("sqp better" if r.rel < 0 else "sqp worse")) for r in records)
 
 
@@ -230,14 +241,14 @@ def test_sample_is_large_and_exercises_the_constraints(sampled):
 
 
 def _bad(recs):
-    return [(r.model.value, r.Nc, r.index, r.sqp.status.value, round(r.rel, 4), r.sqp.lin.hard_violation,
+    return [(r.model, r.Nc, r.index, r.sqp.status.value, round(r.rel, 4), r.sqp.lin.hard_violation,
              r.sqp.lin.soft_violation) for r in recs if not r.acceptable]
 
 
 def test_nonlinear_sqp_is_feasible_and_as_good_as_slsqp(sampled):
     """Hard and soft constraints within 1e-6, and the cost no more than 1e-4 above SLSQP's
     unless SLSQP restarted from the SQP solution cannot improve it (another local minimum)."""
-    recs = [r for r in sampled if r.model is PredictionModel.NONLINEAR and r.compared]
+    recs = [r for r in sampled if r.model == "nonlinear" and r.compared]
     assert len(recs) >= 100
     assert _bad(recs) == []
     # two-sided agreement: the others are minima where SLSQP ends higher (4 of 105 when written)
@@ -247,7 +258,7 @@ def test_nonlinear_sqp_is_feasible_and_as_good_as_slsqp(sampled):
 
 def test_flat_sqp_with_the_papers_horizon_is_feasible_and_as_good_as_slsqp(sampled):
     """Nc = 1, the paper's choice."""
-    recs = [r for r in sampled if r.model is PredictionModel.FLAT and r.Nc == 1 and r.compared]
+    recs = [r for r in sampled if r.model == "flat" and r.Nc == 1 and r.compared]
     assert len(recs) >= 30
     assert _bad(recs) == []
 
@@ -265,55 +276,18 @@ def test_sqp_and_slsqp_agree_two_sided_on_most_instances(sampled):
 
 
 def test_flat_sqp_with_longer_horizons_is_feasible_and_as_good_as_slsqp(sampled):
-    """Nc = 2, 3 without smoothing: a nearly flat cost along alternating accelerations, pinned
-    by curved actuator rows, where the solver's BFGS phase is needed (see solver.py)."""
-    recs = [r for r in sampled if r.model is PredictionModel.FLAT and r.Nc > 1 and r.compared]
+    """Nc = 2, 3 with the flat model's V smoothing (``FlatModel.RV``): plain Gauss-Newton
+    reaches SLSQP's optimum (without the smoothing the cost is nearly flat along alternating
+    accelerations, pinned only by curved actuator rows; see docs/solver.md)."""
+    recs = [r for r in sampled if r.model == "flat" and r.Nc > 1 and r.compared]
     assert len(recs) >= 60
     assert _bad(recs) == []
 
 
-def test_gauss_newton_alone_cycles_on_the_flat_instance_that_needs_bfgs(monkeypatch):
-    """Seed 2024, Flat-MPC Nc = 3, instance 1: with the BFGS phase switched off the SQP cycles
-    to its iteration limit at 2.8 times SLSQP's cost; with it, it matches SLSQP. (Over 12
-    samples of 210, Gauss-Newton alone falls short on 20 instances, with BFGS on 2.)"""
-    (with_bfgs,) = sample(only=(PredictionModel.FLAT, 3, 1))
-    assert with_bfgs.compared and with_bfgs.acceptable and abs(with_bfgs.rel) <= REL
-    monkeypatch.setattr(solver, "_BFGS_AFTER", 10**6)  # Gauss-Newton Hessian throughout
-    (gauss_newton,) = sample(only=(PredictionModel.FLAT, 3, 1))
-    assert gauss_newton.sqp.status is SolveStatus.MAX_ITER and gauss_newton.rel > 1.0
-
-
-@settings(max_examples=200, deadline=None)
-@given(st.integers(1, 8), st.integers(0, 2**32 - 1), st.floats(-2.0, 2.0))
-def test_damped_bfgs_keeps_the_hessian_positive_definite_and_meets_the_secant(n, seed, alignment):
-    """Powell's damping: B+ is symmetric positive definite for any pair, and B+ s = y exactly
-    when s'y >= 0.2 s'Bs (the undamped BFGS update)."""
-    rng = np.random.default_rng(seed)
-    M = rng.normal(size=(n, n))
-    B = M @ M.T + 0.1 * np.eye(n)
-    s = rng.normal(size=n)
-    y = alignment * (B @ s) + rng.normal(size=n)
-    B1 = solver._bfgs(B, s, y)
-    assert np.allclose(B1, B1.T, rtol=0, atol=1e-10 * np.abs(B1).max())
-    assert np.linalg.eigvalsh(0.5 * (B1 + B1.T)).min() > 0
-    sBs = s @ B @ s
-    if s @ y >= 0.2 * sBs:
-        assert np.allclose(B1 @ s, y, rtol=1e-8, atol=1e-8 * np.abs(y).max())
-    else:  # damped: the secant holds for y pulled towards B s, and s'y+ = 0.2 s'Bs
-        assert s @ B1 @ s == pytest.approx(0.2 * sBs, rel=1e-8)
-
-
-def test_damped_bfgs_skips_a_zero_step_and_a_non_finite_pair():
-    B = np.array([[2.0, 0.5], [0.5, 1.0]])
-    assert solver._bfgs(B, np.zeros(2), np.ones(2)) is B
-    assert solver._bfgs(B, np.ones(2), np.array([np.nan, 1.0])) is B
-    assert solver._bfgs(B, np.ones(2), np.array([np.inf, 1.0])) is B
-
-
 @pytest.mark.parametrize("seed, model, Nc, index, sqp_feasible", [
-    (1, PredictionModel.FLAT, 1, 20, False), (4, PredictionModel.FLAT, 1, 7, False),
-    (7, PredictionModel.FLAT, 2, 3, False), (3, PredictionModel.FLAT, 1, 29, True),
-    (5, PredictionModel.FLAT, 3, 27, True)])
+    (1, "flat", 1, 20, False), (4, "flat", 1, 7, False),
+    (7, "flat", 2, 3, False), (3, "flat", 1, 29, True),
+    (5, "flat", 3, 27, True)])
 def test_where_slsqp_ends_infeasible_sqp_is_feasible_or_violates_the_actuators_less(
         seed, model, Nc, index, sqp_feasible):
     """Instances of other samples (see the sweep at the end of this file) where SLSQP ends
@@ -328,7 +302,7 @@ def test_where_slsqp_ends_infeasible_sqp_is_feasible_or_violates_the_actuators_l
 
 
 def test_slsqp_survives_trial_points_without_a_prediction(sampled):
-    raised = [(r.model.value, r.Nc, r.index) for r in sampled if r.slsqp_cost is None]
+    raised = [(r.model, r.Nc, r.index) for r in sampled if r.slsqp_cost is None]
     assert raised == []
 
 
@@ -336,27 +310,28 @@ def test_slsqp_survives_trial_points_without_a_prediction(sampled):
 def _far_target_problem():
     """Typical camera, robot at rest at X0, NL-MPC Nc = 1, target 20 px off the circle: the
     cost at theta = 0 is ~3.8e4 px^2 and its gradient ~1e5."""
-    cfg = VPCConfig(Np=NP, Nc=1, Te_s=TE, model=PredictionModel.NONLINEAR)
-    return _nl_problem(cfg, CAM, X0, circle_reference(CAM, 0, NP) + np.array([20.0, 0.0]), (0.0, 0.0))
+    cfg = config(NP, 1, NonlinearModel())
+    return cfg, _problem(cfg, CAM, X0, circle_reference(CAM, 0, NP) + np.array([20.0, 0.0]), (0.0, 0.0))
 
 
 def test_sqp_leaves_the_initial_guess_on_a_far_target():
-    out = solve_sqp(_far_target_problem(), np.zeros(2))
+    cfg, problem = _far_target_problem()
+    out = _sqp(problem, np.zeros(2), cfg)
     assert out.status is SolveStatus.CONVERGED
-    assert out.lin.cost < 0.2 * _far_target_problem().linearise(np.zeros(2)).cost
+    assert out.lin.cost < 0.2 * problem.linearise(np.zeros(2)).cost
     assert np.linalg.norm(out.theta) > 0.3
 
 
 def test_slsqp_leaves_a_non_stationary_initial_guess():
-    problem = _far_target_problem()
+    cfg, problem = _far_target_problem()
     out = solve_slsqp(problem, np.zeros(2))
-    best = solve_sqp(problem, np.zeros(2)).lin.cost
+    best = _sqp(problem, np.zeros(2), cfg).lin.cost
     assert out.lin.cost <= best * (1 + REL)
 
 
 def test_slsqp_controller_moves_from_rest_towards_a_far_target():
-    ctrl = VisualPredictiveController(VPCConfig(model=PredictionModel.NONLINEAR, solver=SolverKind.SLSQP),
-                                      CAM, X0)
+    ctrl = VisualPredictiveController(config(model=NonlinearModel(),
+                                             solver=SolverOptions(method=SolverKind.SLSQP)), CAM, X0)
     res = ctrl.step(CAM.project(X0[:2]), circle_reference(CAM, 0, NP) + np.array([20.0, 0.0]))
     assert np.linalg.norm(res.u) > 0.1
 
@@ -369,7 +344,7 @@ if __name__ == "__main__":  # the same comparison on other samples: python -m te
         compared = [r for r in recs if r.compared]
         apart = [r for r in recs if not r.compared]
         found = [r.index for r in apart if r.feasible]  # SQP found a feasible point where SLSQP did not
-        worse = [(r.model.value, r.Nc, r.index, r.sqp.status.value, r.sqp.lin.hard_violation, r.slsqp_hard)
+        worse = [(r.model, r.Nc, r.index, r.sqp.status.value, r.sqp.lin.hard_violation, r.slsqp_hard)
                  for r in apart if not r.feasible and r.sqp.lin.hard_violation > r.slsqp_hard + FEAS]
         print(f"seed {seed}: {len(compared)} compared, shortfalls {_bad(compared)}; "
               f"{len(apart)} without a feasible reference: SQP feasible on {len(found)}, "

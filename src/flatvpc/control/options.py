@@ -244,6 +244,7 @@ class Globalization(Enum):
     """How an SQP step is accepted (named as in acados)."""
 
     MERIT_BACKTRACKING = "merit_backtracking"  # exact-penalty merit, halving the step
+    NONMONOTONE_MERIT = "nonmonotone_merit"  # the same against the largest recent merit
     FIXED_STEP = "fixed_step"  # every full QP step is taken (real-time iteration)
 
 
@@ -251,11 +252,19 @@ class HessianApprox(Enum):
     """The QP's Hessian (named as in acados)."""
 
     GAUSS_NEWTON = "gauss_newton"  # 2 Jr'Jr: exact for Flat-MPC's quadratic tracking cost
+    GAUSS_NEWTON_BFGS = "gauss_newton_bfgs"  # 2 Jr'Jr, then damped BFGS after bfgs_after
 
 
 @dataclass(frozen=True)
 class SolverOptions:
     """The optimiser and its named options.
+
+    The defaults are measured (``docs/solver.md``): on the Table 1 closed loops plain
+    Gauss-Newton with a monotone search leaves 11 of 1,800 steps unconverged (large
+    residuals at start-up for NL-MPC, a crawl along curved turn-rate rows for Flat-MPC);
+    with ``GAUSS_NEWTON_BFGS`` (BFGS from iteration ``bfgs_after``) and
+    ``NONMONOTONE_MERIT`` none is, and both change nothing in the first ``bfgs_after``
+    iterations, where almost every step ends.
 
     ``second_order_correction``: when the merit rejects a full step, re-solve the QP once
     with the constraint values seen at the trial point (the Maratos effect along the curved
@@ -265,9 +274,10 @@ class SolverOptions:
 
     method: SolverKind = SolverKind.SQP
     qp_solver: QPSolverKind = QPSolverKind.DAQP
-    globalization: Globalization = Globalization.MERIT_BACKTRACKING
-    hessian_approx: HessianApprox = HessianApprox.GAUSS_NEWTON
+    globalization: Globalization = Globalization.NONMONOTONE_MERIT
+    hessian_approx: HessianApprox = HessianApprox.GAUSS_NEWTON_BFGS
     second_order_correction: bool = True
+    bfgs_after: int = 8
     max_iter: int = 30
     tol_step: float = 1e-6
     soft_penalty: float = 1e6
@@ -279,6 +289,7 @@ class SolverOptions:
             _check_enum(self, name, enum)
         check_instance("second_order_correction", self.second_order_correction, bool)
         _set(self, "max_iter", check_int("max_iter", self.max_iter, 1))
+        _set(self, "bfgs_after", check_int("bfgs_after", self.bfgs_after, 1))
         for name in ("tol_step", "soft_penalty", "visibility_tol_px"):
             _set(self, name, check_real(name, getattr(self, name), 0.0, strict_min=True))
 

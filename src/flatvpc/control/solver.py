@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize
 
-from flatvpc.control.options import Globalization, SolverOptions
+from flatvpc.control.options import Globalization, HessianApprox, SolverOptions
 from flatvpc.control.problem import Linearisation, StepProblem
 from flatvpc.control.qp import QP, QPSolver, QPStatus
 from flatvpc.types import FloatArray, Theta
@@ -38,6 +38,10 @@ _MU0 = 1e4  # initial merit weight of actuator violations (px^2 per unit)
 _LM = 1e-9  # Levenberg-Marquardt floor on the QP Hessian (relative to its mean diagonal) ...
 _LM_RETRY = 1e-5  # ... and when the QP fails on a nearly singular Hessian (e.g. w at v = 0)
 _HALVINGS = 20  # backtracking halvings before STALLED (down to a step of 1e-6 of the QP's)
+#: ``Globalization.NONMONOTONE_MERIT``: monotone for this many iterations, then a step is
+#: accepted against the largest of the last NONMONOTONE_MEMORY merits.
+NONMONOTONE_AFTER = 8
+NONMONOTONE_MEMORY = 10
 
 
 class SolveStatus(Enum):
@@ -85,11 +89,17 @@ class _Step:
     softened: bool  # the actuator rows had to be softened too
 
 
-def _qp(lin: Linearisation, rho: float, soften_hard: bool, lm: float) -> QP:
-    """The QP at ``lin`` (see the module docstring) with the floor ``lm``."""
+def _gauss_newton(lin: Linearisation) -> FloatArray:
+    """``2 Jr'Jr``, the Gauss-Newton Hessian of the cost."""
+    assert lin.Jr is not None
+    return 2.0 * (lin.Jr.T @ lin.Jr)
+
+
+def _qp(lin: Linearisation, B: FloatArray, rho: float, soften_hard: bool, lm: float) -> QP:
+    """The QP at ``lin`` (see the module docstring) with the Hessian ``B`` and the floor
+    ``lm``."""
     assert lin.Jr is not None and lin.G_hard is not None and lin.G_soft is not None
     n = lin.Jr.shape[1]
-    B = 2.0 * (lin.Jr.T @ lin.Jr)
     H = np.zeros((n + 1, n + 1))
     H[:n, :n] = B + (lm * max(1.0, 0.5 * float(B.trace()) / n)) * np.eye(n)
     H[n, n] = max(_EPS_SLACK, 1e-8 * rho)  # well scaled against the linear penalty rho
@@ -106,13 +116,13 @@ def _qp(lin: Linearisation, rho: float, soften_hard: bool, lm: float) -> QP:
     return QP(H, f, A, -np.concatenate((lin.g_hard, lin.g_soft)), lower, np.full(n + 1, np.inf))
 
 
-def _solve_qp(solver: QPSolver, lin: Linearisation, rho: float) -> _Step | None:
+def _solve_qp(solver: QPSolver, lin: Linearisation, B: FloatArray, rho: float) -> _Step | None:
     """The QP step, retried with more regularisation, then with the actuator rows softened
     (the linearised rows can be inconsistent far from the solution); None if all fail."""
     assert lin.Jr is not None
     n, ph = lin.Jr.shape[1], lin.g_hard.size
     for lm, soften, weight in ((_LM, False, rho), (_LM_RETRY, False, rho), (_LM_RETRY, True, _MU0)):
-        sol = solver.solve(_qp(lin, weight, soften, lm))
+        sol = solver.solve(_qp(lin, B, weight, soften, lm))
         if sol.status is QPStatus.SOLVED:
             lam = sol.row_multipliers
             return _Step(sol.x[:n], lam[:ph], lam[ph:], soften)
@@ -134,6 +144,19 @@ class _Search:
     def __init__(self, problem: StepProblem, solver: QPSolver, options: SolverOptions) -> None:
         self.problem, self.solver, self.options = problem, solver, options
         self.mu = self.nu = _MU0
+        self.recent: list[float] = []  # merits of the iterates, for the non-monotone search
+
+    def reference(self, lin: Linearisation) -> float:
+        """The merit a step must go below: the current one, or with
+        ``Globalization.NONMONOTONE_MERIT`` after ``NONMONOTONE_AFTER`` iterations the
+        largest of the last ``NONMONOTONE_MEMORY`` (a monotone search crawls along strongly
+        curved constraints)."""
+        m_now = _merit(lin, self.mu, self.nu)
+        self.recent.append(m_now)
+        if (self.options.globalization is not Globalization.NONMONOTONE_MERIT
+                or len(self.recent) <= NONMONOTONE_AFTER):
+            return m_now
+        return max(self.recent[-NONMONOTONE_MEMORY:])
 
     def raise_weights(self, step: _Step) -> None:
         """Keep the merit weights above twice the QP's multipliers (the QP's own exact
@@ -142,23 +165,23 @@ class _Search:
             self.mu = max(self.mu, 2.0 * float(np.abs(step.lam_hard).max(initial=0.0)))
             self.nu = max(self.nu, 2.0 * float(np.abs(step.lam_soft).sum()))
 
-    def accept(self, theta: Theta, lin: Linearisation, p: FloatArray
+    def accept(self, theta: Theta, lin: Linearisation, p: FloatArray, B: FloatArray
                ) -> tuple[Theta, Linearisation] | None:
         """The next iterate from ``theta`` along ``p``; None when no step decreases the
         merit. The full step is linearised with derivatives first (reused when taken)."""
         trial = safe_linearise(self.problem, theta + p)
         if self.options.globalization is Globalization.FIXED_STEP:
             return None if trial is None else (theta + p, trial)
-        m0 = _merit(lin, self.mu, self.nu)
+        m0 = self.reference(lin)
         if trial is not None and _merit(trial, self.mu, self.nu) < m0:
             return theta + p, trial
         if trial is not None and self.options.second_order_correction:
-            corrected = self._corrected(theta, lin, p, trial, m0)
+            corrected = self._corrected(theta, lin, p, B, trial, m0)
             if corrected is not None:
                 return corrected
         return self._backtrack(theta, p, m0)
 
-    def _corrected(self, theta: Theta, lin: Linearisation, p: FloatArray,
+    def _corrected(self, theta: Theta, lin: Linearisation, p: FloatArray, B: FloatArray,
                    trial: Linearisation, m0: float) -> tuple[Theta, Linearisation] | None:
         """Second-order correction: the QP re-solved with the constraint values seen at
         ``theta + p`` (the full step often lands next to the solution but outside a curved
@@ -166,7 +189,7 @@ class _Search:
         assert lin.G_hard is not None and lin.G_soft is not None
         shifted = replace(lin, g_hard=trial.g_hard - lin.G_hard @ p,
                           g_soft=trial.g_soft - lin.G_soft @ p)
-        sol = self.solver.solve(_qp(shifted, self.options.soft_penalty, False, _LM))
+        sol = self.solver.solve(_qp(shifted, B, self.options.soft_penalty, False, _LM))
         if sol.status is not QPStatus.SOLVED:
             return None
         pc = sol.x[:p.size]
@@ -188,6 +211,65 @@ class _Search:
         return None
 
 
+_POWELL = 0.2  # Powell's damping: keep s'y >= _POWELL s'Bs so that B stays positive definite
+
+
+def damped_bfgs(B: FloatArray, s: FloatArray, y: FloatArray) -> FloatArray:
+    """Powell-damped BFGS update of ``B`` for the step ``s`` and gradient change ``y``:
+    ``y`` is pulled towards ``B s`` until ``s'y >= 0.2 s'Bs``, so ``B`` stays positive
+    definite (Nocedal and Wright, procedure 18.2). A pair that is not finite, or a step
+    with ``s'Bs = 0``, leaves ``B`` as it is."""
+    Bs = B @ s
+    sBs = float(s @ Bs)
+    if not (sBs > 0.0 and np.isfinite(sBs) and np.all(np.isfinite(y))):
+        return B
+    sy = float(s @ y)
+    if sy < _POWELL * sBs:
+        t = (1.0 - _POWELL) * sBs / (sBs - sy)
+        y = t * y + (1.0 - t) * Bs
+        sy = float(s @ y)
+    return B + np.outer(y, y) / sy - np.outer(Bs, Bs) / sBs
+
+
+def _lagrangian_gradient(lin: Linearisation, step: _Step) -> FloatArray:
+    """Gradient of ``F + lam' g`` at ``lin`` with the multipliers of ``step``."""
+    assert lin.Jr is not None and lin.G_hard is not None and lin.G_soft is not None
+    return 2.0 * (lin.r @ lin.Jr) + lin.G_hard.T @ step.lam_hard + lin.G_soft.T @ step.lam_soft
+
+
+class _Hessian:
+    """The QP's Hessian: Gauss-Newton, or with ``HessianApprox.GAUSS_NEWTON_BFGS`` a damped
+    BFGS approximation of the Lagrangian's Hessian from iteration ``bfgs_after`` on,
+    started from the Gauss-Newton one (large residuals and curved constraints, where
+    Gauss-Newton converges only linearly)."""
+
+    def __init__(self, options: SolverOptions) -> None:
+        self.after = (options.bfgs_after if options.hessian_approx is HessianApprox.GAUSS_NEWTON_BFGS
+                      else None)
+        self.B: FloatArray | None = None
+
+    def at(self, lin: Linearisation) -> FloatArray:
+        return _gauss_newton(lin) if self.B is None else self.B
+
+    def restart(self, lin: Linearisation) -> FloatArray | None:
+        """Back to Gauss-Newton after a failed QP (None when it was Gauss-Newton already)."""
+        if self.B is None:
+            return None
+        self.B = None
+        self.after = None
+        return _gauss_newton(lin)
+
+    def update(self, lin: Linearisation, nxt: Linearisation, s: FloatArray, step: _Step,
+               B: FloatArray, it: int) -> None:
+        """The secant pair of the accepted step ``s`` (BFGS starts from this iteration's
+        Gauss-Newton Hessian ``B`` at iteration ``bfgs_after``)."""
+        if self.B is None and self.after is not None and it >= self.after:
+            self.B = B
+        if self.B is not None and not step.softened:
+            self.B = damped_bfgs(self.B, s, _lagrangian_gradient(nxt, step)
+                                 - _lagrangian_gradient(lin, step))
+
+
 def _start(problem: StepProblem, theta0: Theta) -> tuple[Theta, Linearisation]:
     """The initial iterate: ``theta0``, or zero where ``theta0`` predicts nothing."""
     theta = np.asarray(theta0, dtype=float).copy()
@@ -206,10 +288,15 @@ def solve_sqp(problem: StepProblem, theta0: Theta, options: SolverOptions,
     (least infeasible, then cheapest) is returned when it does not converge."""
     theta, lin = _start(problem, theta0)
     search = _Search(problem, solver, options)
+    hessian = _Hessian(options)
     best = (theta, lin)
     status, it = SolveStatus.MAX_ITER, 0
     for it in range(1, options.max_iter + 1):
-        step = _solve_qp(solver, lin, options.soft_penalty)
+        B = hessian.at(lin)
+        step = _solve_qp(solver, lin, B, options.soft_penalty)
+        if step is None and (B_gn := hessian.restart(lin)) is not None:
+            B = B_gn
+            step = _solve_qp(solver, lin, B, options.soft_penalty)
         if step is None:
             status = SolveStatus.QP_FAILED if it == 1 else SolveStatus.STALLED
             break
@@ -218,10 +305,11 @@ def solve_sqp(problem: StepProblem, theta0: Theta, options: SolverOptions,
         if float(np.abs(step.p).max(initial=0.0)) <= options.tol_step * scale:
             status = SolveStatus.CONVERGED  # theta is within tol_step of a stationary point
             break
-        nxt = search.accept(theta, lin, step.p)
+        nxt = search.accept(theta, lin, step.p, B)
         if nxt is None:
             status = SolveStatus.STALLED
             break
+        hessian.update(lin, nxt[1], nxt[0] - theta, step, B, it)
         theta, lin = nxt
         if _better(lin, best[1]):
             best = (theta, lin)

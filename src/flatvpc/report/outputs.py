@@ -12,7 +12,6 @@ from typing import Any, TypedDict
 
 from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeRemainingColumn
 
-from flatvpc.control.predictors import model_names
 from flatvpc.report.atomic import write_json
 from flatvpc.report.figures import write_figures
 from flatvpc.report.metrics import metrics, write_log, write_metrics, write_timing
@@ -113,6 +112,8 @@ def report(scenario: Scenario, log: ClosedLoopLog, out: Path, pdf: bool = False,
 
 
 TABLE1 = ("table1-sim1", "table1-sim2", "table1-sim3")
+#: The paper's two controllers (not every registered model).
+TABLE1_MODELS = ("nonlinear", "flat")
 
 
 def table1(out: Path, progress: bool = True) -> list[Table1Row]:
@@ -120,7 +121,7 @@ def table1(out: Path, progress: bool = True) -> list[Table1Row]:
     rows: list[Table1Row] = []
     for name in TABLE1:
         sc = load(name)
-        for model in model_names():
+        for model in TABLE1_MODELS:
             s2, log = run_scenario(sc, model, progress=progress)
             m = report(s2, log, out / name / model, figures=False)
             rows.append({"simulation": name, "controller": model,

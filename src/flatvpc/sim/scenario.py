@@ -25,6 +25,8 @@ from flatvpc.control.options import (
     MAX_NP,
     MIN_TE_S,
     CostWeights,
+    Globalization,
+    HessianApprox,
     Horizon,
     ImageBounds,
     IMCOptions,
@@ -324,7 +326,13 @@ class ControllerSpec(_Strict):
     input_transform: Literal["none", "tanh"] | None = None
     flat_tail: Literal["hold", "reference", "reference_velocity"] | None = None
     RV: float | None = Field(None, gt=0, le=MAX_WEIGHT)
+    predictor_options: dict[str, float | int | str | bool] = Field(default_factory=dict,
+                                                                  max_length=32)
     qp_solver: Literal["daqp", "proxqp"] = default_of(SolverOptions, "qp_solver").value
+    globalization: Literal["merit_backtracking", "nonmonotone_merit", "fixed_step"] = \
+        default_of(SolverOptions, "globalization").value
+    hessian_approx: Literal["gauss_newton", "gauss_newton_bfgs"] = \
+        default_of(SolverOptions, "hessian_approx").value
     max_iter: int = Field(default_of(SolverOptions, "max_iter"), ge=1)
     disturbance_rate_gain: float | None = Field(default_of(IMCOptions, "disturbance_rate_gain"),
                                                 gt=0, le=1)
@@ -340,12 +348,14 @@ class ControllerSpec(_Strict):
     def _horizons(self) -> ControllerSpec:
         if self.Nc > self.Np:
             raise ValueError(f"Nc ({self.Nc}) must not exceed Np ({self.Np})")
-        build_model(self.model, self.model_options())  # an option of another model: named
+        build_model(self.model, self.model_settings())  # an option of another model: named
         return self
 
-    def model_options(self) -> dict[str, object]:
-        """The model options the file sets."""
-        return {k: getattr(self, k) for k in MODEL_OPTIONS if getattr(self, k) is not None}
+    def model_settings(self) -> dict[str, object]:
+        """The model options the file sets: the named keys, then ``[controller.predictor_options]``
+        (any option of a registered model, e.g. one added by a user's package)."""
+        named = {k: getattr(self, k) for k in MODEL_OPTIONS if getattr(self, k) is not None}
+        return {**named, **self.predictor_options}
 
 
 class ScenarioSpec(_Strict):
@@ -400,7 +410,7 @@ class Scenario:
         options that ``name`` does not have are left out."""
         from dataclasses import replace as dc_replace
 
-        model = build_model(name, self.spec.controller.model_options(), strict=False)
+        model = build_model(name, self.spec.controller.model_settings(), strict=False)
         return dc_replace(self, config=dc_replace(self.config, model=model))
 
 
@@ -474,12 +484,14 @@ def _config(c: ControllerSpec, camera: Camera, forbidden: tuple[ForbiddenArea, .
                         for f in forbidden))
     return VPCConfig(
         horizon=Horizon(c.Np, c.Nc, c.Te_s),
-        model=build_model(c.model, c.model_options()),
+        model=build_model(c.model, c.model_settings()),
         cost=CostWeights(Q=None if c.Q is None else np.asarray(c.Q),
                          R=None if c.R is None else np.diag(c.R),
                          penalty_on=InputPenalty(c.penalty_on)),
         limits=limits,
-        solver=SolverOptions(qp_solver=QPSolverKind(c.qp_solver), max_iter=c.max_iter),
+        solver=SolverOptions(qp_solver=QPSolverKind(c.qp_solver), max_iter=c.max_iter,
+                             globalization=Globalization(c.globalization),
+                             hessian_approx=HessianApprox(c.hessian_approx)),
         imc=IMCOptions(c.disturbance_rate_gain))
 
 

@@ -8,7 +8,7 @@ know it by its name.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import fields
+from dataclasses import MISSING, fields
 from enum import Enum
 
 from flatvpc.control.predictors.base import ModelSpec, Prediction, Predictor, StepState
@@ -66,6 +66,10 @@ def build_model(name: str, options: Mapping[str, object] | None = None,
             continue
         default = kinds[key].default
         kwargs[key] = type(default)(value) if isinstance(default, Enum) else value
+    missing = [f.name for f in kinds.values()
+               if f.name not in kwargs and f.default is MISSING and f.default_factory is MISSING]
+    if missing:
+        raise ValueError(f"the {name} prediction model needs {', '.join(missing)}")
     return spec(**kwargs)
 
 
