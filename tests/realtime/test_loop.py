@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from flatvpc.control import PredictionModel, VisualPredictiveController, VPCConfig
+from flatvpc.control import FlatModel, VisualPredictiveController, VPCConfig
 from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera, Intrinsics
 from flatvpc.realtime.loop import LOG_COLUMNS, Ending, LoopConfig, Mode, RealtimeLoop, loop_metrics
@@ -84,7 +84,7 @@ class World:
 
 def run(tmp_path, world: World, steps: int = 100, work_s: float = 0.0, **cfg):
     clock = FakeClock(work_s)
-    controller = VisualPredictiveController(VPCConfig(model=PredictionModel.FLAT), CAM, X0)
+    controller = VisualPredictiveController(VPCConfig(model=FlatModel()), CAM, X0)
     ref = floor_circle(CAM, (0.0, 0.5), 0.3, 0.15, start_rad=0.0)
     loop = RealtimeLoop(controller, world, world, world, ref,
                         LoopConfig(Te_s=0.1, duration_s=steps * 0.1, **cfg), tmp_path / "log.csv",
@@ -195,7 +195,7 @@ def test_sigterm_handler_is_restored_when_the_log_cannot_be_opened(tmp_path):
 
     before = signal.getsignal(signal.SIGTERM)
     world = World()
-    controller = VisualPredictiveController(VPCConfig(model=PredictionModel.FLAT), CAM, X0)
+    controller = VisualPredictiveController(VPCConfig(model=FlatModel()), CAM, X0)
     (tmp_path / "log.csv").mkdir()  # a folder where the log should go
     loop = RealtimeLoop(controller, world, world, world, floor_circle(CAM, (0.0, 0.5), 0.3, 0.15),
                         LoopConfig(duration_s=1.0), tmp_path / "log.csv")

@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flatvpc.control import PredictionModel, VisualPredictiveController, VPCConfig
+from flatvpc.control import FlatModel, VisualPredictiveController, VPCConfig
 from flatvpc.realtime.loop import Ending, LoopConfig, RealtimeLoop, loop_metrics, stop_acknowledged
 from flatvpc.realtime.signals import TERMINATING, Interrupted, SignalGuard
 from flatvpc.sim.references import floor_circle
@@ -23,7 +23,7 @@ from tests.realtime.test_loop import CAM, X0, FakeClock, FakeDetection, World
 def make_loop(tmp_path, world: World, steps: int = 30, clock: FakeClock | None = None,
               detector=None, driver=None) -> RealtimeLoop:
     clock = clock or FakeClock(0.0)
-    controller = VisualPredictiveController(VPCConfig(model=PredictionModel.FLAT), CAM, X0)
+    controller = VisualPredictiveController(VPCConfig(model=FlatModel()), CAM, X0)
     ref = floor_circle(CAM, (0.0, 0.5), 0.3, 0.15)
     return RealtimeLoop(controller, world, detector or world, driver or world, ref,
                         LoopConfig(Te_s=0.1, duration_s=steps * 0.1), tmp_path / "log.csv",

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from flatvpc.control.config import ImageBounds, VPCConfig
+from flatvpc.control import ImageBounds, Limits, VPCConfig
 from flatvpc.control.forbidden import Circle
 from flatvpc.control.solver import SolveStatus
 from flatvpc.control.vpc import StepResult, StepStatus
@@ -38,7 +38,7 @@ def config(**kw) -> VPCConfig:
     base = {"du_min": [-0.1, -1.0], "du_max": [0.1, 1.0], "image_bounds": ImageBounds.image(640, 480),
             "forbidden": (AREA,)}
     base.update(kw)
-    return VPCConfig(**base)
+    return VPCConfig(limits=Limits(**base))
 
 
 U = [[0.05, 0.5],   # first command, judged against the rest command (0, 0): within rates
@@ -66,7 +66,7 @@ def test_violations_count_a_synthetic_log():
 
 
 def test_violations_without_bounds_are_zero():
-    cfg = VPCConfig(u_min=None, u_max=None)
+    cfg = VPCConfig(limits=Limits(u_min=None, u_max=None))
     assert violations(make_log(U, P), cfg, 0.0, ()) == {
         "actuator": 0, "rate": 0, "image_bounds": 0, "forbidden": 0}
 

@@ -6,7 +6,6 @@ import tomllib
 import numpy as np
 import pytest
 
-from flatvpc.control.config import PredictionModel
 from flatvpc.control.vpc import VisualPredictiveController
 from flatvpc.models import unicycle
 from flatvpc.report.metrics import metrics, write_log
@@ -18,7 +17,7 @@ from flatvpc.sim.runner import simulate
 
 def run(sc: S.Scenario, seed: int | None = None):
     log = simulate(sc, seed)
-    m = metrics(log, sc.config, sc.spec.name, sc.config.model.value, sc.spec.transient_s,
+    m = metrics(log, sc.config, sc.spec.name, sc.config.model.name, sc.spec.transient_s,
                 sc.spec.measurement.noise_px, sc.forbidden)
     return log, m
 
@@ -73,7 +72,7 @@ def test_exp3_avoids_the_forbidden_area_and_tracks_elsewhere():
 def test_table1_flat_criterion_within_20_percent_of_nonlinear(name):
     sc = S.load(name)
     _, flat = run(sc)
-    _, nl = run(sc.with_model(PredictionModel.NONLINEAR))
+    _, nl = run(sc.with_model("nonlinear"))
     assert flat["controller"] == "flat" and nl["controller"] == "nonlinear"
     assert flat["criterion_px"] == pytest.approx(nl["criterion_px"], rel=0.2)
     assert flat["violations"]["actuator"] == nl["violations"]["actuator"] == 0

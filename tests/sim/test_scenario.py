@@ -6,7 +6,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from flatvpc.control.config import PredictionModel
+from flatvpc.control import FlatModel, NonlinearModel
 from flatvpc.sim import references as refs
 from flatvpc.sim import scenario as S
 from flatvpc.sim.process import KheperaActuator
@@ -74,15 +74,20 @@ def test_exp1_is_built_as_written():
     sc = S.load("exp1")
     assert np.allclose(sc.x0_m_rad, [-0.32, 0.30, np.deg2rad(45.0)])
     assert np.array_equal(sc.model_x0_m_rad, sc.x0_m_rad)
-    assert sc.config.Np == 10 and sc.config.Nc == 1 and sc.config.Te_s == 0.1
-    assert sc.config.model is PredictionModel.FLAT
-    assert np.array_equal(sc.config.u_max, [0.5, 4.0]) and np.array_equal(sc.config.u_min, [-0.5, -4.0])
-    assert sc.config.image_bounds is not None and np.array_equal(sc.config.image_bounds.upper, [640, 480])
+    h, lim = sc.config.horizon, sc.config.limits
+    assert h.Np == 10 and h.Nc == 1 and h.Te_s == 0.1 and sc.config.Te_s == 0.1
+    assert isinstance(sc.config.model, FlatModel) and sc.config.model.name == "flat"
+    assert np.array_equal(lim.u_max, [0.5, 4.0]) and np.array_equal(lim.u_min, [-0.5, -4.0])
+    assert lim.image_bounds is not None and np.array_equal(lim.image_bounds.upper, [640, 480])
     assert sc.actuator == KheperaActuator()
     assert sc.measurement.noise_px == 0.3 and sc.delay_steps == 0 and sc.forbidden == ()
     assert np.allclose(sc.reference(0.0), [170.0, 260.0], atol=1e-6)  # ellipse start at 180 deg
-    assert sc.with_model(PredictionModel.NONLINEAR).config.model is PredictionModel.NONLINEAR
-    assert sc.config.model is PredictionModel.FLAT  # with_model returns a copy
+    nl = sc.with_model("nonlinear")
+    assert isinstance(nl.config.model, NonlinearModel) and nl.config.model.name == "nonlinear"
+    assert nl.config.horizon is sc.config.horizon and nl.config.limits is sc.config.limits
+    assert isinstance(sc.config.model, FlatModel)  # with_model returns a copy
+    with pytest.raises(ValueError, match="unknown prediction model 'spline'"):
+        sc.with_model("spline")
 
 
 def test_exp2_controller_camera_has_the_intrinsic_error():
@@ -96,7 +101,7 @@ def test_exp3_forbidden_area():
     sc = S.load("exp3")
     (area,) = sc.forbidden
     assert np.array_equal(area.center_px, [320.0, 140.0]) and area.radius_px == 45.0
-    assert len(sc.config.forbidden) == 1
+    assert len(sc.config.limits.forbidden) == 1
 
 
 @pytest.mark.parametrize(("mutate", "needle"), [(m, n) for _, m, n in MALFORMED],

@@ -75,7 +75,7 @@ def test_Np_200_and_Te_1ms_are_accepted():
     data["controller"] |= {"Np": 200, "Te_s": 0.001}
     data["duration_s"] = 2.0
     sc = S.build(data, "ok.toml")
-    assert (sc.config.Np, sc.config.Te_s, sc.steps) == (200, 0.001, 2000)
+    assert (sc.config.horizon.Np, sc.config.Te_s, sc.steps) == (200, 0.001, 2000)
 
 
 def test_step_count_is_bounded_by_max_steps(tmp_path):
