@@ -23,6 +23,7 @@ from flatvpc.models.checks import check_real
 from flatvpc.realtime.vision import (
     _check_dist,
     _check_K,
+    _f64,
     aruco_detector,
     find_marker,
     marker_object_points,
@@ -169,8 +170,8 @@ class PlaneCalibration:
     """The floor's pose in the camera frame (Rodrigues ``rvec`` (3,), ``tvec`` (3,) in m)
     and the RMS reprojection error of the marker's corners (px)."""
 
-    rvec: np.ndarray
-    tvec: np.ndarray
+    rvec: FloatArray
+    tvec: FloatArray
     reprojection_error_px: float
 
     def __post_init__(self) -> None:
@@ -186,15 +187,16 @@ class PlaneCalibration:
 
     @property
     def R_plane_to_cam(self) -> FloatArray:
-        return cv2.Rodrigues(self.rvec)[0]
+        return _f64(cv2.Rodrigues(self.rvec)[0])
 
     @property
     def camera_center_m(self) -> FloatArray:
         """The camera centre in the floor frame (3,), ``-R^T t``."""
-        return -self.R_plane_to_cam.T @ self.tvec
+        centre: FloatArray = -self.R_plane_to_cam.T @ self.tvec
+        return centre
 
 
-def calibrate_plane(image: np.ndarray | str | Path, K: ArrayLike, dist: ArrayLike | None,
+def calibrate_plane(image: NDArray[Any] | str | Path, K: ArrayLike, dist: ArrayLike | None,
                     marker_size_m: float, dictionary: str = "DICT_4X4_50",
                     marker_id: int = 0) -> PlaneCalibration:
     """The floor's pose from one image of a marker (black square side ``marker_size_m``)
@@ -211,15 +213,17 @@ def calibrate_plane(image: np.ndarray | str | Path, K: ArrayLike, dist: ArrayLik
     name = "the image"
     if isinstance(image, str | Path):
         name = str(check_regular_file(image, "image file"))  # cv2.imread would block on a FIFO
-        image = cv2.imread(name, cv2.IMREAD_COLOR)
-        if image is None:
+        read = cv2.imread(name, cv2.IMREAD_COLOR)
+        if read is None:
             raise ValueError(f"cannot read the image {name}")
-    image = np.asarray(image)
-    if image.ndim not in (2, 3) or image.size == 0:
-        raise ValueError(f"image must be (H, W) or (H, W, 3), got shape {image.shape}")
-    if image.dtype != np.uint8:
-        raise ValueError(f"image must be uint8, got {image.dtype}")
-    corners = find_marker(aruco_detector(dictionary), image, marker_id, upscale=1)
+        pixels: NDArray[Any] = np.asarray(read)
+    else:
+        pixels = np.asarray(image)
+    if pixels.ndim not in (2, 3) or pixels.size == 0:
+        raise ValueError(f"image must be (H, W) or (H, W, 3), got shape {pixels.shape}")
+    if pixels.dtype != np.uint8:
+        raise ValueError(f"image must be uint8, got {pixels.dtype}")
+    corners = find_marker(aruco_detector(dictionary), pixels, marker_id, upscale=1)
     if corners is None:
         raise ValueError(f"no marker {marker_id} ({dictionary}) found in {name}")
     rvec, tvec = marker_pose(corners, marker_size_m, K, d)

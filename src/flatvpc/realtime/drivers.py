@@ -65,6 +65,8 @@ try:  # pyserial lets termios errors through on POSIX (e.g. flushing a vanished 
     _LINK_ERRORS += (termios.error,)
 except ImportError:  # pragma: no cover - Windows
     pass
+#: What opening the port may raise (a bad setting: ValueError).
+_OPEN_ERRORS: tuple[type[Exception], ...] = (*_LINK_ERRORS, ValueError)
 
 
 class DriverError(RuntimeError):
@@ -183,14 +185,14 @@ class KheperaDriver:
         self.reconnect_attempts = reconnect_attempts
         self._stats = LinkStats()
         self._closed = False
-        self._port: serial.SerialBase | None = None
+        self._port: serial.Serial | None = None
         self._dirty = False  # late bytes of an earlier exchange may still arrive
         # (reply letter, time.monotonic() written) of the lines whose reply has not come, oldest
         # first; no two share a letter, so a reply of one of them is known for that one's
         self._due: list[tuple[str, float]] = []
         try:
             self._port = self._open()
-        except (*_LINK_ERRORS, ValueError) as exc:
+        except _OPEN_ERRORS as exc:
             raise DriverError(f"cannot open serial port {settings.port}: {exc}") from exc
 
     # ------------------------------------------------------------------ public API
@@ -251,7 +253,7 @@ class KheperaDriver:
         self.close()
 
     # ------------------------------------------------------------------ internals
-    def _open(self) -> serial.SerialBase:
+    def _open(self) -> serial.Serial:
         s = self.settings
         return serial.serial_for_url(
             s.port, baudrate=s.baudrate, bytesize=s.bytesize, parity=s.parity, stopbits=s.stopbits,
@@ -284,7 +286,7 @@ class KheperaDriver:
         detail = f"{first}" if last is first else f"{first}; reopening failed: {last}"
         raise DriverError(f"serial link to {self.port} lost: {detail}")
 
-    def _exchange(self, port: serial.SerialBase, command: bytes) -> str:
+    def _exchange(self, port: serial.Serial, command: bytes) -> str:
         """Resynchronise a dirty link, write ``command``, return its reply line (stripped)."""
         letter = command[:1].decode("ascii", errors="replace").lower()
         if self._dirty:
@@ -303,7 +305,7 @@ class KheperaDriver:
         self._dirty = stale > 0  # stale lines mean more may be on their way
         return text
 
-    def _resync(self, port: serial.SerialBase, letter: str) -> None:
+    def _resync(self, port: serial.Serial, letter: str) -> None:
         """Bring a dirty link back in step before a command answered by ``letter``, or raise.
 
         Writes a read-only probe whose letter is neither the command's nor that of a reply still
@@ -331,7 +333,7 @@ class KheperaDriver:
                               f"{what} within {1000 * self.settings.timeout_s:.0f} ms")
         self._dirty = False
 
-    def _await_due(self, port: serial.SerialBase, letter: str) -> bool:
+    def _await_due(self, port: serial.Serial, letter: str) -> bool:
         """Discard lines until no reply of ``letter`` is due (see ``_settle``); False on timeout.
 
         Reads what is buffered in one go (a byte-wise ``read_until`` is too slow for a 20 kB
@@ -370,7 +372,7 @@ class KheperaDriver:
                 return all(due != letter for due, _ in self._due)
         return False
 
-    def _read_reply(self, port: serial.SerialBase, command: bytes) -> tuple[str, int]:
+    def _read_reply(self, port: serial.Serial, command: bytes) -> tuple[str, int]:
         """The first reply line not stale for ``command`` and the stale lines skipped before it.
 
         The whole read is bounded by one timeout (each ``read_until`` gets what is left of it)

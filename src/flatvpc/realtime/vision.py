@@ -20,7 +20,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import cv2
 import numpy as np
@@ -28,8 +28,15 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.special import ndtri
 
 from flatvpc.models.camera import Camera
+from flatvpc.types import FloatArray, Px2, PxN2
 
-FloatArray = NDArray[np.float64]
+if TYPE_CHECKING:
+    from cv2.typing import MatLike
+
+#: An 8-bit image: (H, W, 3) BGR or (H, W) grey.
+Image = NDArray[np.uint8]
+#: A float32 image plane (the remap maps, the supersampled drawing buffers).
+Plane32 = NDArray[np.float32]
 
 #: Convergence of the iterative undistortion (the default runs 5 iterations, not enough
 #: towards the image corners with strong distortion).
@@ -37,12 +44,23 @@ UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 30, 1e-8)
 _DIST_SIZES = (4, 5, 8, 12, 14)
 
 
+def _f64(mat: MatLike) -> FloatArray:
+    """An OpenCV result as float64 (no copy when it is already: the results of float64
+    inputs), typed as such; cv2's stubs type every result as any numeric array."""
+    return np.asarray(mat, dtype=np.float64)
+
+
+def _u8(mat: MatLike) -> Image:
+    """An OpenCV result of 8-bit images (uint8 too: no copy), typed as such."""
+    return np.asarray(mat, dtype=np.uint8)
+
+
 # ----------------------------------------------------------------------------- frames
 @dataclass(frozen=True, eq=False)
 class Frame:
     """One camera image and its capture time."""
 
-    image: np.ndarray  # (H, W, 3) uint8 BGR
+    image: Image  # (H, W, 3) uint8 BGR
     t_s: float  # time.monotonic() at capture
 
 
@@ -72,7 +90,7 @@ class VideoSource:
             return None
         if image.ndim == 2:
             image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-        return Frame(image, t)
+        return Frame(_u8(image), t)
 
     def close(self) -> None:
         self._cap.release()
@@ -103,7 +121,7 @@ class FolderSource:
         self._next += 1
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
         t = time.monotonic()
-        return None if image is None else Frame(image, t)
+        return None if image is None else Frame(_u8(image), t)
 
     def close(self) -> None:
         self._next = len(self.paths)
@@ -160,7 +178,7 @@ def marker_object_points(size_m: float) -> FloatArray:
 
 
 def marker_texture(dictionary: str, marker_id: int, cell_px: int = 16,
-                   quiet_cells: int = 1) -> np.ndarray:
+                   quiet_cells: int = 1) -> Image:
     """Printable marker image (uint8 grey, square): the black-bordered ArUco marker of
     ``cell_px`` pixels per bit with a white quiet zone of ``quiet_cells`` bits around it."""
     _check_marker_id(dictionary, marker_id)
@@ -168,21 +186,21 @@ def marker_texture(dictionary: str, marker_id: int, cell_px: int = 16,
     cells = d.markerSize + 2
     img = cv2.aruco.generateImageMarker(d, int(marker_id), cells * cell_px, borderBits=1)
     q = quiet_cells * cell_px
-    return cv2.copyMakeBorder(img, q, q, q, q, cv2.BORDER_CONSTANT, value=255)
+    return _u8(cv2.copyMakeBorder(img, q, q, q, q, cv2.BORDER_CONSTANT, value=255))
 
 
 def _check_K(K: ArrayLike) -> FloatArray:
-    K = np.asarray(K, dtype=float)
-    if K.shape != (3, 3) or not np.isfinite(K).all():
-        raise ValueError(f"K must be a finite 3x3 matrix, got shape {K.shape}")
-    return K
+    M = np.asarray(K, dtype=np.float64)
+    if M.shape != (3, 3) or not np.isfinite(M).all():
+        raise ValueError(f"K must be a finite 3x3 matrix, got shape {M.shape}")
+    return M
 
 
 def _check_dist(dist: ArrayLike | None) -> FloatArray | None:
     """Distortion coefficients in OpenCV order, or None when absent or all zero."""
     if dist is None:
         return None
-    d = np.asarray(dist, dtype=float).reshape(-1)
+    d = np.asarray(dist, dtype=np.float64).reshape(-1)
     if d.size == 0:
         return None
     if d.size not in _DIST_SIZES or not np.isfinite(d).all():
@@ -196,21 +214,21 @@ class _Lens:
     """The (possibly distorted) image and an ideal pinhole canvas, with the same ``K`` up to
     a shift, large enough to hold every pixel the distorted image looks at.
 
-    ``map_x``, ``map_y`` (H, W): canvas coordinates seen by each image pixel (None when
-    there is no distortion: the canvas is then the image itself).
+    ``maps`` (``map_x``, ``map_y``, each (H, W)): canvas coordinates seen by each image pixel
+    (None when there is no distortion: the canvas is then the image itself).
     """
 
     def __init__(self, K: FloatArray, dist: FloatArray | None, width: int, height: int) -> None:
         self.K, self.dist, self.width, self.height = K, dist, width, height
-        self.map_x = self.map_y = None
-        self.origin = np.zeros(2)
+        self.maps: tuple[Plane32, Plane32] | None = None
+        self.origin: FloatArray = np.zeros(2)
         self.canvas_size = (width, height)
         if dist is None:
             return
         u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
         uv = np.stack((u.ravel(), v.ravel()), axis=1)
-        ideal = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, dist, P=K,
-                                    criteria=UNDISTORT_CRITERIA).reshape(-1, 2)
+        ideal = _f64(cv2.undistortPoints(uv.reshape(-1, 1, 2), K, dist, P=K,
+                                         criteria=UNDISTORT_CRITERIA)).reshape(-1, 2)
         back = _distort(ideal, K, dist)
         if not np.isfinite(ideal).all() or np.abs(back - uv).max() > 1e-3:
             raise ValueError("the distortion coefficients cannot be inverted over the image")
@@ -222,8 +240,8 @@ class _Lens:
                              "its ideal field of view")
         self.origin = lo
         self.canvas_size = (int(size[0]), int(size[1]))
-        self.map_x = (ideal[:, 0] - lo[0]).reshape(height, width).astype(np.float32)
-        self.map_y = (ideal[:, 1] - lo[1]).reshape(height, width).astype(np.float32)
+        self.maps = ((ideal[:, 0] - lo[0]).reshape(height, width).astype(np.float32),
+                     (ideal[:, 1] - lo[1]).reshape(height, width).astype(np.float32))
 
     def canvas_px(self, p_cam: FloatArray) -> FloatArray:
         """Ideal pinhole pixels (N, 2) of camera-frame points (N, 3), in canvas coordinates."""
@@ -235,33 +253,53 @@ class _Lens:
         if self.dist is None:
             return self.canvas_px(p_cam)
         zero = np.zeros(3)
-        return cv2.projectPoints(p_cam.reshape(-1, 1, 3), zero, zero, self.K,
-                                 self.dist)[0].reshape(-1, 2)
+        return _f64(cv2.projectPoints(p_cam.reshape(-1, 1, 3), zero, zero, self.K,
+                                      self.dist)[0]).reshape(-1, 2)
 
-    def to_image(self, canvas: np.ndarray) -> np.ndarray:
+    def to_image(self, canvas: Image) -> Image:
         """The image seen through the lens of a whole canvas."""
-        if self.map_x is None:
+        if self.maps is None:
             return canvas.copy()
-        return cv2.remap(canvas, self.map_x, self.map_y, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE)
+        map_x, map_y = self.maps
+        return _u8(cv2.remap(canvas, map_x, map_y, cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REPLICATE))
 
 
 def _distort(ideal_px: FloatArray, K: FloatArray, dist: FloatArray) -> FloatArray:
     rays = np.column_stack((ideal_px, np.ones(len(ideal_px)))) @ np.linalg.inv(K).T
     zero = np.zeros(3)
-    return cv2.projectPoints(rays.reshape(-1, 1, 3), zero, zero, K, dist)[0].reshape(-1, 2)
+    return _f64(cv2.projectPoints(rays.reshape(-1, 1, 3), zero, zero, K, dist)[0]).reshape(-1, 2)
 
 
-def _texture_corners(texture: np.ndarray) -> np.ndarray:
+def _texture_corners(texture: Image) -> Plane32:
     """Outer corners of a texture in pixel coordinates (pixel centres at integers), in
     top-left, top-right, bottom-right, bottom-left order."""
     h, w = texture.shape[:2]
-    return np.float32([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
+    return np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]],
+                    dtype=np.float32)
 
 
-def _composite(lens: _Lens, floor_canvas: np.ndarray, out: np.ndarray,
+@dataclass(frozen=True)
+class _Box:
+    """A rectangle of pixels, columns ``[x0, x1)``, rows ``[y0, y1)``."""
+
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+
+    @property
+    def width(self) -> int:
+        return self.x1 - self.x0
+
+    @property
+    def height(self) -> int:
+        return self.y1 - self.y0
+
+
+def _composite(lens: _Lens, floor_canvas: Image, out: Image,
                hull_cam: FloatArray | None, hull_grey: float,
-               squares: Sequence[tuple[np.ndarray, FloatArray]], supersample: int) -> None:
+               squares: Sequence[tuple[Image, FloatArray]], supersample: int) -> None:
     """Draw, anti-aliased, a dark convex silhouette and textured 3-D squares over ``out``.
 
     ``hull_cam`` (N, 3): camera-frame points whose projections' convex hull is filled with
@@ -275,28 +313,48 @@ def _composite(lens: _Lens, floor_canvas: np.ndarray, out: np.ndarray,
     p_cam = np.concatenate(([] if hull_cam is None else [hull_cam]) + edges)
     if np.any(p_cam[:, 2] <= 1e-6):
         raise ValueError("part of the robot is behind the camera")
-    img_px = lens.image_px(p_cam)
+    boxes = _redrawn_boxes(lens, lens.image_px(p_cam))
+    if boxes is None:
+        return  # out of view
+    image_box, canvas_box = boxes
+    grey, alpha = _draw_supersampled(lens, canvas_box, hull_cam, hull_grey, squares, supersample)
+    cb = canvas_box
+    patch = floor_canvas[cb.y0:cb.y1, cb.x0:cb.x1].astype(np.float32)
+    patch = patch * (1.0 - alpha[..., None]) + grey[..., None]
+    _paste(lens, out, patch, image_box, canvas_box)
+
+
+def _redrawn_boxes(lens: _Lens, img_px: FloatArray) -> tuple[_Box, _Box] | None:
+    """The image pixels around the points ``img_px`` (N, 2), in the image, and the canvas
+    pixels they see through the lens; None when none of them is in the image."""
     x0, y0 = np.floor(img_px.min(axis=0)).astype(int) - 2
     x1, y1 = np.ceil(img_px.max(axis=0)).astype(int) + 3
-    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, lens.width), min(y1, lens.height)
-    if x1 <= x0 or y1 <= y0:
-        return  # out of view
+    image = _Box(max(int(x0), 0), max(int(y0), 0), min(int(x1), lens.width),
+                 min(int(y1), lens.height))
+    if image.width <= 0 or image.height <= 0:
+        return None
+    if lens.maps is None:
+        return image, image
+    mx, my = (m[image.y0:image.y1, image.x0:image.x1] for m in lens.maps)
     cw, ch = lens.canvas_size
-    if lens.map_x is None:
-        cx0, cy0, cx1, cy1 = x0, y0, x1, y1
-    else:
-        mx, my = lens.map_x[y0:y1, x0:x1], lens.map_y[y0:y1, x0:x1]
-        cx0, cy0 = max(int(np.floor(mx.min())) - 2, 0), max(int(np.floor(my.min())) - 2, 0)
-        cx1, cy1 = min(int(np.ceil(mx.max())) + 3, cw), min(int(np.ceil(my.max())) + 3, ch)
-    pw, ph = cx1 - cx0, cy1 - cy0
-    s = supersample
-    shift = np.array([cx0, cy0], dtype=float)
+    canvas = _Box(max(int(np.floor(mx.min())) - 2, 0), max(int(np.floor(my.min())) - 2, 0),
+                  min(int(np.ceil(mx.max())) + 3, cw), min(int(np.ceil(my.max())) + 3, ch))
+    return image, canvas
+
+
+def _draw_supersampled(lens: _Lens, box: _Box, hull_cam: FloatArray | None, hull_grey: float,
+                       squares: Sequence[tuple[Image, FloatArray]], s: int
+                       ) -> tuple[NDArray[np.floating[Any]], NDArray[np.floating[Any]]]:
+    """Grey level and coverage (alpha) over the canvas ``box`` of the silhouette and the
+    squares (see ``_composite``), drawn at ``s`` times the resolution and area-averaged."""
+    pw, ph = box.width, box.height
+    shift = np.array([box.x0, box.y0], dtype=np.float64)
 
     def to_ss(p: FloatArray) -> FloatArray:  # canvas pixel -> supersampled patch pixel
         return s * (lens.canvas_px(p) - shift) + 0.5 * (s - 1)
 
-    grey = np.zeros((ph * s, pw * s), np.float32)
-    alpha = np.zeros_like(grey)
+    grey: NDArray[np.floating[Any]] = np.zeros((ph * s, pw * s), np.float32)
+    alpha: NDArray[np.floating[Any]] = np.zeros_like(grey)
     if hull_cam is not None:
         hull = cv2.convexHull(np.round(to_ss(hull_cam) * 16).astype(np.int32))
         cv2.fillConvexPoly(grey, hull, float(hull_grey), cv2.LINE_8, 4)
@@ -311,19 +369,26 @@ def _composite(lens: _Lens, floor_canvas: np.ndarray, out: np.ndarray,
         grey = grey * (1.0 - cover) + tex  # tex is already weighted by its coverage
         alpha = alpha * (1.0 - cover) + cover
     if s > 1:
-        grey = cv2.resize(grey, (pw, ph), interpolation=cv2.INTER_AREA)
-        alpha = cv2.resize(alpha, (pw, ph), interpolation=cv2.INTER_AREA)
-    patch = floor_canvas[cy0:cy1, cx0:cx1].astype(np.float32)
-    patch = patch * (1.0 - alpha[..., None]) + grey[..., None]
-    if lens.map_x is None:
-        out[y0:y1, x0:x1] = np.clip(patch + 0.5, 0, 255).astype(np.uint8)
-    else:
-        seen = cv2.remap(patch, lens.map_x[y0:y1, x0:x1] - cx0, lens.map_y[y0:y1, x0:x1] - cy0,
-                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        out[y0:y1, x0:x1] = np.clip(seen + 0.5, 0, 255).astype(np.uint8)
+        grey = np.asarray(cv2.resize(grey, (pw, ph), interpolation=cv2.INTER_AREA))
+        alpha = np.asarray(cv2.resize(alpha, (pw, ph), interpolation=cv2.INTER_AREA))
+    return grey, alpha
 
 
-def _floor_canvas(camera: Camera, lens: _Lens, period_m: float = 0.25) -> np.ndarray:
+def _paste(lens: _Lens, out: Image, patch: NDArray[np.floating[Any]], image_box: _Box,
+           canvas_box: _Box) -> None:
+    """The canvas ``patch`` (over ``canvas_box``) seen through the lens, rounded into ``out``
+    over ``image_box``."""
+    ib = image_box
+    seen = patch
+    if lens.maps is not None:
+        map_x, map_y = lens.maps
+        seen = np.asarray(cv2.remap(patch, map_x[ib.y0:ib.y1, ib.x0:ib.x1] - canvas_box.x0,
+                                    map_y[ib.y0:ib.y1, ib.x0:ib.x1] - canvas_box.y0,
+                                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+    out[ib.y0:ib.y1, ib.x0:ib.x1] = np.clip(seen + 0.5, 0, 255).astype(np.uint8)
+
+
+def _floor_canvas(camera: Camera, lens: _Lens, period_m: float = 0.25) -> Image:
     """A light floor (BGR uint8) over the ideal canvas: smooth tiles of shade and a gentle
     gradient (no sharp edges: no marker candidates for the detector); the part above the
     horizon is a flat grey wall."""
@@ -342,7 +407,8 @@ def _floor_canvas(camera: Camera, lens: _Lens, period_m: float = 0.25) -> np.nda
     img[..., 1] = shade
     img[..., 2] = shade + 8.0
     img[~floor] = (110.0, 110.0, 110.0)
-    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+    floor_image: Image = np.clip(img + 0.5, 0, 255).astype(np.uint8)
+    return floor_image
 
 
 def _marker_corners_floor(center_xyz_m: FloatArray, yaw_rad: float, half_m: float) -> FloatArray:
@@ -398,7 +464,7 @@ class SyntheticRenderer:
     def _to_cam(self, p_m: FloatArray) -> FloatArray:
         return p_m @ self.camera.R_plane_to_cam.T + self.camera.T_plane_to_cam_m
 
-    def render(self, x_m_rad: ArrayLike, hide_marker: bool = False) -> np.ndarray:
+    def render(self, x_m_rad: ArrayLike, hide_marker: bool = False) -> Image:
         """The (H, W, 3) uint8 BGR image of the robot at posture ``(x, y, theta)`` (m, rad);
         ``hide_marker`` draws the robot without its marker (occlusion)."""
         x, y, th = (float(a) for a in np.asarray(x_m_rad, dtype=float).reshape(3))
@@ -406,7 +472,7 @@ class SyntheticRenderer:
         ring = self._circle + np.array([x, y])
         body = np.vstack((np.column_stack((ring, np.zeros(len(ring)))),
                           np.column_stack((ring, np.full(len(ring), h)))))
-        squares = []
+        squares: list[tuple[Image, FloatArray]] = []
         if not hide_marker:
             c, s = np.cos(th), np.sin(th)
             ox, oy = self.marker.offset_m
@@ -418,19 +484,19 @@ class SyntheticRenderer:
                    self.supersample)
         return self._add_noise(out)
 
-    def _add_noise(self, image: np.ndarray) -> np.ndarray:
+    def _add_noise(self, image: Image) -> Image:
         if self._noise_lut is None:
             return image
         assert self.rng is not None
         idx = self.rng.integers(0, self._noise_lut.size, image.shape[:2], dtype=np.uint16)
         noise = cv2.cvtColor(np.take(self._noise_lut, idx), cv2.COLOR_GRAY2BGR)
-        return cv2.add(image, noise, dtype=cv2.CV_8U)  # rounded and saturated
+        return _u8(cv2.add(image, noise, dtype=cv2.CV_8U))  # rounded and saturated
 
 
 def render_marker_on_floor(camera: Camera, size_m: float, pose_m_rad: ArrayLike = (0.0, 0.0, 0.0),
                            dictionary: str = "DICT_4X4_50", marker_id: int = 0,
                            dist_coeffs: ArrayLike | None = None, background: int = 128,
-                           supersample: int = 4) -> np.ndarray:
+                           supersample: int = 4) -> Image:
     """The (H, W, 3) uint8 image of only a marker (black square of side ``size_m``, with a
     one-bit white quiet zone) lying on the floor, facing up, its centre at ``(x, y)`` and its
     ``x`` axis at ``yaw`` (``pose_m_rad``), over a uniform ``background`` grey.
@@ -462,10 +528,10 @@ def render_marker_on_floor(camera: Camera, size_m: float, pose_m_rad: ArrayLike 
 class Detection:
     """The robot's image point in one frame."""
 
-    uv_px: np.ndarray | None  # (2,) axle middle on the floor, ideal pinhole pixels (eq. 2)
+    uv_px: Px2 | None  # (2,) axle middle on the floor, ideal pinhole pixels (eq. 2)
     found: bool
     detect_s: float  # time the detection took (s)
-    corners_px: np.ndarray | None = None  # (4, 2) marker corners as detected (distorted image)
+    corners_px: PxN2 | None = None  # (4, 2) marker corners as detected (distorted image)
 
 
 def aruco_detector(dictionary: str) -> cv2.aruco.ArucoDetector:
@@ -477,23 +543,23 @@ def aruco_detector(dictionary: str) -> cv2.aruco.ArucoDetector:
     return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
 
 
-def find_marker(detector: cv2.aruco.ArucoDetector, image: np.ndarray, marker_id: int,
-                upscale: int = 1) -> FloatArray | None:
+def find_marker(detector: cv2.aruco.ArucoDetector, image: Image, marker_id: int,
+                upscale: int = 1) -> PxN2 | None:
     """Corners (4, 2) of the largest marker ``marker_id`` in ``image``, or None; with
     ``upscale`` > 1 the detection runs on the image enlarged that many times (bicubic),
     which finds markers of only a few pixels per bit."""
-    if image.ndim == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    grey: MatLike = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
     if upscale > 1:
-        image = cv2.resize(image, None, fx=upscale, fy=upscale, interpolation=cv2.INTER_CUBIC)
-    corners, ids, _ = detector.detectMarkers(image)
+        grey = cv2.resize(grey, None, fx=upscale, fy=upscale, interpolation=cv2.INTER_CUBIC)
+    corners, ids, _ = detector.detectMarkers(grey)
     if ids is None:
         return None
-    best, best_area = None, 0.0
-    for c, i in zip(corners, ids.reshape(-1), strict=True):
+    best: PxN2 | None = None
+    best_area = 0.0
+    for found, i in zip(corners, ids.reshape(-1), strict=True):
         if int(i) != marker_id:
             continue
-        c = (c.reshape(4, 2).astype(float) + 0.5) / upscale - 0.5  # pixel centres at integers
+        c = (_f64(found).reshape(4, 2) + 0.5) / upscale - 0.5  # pixel centres at integers
         area = abs(float(cv2.contourArea(c.astype(np.float32))))
         if area > best_area:
             best, best_area = c, area
@@ -510,7 +576,7 @@ def marker_pose(corners_px: FloatArray, size_m: float, K: FloatArray,
     if not ok:
         raise ValueError("cv2.solvePnP found no marker pose")
     rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, dist, rvec, tvec)
-    return rvec.reshape(3), tvec.reshape(3)
+    return _f64(rvec).reshape(3), _f64(tvec).reshape(3)
 
 
 class ArucoDetector:
@@ -547,7 +613,7 @@ class ArucoDetector:
         h = 0.5 * marker.size_m  # the corners as complex numbers x + i y, marker frame
         self._model = np.array([-h + 1j * h, h + 1j * h, h - 1j * h, -h - 1j * h])
 
-    def detect(self, image: np.ndarray) -> Detection:
+    def detect(self, image: Image) -> Detection:
         t0 = time.perf_counter()
         corners = find_marker(self._detector, image, self.marker.marker_id, self.upscale)
         if corners is None:
@@ -561,7 +627,8 @@ class ArucoDetector:
     def _axle_pnp(self, corners: FloatArray) -> FloatArray:
         """The axle middle on the floor in the camera frame (3,), from the marker's pose."""
         rvec, tvec = marker_pose(corners, self.marker.size_m, self.K, self.dist)
-        return cv2.Rodrigues(rvec)[0] @ self._axle + tvec
+        axle: FloatArray = _f64(cv2.Rodrigues(rvec)[0]) @ self._axle + tvec
+        return axle
 
     def _axle_floor(self, corners: FloatArray) -> FloatArray | None:
         """The axle middle on the floor in the camera frame (3,), from the corner rays met
@@ -580,7 +647,8 @@ class ArucoDetector:
         mid = pc.mean()
         rot = np.sum((pc - mid) * np.conj(self._model))
         axle = mid + complex(self._axle[0], self._axle[1]) * rot / abs(rot)
-        return R @ np.array([axle.real, axle.imag, 0.0]) + T
+        p_cam: FloatArray = R @ np.array([axle.real, axle.imag, 0.0]) + T
+        return p_cam
 
 
 class BlobDetector:
@@ -606,16 +674,16 @@ class BlobDetector:
             raise ValueError(f"min_area_px must be >= 0, got {min_area_px}")
         self.hsv_low, self.hsv_high, self.min_area_px = lo, hi, float(min_area_px)
 
-    def mask(self, image: np.ndarray) -> np.ndarray:
+    def mask(self, image: Image) -> Image:
         """The uint8 mask (H, W) of the pixels in the colour range."""
         hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
         lo, hi = self.hsv_low, self.hsv_high
         if lo[0] <= hi[0]:
-            return cv2.inRange(hsv, lo, hi)
-        return cv2.inRange(hsv, lo, np.array([179, hi[1], hi[2]])) | cv2.inRange(
-            hsv, np.array([0, lo[1], lo[2]]), hi)
+            return _u8(cv2.inRange(hsv, lo, hi))
+        return _u8(cv2.inRange(hsv, lo, np.array([179, hi[1], hi[2]]))) | _u8(cv2.inRange(
+            hsv, np.array([0, lo[1], lo[2]]), hi))
 
-    def detect(self, image: np.ndarray) -> Detection:
+    def detect(self, image: Image) -> Detection:
         t0 = time.perf_counter()
         contours, _ = cv2.findContours(self.mask(image), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         best = max(contours, key=cv2.contourArea, default=None)
