@@ -34,19 +34,21 @@ import contextlib
 import csv
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, NotRequired, Protocol, TextIO, TypedDict
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike
 
 from flatvpc.control.vpc import ModelLeftImageError, StepResult, VisualPredictiveController
 from flatvpc.models.checks import check_int, check_real
 from flatvpc.realtime.signals import SignalGuard, interruption
+from flatvpc.types import Command, FloatArray, Posture, Px2, PxN2
 
-FloatArray = NDArray[np.float64]
+if TYPE_CHECKING:  # the loop itself never touches OpenCV: the source and detector do
+    from flatvpc.realtime.vision import Image
 
 
 class Mode(Enum):
@@ -66,8 +68,24 @@ EXIT_CODES = {Ending.COMPLETED: 0, Ending.INTERRUPTED: 130, Ending.FAULT: 1}
 
 
 class FrameLike(Protocol):
-    image: Any
-    t_s: float
+    """A camera frame: the image and its capture time (``vision.Frame``)."""
+
+    @property
+    def image(self) -> Image: ...
+
+    @property
+    def t_s(self) -> float: ...
+
+
+class DetectionLike(Protocol):
+    """What a detector found in a frame (``vision.Detection``): ``uv_px`` is given when
+    ``found``."""
+
+    @property
+    def found(self) -> bool: ...
+
+    @property
+    def uv_px(self) -> Px2 | None: ...
 
 
 class Source(Protocol):
@@ -75,11 +93,11 @@ class Source(Protocol):
 
 
 class Detector(Protocol):
-    def detect(self, image: Any) -> Any: ...  # returns an object with .uv_px and .found
+    def detect(self, image: Image) -> DetectionLike | None: ...
 
 
 class Driver(Protocol):
-    def send(self, v_mps: float, w_radps: float) -> FloatArray: ...
+    def send(self, v_mps: float, w_radps: float) -> Command: ...
     def stop(self) -> None: ...
 
 
@@ -115,6 +133,40 @@ class LoopConfig:
     @property
     def steps(self) -> int:
         return max(1, round(self.duration_s / self.Te_s))
+
+
+class LogRow(TypedDict):
+    """One period of ``log.csv`` (``LOG_COLUMNS``, in that order); the true image point and
+    posture only when the loop is given ``truth`` (software in the loop)."""
+
+    k: int
+    t_s: float
+    lateness_ms: float  # how late the period started after its deadline
+    grab_ms: float
+    detect_ms: float
+    control_ms: float
+    send_ms: float
+    latency_ms: float  # from the grab to the command acknowledged
+    overrun: int  # 1 when the command went out after the next deadline
+    found: int  # 1 when the marker was detected
+    meas_u_px: float  # NaN when not found
+    meas_v_px: float
+    ref_u_px: float
+    ref_v_px: float
+    model_u_px: float
+    model_v_px: float
+    v_cmd_mps: float
+    w_cmd_radps: float
+    v_exec_mps: float  # what the robot acknowledged it executes; NaN when the link failed
+    w_exec_radps: float
+    mode: str  # a Mode's value
+    status: str  # the controller step's StepStatus value
+    events: str  # ";"-separated
+    true_u_px: NotRequired[float]
+    true_v_px: NotRequired[float]
+    x_m: NotRequired[float]
+    y_m: NotRequired[float]
+    theta_rad: NotRequired[float]
 
 
 LOG_COLUMNS = ("k", "t_s", "lateness_ms", "grab_ms", "detect_ms", "control_ms", "send_ms",
@@ -202,10 +254,89 @@ def stopped_before_start(driver: Driver, log_path: Path, guard: SignalGuard,
     return result
 
 
-def _fmt(x: Any) -> Any:
+def _fmt(x: object) -> object:
     if isinstance(x, float | np.floating):
         return repr(float(x))
     return x
+
+
+@dataclass
+class _LoopState:
+    """What one period hands on to the next."""
+
+    link_good: int  # periods in a row the robot answered (it starts trusted)
+    lost: int = 0  # periods in a row without a detection
+    u_robot: Command = field(default_factory=lambda: np.zeros(2))  # last acknowledged command
+    lead_s: float = 0.0  # smoothed latency in robot time: the delay compensation's lead
+    acked: int = 0  # commands the robot acknowledged
+    safe_stops: int = 0
+    link_error: str | None = None  # the last link error
+
+    def note_marker(self, found: bool, max_lost_steps: int, events: list[str]) -> None:
+        """Count the periods without the marker; its loss, its return and the tracking
+        resumed after a safe stop are events."""
+        if found:
+            if self.lost > max_lost_steps:
+                events.append("resumed")
+            if self.lost > 0:
+                events.append("marker_found")
+            self.lost = 0
+        else:
+            if self.lost == 0:
+                events.append("marker_lost")
+            self.lost += 1
+
+
+@dataclass(frozen=True)
+class _Sensed:
+    """The frame's detection, and the clock before the grab, after it and after detecting."""
+
+    found: bool
+    uv_px: Px2  # NaN when not found
+    t_begin: float
+    t_grab: float
+    t_detect: float
+
+
+@dataclass(frozen=True)
+class _Acted:
+    """The command sent, what the robot executes, the mode the loop is in, the clock after."""
+
+    u_cmd: Command
+    executed: Command  # NaN when the link failed: the robot keeps its last command
+    mode: Mode
+    t_sent: float
+
+
+@dataclass(frozen=True)
+class _Period:
+    """Everything one period did, for its log row."""
+
+    k: int
+    t_s: float
+    deadline: float
+    t_start: float
+    sensed: _Sensed
+    result: StepResult
+    t_control: float
+    acted: _Acted
+    events: list[str]
+
+    @property
+    def latency_s(self) -> float:
+        """From the grab to the command acknowledged (or refused)."""
+        return self.acted.t_sent - self.sensed.t_begin
+
+
+def _mode(link_good: int, link_trusted: bool, stop_for_marker: bool, found: bool) -> Mode:
+    """The loop's mode after the command went out."""
+    if link_good == 0 or not link_trusted:  # down, or not trusted yet
+        return Mode.LINK_DOWN
+    if stop_for_marker:
+        return Mode.STOPPED
+    if not found:
+        return Mode.COASTING
+    return Mode.TRACKING
 
 
 class RealtimeLoop:
@@ -217,9 +348,9 @@ class RealtimeLoop:
     """
 
     def __init__(self, controller: VisualPredictiveController, source: Source, detector: Detector,
-                 driver: Driver, reference: Callable[[FloatArray], FloatArray], config: LoopConfig,
+                 driver: Driver, reference: Callable[[ArrayLike], PxN2], config: LoopConfig,
                  log_path: Path, world_tick: Callable[[int], None] | None = None,
-                 truth: Callable[[], tuple[FloatArray, FloatArray]] | None = None,
+                 truth: Callable[[], tuple[Px2, Posture]] | None = None,
                  clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = time.sleep) -> None:
         if abs(controller.config.Te_s - config.Te_s) > 1e-12:
@@ -237,7 +368,7 @@ class RealtimeLoop:
         self.sleep = sleep
 
     # ------------------------------------------------------------------ one period
-    def _control(self, uv: FloatArray | None, ref_h: FloatArray, u_robot: FloatArray, lead: float,
+    def _control(self, uv: Px2 | None, ref_h: PxN2, u_robot: Command, lead: float,
                  events: list[str]) -> StepResult:
         """The controller step; an internal model that left the image (behind the camera) is
         re-seeded where the marker is seen, with its last heading. Without a detection
@@ -252,87 +383,112 @@ class RealtimeLoop:
         events.append("model_reset")
         return self.controller.step(uv, ref_h, None, lead_s=lead)
 
-    def _tick(self, k: int, deadline: float, state: dict[str, Any]) -> dict[str, Any]:
-        cfg = self.config
-        Np = self.controller.config.Np
+    def _tick(self, k: int, deadline: float, state: _LoopState) -> LogRow:
+        """One period: the world moves (software in the loop), then sense, plan, act, log."""
         t_start = self.clock()
         events: list[str] = []
         if self.world_tick is not None:
             self.world_tick(k)
-        t0 = self.clock()
+        sensed = self._sense()
+        state.note_marker(sensed.found, self.config.max_lost_steps, events)
+        result = self._plan(k, sensed, state, events)
+        t_control = self.clock()
+        acted = self._act(k, result, sensed.found, state, events)
+        period = _Period(k, k * self.config.Te_s, deadline, t_start, sensed, result, t_control,
+                         acted, events)
+        overrun = self._account(period, state)
+        return self._log_row(period, overrun)
+
+    def _sense(self) -> _Sensed:
+        """Grab a frame and detect the marker in it, timed."""
+        t_begin = self.clock()
         frame = self.source.grab()
         t_grab = self.clock()
         det = self.detector.detect(frame.image) if frame is not None else None
-        t_det = self.clock()
-        found = bool(det is not None and det.found)
-        uv = np.asarray(det.uv_px, float) if found else np.full(2, np.nan)
+        t_detect = self.clock()
+        if det is None or not det.found:
+            return _Sensed(False, np.full(2, np.nan), t_begin, t_grab, t_detect)
+        if det.uv_px is None:  # a broken detector: the run ends as a fault, the robot stopped
+            raise ValueError("the detector found the marker but gave no image point")
+        return _Sensed(True, np.asarray(det.uv_px, dtype=np.float64), t_begin, t_grab, t_detect)
 
-        # marker bookkeeping
-        if found:
-            if state["lost"] > cfg.max_lost_steps:
-                events.append("resumed")
-            if state["lost"] > 0:
-                events.append("marker_found")
-            state["lost"] = 0
-        else:
-            if state["lost"] == 0:
-                events.append("marker_lost")
-            state["lost"] += 1
-        # delay compensation: the command takes effect about one latency after the frame
-        lead = min(state["lead_s"], 0.9 * cfg.Te_s) if cfg.compensate_delay else 0.0
+    def _plan(self, k: int, sensed: _Sensed, state: _LoopState, events: list[str]) -> StepResult:
+        """The controller's step towards the reference over its horizon; with the delay
+        compensation, from the instant the command takes effect (about one latency after
+        the frame)."""
+        cfg = self.config
+        lead = min(state.lead_s, 0.9 * cfg.Te_s) if cfg.compensate_delay else 0.0
         t = k * cfg.Te_s
+        Np = self.controller.config.horizon.Np
         ref_h = self.reference(t + lead + cfg.Te_s * np.arange(1, Np + 1))
-        res = self._control(uv if found else None, ref_h, state["u_robot"], lead, events)
-        t_ctl = self.clock()
+        uv = sensed.uv_px if sensed.found else None
+        return self._control(uv, ref_h, state.u_robot, lead, events)
 
-        stop_for_marker = state["lost"] > cfg.max_lost_steps
-        if stop_for_marker and state["lost"] == cfg.max_lost_steps + 1:
+    def _act(self, k: int, result: StepResult, found: bool, state: _LoopState,
+             events: list[str]) -> _Acted:
+        """Send the controller's command, or a stop while the marker has been lost too long
+        or the link is not trusted yet (a safe stop is counted when the marker's begins)."""
+        cfg = self.config
+        stop_for_marker = state.lost > cfg.max_lost_steps
+        if stop_for_marker and state.lost == cfg.max_lost_steps + 1:
             events.append("safe_stop")
-            state["safe_stops"] += 1
-        link_ok_long_enough = state["link_good"] >= cfg.resume_after_steps
-        u_cmd = res.u if (not stop_for_marker and link_ok_long_enough) else np.zeros(2)
-        try:
-            executed = np.asarray(self.driver.send(float(u_cmd[0]), float(u_cmd[1])), float)
-            if state["link_good"] == 0:
-                events.append("link_restored")
-            state["link_good"] += 1
-            state["acked"] += 1
-            state["u_robot"] = executed
-        except (RuntimeError, OSError) as exc:  # the driver's DriverError, or the port's error
-            if state["link_good"] > 0 or k == 0:
-                events.append("link_lost")
-                state["safe_stops"] += 1
-                events.append("safe_stop")
-            state["link_good"] = 0
-            state["link_error"] = str(exc)
-            executed = np.full(2, np.nan)  # unknown: the robot keeps its last command
+            state.safe_stops += 1
+        link_trusted = state.link_good >= cfg.resume_after_steps
+        u_cmd = result.u if (not stop_for_marker and link_trusted) else np.zeros(2)
+        executed = self._send(k, u_cmd, state, events)
         t_sent = self.clock()
+        return _Acted(u_cmd, executed, _mode(state.link_good, link_trusted, stop_for_marker, found),
+                      t_sent)
 
-        if state["link_good"] == 0 or not link_ok_long_enough:  # down, or not trusted yet
-            mode = Mode.LINK_DOWN
-        elif stop_for_marker:
-            mode = Mode.STOPPED
-        elif not found:
-            mode = Mode.COASTING
-        else:
-            mode = Mode.TRACKING
-        latency = t_sent - t0
-        state["lead_s"] = 0.9 * state["lead_s"] + 0.1 * latency * cfg.speedup
-        ref_now = self.reference(t)
-        next_deadline = deadline + cfg.period_s
-        overrun = t_sent > next_deadline
+    def _send(self, k: int, u_cmd: Command, state: _LoopState, events: list[str]) -> Command:
+        """``u_cmd`` to the robot: what it executes, once acknowledged. A link that fails
+        (a safe stop when it was up, or on the first period) gives NaN: unknown, the robot
+        keeps its last command."""
+        try:
+            executed = np.asarray(self.driver.send(float(u_cmd[0]), float(u_cmd[1])),
+                                  dtype=np.float64)
+        except (RuntimeError, OSError) as exc:  # the driver's DriverError, or the port's error
+            if state.link_good > 0 or k == 0:
+                events.append("link_lost")
+                state.safe_stops += 1
+                events.append("safe_stop")
+            state.link_good = 0
+            state.link_error = str(exc)
+            return np.full(2, np.nan)
+        if state.link_good == 0:
+            events.append("link_restored")
+        state.link_good += 1
+        state.acked += 1
+        state.u_robot = executed
+        return executed
+
+    def _account(self, period: _Period, state: _LoopState) -> bool:
+        """The latency into the delay compensation's lead; True (an event) when the command
+        went out after the next deadline."""
+        cfg = self.config
+        state.lead_s = 0.9 * state.lead_s + 0.1 * period.latency_s * cfg.speedup
+        overrun = period.acted.t_sent > period.deadline + cfg.period_s
         if overrun:
-            events.append("overrun")
-        row: dict[str, Any] = {
-            "k": k, "t_s": t, "lateness_ms": (t_start - deadline) * 1e3,
-            "grab_ms": (t_grab - t0) * 1e3, "detect_ms": (t_det - t_grab) * 1e3,
-            "control_ms": (t_ctl - t_det) * 1e3, "send_ms": (t_sent - t_ctl) * 1e3,
-            "latency_ms": latency * 1e3, "overrun": int(overrun), "found": int(found),
-            "meas_u_px": uv[0], "meas_v_px": uv[1], "ref_u_px": float(ref_now[0]),
-            "ref_v_px": float(ref_now[1]), "model_u_px": res.model_uv_px[0],
-            "model_v_px": res.model_uv_px[1], "v_cmd_mps": u_cmd[0], "w_cmd_radps": u_cmd[1],
-            "v_exec_mps": executed[0], "w_exec_radps": executed[1], "mode": mode.value,
-            "status": res.status.value, "events": ";".join(events),
+            period.events.append("overrun")
+        return overrun
+
+    def _log_row(self, period: _Period, overrun: bool) -> LogRow:
+        """The period's row of ``log.csv`` (times in ms)."""
+        p, sensed, acted, res = period, period.sensed, period.acted, period.result
+        ref_now = self.reference(p.t_s)
+        row: LogRow = {
+            "k": p.k, "t_s": p.t_s, "lateness_ms": (p.t_start - p.deadline) * 1e3,
+            "grab_ms": (sensed.t_grab - sensed.t_begin) * 1e3,
+            "detect_ms": (sensed.t_detect - sensed.t_grab) * 1e3,
+            "control_ms": (p.t_control - sensed.t_detect) * 1e3,
+            "send_ms": (acted.t_sent - p.t_control) * 1e3,
+            "latency_ms": p.latency_s * 1e3, "overrun": int(overrun), "found": int(sensed.found),
+            "meas_u_px": sensed.uv_px[0], "meas_v_px": sensed.uv_px[1],
+            "ref_u_px": float(ref_now[0]), "ref_v_px": float(ref_now[1]),
+            "model_u_px": res.model_uv_px[0], "model_v_px": res.model_uv_px[1],
+            "v_cmd_mps": acted.u_cmd[0], "w_cmd_radps": acted.u_cmd[1],
+            "v_exec_mps": acted.executed[0], "w_exec_radps": acted.executed[1],
+            "mode": acted.mode.value, "status": res.status.value, "events": ";".join(p.events),
         }
         if self.truth is not None:
             true_uv, x = self.truth()
@@ -341,7 +497,8 @@ class RealtimeLoop:
         return row
 
     # ------------------------------------------------------------------ the run
-    def _periods(self, writer: Any, fh: Any, result: LoopResult, state: dict[str, Any]) -> None:
+    def _periods(self, writer: csv.DictWriter[str], fh: TextIO, result: LoopResult,
+                 state: _LoopState) -> None:
         cfg = self.config
         start = self.clock()
         for k in range(cfg.steps):
@@ -401,9 +558,7 @@ class RealtimeLoop:
     def _run_guarded(self, guard: SignalGuard) -> LoopResult:
         cfg = self.config
         result = LoopResult(Ending.COMPLETED, None, self.log_path)
-        state: dict[str, Any] = {"lost": 0, "link_good": cfg.resume_after_steps,
-                                 "u_robot": np.zeros(2), "lead_s": 0.0, "acked": 0,
-                                 "safe_stops": 0, "link_error": None}
+        state = _LoopState(link_good=cfg.resume_after_steps)
         fh = None
         try:
             try:
@@ -426,8 +581,8 @@ class RealtimeLoop:
             self._end(result, late, guard)
         finally:
             guard.hold()  # nothing may break the stop
-            result.safe_stops = state["safe_stops"]
-            result.acknowledged = state["acked"]
+            result.safe_stops = state.safe_stops
+            result.acknowledged = state.acked
             self._final_stop(result)
             if fh is not None:
                 fh.close()

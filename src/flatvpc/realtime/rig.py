@@ -76,7 +76,8 @@ def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float
             return run_sil(scenario, out_log, duration_s, speedup, Te_s, faults, max_lost_steps,
                            marker, noise_std, rng, compensate_delay, own)
     with guard.defer():
-        config = scenario.config if Te_s is None else replace(scenario.config, Te_s=Te_s)
+        config = scenario.config if Te_s is None else replace(
+            scenario.config, horizon=replace(scenario.config.horizon, Te_s=Te_s))
         loop_cfg = LoopConfig(Te_s=config.Te_s, duration_s=duration_s, speedup=speedup,
                               max_lost_steps=max_lost_steps, compensate_delay=compensate_delay)
         marker = marker or MarkerSpec(size_m=0.05, height_m=0.03, offset_m=(0.0, 0.0))
