@@ -15,10 +15,17 @@ import stat
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from flatvpc.cli_common import UserError, scenario_inputs
 from flatvpc.realtime.signals import Interrupted, SignalGuard
+
+if TYPE_CHECKING:  # imported where used: the extras are checked first, start-up stays quick
+    from flatvpc.models.camera import Camera
+    from flatvpc.realtime.loop import Detector, LoopResult, Source
+    from flatvpc.sim.references import ImageReference
+    from flatvpc.sim.scenario import Scenario
+    from flatvpc.types import FloatArray, Px2
 
 #: Periods waited for the first detection on a bench before giving up.
 FIRST_MARKER_FRAMES = 50
@@ -102,7 +109,7 @@ class RunInfo:
     transient_s: float
 
 
-def _sil(args: argparse.Namespace) -> tuple[Any, RunInfo, float]:
+def _sil(args: argparse.Namespace) -> tuple[Scenario, RunInfo, float]:
     from flatvpc.sim.scenario import load
 
     # the scenario's own duration does not matter when --duration is given: the number of
@@ -115,13 +122,13 @@ def _sil(args: argparse.Namespace) -> tuple[Any, RunInfo, float]:
               file=sys.stderr)
     Te_s = args.te or scenario.config.Te_s
     duration = args.duration if args.duration is not None else scenario.spec.duration_s
-    info = RunInfo(scenario.spec.name, scenario.config.model.value, Te_s, args.speedup,
+    info = RunInfo(scenario.spec.name, scenario.config.model.name, Te_s, args.speedup,
                    scenario.spec.transient_s)
     return scenario, info, duration
 
 
-def _run_sil(args: argparse.Namespace, scenario: Any, duration_s: float, log: Path,
-             guard: SignalGuard) -> Any:
+def _run_sil(args: argparse.Namespace, scenario: Scenario, duration_s: float, log: Path,
+             guard: SignalGuard) -> LoopResult:
     from flatvpc.realtime.rig import Faults, run_sil
 
     faults = Faults(
@@ -135,10 +142,10 @@ def _run_sil(args: argparse.Namespace, scenario: Any, duration_s: float, log: Pa
 class BenchFiles:
     """A real bench's calibration and trajectory, read and checked (no device opened)."""
 
-    camera: Any
-    K: Any
-    dist: Any
-    reference: Any
+    camera: Camera
+    K: FloatArray
+    dist: FloatArray
+    reference: ImageReference
 
 
 def _bench_files(args: argparse.Namespace) -> tuple[BenchFiles, RunInfo, float]:
@@ -160,7 +167,8 @@ def _bench_files(args: argparse.Namespace) -> tuple[BenchFiles, RunInfo, float]:
     return BenchFiles(camera, K, dist, reference), info, duration
 
 
-def _first_marker(source: Any, detector: Any, guard: SignalGuard) -> Any:
+def _first_marker(source: Source, detector: Detector, guard: SignalGuard) -> Px2 | None:
+    """The marker's image point in one of the first frames; None when a signal came first."""
     for _ in range(FIRST_MARKER_FRAMES):
         if guard.first is not None:
             return None
@@ -174,15 +182,17 @@ def _first_marker(source: Any, detector: Any, guard: SignalGuard) -> Any:
 def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, duration_s: float,
                log: Path, guard: SignalGuard) -> Any:
     """The loop on a real bench: camera, Khepera on a serial port, calibration files."""
-    from flatvpc.control.config import ImageBounds, PredictionModel, VPCConfig
+    from flatvpc.control.config import VPCConfig
+    from flatvpc.control.options import Horizon, ImageBounds, Limits
+    from flatvpc.control.predictors import build_model
     from flatvpc.control.vpc import VisualPredictiveController
     from flatvpc.realtime.drivers import DriverError, KheperaDriver, SerialSettings
     from flatvpc.realtime.loop import LoopConfig, RealtimeLoop, stopped_before_start
     from flatvpc.realtime.vision import ArucoDetector, MarkerSpec, VideoSource
 
     i = files.camera.intrinsics
-    config = VPCConfig(Np=10, Nc=1, Te_s=info.Te_s, model=PredictionModel(info.controller),
-                       image_bounds=ImageBounds.image(i.width_px, i.height_px))
+    config = VPCConfig(horizon=Horizon(Te_s=info.Te_s), model=build_model(info.controller),
+                       limits=Limits(image_bounds=ImageBounds.image(i.width_px, i.height_px)))
     loop_config = LoopConfig(Te_s=info.Te_s, duration_s=duration_s,
                              max_lost_steps=args.max_lost_steps,
                              compensate_delay=args.compensate_delay)
@@ -233,7 +243,7 @@ def summary(m: dict[str, Any]) -> str:
             f"safe stops {m['safe_stops']}, {stop}{track}")
 
 
-def interrupted_before_connecting(log: Path, exc: Interrupted) -> Any:
+def interrupted_before_connecting(log: Path, exc: Interrupted) -> LoopResult:
     """The result of a signal that came before the robot's port was open: no command was
     sent, so there is no stop to send; the log is empty and the metrics say so."""
     from flatvpc.realtime.loop import LOG_COLUMNS, Ending, LoopResult
@@ -244,7 +254,7 @@ def interrupted_before_connecting(log: Path, exc: Interrupted) -> Any:
                       signal_name=exc.name, signal_code=exc.exit_code)
 
 
-def _late_signal(result: Any, guard: SignalGuard) -> None:
+def _late_signal(result: LoopResult, guard: SignalGuard) -> None:
     """A signal that came during the shutdown, after the last period: the exit code says so."""
     from flatvpc.realtime.loop import Ending
 

@@ -48,6 +48,11 @@ class Circle:
                              f"{self.radius_px} px to nothing")
         return Circle(self.center_px, self.radius_px + margin_px)
 
+    def outline_px(self, n: int = 128) -> FloatArray:
+        """(n, 2) points on the boundary (for drawing)."""
+        a = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+        return self.center_px + self.radius_px * np.column_stack((np.cos(a), np.sin(a)))
+
     def clearance(self, uv_px: FloatArray) -> tuple[FloatArray, FloatArray]:
         d = uv_px - self.center_px
         n = np.hypot(d[..., 0], d[..., 1])
@@ -81,6 +86,13 @@ class Ellipse:
             raise ValueError(f"margin_px {margin_px} would shrink the ellipse of semi-axes "
                              f"{self.axes_px.tolist()} px to nothing")
         return Ellipse(self.center_px, self.axes_px + margin_px, self.angle_rad)
+
+    def outline_px(self, n: int = 128) -> FloatArray:
+        """(n, 2) points on the boundary (for drawing)."""
+        a = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+        c, s = np.cos(self.angle_rad), np.sin(self.angle_rad)
+        local = np.column_stack((self.axes_px[0] * np.cos(a), self.axes_px[1] * np.sin(a)))
+        return np.asarray(self.center_px + local @ np.array([[c, s], [-s, c]]), dtype=np.float64)
 
     def clearance(self, uv_px: FloatArray) -> tuple[FloatArray, FloatArray]:
         c, s = np.cos(self.angle_rad), np.sin(self.angle_rad)
@@ -139,6 +151,10 @@ class ConvexPolygon:
             raise ValueError(f"margin_px {margin_px} shrinks the polygon past its faces: a "
                              "face would vanish or the polygon turn inside out")
         return ConvexPolygon(V)
+
+    def outline_px(self, n: int = 128) -> FloatArray:
+        """The vertices (M, 2) (``n`` is ignored: the corners are the outline)."""
+        return self.vertices_px.copy()
 
     def clearance(self, uv_px: FloatArray) -> tuple[FloatArray, FloatArray]:
         normals: FloatArray = self._normals  # type: ignore[attr-defined]

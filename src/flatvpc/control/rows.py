@@ -90,4 +90,4 @@ def increments(ev: Evaluation, u_prev: Command,
 
 def cholesky_upper(M: FloatArray) -> FloatArray:
     """``L`` with ``M = L'L`` (residuals ``L e`` weigh ``e'Me``)."""
-    return np.linalg.cholesky(M).T
+    return np.asarray(np.linalg.cholesky(M).T, dtype=np.float64)

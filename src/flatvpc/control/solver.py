@@ -74,7 +74,7 @@ def safe_linearise(problem: StepProblem, theta: Theta,
         lin = problem.linearise(theta, jacobian)
     except (ValueError, FloatingPointError):  # e.g. a trial point above the horizon
         return None
-    if not np.isfinite(lin.cost) or (jacobian and not np.all(np.isfinite(lin.Jr))):
+    if not np.isfinite(lin.cost) or (lin.Jr is not None and not np.all(np.isfinite(lin.Jr))):
         return None
     return lin
 

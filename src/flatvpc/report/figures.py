@@ -9,28 +9,21 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.patches import Circle as CirclePatch
-from matplotlib.patches import Ellipse as EllipsePatch
 from matplotlib.patches import Polygon as PolygonPatch
 from matplotlib.patches import Rectangle
 
 from flatvpc.control.config import VPCConfig
-from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse, ForbiddenArea
+from flatvpc.control.forbidden import ForbiddenArea
 from flatvpc.models.camera import Camera
 from flatvpc.sim.closed_loop import ClosedLoopLog
 
 RED, BLUE, GREEN = "#d62728", "#1f77b4", "#2ca02c"
 
 
-def _area_patch(area: ForbiddenArea):
-    style = {"facecolor": "0.6", "edgecolor": "0.2", "alpha": 0.5, "hatch": "//"}
-    if isinstance(area, Circle):
-        return CirclePatch(tuple(area.center_px), area.radius_px, **style)
-    if isinstance(area, Ellipse):
-        return EllipsePatch(tuple(area.center_px), 2 * area.axes_px[0], 2 * area.axes_px[1],
-                            angle=np.rad2deg(area.angle_rad), **style)
-    assert isinstance(area, ConvexPolygon)
-    return PolygonPatch(area.vertices_px, closed=True, **style)
+def _area_patch(area: ForbiddenArea) -> PolygonPatch:
+    """The area's outline, filled and hatched."""
+    return PolygonPatch(area.outline_px(), closed=True, facecolor="0.6", edgecolor="0.2",
+                        alpha=0.5, hatch="//")
 
 
 def _save(fig: plt.Figure, out: Path, name: str, pdf: bool) -> list[Path]:
@@ -60,7 +53,8 @@ def image_plane(log: ClosedLoopLog, camera: Camera, forbidden: tuple[ForbiddenAr
     x0 = log.state_m_rad[0]
     p0 = camera.project(x0[:2])
     p1 = camera.project(x0[:2] + 0.05 * np.array([np.cos(x0[2]), np.sin(x0[2])]))
-    ax.annotate("", xy=p1, xytext=p0, arrowprops={"arrowstyle": "->", "color": BLUE, "lw": 2})
+    ax.annotate("", xy=(float(p1[0]), float(p1[1])), xytext=(float(p0[0]), float(p0[1])),
+                arrowprops={"arrowstyle": "->", "color": BLUE, "lw": 2})
     ax.plot(*p0, "o", color=BLUE, ms=7, label="start posture")
     ax.set_xlim(-0.05 * w, 1.05 * w)
     ax.set_ylim(1.05 * h, -0.05 * h)  # v axis down, as in the image

@@ -15,12 +15,13 @@ from dataclasses import dataclass
 from importlib import resources
 from importlib.resources.abc import Traversable
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from flatvpc.control.config import VPCConfig
+from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse, ForbiddenArea
 from flatvpc.control.options import (
     MAX_NP,
     MIN_TE_S,
@@ -37,13 +38,14 @@ from flatvpc.control.options import (
 )
 from flatvpc.control.predictors import build_model, model_names
 from flatvpc.control.qp import QPSolverKind
-from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse, ForbiddenArea
 from flatvpc.files import read_bytes_bounded
 from flatvpc.models.camera import Camera, Intrinsics
 from flatvpc.models.checks import check_int
 from flatvpc.models.khepera import KheperaActuator
 from flatvpc.sim import references as refs
 from flatvpc.sim.process import MeasurementModel
+
+T = TypeVar("T")
 
 #: Default limit on the number of samples (duration_s / Te_s) of a scenario.
 MAX_STEPS_DEFAULT = 1_000_000
@@ -432,28 +434,34 @@ def _camera(spec: CameraSpec, err: ModelErrorSpec | None = None) -> Camera:
     return Camera.from_look_at(intr, pos, look, np.deg2rad(roll))
 
 
+def _given(value: T | None) -> T:
+    """A field that the schema's validator requires for this kind (never None here)."""
+    assert value is not None
+    return value
+
+
 def _reference(spec: ReferenceSpec, camera: Camera, base: Path | None) -> refs.ImageReference:
     k = spec.kind
     if k == "circle":
-        return refs.circle(spec.center_px, spec.radius_px, spec.speed_pxps,
+        return refs.circle(_given(spec.center_px), _given(spec.radius_px), _given(spec.speed_pxps),
                            np.deg2rad(spec.start_deg), spec.clockwise)
     if k == "ellipse":
-        return refs.ellipse(spec.center_px, spec.axes_px, spec.speed_pxps, np.deg2rad(spec.angle_deg),
-                            np.deg2rad(spec.start_deg), spec.clockwise)
+        return refs.ellipse(_given(spec.center_px), _given(spec.axes_px), _given(spec.speed_pxps),
+                            np.deg2rad(spec.angle_deg), np.deg2rad(spec.start_deg), spec.clockwise)
     if k == "lemniscate":
-        return refs.lemniscate(spec.center_px, spec.half_width_px, spec.speed_pxps,
+        return refs.lemniscate(_given(spec.center_px), _given(spec.half_width_px), _given(spec.speed_pxps),
                                np.deg2rad(spec.angle_deg))
     if k == "line":
-        return refs.line(spec.start_px, spec.end_px, spec.speed_pxps)
+        return refs.line(_given(spec.start_px), _given(spec.end_px), _given(spec.speed_pxps))
     if k == "rounded_rectangle":
-        return refs.rounded_rectangle(spec.center_px, spec.size_px, spec.corner_radius_px,
-                                      spec.speed_pxps)
+        return refs.rounded_rectangle(_given(spec.center_px), _given(spec.size_px),
+                                      _given(spec.corner_radius_px), _given(spec.speed_pxps))
     if k == "floor_path":
-        return refs.floor_path(camera, spec.waypoints_m, spec.speed_mps, spec.closed)
+        return refs.floor_path(camera, _given(spec.waypoints_m), _given(spec.speed_mps), spec.closed)
     if k == "floor_circle":
-        return refs.floor_circle(camera, spec.center_m, spec.radius_m, spec.speed_mps,
+        return refs.floor_circle(camera, _given(spec.center_m), _given(spec.radius_m), _given(spec.speed_mps),
                                  np.deg2rad(spec.start_deg))
-    path = Path(spec.file)
+    path = Path(_given(spec.file))
     if not path.is_absolute() and base is not None:
         path = base / path
     try:
@@ -464,7 +472,7 @@ def _reference(spec: ReferenceSpec, camera: Camera, base: Path | None) -> refs.I
 
 def _forbidden(spec: ForbiddenSpec) -> ForbiddenArea:
     if spec.kind == "circle":
-        return Circle(np.asarray(spec.center_px), spec.radius_px)
+        return Circle(np.asarray(spec.center_px), _given(spec.radius_px))
     if spec.kind == "ellipse":
         return Ellipse(np.asarray(spec.center_px), np.asarray(spec.axes_px), np.deg2rad(spec.angle_deg))
     return ConvexPolygon(np.asarray(spec.vertices_px))
