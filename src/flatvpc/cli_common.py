@@ -4,14 +4,17 @@ input files of a scenario."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from flatvpc.sim.scenario import Scenario
 
 
 class UserError(Exception):
     """A mistake in what the user asked for: reported in one line, exit code 2."""
 
 
-def scenario_inputs(arg: str, scenario: Any) -> tuple[Path, ...]:
+def scenario_inputs(arg: str, scenario: Scenario) -> tuple[Path, ...]:
     """The files a scenario was read from: the TOML file and its reference CSV, if any."""
     path = Path(arg)
     if not path.is_file():
