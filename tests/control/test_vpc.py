@@ -314,10 +314,10 @@ def test_tanh_transform_keeps_commands_strictly_inside_and_tracks():
     assert np.all(np.abs(fast.u[:, 0]) < V_MAX) and np.all(np.abs(fast.u[:, 1]) < W_MAX)
     assert np.abs(fast.u[:, 0]).max() > 0.49  # pushed against the bound, not beyond
     log = closed_loop(cfg, 150)
-    plain = closed_loop(config(model=NonlinearModel()), 150)
+    untransformed = closed_loop(config(model=NonlinearModel()), 150)
     assert np.all(np.abs(log.u[:, 0]) < V_MAX) and np.all(np.abs(log.u[:, 1]) < W_MAX)
     assert np.linalg.norm(log.y[-50:] - log.ref_now[-50:], axis=1).max() < 0.5
-    assert abs(log.criterion_px - plain.criterion_px) <= 0.2 * plain.criterion_px
+    assert abs(log.criterion_px - untransformed.criterion_px) <= 0.2 * untransformed.criterion_px
 
 
 def test_controller_camera_must_see_the_robot():
