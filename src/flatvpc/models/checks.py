@@ -11,12 +11,14 @@ import math
 import numbers
 import types
 import typing
-from typing import Any
+from typing import Any, Literal, TypeVar, overload
 
 import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+
+_T = TypeVar("_T")
 
 
 def _type_name(value: Any) -> str:
@@ -73,6 +75,21 @@ def check_optional_real(name: str, value: Any, min_value: float | None = None,
 def _short_repr(value: Any, limit: int = 60) -> str:
     text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+@overload
+def check_instance(name: str, value: Any, cls: type[_T], *,
+                   allow_none: Literal[False] = False) -> _T: ...
+
+
+@overload
+def check_instance(name: str, value: Any, cls: type[_T], *,
+                   allow_none: Literal[True]) -> _T | None: ...
+
+
+@overload
+def check_instance(name: str, value: Any, cls: types.UnionType | tuple[type, ...], *,
+                   allow_none: bool = False) -> Any: ...
 
 
 def check_instance(name: str, value: Any, cls: type | types.UnionType | tuple[type, ...], *,
