@@ -35,7 +35,7 @@ import csv
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import Enum, StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NotRequired, Protocol, TextIO, TypedDict
 
@@ -65,6 +65,19 @@ class Ending(Enum):
 
 
 EXIT_CODES = {Ending.COMPLETED: 0, Ending.INTERRUPTED: 130, Ending.FAULT: 1}
+
+
+class Event(StrEnum):
+    """What happened in a period, in the log's ``events`` column (``;``-separated)."""
+
+    MARKER_LOST = "marker_lost"
+    MARKER_FOUND = "marker_found"
+    RESUMED = "resumed"  # tracking again after a safe stop for the marker
+    SAFE_STOP = "safe_stop"  # the robot commanded to stop (marker lost too long, link lost)
+    LINK_LOST = "link_lost"
+    LINK_RESTORED = "link_restored"
+    MODEL_RESET = "model_reset"  # the internal model re-seeded where the marker is seen
+    OVERRUN = "overrun"
 
 
 class FrameLike(Protocol):
@@ -272,18 +285,18 @@ class _LoopState:
     safe_stops: int = 0
     link_error: str | None = None  # the last link error
 
-    def note_marker(self, found: bool, max_lost_steps: int, events: list[str]) -> None:
+    def note_marker(self, found: bool, max_lost_steps: int, events: list[Event]) -> None:
         """Count the periods without the marker; its loss, its return and the tracking
         resumed after a safe stop are events."""
         if found:
             if self.lost > max_lost_steps:
-                events.append("resumed")
+                events.append(Event.RESUMED)
             if self.lost > 0:
-                events.append("marker_found")
+                events.append(Event.MARKER_FOUND)
             self.lost = 0
         else:
             if self.lost == 0:
-                events.append("marker_lost")
+                events.append(Event.MARKER_LOST)
             self.lost += 1
 
 
@@ -320,7 +333,7 @@ class _Period:
     result: StepResult
     t_control: float
     acted: _Acted
-    events: list[str]
+    events: list[Event]
 
     @property
     def latency_s(self) -> float:
@@ -369,7 +382,7 @@ class RealtimeLoop:
 
     # ------------------------------------------------------------------ one period
     def _control(self, uv: Px2 | None, ref_h: PxN2, u_robot: Command, lead: float,
-                 events: list[str]) -> StepResult:
+                 events: list[Event]) -> StepResult:
         """The controller step; an internal model that left the image (behind the camera) is
         re-seeded where the marker is seen, with its last heading. Without a detection
         there is nothing to re-seed from: the error ends the run (and the robot is stopped)."""
@@ -380,13 +393,13 @@ class RealtimeLoop:
                 raise
         xy = self.controller.camera.back_project(uv)
         self.controller.reset([xy[0], xy[1], self.controller.model_state[2]], u_robot)
-        events.append("model_reset")
+        events.append(Event.MODEL_RESET)
         return self.controller.step(uv, ref_h, None, lead_s=lead)
 
     def _tick(self, k: int, deadline: float, state: _LoopState) -> LogRow:
         """One period: the world moves (software in the loop), then sense, plan, act, log."""
         t_start = self.clock()
-        events: list[str] = []
+        events: list[Event] = []
         if self.world_tick is not None:
             self.world_tick(k)
         sensed = self._sense()
@@ -412,7 +425,7 @@ class RealtimeLoop:
             raise ValueError("the detector found the marker but gave no image point")
         return _Sensed(True, np.asarray(det.uv_px, dtype=np.float64), t_begin, t_grab, t_detect)
 
-    def _plan(self, k: int, sensed: _Sensed, state: _LoopState, events: list[str]) -> StepResult:
+    def _plan(self, k: int, sensed: _Sensed, state: _LoopState, events: list[Event]) -> StepResult:
         """The controller's step towards the reference over its horizon; with the delay
         compensation, from the instant the command takes effect (about one latency after
         the frame)."""
@@ -425,13 +438,13 @@ class RealtimeLoop:
         return self._control(uv, ref_h, state.u_robot, lead, events)
 
     def _act(self, k: int, result: StepResult, found: bool, state: _LoopState,
-             events: list[str]) -> _Acted:
+             events: list[Event]) -> _Acted:
         """Send the controller's command, or a stop while the marker has been lost too long
         or the link is not trusted yet (a safe stop is counted when the marker's begins)."""
         cfg = self.config
         stop_for_marker = state.lost > cfg.max_lost_steps
         if stop_for_marker and state.lost == cfg.max_lost_steps + 1:
-            events.append("safe_stop")
+            events.append(Event.SAFE_STOP)
             state.safe_stops += 1
         link_trusted = state.link_good >= cfg.resume_after_steps
         u_cmd = result.u if (not stop_for_marker and link_trusted) else np.zeros(2)
@@ -440,7 +453,7 @@ class RealtimeLoop:
         return _Acted(u_cmd, executed, _mode(state.link_good, link_trusted, stop_for_marker, found),
                       t_sent)
 
-    def _send(self, k: int, u_cmd: Command, state: _LoopState, events: list[str]) -> Command:
+    def _send(self, k: int, u_cmd: Command, state: _LoopState, events: list[Event]) -> Command:
         """``u_cmd`` to the robot: what it executes, once acknowledged. A link that fails
         (a safe stop when it was up, or on the first period) gives NaN: unknown, the robot
         keeps its last command."""
@@ -449,14 +462,14 @@ class RealtimeLoop:
                                   dtype=np.float64)
         except (RuntimeError, OSError) as exc:  # the driver's DriverError, or the port's error
             if state.link_good > 0 or k == 0:
-                events.append("link_lost")
+                events.append(Event.LINK_LOST)
                 state.safe_stops += 1
-                events.append("safe_stop")
+                events.append(Event.SAFE_STOP)
             state.link_good = 0
             state.link_error = str(exc)
             return np.full(2, np.nan)
         if state.link_good == 0:
-            events.append("link_restored")
+            events.append(Event.LINK_RESTORED)
         state.link_good += 1
         state.acked += 1
         state.u_robot = executed
@@ -469,7 +482,7 @@ class RealtimeLoop:
         state.lead_s = 0.9 * state.lead_s + 0.1 * period.latency_s * cfg.speedup
         overrun = period.acted.t_sent > period.deadline + cfg.period_s
         if overrun:
-            period.events.append("overrun")
+            period.events.append(Event.OVERRUN)
         return overrun
 
     def _log_row(self, period: _Period, overrun: bool) -> LogRow:
