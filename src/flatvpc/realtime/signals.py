@@ -17,13 +17,17 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from types import FrameType, TracebackType
-from typing import Any
+from typing import TypeAlias
 
 #: The signals that end a command; each leads to a stop and an exit code 128 + number.
 TERMINATING: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP,
                                            signal.SIGQUIT)
+
+#: A signal's disposition as ``signal.signal`` returns it: a handler, SIG_DFL, SIG_IGN, or
+#: None (set outside Python).
+_Disposition: TypeAlias = Callable[[int, FrameType | None], object] | int | signal.Handlers | None
 
 
 class Interrupted(BaseException):
@@ -65,7 +69,7 @@ class SignalGuard:
         self._holding = False
         self._deferred = False
         self._received: list[int] = []
-        self._previous: dict[int, Any] = {}
+        self._previous: dict[int, _Disposition] = {}
         self._lock = threading.Lock()
 
     # ------------------------------------------------------------------ state
