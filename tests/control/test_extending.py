@@ -4,8 +4,7 @@
   first-order lag ``tau_s`` (``LaggedUnicycleModel``, registered as ``"lagged_unicycle"``),
   predicted with the exact global model over substeps and an analytic Jacobian;
 * a new constraint: the heading change over the horizon, ``|Te sum_j n_j w_j| <= max``
-  (``HeadingChange``), given to the controller by a model-spec wrapper
-  (``WithConstraints``) since the controller takes no extra constraints of its own;
+  (``HeadingChange``), given to the controller through ``extra_constraints``;
 * their checks: Jacobians against finite differences, the internal model against an
   independent integration of the lag ODE, the constraint against a direct computation,
   and the closed loop on a lagged plant, where the lag-aware model beats NL-MPC.
@@ -14,7 +13,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -30,7 +29,7 @@ from flatvpc.control import (
     Limits,
     ModelSpec,
     NonlinearModel,
-    Predictor,
+    Prediction,
     Rows,
     StepData,
     StepResult,
@@ -40,6 +39,7 @@ from flatvpc.control import (
     build_model,
     model_names,
     register_model,
+    unregister_model,
 )
 from flatvpc.control.predictors.base import blocking_matrix, shifted
 from flatvpc.models import unicycle
@@ -62,7 +62,6 @@ NP = 10
 
 
 # =========================================================================== the model
-@register_model
 @dataclass(frozen=True)
 class LaggedUnicycleModel:
     """A unicycle whose speeds ``(v, w)`` follow the commanded ``(v_c, w_c)`` (held per
@@ -139,6 +138,9 @@ class LaggedUnicyclePredictor:
     def reset(self) -> None:
         """Nothing is remembered between samples."""
 
+    def commit(self, prediction: Prediction) -> None:
+        """Nothing is remembered between samples."""
+
     # ----------------------------------------------------------- the problem's terms
     def costs(self) -> list[Cost]:
         return []
@@ -202,38 +204,6 @@ class HeadingChange:
         return Rows(values, np.stack((d, -d)))
 
 
-# ----------------------------------------------------- giving the controller a constraint
-@dataclass(frozen=True)
-class WithConstraints:
-    """Any model spec, with ``extra`` constraints added to its predictor's: the controller
-    takes its constraints from ``Limits`` and the predictor only. Not registered."""
-
-    name: ClassVar[str] = "with_constraints"
-    model: ModelSpec
-    extra: tuple[Constraint, ...]
-
-    def build(self, camera: Camera, horizon: Horizon, limits: Limits) -> Predictor:
-        return ExtendedPredictor(self.model.build(camera, horizon, limits), self.extra)
-
-
-class ExtendedPredictor:
-    """``inner`` unchanged, but for ``extra`` appended to its constraints."""
-
-    def __init__(self, inner: Predictor, extra: Sequence[Constraint]) -> None:
-        self.inner, self.extra = inner, list(extra)
-        self.horizon = inner.horizon
-        self.initial_state, self.advance = inner.initial_state, inner.advance
-        self.posture, self.output = inner.posture, inner.output
-        self.reset, self.prepare, self.costs = inner.reset, inner.prepare, inner.costs
-
-    def constraints(self, limits: Limits) -> list[Constraint]:
-        return [*self.inner.constraints(limits), *self.extra]
-
-    @property
-    def bounds_amplitude(self) -> bool:
-        return self.inner.bounds_amplitude
-
-
 # =========================================================================== references
 def lag_ode(tau: float, u: Command):
     """The lagged unicycle's right-hand side under the held command u."""
@@ -261,6 +231,15 @@ def _random(rng: np.random.Generator, Nc: int) -> tuple[FloatArray, Theta]:
 
 
 # =========================================================================== the model's tests
+@pytest.fixture(autouse=True, scope="module")
+def registered() -> Iterator[None]:
+    """The model is known by its name while this module runs, and forgotten after (the
+    registry is the package's: other modules must not see a test's model)."""
+    register_model(LaggedUnicycleModel)
+    yield
+    unregister_model(LaggedUnicycleModel.name)
+
+
 def test_the_model_is_registered_and_named():
     assert "lagged_unicycle" in model_names()
     assert build_model("lagged_unicycle", {"tau_s": 0.2}) == LaggedUnicycleModel(0.2)
@@ -344,9 +323,9 @@ LIMITS = Limits(u_min=np.array([-0.5, -4.0]), u_max=np.array([0.5, 4.0]))
 def _lagged_loop(model: ModelSpec) -> LoopLog:
     """The plant: the lagged unicycle (tau = TAU) from X0 at rest, integrated by
     ``plant_step``, seen by the typical camera; the reference: the floor circle."""
-    cfg = VPCConfig(horizon=Horizon(Np=NP, Nc=1, Te_s=TE),
-                    model=WithConstraints(model, (HeadingChange(MAX_TURN, TE),)), limits=LIMITS)
-    ctrl = VisualPredictiveController(cfg, CAM, X0, (0.0, 0.0))
+    cfg = VPCConfig(horizon=Horizon(Np=NP, Nc=1, Te_s=TE), model=model, limits=LIMITS)
+    ctrl = VisualPredictiveController(cfg, CAM, X0, (0.0, 0.0),
+                                      extra_constraints=[HeadingChange(MAX_TURN, TE)])
     x = np.array([*X0, 0.0, 0.0])
     xs, ys, refs, results = [x], [], [], []
     for k in range(STEPS):

@@ -29,6 +29,7 @@ from flatvpc.control.predictors import (
     build_model,
     model_names,
     register_model,
+    unregister_model,
 )
 from flatvpc.control.qp import QPSolverKind
 from flatvpc.control.rows import Evaluation, Rows, StepData
@@ -50,4 +51,5 @@ __all__ = [
     "QPSolverKind", "Rows", "SolveFailedError", "SolveStatus", "SolverKind", "SolverOptions",
     "StepData", "StepResult", "StepState", "StepStatus", "VPCConfig", "VisualPredictiveController",
     "build_model", "constraints_for", "costs_for", "model_names", "register_model",
+    "unregister_model",
 ]

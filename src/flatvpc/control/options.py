@@ -48,7 +48,7 @@ def _set(obj: object, name: str, value: object) -> None:
 
 def _check_enum(obj: object, name: str, enum: type[Enum]) -> None:
     if not isinstance(getattr(obj, name), enum):
-        raise TypeError(f"{name} must be a {enum.__name__}, got {getattr(obj, name)!r}")
+        raise TypeError(f"{name} must be one of {enum.__name__}, got {getattr(obj, name)!r}")
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ with an exact penalty in the solver)."""
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -18,8 +18,7 @@ from flatvpc.control.rows import Evaluation, Rows, StepData
 from flatvpc.types import FloatArray, Jacobian, Theta
 
 
-@dataclass(frozen=True, slots=True)
-class Linearisation:
+class Linearisation(NamedTuple):
     """Everything the solver needs at one iterate; the Jacobians are None for a
     values-only evaluation."""
 
@@ -42,11 +41,19 @@ class Linearisation:
 
 
 def _stack(rows: list[Rows], n: int, jacobian: bool) -> tuple[FloatArray, Jacobian | None]:
-    values = np.concatenate([r.values for r in rows]) if rows else np.zeros(0)
-    if not jacobian:
-        return values, None
-    jacs = [r.jacobian if r.jacobian is not None else np.zeros((r.values.size, n)) for r in rows]
-    return values, (np.concatenate(jacs) if jacs else np.zeros((0, n)))
+    """The terms' rows one under the other (one term: its own arrays, no copy)."""
+    if len(rows) == 1:
+        values, jac = rows[0]
+    else:
+        values = np.concatenate([r.values for r in rows]) if rows else np.zeros(0)
+        jac = None
+        if jacobian:
+            jacs = [r.jacobian if r.jacobian is not None else np.zeros((r.values.size, n))
+                    for r in rows]
+            jac = np.concatenate(jacs) if jacs else np.zeros((0, n))
+    if jacobian and jac is None:
+        jac = np.zeros((values.size, n))
+    return values, (jac if jacobian else None)
 
 
 def terms_for(config: VPCConfig, predictor: Predictor

@@ -8,16 +8,19 @@ decision vector when asked.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from flatvpc.types import Command, FloatArray, Jacobian, PxN2, Theta
 
 
-@dataclass(frozen=True, slots=True)
-class Evaluation:
+class Evaluation(NamedTuple):
     """What a decision vector ``theta`` predicts (n = theta.size, Nu commands).
+
+    The per-iterate containers (``Evaluation``, ``Rows``, ``StepData``, the solver's
+    ``Linearisation``) are immutable named tuples: built several times per iteration, they
+    cost a third of a frozen dataclass.
 
     ``turn_end``: for models whose turn rate varies within a period (Flat-MPC's arcs end
     with the heading of the flat velocity), the turn rate at the end of each period.
@@ -33,8 +36,7 @@ class Evaluation:
     dturn_end: Jacobian | None = None  # (Np, n)
 
 
-@dataclass(frozen=True, slots=True)
-class StepData:
+class StepData(NamedTuple):
     """What one step's problem holds fixed: the model's target ``r_j - d_j`` at samples
     k+1..k+Np, the disturbance over the horizon (IMC), and the command running now."""
 
@@ -47,8 +49,7 @@ class StepData:
         return ev.uv_px + self.disturbance_px
 
 
-@dataclass(frozen=True, slots=True)
-class Rows:
+class Rows(NamedTuple):
     """Rows of values (m,) and, when asked for, their Jacobian (m, n)."""
 
     values: FloatArray

@@ -21,9 +21,9 @@ reference against which the fast solver is checked (the analogue of the paper's 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from enum import Enum
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.optimize import minimize
@@ -79,8 +79,7 @@ def safe_linearise(problem: StepProblem, theta: Theta,
     return lin
 
 
-@dataclass(frozen=True, slots=True)
-class _Step:
+class _Step(NamedTuple):
     """A solved QP: the step in theta and the multipliers of the hard and soft rows."""
 
     p: FloatArray
@@ -187,7 +186,7 @@ class _Search:
         ``theta + p`` (the full step often lands next to the solution but outside a curved
         constraint: the Maratos effect), tried once."""
         assert lin.G_hard is not None and lin.G_soft is not None
-        shifted = replace(lin, g_hard=trial.g_hard - lin.G_hard @ p,
+        shifted = lin._replace(g_hard=trial.g_hard - lin.G_hard @ p,
                           g_soft=trial.g_soft - lin.G_soft @ p)
         sol = self.solver.solve(_qp(shifted, B, self.options.soft_penalty, False, _LM))
         if sol.status is not QPStatus.SOLVED:

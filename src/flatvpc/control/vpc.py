@@ -20,9 +20,9 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from enum import Enum
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -31,7 +31,7 @@ from flatvpc.control.config import VPCConfig
 from flatvpc.control.constraints import Constraint
 from flatvpc.control.costs import Cost
 from flatvpc.control.options import SolverKind
-from flatvpc.control.predictors import Predictor, StepState
+from flatvpc.control.predictors import Prediction, Predictor, StepState
 from flatvpc.control.problem import StepProblem, terms_for
 from flatvpc.control.qp import qp_solver
 from flatvpc.control.rows import StepData
@@ -96,8 +96,7 @@ class StepResult:
         return self.status is not StepStatus.OK
 
 
-@dataclass(frozen=True, slots=True)
-class Disturbance:
+class Disturbance(NamedTuple):
     """The IMC disturbance estimate: ``d_k`` and its rate (per period), whether one was
     ever measured, and how many periods ago the last valid measurement came."""
 
@@ -110,7 +109,7 @@ class Disturbance:
         """IMC: ``d_k = y_p(k) - y_m(k)`` from a valid measurement, else the last is kept;
         with ``gain``, the rate is smoothed exponentially from the change per period."""
         if y_px is None or not bool(np.all(np.isfinite(y_px))):
-            return replace(self, age=self.age + 1)
+            return self._replace(age=self.age + 1)
         d_new = y_px - y_m_px
         rate = self.rate_px
         if self.seen and gain is not None:
@@ -164,8 +163,7 @@ def _terms(name: str, terms: Sequence[Any], method: str) -> tuple[Any, ...]:
     return seq
 
 
-@dataclass(frozen=True, slots=True)
-class _Inputs:
+class _Inputs(NamedTuple):
     """``step``'s arguments, checked."""
 
     y_px: Px2 | None
@@ -174,8 +172,7 @@ class _Inputs:
     lead_s: float
 
 
-@dataclass(frozen=True, slots=True)
-class _Sample:
+class _Sample(NamedTuple):
     """The IMC update of one sample, not yet committed to the controller."""
 
     x_now: FloatArray  # the internal model at sample k
@@ -263,7 +260,13 @@ class VisualPredictiveController:
                 x = self.predictor.advance(self._x_prev, inputs.u_applied,
                                            self.config.Te_s - self._lead_prev)
             u_prev = inputs.u_applied
-        y_m = self._output(x)
+        try:
+            y_m = self._output(x)
+        except ModelLeftImageError:
+            # what the robot really executed took the model out: keep it, so that the
+            # controller stays unusable until reset (no prediction from a stale model)
+            self._x, self._u_prev = x, u_prev
+            raise
         x_start = x
         if inputs.lead_s != 0.0:  # delay compensation: the robot when the command acts
             x_start = self.predictor.advance(x, u_prev, inputs.lead_s)
@@ -275,23 +278,18 @@ class VisualPredictiveController:
                        inputs.reference_px - d_h, inputs.lead_s)
 
     # ------------------------------------------------------------------ phases 2-4
-    def _solve(self, sample: _Sample) -> tuple[SolveOutcome | None, bool]:
-        """The sample's problem and the solver's outcome (None when it could not start);
-        False as second value when the predictor has nothing to optimise (at rest)."""
-        prediction = self.predictor.prepare(
-            StepState(sample.x_start, sample.y_m_px, sample.u_prev, sample.target_px))
-        if prediction is None:
-            return None, False
+    def _solve(self, sample: _Sample, prediction: Prediction) -> SolveOutcome | None:
+        """The sample's problem and the solver's outcome (None when it could not start)."""
         problem = StepProblem(prediction, self.costs, self.constraints,
                               StepData(sample.target_px, sample.d_h, sample.u_prev))
         theta0 = prediction.initial_guess(self._theta)
         opts = self.config.solver
         try:
             if opts.method is SolverKind.SQP:
-                return solve_sqp(problem, theta0, opts, self.qp), True
-            return solve_slsqp(problem, theta0), True
+                return solve_sqp(problem, theta0, opts, self.qp)
+            return solve_slsqp(problem, theta0)
         except ValueError:  # the prediction is undefined even at the initial guess
-            return None, True
+            return None
 
     # ------------------------------------------------------------------ phase 5: apply
     def _outcome_result(self, sample: _Sample, outcome: SolveOutcome | None,
@@ -351,14 +349,17 @@ class VisualPredictiveController:
         inputs = self._check_step_inputs(y_measured_px, reference_px, u_applied_prev, lead_s)
         check_instance("on_failure", on_failure, FailurePolicy)
         sample = self._imc_update(inputs)
-        outcome, optimised = self._solve(sample)
-        if not optimised:  # at rest on the target: stay at rest
+        prediction = self.predictor.prepare(
+            StepState(sample.x_start, sample.y_m_px, sample.u_prev, sample.target_px))
+        if prediction is None:  # at rest on the target: stay at rest
             return self._rest(t0, sample)
+        outcome = self._solve(sample, prediction)
         u, status, solver_status, pred, (cost, iters, viol, soft) = self._outcome_result(
             sample, outcome, on_failure)
         u = self.config.limits.clip(u, sample.u_prev)
         theta = outcome.theta if status is not StepStatus.SOLVER_FAILED and outcome else None
         self._commit(sample, u, theta)
+        self.predictor.commit(prediction)
         valid = sample.valid
         return StepResult(u, status if valid else StepStatus.INVALID_MEASUREMENT, solver_status,
                           pred, sample.y_m_px, sample.disturbance.d_px.copy(), cost, iters,

@@ -30,6 +30,13 @@ def register_model(spec: type[ModelSpec]) -> type[ModelSpec]:
     return spec
 
 
+def unregister_model(name: str) -> None:
+    """Forget the model called ``name`` (e.g. a test's own, when the test ends)."""
+    if name in (NonlinearModel.name, FlatModel.name):
+        raise ValueError(f"the shipped model {name!r} cannot be unregistered")
+    _MODELS.pop(name, None)
+
+
 register_model(NonlinearModel)
 register_model(FlatModel)
 
@@ -64,17 +71,30 @@ def build_model(name: str, options: Mapping[str, object] | None = None,
                 raise ValueError(f"{key} does not apply to the {name} prediction model "
                                  f"(its options: {', '.join(kinds) or 'none'})")
             continue
-        default = kinds[key].default
-        kwargs[key] = type(default)(value) if isinstance(default, Enum) else value
+        kwargs[key] = _option_value(key, kinds[key].default, value)
     missing = [f.name for f in kinds.values()
                if f.name not in kwargs and f.default is MISSING and f.default_factory is MISSING]
     if missing:
         raise ValueError(f"the {name} prediction model needs {', '.join(missing)}")
-    return spec(**kwargs)
+    try:
+        return spec(**kwargs)
+    except TypeError as exc:  # a wrong type: the spec's own check names the option
+        raise ValueError(str(exc)) from None
+
+
+def _option_value(key: str, default: object, value: object) -> object:
+    """``value`` for the option ``key``; an enum option may be given by its value."""
+    if not isinstance(default, Enum):
+        return value
+    try:
+        return type(default)(value)
+    except ValueError:
+        known = ", ".join(repr(m.value) for m in type(default))
+        raise ValueError(f"{key} must be one of {known}, got {value!r}") from None
 
 
 __all__ = [
     "FlatModel", "FlatPredictor", "FlatTail", "InputTransform", "ModelSpec", "NonlinearModel",
     "NonlinearPredictor", "Prediction", "Predictor", "StepState", "build_model", "model_names",
-    "model_options", "register_model",
+    "model_options", "register_model", "unregister_model",
 ]

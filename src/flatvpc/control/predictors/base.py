@@ -11,8 +11,7 @@ model it is.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import ClassVar, Protocol
+from typing import ClassVar, NamedTuple, Protocol
 
 import numpy as np
 
@@ -24,8 +23,7 @@ from flatvpc.models.camera import Camera
 from flatvpc.types import Command, FloatArray, Posture, Px2, PxN2, Theta
 
 
-@dataclass(frozen=True, slots=True)
-class StepState:
+class StepState(NamedTuple):
     """What the IMC loop knows when it chooses the command of sample k."""
 
     x: FloatArray  # the internal model's state where the new command takes effect
@@ -53,7 +51,9 @@ class Predictor(Protocol):
     ``initial_state``/``advance``/``posture`` run the internal model; ``output`` is what
     the camera sees of it (``ValueError`` behind the camera); ``prepare`` gives the
     sample's ``Prediction``, or None when there is nothing to optimise (the command is
-    then zero, within the bounds). ``costs``/``constraints`` are the terms the model adds
+    then zero, within the bounds); it changes nothing: what the predictor remembers
+    between samples is updated by ``commit`` once the sample's command is applied (a step
+    that raises leaves the predictor as it was). ``costs``/``constraints`` are the terms the model adds
     to the problem; ``bounds_amplitude`` says whether its commands cannot leave the
     amplitude bounds by construction (then those rows are left out).
     """
@@ -71,6 +71,8 @@ class Predictor(Protocol):
     def reset(self) -> None: ...
 
     def prepare(self, state: StepState) -> Prediction | None: ...
+
+    def commit(self, prediction: Prediction) -> None: ...
 
     def costs(self) -> list[Cost]: ...
 

@@ -25,14 +25,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 
 from flatvpc.control.constraints import Constraint, TurnRateEnd
 from flatvpc.control.costs import Cost, Smoothing
 from flatvpc.control.options import Horizon, Limits
-from flatvpc.control.predictors.base import StepState, blocking_matrix, shifted
+from flatvpc.control.predictors.base import Prediction, StepState, blocking_matrix, shifted
 from flatvpc.control.rows import Evaluation
 from flatvpc.models import homography, unicycle
 from flatvpc.models.camera import Camera
@@ -135,6 +135,7 @@ class FlatPredictor:
         self.Dz = np.einsum("jm,ab->jamb", self.Kp, np.eye(2)).reshape(Np + 1, 2, 2 * Nc)
         self.weights = np.ones(Np)
         self._direction = 1.0
+        self._projected: tuple[FloatArray, Px2, FloatArray] | None = None
 
     # ----------------------------------------------------------- the internal model
     def initial_state(self, posture: Posture, u_prev: Command) -> FloatArray:
@@ -147,10 +148,25 @@ class FlatPredictor:
         return x.copy()
 
     def output(self, x: FloatArray) -> Px2:
-        return self.camera.project(x[:2])
+        """The image point; its Jacobian is kept for ``prepare`` on the same state (the
+        flat velocity needs it: one projection per sample instead of two)."""
+        z0, J = self.camera.project_jacobian(x[:2])
+        self._projected = (x, z0, J)
+        return z0
+
+    def _projection(self, x: FloatArray) -> tuple[Px2, FloatArray]:
+        if self._projected is not None and self._projected[0] is x:
+            return self._projected[1], self._projected[2]
+        return self.camera.project_jacobian(x[:2])
 
     def reset(self) -> None:
         self._direction = 1.0
+        self._projected = None
+
+    def commit(self, prediction: Prediction) -> None:
+        """The sample's command was applied: remember its direction of motion."""
+        if isinstance(prediction, FlatPrediction):  # always, from this predictor's prepare
+            self._direction = prediction.direction
 
     # ----------------------------------------------------------- the problem's terms
     def costs(self) -> list[Cost]:
@@ -175,19 +191,19 @@ class FlatPredictor:
         p = self.camera.back_project(target_px, check=False)
         return float((p - x[:2]) @ heading) if np.all(np.isfinite(p)) else 0.0
 
-    def _speed(self, state: StepState, heading: FloatArray) -> float:
-        """The speed that initialises the flat velocity: the running one, or at rest
-        ``+-v_start_mps`` towards the target (the direction flips only when the target
-        is more than one period of creeping behind)."""
+    def _speed(self, state: StepState, heading: FloatArray) -> tuple[float, float]:
+        """The speed that initialises the flat velocity and the direction of motion: the
+        running speed, or at rest ``+-v_start_mps`` towards the target (the direction flips
+        only when the target is more than one period of creeping behind)."""
         v0 = float(state.u_prev[0])
         v_start = self.model.v_start_mps
         if abs(v0) >= v_start:
-            self._direction = 1.0 if v0 > 0 else -1.0
-            return v0
+            return v0, (1.0 if v0 > 0 else -1.0)
+        direction = self._direction
         ahead = self._target_ahead(state.x, state.target_px[0], heading)
-        if ahead * self._direction < -v_start * self.horizon.Te_s:
-            self._direction = -self._direction
-        return v_start * self._direction
+        if ahead * direction < -v_start * self.horizon.Te_s:
+            direction = -direction
+        return v_start * direction, direction
 
     def prepare(self, state: StepState) -> FlatPrediction | None:
         """The flat context of the sample; None at rest on the target (the flat inverse
@@ -195,17 +211,17 @@ class FlatPredictor:
         th = state.x[2]
         heading = np.array([np.cos(th), np.sin(th)])
         at_rest = abs(state.u_prev[0]) < self.model.v_start_mps
-        v0 = self._speed(state, heading)
+        v0, direction = self._speed(state, heading)
         if at_rest and np.abs(state.target_px - state.y_m_px).max() <= self.model.rest_tolerance_px:
             return None
-        z0, J = self.camera.project_jacobian(state.x[:2])
+        z0, J = self._projection(state.x)
         dz0 = J @ (v0 * heading)
         z = z0 + self.t_s[:, None] * dz0
         dz = np.broadcast_to(dz0, (self.horizon.Np + 1, 2))
         if self._tail_map is not None:
             z = z + self._tail_map[0] @ state.target_px
             dz = dz + self._tail_map[1] @ state.target_px
-        return FlatPrediction(self, z, dz, 1.0 if v0 > 0 else -1.0, state.target_px)
+        return FlatPrediction(self, z, dz, direction, state.target_px)
 
     def flat_trajectory(self, z_base: PxN2, dz_base: PxN2,
                         theta: Theta) -> tuple[PxN2, PxN2]:
@@ -228,8 +244,7 @@ class FlatPredictor:
                           self.weights, arcs.w_end, dw_end)
 
 
-@dataclass(frozen=True, slots=True)
-class _Arcs:
+class _Arcs(NamedTuple):
     """Arc matching between the predicted floor points (see the module docstring)."""
 
     p: FloatArray  # (Np+1, 2) floor points
@@ -238,6 +253,7 @@ class _Arcs:
     chord: FloatArray  # (Np, 2)
     chord_len: FloatArray  # (Np,)
     half: FloatArray  # (Np,) w Te / 2
+    sinc_half: FloatArray  # (Np,) sinc(w Te / 2)
     s: FloatArray  # (Np,) +1 forward, -1 backward
     commands: Command  # (Np, 2)
     w_end: FloatArray  # (Np,)
@@ -267,11 +283,12 @@ def _arcs(p: FloatArray, dp: FloatArray, direction: float, Te: float) -> _Arcs:
     # forward (+1) when the chord points ahead of the heading, else backward
     ahead = chord[:, 0] * np.cos(heading[:-1]) + chord[:, 1] * np.sin(heading[:-1])
     s = np.where(ahead >= 0, 1.0, -1.0)
+    sc = unicycle.sinc(half)
     commands = np.empty((w.size, 2))
-    commands[:, 0] = s * chord_len / (Te * unicycle.sinc(half))
+    commands[:, 0] = s * chord_len / (Te * sc)
     commands[:, 1] = w
     w_end = 2.0 * _wrap_half(heading[1:] - phi) / Te
-    return _Arcs(p, dp, heading, chord, chord_len, half, s, commands, w_end)
+    return _Arcs(p, dp, heading, chord, chord_len, half, sc, s, commands, w_end)
 
 
 def _arc_jacobians(arcs: _Arcs, Jg: FloatArray, Ng: FloatArray, Kp: FloatArray,
@@ -291,16 +308,14 @@ def _arc_jacobians(arcs: _Arcs, Jg: FloatArray, Ng: FloatArray, Kp: FloatArray,
     Dlen = (chord[:, 0, None] * Dchord[:, 0] + chord[:, 1, None] * Dchord[:, 1]) \
         / arcs.chord_len[:, None]
     v = arcs.commands[:, 0]
-    sc = unicycle.sinc(arcs.half)
-    Dv = (arcs.s / (Te * sc))[:, None] * Dlen \
+    Dv = (arcs.s / (Te * arcs.sinc_half))[:, None] * Dlen \
         - (v * unicycle.dsinc_over_sinc(arcs.half) * 0.5 * Te)[:, None] * Dw
     dcommands = np.empty((v.size, 2, n))
     dcommands[:, 0], dcommands[:, 1] = Dv, Dw
     return dcommands, (2.0 / Te) * (Dheading[1:] - Dphi)
 
 
-@dataclass(frozen=True, slots=True)
-class FlatPrediction:
+class FlatPrediction(NamedTuple):
     """What the flat prediction of sample k does not choose: the free response of the
     Brunovsky model from the flat state initialised on the internal model, plus the known
     input offsets of the horizon's tail (``FlatTail``)."""

@@ -7,14 +7,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 
 from flatvpc.control.constraints import Constraint, DecisionBox
 from flatvpc.control.costs import Cost
 from flatvpc.control.options import Horizon, Limits
-from flatvpc.control.predictors.base import StepState, blocking_matrix, shifted
+from flatvpc.control.predictors.base import Prediction, StepState, blocking_matrix, shifted
 from flatvpc.control.rows import Evaluation
 from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera
@@ -82,6 +82,9 @@ class NonlinearPredictor:
     def reset(self) -> None:
         """Nothing is remembered between samples."""
 
+    def commit(self, prediction: Prediction) -> None:
+        """Nothing is remembered between samples."""
+
     # ----------------------------------------------------------- the problem's terms
     def costs(self) -> list[Cost]:
         return []
@@ -132,8 +135,7 @@ class NonlinearPredictor:
                           dcmd.reshape(Nc, 2, 2 * Nc), self.weights)
 
 
-@dataclass(frozen=True, slots=True)
-class NonlinearPrediction:
+class NonlinearPrediction(NamedTuple):
     """NL-MPC's prediction from the posture ``x0`` where the new command takes effect."""
 
     predictor: NonlinearPredictor
