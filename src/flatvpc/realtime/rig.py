@@ -26,6 +26,7 @@ from flatvpc.realtime.emulator import KheperaEmulator
 from flatvpc.realtime.loop import LoopConfig, LoopResult, RealtimeLoop
 from flatvpc.realtime.signals import SignalGuard
 from flatvpc.realtime.vision import ArucoDetector, Frame, MarkerSpec, SyntheticRenderer
+from flatvpc.types import Posture, Px2
 
 if TYPE_CHECKING:  # the rig runs a scenario of the simulation layer, passed in
     from flatvpc.sim.scenario import Scenario
@@ -107,18 +108,19 @@ def _sil_loop(scenario: Scenario, config: VPCConfig, loop_cfg: LoopConfig, fault
               driver: KheperaDriver, out_log: Path) -> RealtimeLoop:
     """The loop over the emulated world: the robot moves one period per tick, faults applied."""
     source = SyntheticSource(renderer, emulator)
-    dropped = {"done": False}
+    dropped = False  # the link is dropped once, at the window's start
 
     def world_tick(k: int) -> None:
+        nonlocal dropped
         t = k * config.Te_s
         if k > 0:
             emulator.advance(config.Te_s)
         source.hidden = _inside(faults.hide_marker, t)
-        if faults.drop_link is not None and not dropped["done"] and t >= faults.drop_link[0]:
+        if faults.drop_link is not None and not dropped and t >= faults.drop_link[0]:
             emulator.drop_link(faults.drop_link[1] / speedup)
-            dropped["done"] = True
+            dropped = True
 
-    def truth() -> tuple[np.ndarray, np.ndarray]:
+    def truth() -> tuple[Px2, Posture]:
         x = emulator.state
         return scenario.true_camera.project(x[:2]), x
 
