@@ -7,6 +7,7 @@ every default lives here only: the scenario schema reads its defaults from these
 
 from __future__ import annotations
 
+import math
 from dataclasses import MISSING, dataclass, field, fields
 from enum import Enum
 from typing import Any
@@ -221,16 +222,20 @@ class Limits:
     def clip(self, u: FloatArray, u_prev: FloatArray | None) -> FloatArray:
         """Eq. (7) applied exactly: ``u`` within the rate bounds from ``u_prev`` (when
         given) and the amplitude bounds; a non-finite entry becomes 0 first."""
-        out = np.where(np.isfinite(u), u, 0.0).astype(float)
-        if u_prev is not None and self.du_min is not None:
-            out = np.maximum(out, u_prev + self.du_min)
-        if u_prev is not None and self.du_max is not None:
-            out = np.minimum(out, u_prev + self.du_max)
-        if self.u_min is not None:
-            out = np.maximum(out, self.u_min)
-        if self.u_max is not None:
-            out = np.minimum(out, self.u_max)
-        return out
+        out = []
+        for i in range(2):  # two scalars: plain floats beat numpy calls here
+            x = float(u[i])
+            x = x if math.isfinite(x) else 0.0
+            if u_prev is not None and self.du_min is not None:
+                x = max(x, float(u_prev[i] + self.du_min[i]))
+            if u_prev is not None and self.du_max is not None:
+                x = min(x, float(u_prev[i] + self.du_max[i]))
+            if self.u_min is not None:
+                x = max(x, float(self.u_min[i]))
+            if self.u_max is not None:
+                x = min(x, float(self.u_max[i]))
+            out.append(x)
+        return np.array(out)
 
 
 class SolverKind(Enum):

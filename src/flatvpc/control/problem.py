@@ -20,7 +20,7 @@ from flatvpc.types import FloatArray, Jacobian, Theta
 
 class Linearisation(NamedTuple):
     """Everything the solver needs at one iterate; the Jacobians are None for a
-    values-only evaluation."""
+    values-only evaluation. The largest violations are computed once, with the rows."""
 
     cost: float
     r: FloatArray  # (m,)
@@ -30,14 +30,8 @@ class Linearisation(NamedTuple):
     g_soft: FloatArray  # (ps,)
     G_soft: Jacobian | None  # (ps, n)
     evaluation: Evaluation
-
-    @property
-    def hard_violation(self) -> float:
-        return float(max(0.0, self.g_hard.max(initial=0.0)))
-
-    @property
-    def soft_violation(self) -> float:
-        return float(max(0.0, self.g_soft.max(initial=0.0)))
+    hard_violation: float  # max(0, max g_hard)
+    soft_violation: float  # max(0, max g_soft)
 
 
 def _stack(rows: list[Rows], n: int, jacobian: bool) -> tuple[FloatArray, Jacobian | None]:
@@ -85,4 +79,6 @@ class StepProblem:
         r, Jr = _stack([c.residuals(ev, data, jacobian) for c in self.costs], n, jacobian)
         g_hard, G_hard = _stack([c.rows(ev, data, jacobian) for c in self.hard], n, jacobian)
         g_soft, G_soft = _stack([c.rows(ev, data, jacobian) for c in self.soft], n, jacobian)
-        return Linearisation(float(r @ r), r, Jr, g_hard, G_hard, g_soft, G_soft, ev)
+        return Linearisation(float(r @ r), r, Jr, g_hard, G_hard, g_soft, G_soft, ev,
+                             max(0.0, float(g_hard.max(initial=0.0))),
+                             max(0.0, float(g_soft.max(initial=0.0))))

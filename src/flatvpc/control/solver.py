@@ -100,7 +100,9 @@ def _qp(lin: Linearisation, B: FloatArray, rho: float, soften_hard: bool, lm: fl
     assert lin.Jr is not None and lin.G_hard is not None and lin.G_soft is not None
     n = lin.Jr.shape[1]
     H = np.zeros((n + 1, n + 1))
-    H[:n, :n] = B + (lm * max(1.0, 0.5 * float(B.trace()) / n)) * np.eye(n)
+    H[:n, :n] = B
+    # the floor on B's diagonal (a strided view of H's first n diagonal entries)
+    H.ravel()[0:n * (n + 2):n + 2] += lm * max(1.0, 0.5 * float(B.trace()) / n)
     H[n, n] = max(_EPS_SLACK, 1e-8 * rho)  # well scaled against the linear penalty rho
     f = np.append(2.0 * (lin.r @ lin.Jr), rho)
     ph = lin.g_hard.size
@@ -186,6 +188,8 @@ class _Search:
         ``theta + p`` (the full step often lands next to the solution but outside a curved
         constraint: the Maratos effect), tried once."""
         assert lin.G_hard is not None and lin.G_soft is not None
+        # (only the rows change: this linearisation builds one QP, nothing reads its
+        # violations)
         shifted = lin._replace(g_hard=trial.g_hard - lin.G_hard @ p,
                           g_soft=trial.g_soft - lin.G_soft @ p)
         sol = self.solver.solve(_qp(shifted, B, self.options.soft_penalty, False, _LM))

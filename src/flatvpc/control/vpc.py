@@ -116,9 +116,10 @@ class Disturbance(NamedTuple):
             rate = (1.0 - gain) * rate + gain * (d_new - self.d_px) / self.age
         return Disturbance(d_new, rate, True, 1)
 
-    def over_horizon(self, Np: int) -> PxN2:
-        """``d`` at samples k+1..k+Np: constant (the paper) or extrapolated at its rate."""
-        return self.d_px + (self.age - 1 + np.arange(1, Np + 1))[:, None] * self.rate_px
+    def over_horizon(self, steps: FloatArray) -> PxN2:
+        """``d`` at samples k+1..k+Np (``steps`` = 1..Np as a column): constant (the
+        paper) or extrapolated at its rate."""
+        return self.d_px + (steps + (self.age - 1)) * self.rate_px
 
 
 def _checked_pair(name: str, value: ArrayLike | None) -> FloatArray | None:
@@ -126,6 +127,8 @@ def _checked_pair(name: str, value: ArrayLike | None) -> FloatArray | None:
     what are not numbers) naming ``name``."""
     if value is None:
         return None
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (2,):
+        return value.copy()  # the hot path's own arrays (copied: the caller may reuse them)
     try:
         arr = check_array(name, value, finite=False)
     except TypeError:
@@ -205,6 +208,7 @@ class VisualPredictiveController:
         self.constraints: tuple[Constraint, ...] = (
             *constraints, *_terms("extra_constraints", extra_constraints, "rows"))
         self.qp = qp_solver(config.solver.qp_solver)
+        self._steps = np.arange(1.0, config.horizon.Np + 1.0)[:, None]  # samples ahead
         self.reset(x0_m_rad, u_prev)
 
     def reset(self, x0_m_rad: ArrayLike, u_prev: ArrayLike = (0.0, 0.0)) -> None:
@@ -273,7 +277,7 @@ class VisualPredictiveController:
             self._output(x_start)
         disturbance = self._disturbance.update(inputs.y_px, y_m,
                                                self.config.imc.disturbance_rate_gain)
-        d_h = disturbance.over_horizon(self.config.horizon.Np)
+        d_h = disturbance.over_horizon(self._steps)
         return _Sample(x, x_start, u_prev, y_m, disturbance, d_h,
                        inputs.reference_px - d_h, inputs.lead_s)
 
@@ -347,7 +351,8 @@ class VisualPredictiveController:
         """
         t0 = time.perf_counter()
         inputs = self._check_step_inputs(y_measured_px, reference_px, u_applied_prev, lead_s)
-        check_instance("on_failure", on_failure, FailurePolicy)
+        if type(on_failure) is not FailurePolicy:  # the hot path: no generic check
+            check_instance("on_failure", on_failure, FailurePolicy)
         sample = self._imc_update(inputs)
         prediction = self.predictor.prepare(
             StepState(sample.x_start, sample.y_m_px, sample.u_prev, sample.target_px))
@@ -382,13 +387,10 @@ class VisualPredictiveController:
         """All of ``step``'s arguments checked before anything changes: the measurement (None
         when not detected), the reference's first Np rows, the applied command, the lead."""
         Np, Te = self.config.horizon.Np, self.config.Te_s
-        try:
-            ref = check_array("reference_px", reference_px, finite=False)
-        except TypeError:
-            raise TypeError("reference_px must be numbers of shape (>= Np, 2), got "
-                            f"{type(reference_px).__name__}") from None
-        except ValueError:
-            raise ValueError("reference_px must be numbers of shape (>= Np, 2)") from None
+        if type(reference_px) is np.ndarray and reference_px.dtype == np.float64:
+            ref = reference_px  # the loop's own array: only the shape and values to check
+        else:
+            ref = self._reference_array(reference_px)
         if ref.ndim != 2 or ref.shape[1] != 2 or ref.shape[0] < Np:
             raise ValueError(f"reference_px must have shape (>= Np={Np}, 2), got {ref.shape}")
         ref = ref[:Np]
@@ -402,3 +404,13 @@ class VisualPredictiveController:
         if ua is not None and not np.all(np.isfinite(ua)):
             raise ValueError(f"applied command must be finite, got {ua.tolist()}")
         return _Inputs(y, ref, ua, lead_s)
+
+    @staticmethod
+    def _reference_array(reference_px: ArrayLike) -> FloatArray:
+        try:
+            return check_array("reference_px", reference_px, finite=False)
+        except TypeError:
+            raise TypeError("reference_px must be numbers of shape (>= Np, 2), got "
+                            f"{type(reference_px).__name__}") from None
+        except ValueError:
+            raise ValueError("reference_px must be numbers of shape (>= Np, 2)") from None

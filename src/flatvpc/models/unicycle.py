@@ -20,13 +20,14 @@ FloatArray = NDArray[np.float64]
 _SINC_SERIES_BELOW = 1e-3
 
 
-def sinc(a: ArrayLike) -> FloatArray:
+def sinc(a: ArrayLike, check: bool = True) -> FloatArray:
     """sin(a)/a (unnormalised, unlike ``np.sinc``); 1 at a = 0.
 
     The quotient has no cancellation, so it is accurate to machine precision for any
-    nonzero ``a``, however small; only ``a == 0`` needs its limit.
+    nonzero ``a``, however small; only ``a == 0`` needs its limit. ``check=False``: ``a``
+    is a float array already (a hot path's own arrays).
     """
-    return _sinc(check_array("a", a, finite=False))
+    return _sinc(check_array("a", a, finite=False) if check else np.asarray(a, dtype=np.float64))
 
 
 def _sinc(a: FloatArray) -> FloatArray:
@@ -50,14 +51,14 @@ def _dsinc(a: FloatArray) -> FloatArray:
     return np.where(small, -a / 3.0 + a * a2 / 30.0 - a * a2 * a2 / 840.0, exact)
 
 
-def dsinc_over_sinc(a: ArrayLike) -> FloatArray:
+def dsinc_over_sinc(a: ArrayLike, check: bool = True) -> FloatArray:
     """``dsinc(a) / sinc(a) = cot(a) - 1/a`` for ``|a| < pi``.
 
     For ``|a| < 0.5`` (every turn of a period at |w| < 10 rad/s, Te = 0.1 s) the Laurent
     series of the cotangent to ``a^13`` (relative error < 2e-10, no cancellation);
-    beyond, the closed form.
+    beyond, the closed form. ``check=False`` as for ``sinc``.
     """
-    a = check_array("a", a, finite=False)
+    a = check_array("a", a, finite=False) if check else np.asarray(a, dtype=np.float64)
     a2 = a * a
     series = -a * (1.0 / 3.0 + a2 * (1.0 / 45.0 + a2 * (2.0 / 945.0 + a2 * (
         1.0 / 4725.0 + a2 * (2.0 / 93555.0 + a2 * (1382.0 / 638512875.0

@@ -19,7 +19,8 @@ from flatvpc.control.constraints import Constraint
 from flatvpc.control.costs import Cost
 from flatvpc.control.options import Horizon, Limits
 from flatvpc.control.rows import Evaluation
-from flatvpc.models.camera import Camera
+from flatvpc.models import homography
+from flatvpc.models.camera import MIN_DEPTH_M, Camera
 from flatvpc.types import Command, FloatArray, Posture, Px2, PxN2, Theta
 
 
@@ -90,6 +91,17 @@ class ModelSpec(Protocol):
     def build(self, camera: Camera, horizon: Horizon, limits: Limits) -> Predictor: ...
 
 
+def image_of(camera: Camera, xy_m: FloatArray) -> tuple[Px2, FloatArray]:
+    """Eq. (12) at the internal model's own floor point ``xy_m`` (a finite float array):
+    the pixel and the Jacobian (2, 2); ``ValueError`` (the camera's message) when it is
+    behind the camera. The hot path's projection: no argument checks but the depth."""
+    q, depth, J = homography.jacobian(camera.H, xy_m)
+    if not depth > MIN_DEPTH_M:
+        camera.project(xy_m)  # raises the camera's own message
+        raise ValueError(f"floor point {xy_m.tolist()} m is behind the camera")
+    return q, J
+
+
 def blocking_matrix(Np: int, Nc: int) -> FloatArray:
     """(Np, Nc) matrix that holds the last of Nc free moves up to sample Np-1."""
     B = np.zeros((Np, Nc))
@@ -99,5 +111,7 @@ def blocking_matrix(Np: int, Nc: int) -> FloatArray:
 
 def shifted(previous: Theta, Nc: int) -> Theta:
     """The free moves of the last solution shifted by one sample, the last one repeated."""
+    if Nc == 1:
+        return previous.copy()
     t = previous.reshape(Nc, -1)
     return np.vstack((t[1:], t[-1:])).reshape(-1)

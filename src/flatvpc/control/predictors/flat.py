@@ -32,7 +32,13 @@ import numpy as np
 from flatvpc.control.constraints import Constraint, TurnRateEnd
 from flatvpc.control.costs import Cost, Smoothing
 from flatvpc.control.options import Horizon, Limits
-from flatvpc.control.predictors.base import Prediction, StepState, blocking_matrix, shifted
+from flatvpc.control.predictors.base import (
+    Prediction,
+    StepState,
+    blocking_matrix,
+    image_of,
+    shifted,
+)
 from flatvpc.control.rows import Evaluation
 from flatvpc.models import homography, unicycle
 from flatvpc.models.camera import Camera
@@ -150,14 +156,14 @@ class FlatPredictor:
     def output(self, x: FloatArray) -> Px2:
         """The image point; its Jacobian is kept for ``prepare`` on the same state (the
         flat velocity needs it: one projection per sample instead of two)."""
-        z0, J = self.camera.project_jacobian(x[:2])
+        z0, J = image_of(self.camera, x[:2])
         self._projected = (x, z0, J)
         return z0
 
     def _projection(self, x: FloatArray) -> tuple[Px2, FloatArray]:
         if self._projected is not None and self._projected[0] is x:
             return self._projected[1], self._projected[2]
-        return self.camera.project_jacobian(x[:2])
+        return image_of(self.camera, x[:2])
 
     def reset(self) -> None:
         self._direction = 1.0
@@ -283,7 +289,7 @@ def _arcs(p: FloatArray, dp: FloatArray, direction: float, Te: float) -> _Arcs:
     # forward (+1) when the chord points ahead of the heading, else backward
     ahead = chord[:, 0] * np.cos(heading[:-1]) + chord[:, 1] * np.sin(heading[:-1])
     s = np.where(ahead >= 0, 1.0, -1.0)
-    sc = unicycle.sinc(half)
+    sc = unicycle.sinc(half, check=False)
     commands = np.empty((w.size, 2))
     commands[:, 0] = s * chord_len / (Te * sc)
     commands[:, 1] = w
@@ -309,7 +315,7 @@ def _arc_jacobians(arcs: _Arcs, Jg: FloatArray, Ng: FloatArray, Kp: FloatArray,
         / arcs.chord_len[:, None]
     v = arcs.commands[:, 0]
     Dv = (arcs.s / (Te * arcs.sinc_half))[:, None] * Dlen \
-        - (v * unicycle.dsinc_over_sinc(arcs.half) * 0.5 * Te)[:, None] * Dw
+        - (v * unicycle.dsinc_over_sinc(arcs.half, check=False) * 0.5 * Te)[:, None] * Dw
     dcommands = np.empty((v.size, 2, n))
     dcommands[:, 0], dcommands[:, 1] = Dv, Dw
     return dcommands, (2.0 / Te) * (Dheading[1:] - Dphi)

@@ -14,7 +14,13 @@ import numpy as np
 from flatvpc.control.constraints import Constraint, DecisionBox
 from flatvpc.control.costs import Cost
 from flatvpc.control.options import Horizon, Limits
-from flatvpc.control.predictors.base import Prediction, StepState, blocking_matrix, shifted
+from flatvpc.control.predictors.base import (
+    Prediction,
+    StepState,
+    blocking_matrix,
+    image_of,
+    shifted,
+)
 from flatvpc.control.rows import Evaluation
 from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera
@@ -77,7 +83,7 @@ class NonlinearPredictor:
         return x.copy()
 
     def output(self, x: FloatArray) -> Px2:
-        return self.camera.project(x[:2])
+        return image_of(self.camera, x[:2])[0]
 
     def reset(self) -> None:
         """Nothing is remembered between samples."""
