@@ -37,6 +37,8 @@ _EPS_SLACK = 1e-6
 _MU0 = 1e4  # initial merit weight of actuator violations (px^2 per unit)
 _LM = 1e-9  # Levenberg-Marquardt floor on the QP Hessian (relative to its mean diagonal) ...
 _LM_RETRY = 1e-5  # ... and when the QP fails on a nearly singular Hessian (e.g. w at v = 0)
+_SLSQP_LINESEARCH_FAILED = 8  # scipy SLSQP's exit mode "positive directional derivative"
+_SLSQP_FEASIBLE = 1e-8  # largest violation of a point where that stop counts as converged
 _HALVINGS = 20  # backtracking halvings before STALLED (down to a step of 1e-6 of the QP's)
 #: ``Globalization.NONMONOTONE_MERIT``: monotone for this many iterations, then a step is
 #: accepted against the largest of the last NONMONOTONE_MEMORY merits.
@@ -342,14 +344,28 @@ def solve_slsqp(problem: StepProblem, theta0: Theta, maxiter: int = 500) -> Solv
         raise ValueError("the prediction is undefined at the initial guess")
     scale = 1.0 / max(lin0.cost, 1e-12)
     fun, constraints = _slsqp_functions(lin_at, lin0, scale)
+    options = {"maxiter": maxiter, "ftol": 1e-15}
     res = minimize(fun, np.asarray(theta0, float), jac=True, method="SLSQP",
-                   constraints=constraints, options={"maxiter": maxiter, "ftol": 1e-15})
+                   constraints=constraints, options=options)
+    nit, success = int(res.nit), bool(res.success)
+    if res.status == _SLSQP_LINESEARCH_FAILED:
+        # at ftol 1e-15 SLSQP can stop here at its optimum on rounding alone (measured on
+        # exp1: the same point to 1e-12 as a run that converged): a restart from the point
+        # that does not move it confirms the stop
+        x = np.asarray(res.x, float)
+        res = minimize(fun, x, jac=True, method="SLSQP", constraints=constraints,
+                       options=options)
+        nit += int(res.nit)
+        success = bool(res.success) or bool(
+            np.abs(res.x - x).max() <= 1e-9 * (1.0 + np.abs(x).max()))
     theta = np.asarray(res.x, float)
     lin = safe_linearise(problem, theta)
     if lin is None:
         theta, lin = np.asarray(theta0, float), lin0
-    status = SolveStatus.CONVERGED if res.success else SolveStatus.MAX_ITER
-    return SolveOutcome(theta, status, int(res.nit), lin)
+    if success and not res.success:  # the confirmed stop counts only at a feasible point
+        success = max(lin.hard_violation, lin.soft_violation) <= _SLSQP_FEASIBLE
+    status = SolveStatus.CONVERGED if success else SolveStatus.MAX_ITER
+    return SolveOutcome(theta, status, nit, lin)
 
 
 def _slsqp_functions(lin_at: Any, lin0: Linearisation, scale: float) -> tuple[Any, list[dict[str, Any]]]:

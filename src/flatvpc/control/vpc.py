@@ -337,11 +337,9 @@ class VisualPredictiveController:
         ``reference_px``: image_d(k+1), ..., at least Np rows (N, 2) — with ``lead_s``, the
         reference at those instants plus ``lead_s``;
         ``u_applied_prev``: the command the robot really executed over the last period if it
-        differs from the one returned (quantised, saturated): the internal model is then
-        advanced with it instead;
+        differs from the one returned (quantised, saturated): the model is advanced with it;
         ``lead_s`` (delay compensation, ``0 <= lead_s < Te``): the command takes effect
-        ``lead_s`` after the measurement; the model is predicted to that instant with the
-        running command, and then runs ``Te - lead_s`` with the new one;
+        ``lead_s`` after the measurement (the model is predicted to then);
         ``on_failure``: what to apply when the solver does not converge.
 
         A bad argument raises ``ValueError`` naming it, and nothing changes; so does

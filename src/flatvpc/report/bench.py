@@ -6,22 +6,36 @@ from __future__ import annotations
 import platform
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from flatvpc.control.config import VPCConfig
-from flatvpc.control.options import CostWeights, Horizon, InputPenalty, SolverKind
+from flatvpc.control.options import (
+    CostWeights,
+    Globalization,
+    HessianApprox,
+    Horizon,
+    InputPenalty,
+    SolverKind,
+)
 from flatvpc.control.predictors import FlatModel, InputTransform, ModelSpec, NonlinearModel
 from flatvpc.control.solver import SolveStatus
 from flatvpc.report.atomic import dumps, write_file_atomic
 from flatvpc.sim.runner import simulate
 from flatvpc.sim.scenario import Scenario, load_shipped
 
-#: (label, prediction model, whether the model carries its own smoothing of the moves)
-CONTROLLERS: tuple[tuple[str, ModelSpec, bool], ...] = (
-    ("flat", FlatModel(), True),
-    ("nonlinear", NonlinearModel(), False),
-    ("nonlinear-tanh", NonlinearModel(InputTransform.TANH), False),
+#: With eq. (21) only linear box rows stay hard: plain Gauss-Newton with a monotone search
+#: converges on every bench step (measured: the BFGS phase or the non-monotone search leave
+#: one step from rest at the iteration limit in each Nc > 1 row). The caller's choice.
+TANH_SOLVER: dict[str, object] = {"hessian_approx": HessianApprox.GAUSS_NEWTON,
+                                  "globalization": Globalization.MERIT_BACKTRACKING}
+#: (label, prediction model, whether the model carries its own smoothing of the moves,
+#: solver options of the row)
+CONTROLLERS: tuple[tuple[str, ModelSpec, bool, dict[str, object]], ...] = (
+    ("flat", FlatModel(), True, {}),
+    ("nonlinear", NonlinearModel(), False, {}),
+    ("nonlinear-tanh", NonlinearModel(InputTransform.TANH), False, TANH_SOLVER),
 )
 HORIZONS = ((10, 1), (10, 10), (20, 5))
 #: The general NLP reference (the analogue of the paper's fmincon), at the paper's settings.
@@ -65,12 +79,13 @@ def run_bench(steps: int = 300, horizons: tuple[tuple[int, int], ...] = HORIZONS
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
     base = load_shipped(BENCH_SCENARIO)
-    plan = [(Np, Nc, label, model, smooths, SolverKind.SQP)
-            for Np, Nc in horizons for label, model, smooths in CONTROLLERS]
+    plan = [(Np, Nc, label, model, smooths, {"method": SolverKind.SQP, **opts})
+            for Np, Nc in horizons for label, model, smooths, opts in CONTROLLERS]
     if reference_solver:
-        plan += [(10, 1, label, model, True, SolverKind.SLSQP) for label, model in REFERENCE_ROWS]
-    scenarios = [_variant(base, steps, Np, Nc, model, smooths, method)
-                 for Np, Nc, _, model, smooths, method in plan]
+        plan += [(10, 1, label, model, True, {"method": SolverKind.SLSQP})
+                 for label, model in REFERENCE_ROWS]
+    scenarios = [_variant(base, steps, Np, Nc, model, smooths, opts)
+                 for Np, Nc, _, model, smooths, opts in plan]
     times: list[list[np.ndarray]] = [[] for _ in plan]
     logs = []
     for rep in range(repeats):
@@ -92,13 +107,13 @@ def run_bench(steps: int = 300, horizons: tuple[tuple[int, int], ...] = HORIZONS
 
 
 def _variant(base: Scenario, steps: int, Np: int, Nc: int, model: ModelSpec, smooths: bool,
-             method: SolverKind) -> Scenario:
+             solver: dict[str, Any]) -> Scenario:
     """The bench scenario with one row's controller, cut to ``steps``."""
     cfg = base.config
     R = R_DELTA_U if Nc > 1 and not smooths else None
     config = VPCConfig(horizon=Horizon(Np, Nc, cfg.Te_s), model=model,
                        cost=CostWeights(cfg.cost.Q, R, InputPenalty.DELTA_U),
-                       limits=cfg.limits, solver=replace(cfg.solver, method=method), imc=cfg.imc)
+                       limits=cfg.limits, solver=replace(cfg.solver, **solver), imc=cfg.imc)
     return replace(base, config=config,
                    spec=base.spec.model_copy(update={"duration_s": steps * cfg.Te_s}))
 
