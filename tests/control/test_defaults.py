@@ -191,21 +191,11 @@ def test_with_model_leaves_out_the_options_the_other_model_does_not_have():
     assert_fields_equal(sc.with_model("flat").config.model, sc.config.model)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "src bug (sim/scenario.py ControllerSpec._horizons -> control/predictors build_model -> "
-    "FlatModel.__post_init__): a [controller.predictor_options] value of the wrong type "
-    "raises the model's TypeError, which pydantic does not turn into a validation error, so "
-    "parse/load raise a bare TypeError instead of a one-line ScenarioError (the CLI reports "
-    "an internal error)"))
 def test_a_wrong_type_in_predictor_options_is_a_one_line_error_naming_the_key():
     msg = error('[controller.predictor_options]\nRV = "large"\n')
     assert "RV" in msg, msg
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "src bug (control/predictors/__init__.py build_model): an enum option of "
-    "[controller.predictor_options] with an unknown value gives \"'spiral' is not a valid "
-    "FlatTail\", which does not name the key flat_tail"))
 def test_a_wrong_enum_value_in_predictor_options_names_the_key():
     msg = error('[controller.predictor_options]\nflat_tail = "spiral"\n')
     assert "flat_tail" in msg, msg

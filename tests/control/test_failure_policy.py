@@ -176,11 +176,6 @@ def _floor_target(ahead_m: float, left_m: float) -> np.ndarray:
     return np.tile(CAM.project(p), (10, 1))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "src bug (control/vpc.py VisualPredictiveController._solve calls predictor.prepare, and "
-    "control/predictors/flat.py FlatPredictor._speed flips self._direction there, before "
-    "_outcome_result raises SolveFailedError): under RAISE Flat-MPC's remembered direction "
-    "of motion is changed, so the controller is not left as it was"))
 def test_raise_leaves_flat_mpcs_direction_of_motion_as_it_was():
     """At rest, a target behind makes Flat-MPC start backwards; a raised step towards it
     must not make the next step (a target to the side: no preference) start backwards."""

@@ -9,8 +9,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from flatvpc.control import (
     CostWeights,
@@ -19,7 +17,6 @@ from flatvpc.control import (
     ImageBounds,
     Limits,
     NonlinearModel,
-    QPSolverKind,
     SolverKind,
     SolverOptions,
     SolveStatus,
@@ -285,16 +282,14 @@ def test_flat_sqp_with_longer_horizons_is_feasible_and_as_good_as_slsqp(sampled)
 
 
 @pytest.mark.parametrize("seed, model, Nc, index, sqp_feasible", [
-    (1, "flat", 1, 20, False), (4, "flat", 1, 7, False),
-    (7, "flat", 2, 3, False), (3, "flat", 1, 29, True),
-    (5, "flat", 3, 27, True)])
+    (1, "flat", 1, 20, False), (4, "flat", 1, 7, False), (7, "flat", 2, 3, False),
+    (3, "flat", 1, 29, True), (4, "flat", 2, 5, True)])
 def test_where_slsqp_ends_infeasible_sqp_is_feasible_or_violates_the_actuators_less(
         seed, model, Nc, index, sqp_feasible):
     """Instances of other samples (see the sweep at the end of this file) where SLSQP ends
-    infeasible. Over 12 samples there are 13: SQP is feasible on 5 (two here); on 7 both are
+    infeasible. Over 12 samples there are 14: SQP is feasible on 6 (two here); on 8 both are
     infeasible (a target far out of the image) and, since the actuator rows are hard for SQP,
-    its actuator violation is the smaller (three here). The 13th is a known limit
-    (docs/solver.md): SQP stalls there at a larger one."""
+    its actuator violation is the smaller, zero on all 8 (three here)."""
     (r,) = sample(seed, only=(model, Nc, index))
     assert r.slsqp_cost is not None and not r.compared
     assert r.feasible is sqp_feasible

@@ -393,12 +393,12 @@ def test_disturbance_rate_is_the_drift_per_period_across_any_gap(rate, d0, seen_
     for i in range(gap):
         d = d.update(None, y_m, 1.0)
         assert np.array_equal(d.d_px, last) and d.age == i + 2
-        assert np.allclose(d.over_horizon(Np),
+        assert np.allclose(d.over_horizon(np.arange(1.0, Np + 1.0)[:, None]),
                            last + (i + 1 + np.arange(1, Np + 1))[:, None] * rate, atol=1e-6)
     k += gap + 1
     d = d.update(y_m + d0 + k * rate, y_m, 1.0)
     assert np.allclose(d.rate_px, rate, atol=1e-9) and d.age == 1 and d.seen
-    assert np.allclose(d.over_horizon(Np), d0 + (k + np.arange(1, Np + 1))[:, None] * rate,
+    assert np.allclose(d.over_horizon(np.arange(1.0, Np + 1.0)[:, None]), d0 + (k + np.arange(1, Np + 1))[:, None] * rate,
                        atol=1e-6)
 
 

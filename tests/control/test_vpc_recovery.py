@@ -135,11 +135,16 @@ def test_model_behind_the_camera_raises_and_reset_recovers(model, lead_s):
     # then AWAY running for lead_s
     x_eff = unicycle.step_exact(unicycle.step_exact(X0, AWAY, TE - lead_s), AWAY, lead_s)
     assert CAM.depth_m(x_eff[:2]) < 0
-    # the step that raised changed nothing, and the same call raises again
-    assert np.array_equal(ctrl.model_state, before[0])
-    assert np.array_equal(ctrl.last_command, before[1])
+    # the step that raised kept what the robot executed (the model replayed with AWAY), so
+    # the controller stays unusable until reset: the same call, or one without an applied
+    # command, raises again
+    assert not np.array_equal(ctrl.model_state, before[0])
+    assert np.allclose(ctrl.model_state, unicycle.step_exact(X0, AWAY, TE - lead_s), atol=1e-12)
+    assert np.array_equal(ctrl.last_command, AWAY)
     with pytest.raises(ModelLeftImageError):
         ctrl.step(Y0, circle_reference(CAM, 1, 10), u_applied_prev=AWAY, lead_s=lead_s)
+    with pytest.raises(ModelLeftImageError):
+        ctrl.step(Y0, circle_reference(CAM, 1, 10), lead_s=lead_s)
     ctrl.reset(X0)
     res = ctrl.step(Y0, circle_reference(CAM, 2, 10), lead_s=lead_s)
     assert res.status is StepStatus.OK and np.all(np.isfinite(res.u))
@@ -149,13 +154,6 @@ def test_model_behind_the_camera_raises_and_reset_recovers(model, lead_s):
     assert err < 10.0  # back on the circle
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "src bug (control/vpc.py, VisualPredictiveController.step/_imc_update): since 4ca9432 a "
-    "step whose applied command takes the internal model behind the camera raises "
-    "ModelLeftImageError ('call reset(x0) with a measured posture to go on') but commits "
-    "nothing, so the next step without u_applied_prev goes on silently from the stale model, "
-    "as if the robot had not executed that command; before, the controller stayed unusable "
-    "until reset"))
 @pytest.mark.parametrize("model", MODELS)
 def test_model_behind_the_camera_stays_unusable_until_reset(model):
     ctrl = VisualPredictiveController(config(model=model), CAM, X0)

@@ -44,7 +44,8 @@ def _with_everything() -> list[dict]:
     base["controller"] |= {"Q": [[1.0, 0.0], [0.0, 1.0]], "R": [0.1, 0.1], "dv_max_mps": 0.2,
                            "dw_max_radps": 2.0,
                            "image_margin_px": 5.0, "forbidden_margin_px": 5.0,
-                           "disturbance_rate_gain": 0.5}
+                           "disturbance_rate_gain": 0.5, "RV": 1e-3,
+                           "predictor_options": {"v_start_mps": 0.01, "rest_tolerance_px": 1.0}}
     base["forbidden"] = [
         {"kind": "circle", "center_px": [320.0, 140.0], "radius_px": 20.0},
         {"kind": "ellipse", "center_px": [560.0, 80.0], "axes_px": [20.0, 10.0], "angle_deg": 30.0},
@@ -104,6 +105,10 @@ def test_every_float_key_of_the_schema_is_covered():
     schema = set(_schema_float_keys(S.ScenarioSpec))
     schema.discard("forbidden")  # a list of tables: its keys are forbidden.<key>
     schema |= {f"forbidden.{k}" for k in _schema_float_keys(S.ForbiddenSpec)}
+    # a table of the model's own options: its keys are the model's (the flat model's here)
+    schema.discard("controller.predictor_options")
+    schema |= {"controller.predictor_options.v_start_mps",
+               "controller.predictor_options.rest_tolerance_px"}
     assert schema - keys <= {"duration_s", "transient_s"}, schema - keys
     for needed in ("camera.position_m", "camera.intrinsics.alpha_u_px", "robot.x0_m",
                    "robot.theta0_deg", "measurement.noise_px", "reference.speed_pxps",
@@ -208,7 +213,7 @@ def test_a_margin_that_covers_the_start_or_the_image_is_refused():
     assert error_of(data) == ("bad.toml: controller.forbidden_margin_px: forbidden area 0 grown "
                               "by 5000 px covers the whole image")
     data["controller"]["forbidden_margin_px"] = 100.0
-    assert S.build(data, "ok.toml").config.forbidden[0].radius_px == 145.0
+    assert S.build(data, "ok.toml").config.limits.forbidden[0].radius_px == 145.0
 
 
 STAR = [[math.cos(a) * 50 + 500, math.sin(a) * 50 + 100]

@@ -266,15 +266,15 @@ class VisualPredictiveController:
             u_prev = inputs.u_applied
         try:
             y_m = self._output(x)
+            x_start = x
+            if inputs.lead_s != 0.0:  # delay compensation: the robot when the command acts
+                x_start = self.predictor.advance(x, u_prev, inputs.lead_s)
+                self._output(x_start)
         except ModelLeftImageError:
             # what the robot really executed took the model out: keep it, so that the
             # controller stays unusable until reset (no prediction from a stale model)
             self._x, self._u_prev = x, u_prev
             raise
-        x_start = x
-        if inputs.lead_s != 0.0:  # delay compensation: the robot when the command acts
-            x_start = self.predictor.advance(x, u_prev, inputs.lead_s)
-            self._output(x_start)
         disturbance = self._disturbance.update(inputs.y_px, y_m,
                                                self.config.imc.disturbance_rate_gain)
         d_h = disturbance.over_horizon(self._steps)
