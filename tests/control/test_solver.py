@@ -17,6 +17,7 @@ from flatvpc.control import (
     ImageBounds,
     Limits,
     NonlinearModel,
+    QPSolverKind,
     SolverKind,
     SolverOptions,
     SolveStatus,
@@ -344,3 +345,23 @@ if __name__ == "__main__":  # the same comparison on other samples: python -m te
         print(f"seed {seed}: {len(compared)} compared, shortfalls {_bad(compared)}; "
               f"{len(apart)} without a feasible reference: SQP feasible on {len(found)}, "
               f"violates the actuators more on {worse}", flush=True)
+
+
+# --------------------------------------------------------------------------- every QP adapter
+@pytest.mark.parametrize("model", MODELS)
+def test_the_closed_loop_is_the_same_over_every_qp_solver(model):
+    """The SQP over each QP adapter (DAQP, ProxQP) on exp1 (2 s): the same commands to 1e-9
+    (each QP is solved to its optimum, so the iterates agree)."""
+    from dataclasses import replace
+
+    from flatvpc.sim.runner import simulate
+    from flatvpc.sim.scenario import load_shipped
+
+    sc = load_shipped("exp1").with_model(model)
+    sc = replace(sc, spec=sc.spec.model_copy(update={"duration_s": 2.0}))
+    runs = [simulate(replace(sc, config=replace(sc.config, solver=replace(
+        sc.config.solver, qp_solver=kind)))) for kind in QPSolverKind]
+    commands = [np.array([r.u for r in log.results]) for log in runs]
+    for log, u in zip(runs[1:], commands[1:], strict=True):
+        assert np.abs(u - commands[0]).max() <= 1e-9
+        assert all(r.solver_status is SolveStatus.CONVERGED for r in log.results)
