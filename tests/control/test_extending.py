@@ -41,7 +41,7 @@ from flatvpc.control import (
     register_model,
     unregister_model,
 )
-from flatvpc.control.predictors.base import blocking_matrix, shifted
+from flatvpc.control.predictors import MovesPrediction, blocking_matrix
 from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera
 from flatvpc.models.global_model import rollout
@@ -153,8 +153,12 @@ class LaggedUnicyclePredictor:
         return False  # the free moves are the commands: the amplitude rows apply
 
     # ----------------------------------------------------------- one sample
-    def prepare(self, state: StepState) -> LaggedPrediction:
-        return LaggedPrediction(self, state.x, state.u_prev)
+    def theta_of(self, moves: Command) -> Theta:
+        """The decision vector holds the commanded moves themselves."""
+        return np.array(moves, dtype=float).reshape(-1)
+
+    def prepare(self, state: StepState) -> MovesPrediction:
+        return MovesPrediction(self, state.x, state.u_prev)
 
     def evaluate(self, x0: FloatArray, theta: Theta, jacobian: bool) -> Evaluation:
         Np, Nc = self.horizon.Np, self.horizon.Nc
@@ -168,21 +172,6 @@ class LaggedUnicyclePredictor:
         duv = np.einsum("janc,nm->jamc", pred.duv_dU[self.samples], self.K)
         dcmd = np.eye(2 * Nc).reshape(Nc, 2, 2 * Nc)
         return Evaluation(theta, uv, duv.reshape(Np, 2, 2 * Nc), moves, dcmd, self.weights)
-
-
-@dataclass(frozen=True, slots=True)
-class LaggedPrediction:
-    predictor: LaggedUnicyclePredictor
-    x0: FloatArray
-    u_prev: Command
-
-    def evaluate(self, theta: Theta, jacobian: bool) -> Evaluation:
-        return self.predictor.evaluate(self.x0, theta, jacobian)
-
-    def initial_guess(self, previous: Theta | None) -> Theta:
-        if previous is not None:
-            return shifted(previous, self.predictor.horizon.Nc)
-        return np.tile(self.u_prev, self.predictor.horizon.Nc).astype(float)
 
 
 # =========================================================================== the constraint

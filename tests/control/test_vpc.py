@@ -398,8 +398,8 @@ def test_disturbance_rate_is_the_drift_per_period_across_any_gap(rate, d0, seen_
     k += gap + 1
     d = d.update(y_m + d0 + k * rate, y_m, 1.0)
     assert np.allclose(d.rate_px, rate, atol=1e-9) and d.age == 1 and d.seen
-    assert np.allclose(d.over_horizon(np.arange(1.0, Np + 1.0)[:, None]), d0 + (k + np.arange(1, Np + 1))[:, None] * rate,
-                       atol=1e-6)
+    steps = np.arange(1.0, Np + 1.0)[:, None]
+    assert np.allclose(d.over_horizon(steps), d0 + (k + steps) * rate, atol=1e-6)
 
 
 def test_a_rejected_step_changes_nothing():

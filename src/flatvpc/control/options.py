@@ -47,9 +47,12 @@ def _set(obj: object, name: str, value: object) -> None:
     object.__setattr__(obj, name, value)
 
 
-def _check_enum(obj: object, name: str, enum: type[Enum]) -> None:
+def check_enum(obj: object, name: str, enum: type[Enum]) -> None:
+    """``TypeError`` naming the field ``name`` of ``obj`` unless it is a member of ``enum``."""
     if not isinstance(getattr(obj, name), enum):
-        raise TypeError(f"{name} must be one of {enum.__name__}, got {getattr(obj, name)!r}")
+        first = next(iter(enum))
+        raise TypeError(f"{name} must be a member of {enum.__name__} (e.g. {enum.__name__}."
+                        f"{first.name}), got {getattr(obj, name)!r}")
 
 
 @dataclass(frozen=True)
@@ -112,7 +115,7 @@ class CostWeights:
         _set(self, "Q", _weight("Q", self.Q))
         _set(self, "R", _weight("R", self.R))
         _set(self, "Q_terminal", _weight("Q_terminal", self.Q_terminal))
-        _check_enum(self, "penalty_on", InputPenalty)
+        check_enum(self, "penalty_on", InputPenalty)
 
     @property
     def Q_matrix(self) -> Weight2:
@@ -291,7 +294,7 @@ class SolverOptions:
     def __post_init__(self) -> None:
         for name, enum in (("method", SolverKind), ("qp_solver", QPSolverKind),
                            ("globalization", Globalization), ("hessian_approx", HessianApprox)):
-            _check_enum(self, name, enum)
+            check_enum(self, name, enum)
         check_instance("second_order_correction", self.second_order_correction, bool)
         _set(self, "max_iter", check_int("max_iter", self.max_iter, 1))
         _set(self, "bfgs_after", check_int("bfgs_after", self.bfgs_after, 1))

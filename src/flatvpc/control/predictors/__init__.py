@@ -11,7 +11,16 @@ from collections.abc import Mapping
 from dataclasses import MISSING, fields
 from enum import Enum
 
-from flatvpc.control.predictors.base import ModelSpec, Prediction, Predictor, StepState
+from flatvpc.control.predictors.base import (
+    ModelSpec,
+    MovesPrediction,
+    Prediction,
+    Predictor,
+    StepState,
+    UnicycleInternalModel,
+    blocking_matrix,
+    shifted,
+)
 from flatvpc.control.predictors.flat import FlatModel, FlatPredictor, FlatTail
 from flatvpc.control.predictors.nonlinear import (
     InputTransform,
@@ -94,7 +103,23 @@ def _option_value(key: str, default: object, value: object) -> object:
 
 
 __all__ = [
-    "FlatModel", "FlatPredictor", "FlatTail", "InputTransform", "ModelSpec", "NonlinearModel",
-    "NonlinearPredictor", "Prediction", "Predictor", "StepState", "build_model", "model_names",
-    "model_options", "register_model", "unregister_model",
+    "FlatModel",
+    "FlatPredictor",
+    "FlatTail",
+    "InputTransform",
+    "ModelSpec",
+    "MovesPrediction",
+    "NonlinearModel",
+    "NonlinearPredictor",
+    "Prediction",
+    "Predictor",
+    "StepState",
+    "UnicycleInternalModel",
+    "blocking_matrix",
+    "build_model",
+    "model_names",
+    "model_options",
+    "register_model",
+    "shifted",
+    "unregister_model",
 ]

@@ -19,7 +19,7 @@ from flatvpc.control.constraints import Constraint
 from flatvpc.control.costs import Cost
 from flatvpc.control.options import Horizon, Limits
 from flatvpc.control.rows import Evaluation
-from flatvpc.models import homography
+from flatvpc.models import homography, unicycle
 from flatvpc.models.camera import MIN_DEPTH_M, Camera
 from flatvpc.types import Command, FloatArray, Posture, Px2, PxN2, Theta
 
@@ -89,6 +89,52 @@ class ModelSpec(Protocol):
     name: ClassVar[str]
 
     def build(self, camera: Camera, horizon: Horizon, limits: Limits) -> Predictor: ...
+
+
+class UnicycleInternalModel:
+    """The internal model of NL-MPC and Flat-MPC: the unicycle (eq. 1), its state the
+    posture, advanced with the exact arcs, seen by ``camera`` (set by the predictor)."""
+
+    camera: Camera
+
+    def initial_state(self, posture: Posture, u_prev: Command) -> FloatArray:
+        return np.array(posture, dtype=float)
+
+    def advance(self, x: FloatArray, u: Command, dt_s: float) -> FloatArray:
+        return unicycle.step_exact(x, u, dt_s, check=False)
+
+    def posture(self, x: FloatArray) -> Posture:
+        return x.copy()
+
+    def output(self, x: FloatArray) -> Px2:
+        return image_of(self.camera, x[:2])[0]
+
+
+class _MovesPredictor(Protocol):
+    horizon: Horizon
+
+    def evaluate(self, x0: FloatArray, theta: Theta, jacobian: bool) -> Evaluation: ...
+
+    def theta_of(self, moves: Command) -> Theta: ...
+
+
+class MovesPrediction(NamedTuple):
+    """The prediction of a predictor whose decision vector holds the Nc commanded moves
+    (through ``theta_of``, e.g. eq. 21's transform), from the model state ``x0`` where the
+    new command takes effect: the last solution shifted, or cold the running command held."""
+
+    predictor: _MovesPredictor
+    x0: FloatArray
+    u_prev: Command
+
+    def evaluate(self, theta: Theta, jacobian: bool) -> Evaluation:
+        return self.predictor.evaluate(self.x0, theta, jacobian)
+
+    def initial_guess(self, previous: Theta | None) -> Theta:
+        Nc = self.predictor.horizon.Nc
+        if previous is not None:
+            return shifted(previous, Nc)
+        return self.predictor.theta_of(np.tile(self.u_prev, (Nc, 1)))
 
 
 def image_of(camera: Camera, xy_m: FloatArray) -> tuple[Px2, FloatArray]:

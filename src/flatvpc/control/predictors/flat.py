@@ -31,10 +31,11 @@ import numpy as np
 
 from flatvpc.control.constraints import Constraint, TurnRateEnd
 from flatvpc.control.costs import Cost, Smoothing
-from flatvpc.control.options import Horizon, Limits
+from flatvpc.control.options import Horizon, Limits, check_enum
 from flatvpc.control.predictors.base import (
     Prediction,
     StepState,
+    UnicycleInternalModel,
     blocking_matrix,
     image_of,
     shifted,
@@ -79,8 +80,7 @@ class FlatModel:
     rest_tolerance_px: float = 1.0
 
     def __post_init__(self) -> None:
-        if not isinstance(self.flat_tail, FlatTail):
-            raise TypeError(f"flat_tail must be a FlatTail, got {self.flat_tail!r}")
+        check_enum(self, "flat_tail", FlatTail)
         for name in ("RV", "v_start_mps", "rest_tolerance_px"):
             object.__setattr__(self, name, check_real(name, getattr(self, name), 0.0,
                                                       strict_min=True))
@@ -118,7 +118,7 @@ def _tail_map(horizon: Horizon, tail: FlatTail, Kp_full: FloatArray,
     return Kp_full @ off, Kv_full @ off
 
 
-class FlatPredictor:
+class FlatPredictor(UnicycleInternalModel):
     """The unicycle as internal model, predicted through its flat output (eq. 19-20).
 
     State between samples: the direction of motion (+1 forward), kept at rest so that
@@ -144,15 +144,6 @@ class FlatPredictor:
         self._projected: tuple[FloatArray, Px2, FloatArray] | None = None
 
     # ----------------------------------------------------------- the internal model
-    def initial_state(self, posture: Posture, u_prev: Command) -> FloatArray:
-        return np.array(posture, dtype=float)
-
-    def advance(self, x: FloatArray, u: Command, dt_s: float) -> FloatArray:
-        return unicycle.step_exact(x, u, dt_s, check=False)
-
-    def posture(self, x: FloatArray) -> Posture:
-        return x.copy()
-
     def output(self, x: FloatArray) -> Px2:
         """The image point; its Jacobian is kept for ``prepare`` on the same state (the
         flat velocity needs it: one projection per sample instead of two)."""

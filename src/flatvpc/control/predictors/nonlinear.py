@@ -7,25 +7,24 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum
-from typing import ClassVar, NamedTuple
+from typing import ClassVar
 
 import numpy as np
 
 from flatvpc.control.constraints import Constraint, DecisionBox
 from flatvpc.control.costs import Cost
-from flatvpc.control.options import Horizon, Limits
+from flatvpc.control.options import Horizon, Limits, check_enum
 from flatvpc.control.predictors.base import (
+    MovesPrediction,
     Prediction,
     StepState,
+    UnicycleInternalModel,
     blocking_matrix,
-    image_of,
-    shifted,
 )
 from flatvpc.control.rows import Evaluation
-from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera
 from flatvpc.models.global_model import rollout
-from flatvpc.types import Command, FloatArray, Posture, Px2, Theta
+from flatvpc.types import Command, FloatArray, Posture, Theta
 
 #: With eq. (21), |theta| <= 5 keeps u within (1 - 9e-5) of its bounds' half-range and the
 #: transform's slope above 1.8e-4: saturated moves can still be moved back.
@@ -47,9 +46,7 @@ class NonlinearModel:
     input_transform: InputTransform = InputTransform.NONE
 
     def __post_init__(self) -> None:
-        if not isinstance(self.input_transform, InputTransform):
-            raise TypeError(f"input_transform must be an InputTransform, got "
-                            f"{self.input_transform!r}")
+        check_enum(self, "input_transform", InputTransform)
 
     def build(self, camera: Camera, horizon: Horizon, limits: Limits) -> NonlinearPredictor:
         if self.input_transform is InputTransform.NONE:
@@ -59,7 +56,7 @@ class NonlinearModel:
         return NonlinearPredictor(camera, horizon, (limits.u_min, limits.u_max))
 
 
-class NonlinearPredictor:
+class NonlinearPredictor(UnicycleInternalModel):
     """The unicycle as internal model, predicted with the exact global model (eq. 4)."""
 
     def __init__(self, camera: Camera, horizon: Horizon,
@@ -71,19 +68,6 @@ class NonlinearPredictor:
         if tanh_bounds is not None:
             lo, hi = tanh_bounds
             self._tanh = (0.5 * (hi + lo), 0.5 * (hi - lo))
-
-    # ----------------------------------------------------------- the internal model
-    def initial_state(self, posture: Posture, u_prev: Command) -> FloatArray:
-        return np.array(posture, dtype=float)
-
-    def advance(self, x: FloatArray, u: Command, dt_s: float) -> FloatArray:
-        return unicycle.step_exact(x, u, dt_s, check=False)
-
-    def posture(self, x: FloatArray) -> Posture:
-        return x.copy()
-
-    def output(self, x: FloatArray) -> Px2:
-        return image_of(self.camera, x[:2])[0]
 
     def reset(self) -> None:
         """Nothing is remembered between samples."""
@@ -120,8 +104,9 @@ class NonlinearPredictor:
         ratio = np.clip((moves - mid) / half, -np.tanh(5.0), np.tanh(5.0))
         return np.arctanh(ratio).reshape(-1)
 
-    def prepare(self, state: StepState) -> NonlinearPrediction:
-        return NonlinearPrediction(self, state.x, state.u_prev)
+    def prepare(self, state: StepState) -> MovesPrediction:
+        """Shifted warm start; cold: hold the running command."""
+        return MovesPrediction(self, state.x, state.u_prev)
 
     def evaluate(self, x0: Posture, theta: Theta, jacobian: bool) -> Evaluation:
         """Eq. (4): the exact arcs of the held commands, seen by the camera."""
@@ -139,20 +124,3 @@ class NonlinearPredictor:
         dcmd[idx, 1, idx, 1] = dmoves[:, 1]
         return Evaluation(theta, pred.uv_px, duv.reshape(Np, 2, 2 * Nc), moves,
                           dcmd.reshape(Nc, 2, 2 * Nc), self.weights)
-
-
-class NonlinearPrediction(NamedTuple):
-    """NL-MPC's prediction from the posture ``x0`` where the new command takes effect."""
-
-    predictor: NonlinearPredictor
-    x0: Posture
-    u_prev: Command
-
-    def evaluate(self, theta: Theta, jacobian: bool) -> Evaluation:
-        return self.predictor.evaluate(self.x0, theta, jacobian)
-
-    def initial_guess(self, previous: Theta | None) -> Theta:
-        """Shifted; cold: hold the running command."""
-        if previous is not None:
-            return shifted(previous, self.predictor.horizon.Nc)
-        return self.predictor.theta_of(np.tile(self.u_prev, (self.predictor.horizon.Nc, 1)))
