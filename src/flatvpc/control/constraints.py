@@ -32,34 +32,32 @@ class Constraint(Protocol):
 
 
 @dataclass(frozen=True, slots=True, init=False)
-class Amplitude:
-    """Eq. (7): ``u_min <= u_j <= u_max`` for every command of the horizon."""
+class _CommandBox:
+    """A box ``lo <= . <= hi`` on a pair per command (infinite or missing sides: free)."""
 
     soft: ClassVar[bool] = False
     lo: FloatArray
     hi: FloatArray
 
-    def __init__(self, u_min: FloatArray | None, u_max: FloatArray | None) -> None:
-        lo, hi = finite_box(u_min, u_max)
-        object.__setattr__(self, "lo", lo)
-        object.__setattr__(self, "hi", hi)
+    def __init__(self, lo: FloatArray | None, hi: FloatArray | None) -> None:
+        lo_, hi_ = finite_box(lo, hi)
+        object.__setattr__(self, "lo", lo_)
+        object.__setattr__(self, "hi", hi_)
+
+
+class Amplitude(_CommandBox):
+    """Eq. (7): ``u_min <= u_j <= u_max`` for every command of the horizon."""
+
+    __slots__ = ()
 
     def rows(self, ev: Evaluation, data: StepData, jacobian: bool) -> Rows:
         return box_rows(ev.commands, ev.dcommands if jacobian else None, self.lo, self.hi)
 
 
-@dataclass(frozen=True, slots=True, init=False)
-class Rate:
+class Rate(_CommandBox):
     """Eq. (7): ``du_min <= u_j - u_{j-1} <= du_max`` (``u_{-1}`` the running command)."""
 
-    soft: ClassVar[bool] = False
-    lo: FloatArray
-    hi: FloatArray
-
-    def __init__(self, du_min: FloatArray | None, du_max: FloatArray | None) -> None:
-        lo, hi = finite_box(du_min, du_max)
-        object.__setattr__(self, "lo", lo)
-        object.__setattr__(self, "hi", hi)
+    __slots__ = ()
 
     def rows(self, ev: Evaluation, data: StepData, jacobian: bool) -> Rows:
         du, ddu = increments(ev, data.u_prev, jacobian)

@@ -67,14 +67,20 @@ class Terminal:
 
 
 @dataclass(frozen=True, slots=True, init=False)
-class CommandPenalty:
-    """Remark after eq. (6): ``sum_j n_j u_j' R u_j``, each held command weighed by the
-    ``n_j`` periods it lasts."""
+class _CommandWeight:
+    """A term weighing a pair per command with ``R = L'L``."""
 
     L: FloatArray
 
     def __init__(self, R: Weight2) -> None:
         object.__setattr__(self, "L", _factor("R", R))
+
+
+class CommandPenalty(_CommandWeight):
+    """Remark after eq. (6): ``sum_j n_j u_j' R u_j``, each held command weighed by the
+    ``n_j`` periods it lasts."""
+
+    __slots__ = ()
 
     def residuals(self, ev: Evaluation, data: StepData, jacobian: bool) -> Rows:
         sw = np.sqrt(ev.weights)[:, None]
@@ -85,14 +91,10 @@ class CommandPenalty:
         return Rows(r, ((self.L @ ev.dcommands) * sw[:, :, None]).reshape(-1, n))
 
 
-@dataclass(frozen=True, slots=True, init=False)
-class RatePenalty:
+class RatePenalty(_CommandWeight):
     """Remark after eq. (6): ``sum_j du_j' R du_j``, ``du_j = u_j - u_{j-1}``."""
 
-    L: FloatArray
-
-    def __init__(self, R: Weight2) -> None:
-        object.__setattr__(self, "L", _factor("R", R))
+    __slots__ = ()
 
     def residuals(self, ev: Evaluation, data: StepData, jacobian: bool) -> Rows:
         du, ddu = increments(ev, data.u_prev, jacobian)
