@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pytest
 
 from flatvpc.control import (
     CostWeights,
@@ -14,6 +15,7 @@ from flatvpc.control import (
     IMCOptions,
     Limits,
     ModelSpec,
+    NonlinearModel,
     SolverOptions,
     StepResult,
     VisualPredictiveController,
@@ -25,6 +27,8 @@ from tests.numerics import fd_jacobian  # noqa: F401  (re-exported for the contr
 
 TE = 0.1
 X0 = np.array([0.25, 0.35, 1.0])
+#: The two shipped models, as test parameters.
+MODELS = [pytest.param(NonlinearModel(), id="nonlinear"), pytest.param(FlatModel(), id="flat")]
 CIRCLE_CENTRE_M = np.array([0.0, 0.5])
 CIRCLE_RADIUS_M = 0.3
 
@@ -40,6 +44,11 @@ def config(Np: int = 10, Nc: int = 1, model: ModelSpec | None = None, *, Te_s: f
 
 def typical_camera() -> Camera:
     return Camera.from_look_at(Intrinsics(800, 800, 320, 240), [0.0, -1.2, 1.5], [0.0, 0.5])
+
+
+#: The typical camera and the image point of X0 through it.
+CAM = typical_camera()
+Y0 = CAM.project(X0[:2])
 
 
 def circle_floor(t_s: np.ndarray, rate_radps: float = 0.5) -> np.ndarray:

@@ -32,12 +32,9 @@ from flatvpc.control.problem import StepProblem
 from flatvpc.control.rows import StepData
 from flatvpc.control.solver import SolveOutcome, solve_sqp
 from flatvpc.models import unicycle
-from tests.control.common import X0, circle_reference, config, typical_camera
+from tests.control.common import CAM, MODELS, X0, Y0, circle_reference, config
 
-CAM = typical_camera()
-Y0 = CAM.project(X0[:2])
 FAR = Y0 + np.array([-150.0, -80.0])  # px: a target one SQP iteration cannot reach
-MODELS = [pytest.param(NonlinearModel(), id="nonlinear"), pytest.param(FlatModel(), id="flat")]
 LIMITS = Limits(du_min=(-0.1, -1.0), du_max=(0.1, 1.0))
 ONE_ITERATION = SolverOptions(max_iter=1)
 NOT_CONVERGED = (SolveStatus.MAX_ITER, SolveStatus.STALLED)

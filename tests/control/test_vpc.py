@@ -28,8 +28,11 @@ from flatvpc.control.vpc import Disturbance
 from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera
 from tests.control.common import (
+    CAM,
+    MODELS,
     TE,
     X0,
+    Y0,
     circle_floor,
     circle_reference,
     closed_loop,
@@ -37,10 +40,7 @@ from tests.control.common import (
     typical_camera,
 )
 
-CAM = typical_camera()
-Y0 = CAM.project(X0[:2])
 V_MAX, W_MAX = 0.5, 4.0
-MODELS = [pytest.param(NonlinearModel(), id="nonlinear"), pytest.param(FlatModel(), id="flat")]
 #: A penalty on the visibility slack above the constraints' multipliers in these runs, set
 #: explicitly (it is also SolverOptions' default: see
 #: test_default_soft_penalty_keeps_a_feasible_image_bound).

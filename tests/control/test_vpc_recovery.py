@@ -10,16 +10,12 @@ from flatvpc.control import (
     FlatModel,
     ModelLeftImageError,
     ModelSpec,
-    NonlinearModel,
     StepStatus,
     VisualPredictiveController,
 )
 from flatvpc.models import unicycle
-from tests.control.common import TE, X0, circle_reference, config, typical_camera
+from tests.control.common import CAM, MODELS, TE, X0, Y0, circle_reference, config
 
-CAM = typical_camera()
-Y0 = CAM.project(X0[:2])
-MODELS = [pytest.param(NonlinearModel(), id="nonlinear"), pytest.param(FlatModel(), id="flat")]
 #: Backwards at 40 m/s for one period from X0: 4 m back along the heading, behind the camera.
 AWAY = (-40.0, 0.0)
 
