@@ -394,7 +394,8 @@ class VisualPredictiveController:
         ref = ref[:Np]
         if not np.isfinite(ref).all():
             raise ValueError("reference_px contains non-finite values")
-        lead_s = check_real("lead_s", lead_s)
+        if type(lead_s) is not float:  # the hot path passes a float: no generic check
+            lead_s = check_real("lead_s", lead_s)
         if not 0.0 <= lead_s < Te:
             raise ValueError(f"lead_s must be in [0, Te_s), got {lead_s}")
         y = _checked_pair("y_measured_px", y_measured_px)

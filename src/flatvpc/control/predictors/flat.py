@@ -137,6 +137,8 @@ class FlatPredictor(UnicycleInternalModel):
         Kv_full = np.where(i < j, Te, 0.0)
         self.Kp, self.Kv = Kp_full @ Bk, Kv_full @ Bk
         self.t_s = np.arange(Np + 1) * Te
+        self._t_col = self.t_s[:, None]
+        self._zeros_z = np.zeros((Np + 1, 2))
         self._tail_map = _tail_map(horizon, model.flat_tail, Kp_full, Kv_full)
         self.Dz = np.einsum("jm,ab->jamb", self.Kp, np.eye(2)).reshape(Np + 1, 2, 2 * Nc)
         self.weights = np.ones(Np)
@@ -213,8 +215,8 @@ class FlatPredictor(UnicycleInternalModel):
             return None
         z0, J = self._projection(state.x)
         dz0 = J @ (v0 * heading)
-        z = z0 + self.t_s[:, None] * dz0
-        dz = np.broadcast_to(dz0, (self.horizon.Np + 1, 2))
+        z = z0 + self._t_col * dz0
+        dz = self._zeros_z + dz0  # (Np+1, 2), a new array
         if self._tail_map is not None:
             z = z + self._tail_map[0] @ state.target_px
             dz = dz + self._tail_map[1] @ state.target_px
