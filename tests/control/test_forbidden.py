@@ -141,3 +141,22 @@ def test_clearance_broadcasts_over_leading_dimensions():
 def test_bad_areas_are_rejected(make):
     with pytest.raises(ValueError):
         make()
+
+
+@pytest.mark.parametrize("area", AREAS, ids=["circle", "ellipse", "square", "triangle"])
+def test_the_outline_lies_on_the_boundary_and_goes_round_it(area):
+    """``outline_px`` (what the figures draw): every point on the boundary (clearance 0),
+    and the outline encloses the area (its centroid inside, a winding of one turn)."""
+    outline = area.outline_px(64)
+    g, _ = area.clearance(outline)
+    assert outline.ndim == 2 and outline.shape[1] == 2 and outline.shape[0] >= 3
+    assert np.abs(g).max() <= 1e-9 * (1.0 + np.abs(outline).max())
+    centre = outline.mean(axis=0)
+    assert area.clearance(centre)[0] < 0
+    a = np.unwrap(np.arctan2(*(outline - centre).T[::-1]))
+    turn = (a[-1] - a[0] + np.angle(np.exp(1j * (a[0] - a[-1])))) / (2 * np.pi)
+    assert abs(abs(turn) - 1.0) < 1e-9
+
+
+def test_the_ellipse_outline_is_its_level_set():
+    assert np.allclose(_ellipse_level(ELLIPSE, ELLIPSE.outline_px(40)), 1.0, atol=1e-12)
