@@ -1,0 +1,173 @@
+"""Where a campaign's runs execute: the ``Executor`` protocol and the local ones.
+
+An executor maps ``execute`` (or any top-level, picklable ``RunSpec -> row`` function) over
+runs and yields one row per run, in any order. When its consumer stops iterating (an
+interruption, or the generator closed), it submits nothing more and cancels what is
+pending. ``close()`` frees its workers. ``PoolExecutor`` is a local process pool
+(``concurrent.futures``); ``SerialExecutor`` runs in this process (tests, debugging); the
+Dask one is ``flatvpc.report.campaign.dask_executor.DaskExecutor``.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import multiprocessing
+import os
+import signal
+import warnings
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any, Protocol
+
+from flatvpc.report.campaign.runs import RunSpec, failed_row
+
+#: A run's function: a RunSpec to its row.
+RunFn = Callable[[RunSpec], dict[str, Any]]
+#: Runs submitted ahead per worker (so that a worker never waits for the next one).
+AHEAD_PER_WORKER = 2
+#: Times a run is submitted again after the worker running it died (with every run in
+#: flight then, since a broken pool does not tell which one killed it).
+RETRIES = 1
+#: Seconds given to the workers to end after an interruption, before they are killed.
+STOP_GRACE_S = 2.0
+
+
+class Executor(Protocol):
+    """What runs a campaign: ``map_unordered(fn, runs)`` yields ``fn(run)`` for each run,
+    in any order; ``close()`` frees the workers."""
+
+    def map_unordered(self, fn: RunFn, runs: Iterable[RunSpec]) -> Iterator[dict[str, Any]]: ...
+
+    def close(self) -> None: ...
+
+
+class SerialExecutor:
+    """Every run in this process, in order (tests, debugging: ``--workers 0``)."""
+
+    workers = 1
+
+    def map_unordered(self, fn: RunFn, runs: Iterable[RunSpec]) -> Iterator[dict[str, Any]]:
+        for run in runs:
+            yield fn(run)
+
+    def close(self) -> None:
+        pass
+
+
+def _worker_init() -> None:
+    """A worker ignores the terminal's signals (Ctrl-C, a closed terminal reach the whole
+    process group): the parent alone decides to stop, and ends its workers."""
+    for sig in (signal.SIGINT, signal.SIGHUP, signal.SIGQUIT):
+        with contextlib.suppress(ValueError, OSError):
+            signal.signal(sig, signal.SIG_IGN)
+    with contextlib.suppress(ValueError, OSError):
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    warnings.simplefilter("ignore", RuntimeWarning)
+
+
+def _context() -> Any:
+    """A start method without fork's hazards in a threaded parent (the progress bar, the
+    pool's own threads): forkserver, its server preloaded with the runs' code."""
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["flatvpc.report.campaign.runs"])
+        return ctx
+    return multiprocessing.get_context("spawn")
+
+
+class PoolExecutor:
+    """A local pool of ``workers`` processes (default: every core)."""
+
+    def __init__(self, workers: int | None = None) -> None:
+        count = (os.cpu_count() or 1) if workers is None else workers
+        if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+            raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+        self.workers = count
+        self._pool: ProcessPoolExecutor | None = None
+
+    def _start(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=_context(),
+                                             initializer=_worker_init)
+        return self._pool
+
+    def map_unordered(self, fn: RunFn, runs: Iterable[RunSpec]) -> Iterator[dict[str, Any]]:
+        todo = iter(runs)
+        again: collections.deque[RunSpec] = collections.deque()
+        tries: dict[str, int] = {}
+        pending: dict[Future[dict[str, Any]], RunSpec] = {}
+        ahead = AHEAD_PER_WORKER * self.workers
+
+        def fill() -> None:
+            pool = self._start()
+            while len(pending) < ahead:
+                run = again.popleft() if again else next(todo, None)
+                if run is None:
+                    return
+                pending[pool.submit(fn, run)] = run
+
+        stopped = True
+        try:
+            fill()
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                broken: list[RunSpec] = []
+                for future in sorted(done, key=lambda f: pending[f].index):
+                    run = pending.pop(future)
+                    try:
+                        row = future.result()
+                    except BrokenProcessPool:
+                        broken.append(run)
+                        continue
+                    except Exception as exc:  # the run could not be sent or returned
+                        row = failed_row(run, f"{type(exc).__name__}: {exc}")
+                    yield row
+                if broken:
+                    for row in self._restart(broken + list(pending.values()), tries, again):
+                        yield row
+                    pending.clear()
+                fill()
+            stopped = False
+        finally:
+            if stopped:
+                self._stop(pending)
+
+    def _restart(self, runs: list[RunSpec], tries: dict[str, int],
+                 again: collections.deque[RunSpec]) -> Iterator[dict[str, Any]]:
+        """A worker died: a new pool; the runs in flight go again once, then fail."""
+        self._kill()
+        for run in sorted(runs, key=lambda r: r.index):
+            tries[run.run_id] = tries.get(run.run_id, 0) + 1
+            if tries[run.run_id] > RETRIES:
+                yield failed_row(run, "the worker process running it died (it may have run out "
+                                 "of memory or crashed)")
+            else:
+                again.append(run)
+
+    def _stop(self, pending: dict[Future[dict[str, Any]], RunSpec]) -> None:
+        for future in pending:
+            future.cancel()
+        self._kill()
+
+    def _kill(self) -> None:
+        """End the pool now: queued runs cancelled, running workers terminated."""
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        processes = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in processes:
+            with contextlib.suppress(Exception):
+                p.terminate()
+        for p in processes:
+            with contextlib.suppress(Exception):
+                p.join(STOP_GRACE_S)
+                if p.is_alive():
+                    p.kill()
+
+    def close(self) -> None:
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True)

@@ -1,0 +1,181 @@
+"""A campaign's runs: what each one is (``RunSpec``, plain data), and how one runs
+(``execute``, a pure top-level function that any executor ships to its workers).
+
+Determinism: draw ``d`` takes its values from a numpy Generator seeded with
+``SeedSequence([campaign.seed, d])``, so the draws do not depend on how many there are, nor
+on which worker makes them. The runs are the draws crossed with the grid, crossed with the
+controllers, indexed in that order (``index = (d * G + g) * C + c``): raising ``samples``
+only adds runs at the end. A run's seed derives from the campaign's seed and the run's
+index through its scenario (``index // C``): the controllers compared on one drawn
+scenario see the same noise (a paired comparison).
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import time
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from flatvpc.report.campaign.spec import UNSET, Campaign, assign
+from flatvpc.report.metrics import metrics
+from flatvpc.sim import scenario as S
+from flatvpc.sim.runner import simulate
+
+#: The spawn key of the runs' seeds (the draws use none: their streams never coincide).
+RUN_SEED_KEY = 1
+#: The most characters of a run's error kept in its row.
+ERROR_CHARS = 400
+#: Keys of ``metrics.json`` not kept as metric columns: the row has them already
+#: (``controller``), as ``status`` (``ending``) and ``error``, or they name the base
+#: scenario (``scenario``, the same for every run).
+NOT_METRICS = ("scenario", "controller", "ending", "error")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a campaign, as plain data (picklable, built where it runs).
+
+    ``run_id``: ``f"{index:06d}-{controller}"``, the same every time the campaign is
+    planned; ``draw``: the Monte-Carlo draw; ``values``: dotted key -> the value set (None
+    where ``"unset"``; a list for a list-valued key); ``scenario``: the scenario's TOML data
+    (values set, ``controller.model`` and ``seed`` set); ``source``: the base scenario's
+    name, for the messages.
+    """
+
+    run_id: str
+    index: int
+    draw: int
+    controller: str
+    seed: int
+    values: dict[str, Any]
+    scenario: dict[str, Any]
+    source: str
+
+
+def run_seed(campaign_seed: int, scenario_index: int) -> int:
+    """The seed of the runs of scenario ``scenario_index`` (a draw and a grid point)."""
+    ss = np.random.SeedSequence([campaign_seed, scenario_index], spawn_key=(RUN_SEED_KEY,))
+    return int(ss.generate_state(1, dtype=np.uint32)[0])
+
+
+def draw_values(campaign: Campaign, draw: int) -> dict[str, Any]:
+    """The values of the vary entries for draw ``draw`` (``UNSET`` kept as such)."""
+    rng = np.random.default_rng(np.random.SeedSequence([campaign.seed, draw]))
+    out: dict[str, Any] = {}
+    for spec, entry in zip(campaign.spec.vary, campaign.entries, strict=False):
+        pairs = spec.pairs()
+        if pairs is None:
+            choice = spec.choice
+            assert choice is not None
+            out[spec.key] = copy.deepcopy(choice[int(rng.integers(len(choice)))])
+            continue
+        law = rng.uniform if spec.law == "uniform" else rng.normal
+        if entry.width is None:
+            out[spec.key] = float(law(pairs[0][0], pairs[0][1]))
+        else:
+            per = pairs if len(pairs) == entry.width else pairs * entry.width
+            out[spec.key] = [float(law(a, b)) for a, b in per]
+    return out
+
+
+def _recorded(value: Any, width: int | None) -> Any:
+    """A value as the run records it: None for ``UNSET`` (one per component)."""
+    if value == UNSET:
+        return None if width is None else [None] * width
+    return value
+
+
+def plan(campaign: Campaign) -> list[RunSpec]:
+    """Every run of the campaign, in index order."""
+    grid = campaign.spec.grid
+    points = list(itertools.product(*(g.values for g in grid)))
+    widths = {e.key: e.width for e in campaign.entries}
+    controllers = campaign.controllers
+    runs = []
+    for draw in range(campaign.samples):
+        drawn = draw_values(campaign, draw)
+        for g, point in enumerate(points):
+            values = {**drawn, **{spec.key: v for spec, v in zip(grid, point, strict=True)}}
+            scenario_index = draw * len(points) + g
+            seed = run_seed(campaign.seed, scenario_index)
+            recorded = {k: _recorded(v, widths[k]) for k, v in values.items()}
+            for c, controller in enumerate(controllers):
+                data = copy.deepcopy(campaign.templates[controller])
+                for key, value in values.items():
+                    assign(data, key, copy.deepcopy(value))
+                data["seed"] = seed
+                index = scenario_index * len(controllers) + c
+                runs.append(RunSpec(f"{index:06d}-{controller}", index, draw, controller, seed,
+                                    copy.deepcopy(recorded), data, campaign.base_source))
+    return runs
+
+
+def _columns(values: dict[str, Any]) -> dict[str, Any]:
+    """Varied values as columns: a list-valued key split into ``key[0]``, ``key[1]``..."""
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if isinstance(value, list):
+            out.update({f"{key}[{i}]": v for i, v in enumerate(value)})
+        else:
+            out[key] = value
+    return out
+
+
+def _flat(m: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in m.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v.item() if isinstance(v, np.generic) else v
+    return out
+
+
+def _one_line(text: object) -> str:
+    line = " ".join(str(text).split())
+    return line if len(line) <= ERROR_CHARS else line[:ERROR_CHARS] + " ..."
+
+
+def identity(run: RunSpec) -> dict[str, Any]:
+    """The identity and varied-value columns of a run's row."""
+    return {"run_id": run.run_id, "index": run.index, "draw": run.draw,
+            "controller": run.controller, "seed": run.seed, **_columns(run.values)}
+
+
+def failed_row(run: RunSpec, error: object, wall_s: float = 0.0) -> dict[str, Any]:
+    """The row of a run that could not run (an executor uses it for a run its worker did
+    not return): no metric, status ``failed``, the error in one line."""
+    return {**identity(run), "status": "failed", "error": _one_line(error) or "failed",
+            "wall_s": float(wall_s)}
+
+
+def execute(run: RunSpec) -> dict[str, Any]:
+    """Build the run's scenario here, simulate it with the run's seed and return its row:
+    identity, varied values, every metric of ``metrics.json`` flattened with dots
+    (``violations.forbidden``, ``solve_ms.median``), ``status`` (``completed``, ``fault``:
+    the run ended early, or ``failed``: it could not run), ``error`` (None or one line) and
+    ``wall_s``. Never raises for a bad run (interruptions still propagate)."""
+    t0 = time.perf_counter()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            scenario = S.build(run.scenario, run.source)
+            log = simulate(scenario, run.seed)
+            m = metrics(log, scenario.config, scenario.spec.name, scenario.config.model.name,
+                        scenario.spec.transient_s, scenario.spec.measurement.noise_px,
+                        scenario.forbidden)
+    except Exception as exc:
+        message = str(exc) if isinstance(exc, S.ScenarioError) else f"{type(exc).__name__}: {exc}"
+        return failed_row(run, message, time.perf_counter() - t0)
+    flat = {k: v for k, v in _flat(m).items() if k not in NOT_METRICS}
+    completed = m.get("ending") == "completed"
+    error = m.get("error")
+    return {**identity(run), **flat, "status": "completed" if completed else "fault",
+            "error": None if completed else _one_line(error or "ended early"),
+            "wall_s": time.perf_counter() - t0}
+
