@@ -335,6 +335,29 @@ def _tool_commands(sub: _Commands) -> None:
     bench.set_defaults(func=_bench)
 
 
+def _campaign(args: argparse.Namespace, guard: SignalGuard) -> int:
+    from flatvpc.report.campaign.command import campaign_command
+
+    return campaign_command(args, guard)
+
+
+def _campaign_command(sub: _Commands) -> None:
+    cp = sub.add_parser("campaign", help="many runs of a scenario (Monte-Carlo draws, grids) on a "
+                        "process pool or a Dask cluster; results.parquet and a summary")
+    cp.add_argument("campaign", metavar="CAMPAIGN_OR_FILE",
+                    help="a shipped campaign (calibration-robustness) or a campaign TOML file")
+    cp.add_argument("--out", help="output folder (default ./flatvpc-campaigns/NAME); the same "
+                    "command again resumes it")
+    cp.add_argument("--workers", type=int, help="worker processes (default: every core; 0: in "
+                    "this process); with --dask local, the local cluster's workers")
+    cp.add_argument("--dask", metavar="ADDRESS|local", help="run on the Dask scheduler at ADDRESS, "
+                    "or on a local Dask cluster (the cluster extra)")
+    cp.add_argument("--samples", type=int, help="Monte-Carlo draws (default: the campaign's)")
+    cp.add_argument("--quiet", action="store_true", help="no progress bar")
+    _overwrite(cp)
+    cp.set_defaults(func=_campaign)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="flatvpc",
                      description="Visual predictive control of a mobile robot seen by a fixed camera.")
@@ -343,6 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
     _sim_commands(sub)
     _realtime_command(sub)
     _tool_commands(sub)
+    _campaign_command(sub)
     return parser
 
 
