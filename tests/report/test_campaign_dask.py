@@ -42,18 +42,21 @@ uniform = [-0.3, 0.3]
 [[vary]]
 key = "robot.theta0_deg"
 uniform = [-180.0, 180.0]
+{grid}
+"""
+GRID_NC = """
 [[grid]]
 key = "controller.Nc"
 values = [1, 2]
 """
 
 
-def _synthetic_table(tmp_path: Path, samples: int = 20):
+def _synthetic_table(tmp_path: Path, samples: int = 20, grid: str = GRID_NC):
     """The planned runs of a campaign (two controllers; a list-valued varied key, a scalar
     one and a grid key) with made-up metrics: some faults, and one failed run per controller
     (no metrics, null there)."""
-    path = tmp_path / f"synthetic-{samples}.toml"
-    path.write_text(SYNTHETIC.format(samples=samples))
+    path = tmp_path / f"synthetic-{samples}-{len(grid)}.toml"
+    path.write_text(SYNTHETIC.format(samples=samples, grid=grid))
     campaign = load_campaign(path)
     rng = np.random.default_rng(3)
     rows = []
@@ -126,6 +129,19 @@ def test_summary_has_one_row_per_controller_with_its_success_rate(tmp_path):
         failed = [rid for rid, st in zip(d["run_id"], d["status"], strict=True)
                   if st == "failed" and rid.endswith(c)]
         assert len(failed) == 1 and f"`{failed[0]}`: ValueError: boom" in text
+
+
+def test_an_unset_grid_value_is_one_level_of_its_own(tmp_path):
+    """``"unset"`` leaves null in its column: all those runs are one level, named unset."""
+    grid = '[[grid]]\nkey = "controller.disturbance_rate_gain"\nvalues = [0.2, "unset", 0.5]\n'
+    table, campaign = _synthetic_table(tmp_path, samples=4, grid=grid)
+    assert table.column("controller.disturbance_rate_gain").null_count == table.num_rows // 3
+    text = write_summary(table, campaign, tmp_path).read_text()
+    rows = _table_rows(text, "## Per controller and `controller.disturbance_rate_gain`")
+    assert [(r["`controller.disturbance_rate_gain`"], r["controller"], r["runs"]) for r in rows] == [
+        (level, f"`{c}`", "4") for c in ("flat", "nonlinear") for level in ("unset", "0.2", "0.5")]
+    assert (tmp_path / "figures" / "max_px_after_transient_vs_controller_disturbance_rate_gain.png"
+            ).is_file()
 
 
 def test_summary_figures_are_valid_pngs_for_every_key_and_metric(tmp_path):

@@ -101,16 +101,25 @@ class Axis:
         return self.labels is not None
 
 
+def _level_value(value: object) -> object:
+    """A discrete key's component as a level: None for a null (``unset``), NaN included
+    (NaN never equals itself, so each would be a level of its own)."""
+    if (isinstance(value, float) and math.isnan(value)) or value == "":
+        return None
+    return value
+
+
 def _level_text(value: object) -> str:
+    if value is None:
+        return "unset"
     if isinstance(value, float):
-        return "unset" if math.isnan(value) else (str(int(value)) if value.is_integer()
-                                                   else f"{value:g}")
-    return "unset" if value == "" else str(value)
+        return str(int(value)) if value.is_integer() else f"{value:g}"
+    return str(value)
 
 
 def _level_order(level: tuple[object, ...]) -> tuple[int, tuple[object, ...]]:
     """unset first, then numbers in order, then text."""
-    if all((isinstance(v, float) and math.isnan(v)) or v == "" for v in level):
+    if all(v is None for v in level):
         return (0, ())
     if all(isinstance(v, float) for v in level):
         return (1, level)
@@ -124,7 +133,7 @@ def axis_of(cols: _Columns, entry: Entry, n: int) -> Axis | None:
         return None
     arrays = [cols.data[c] for c in names]
     if entry.law in ("choice", "grid"):
-        rows = list(zip(*arrays, strict=True)) if n else []
+        rows = [tuple(_level_value(v) for v in r) for r in zip(*arrays, strict=True)] if n else []
         levels = sorted(set(rows), key=_level_order)
         code = {level: float(i) for i, level in enumerate(levels)}
         labels = tuple(", ".join(_level_text(v) for v in level) for level in levels)
@@ -384,7 +393,7 @@ def _draw(ax: Axes, cols: _Columns, n: int, controllers: Sequence[str], axis: Ax
         b = binned_median(x[sel], y[sel], edges)
         if axis.discrete:
             ax.errorbar(b.x, b.median, yerr=[b.median - b.low, b.high - b.median], color=color,
-                        fmt="-o", ms=4, lw=1.6, capsize=4, label=f"{c} ({int(sel.sum())} runs)")
+                        fmt="o", ms=5, lw=1.6, capsize=4, label=f"{c} ({int(sel.sum())} runs)")
         else:
             ax.fill_between(b.x, b.low, b.high, color=color, alpha=0.18, lw=0)
             ax.plot(b.x, b.median, "-o", color=color, ms=3.5, lw=1.6,
