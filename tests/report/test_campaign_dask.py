@@ -318,6 +318,29 @@ def test_leaving_the_rows_early_cancels_the_runs_not_done(small):
         assert list(dask.map_unordered(execute, [])) == []
 
 
+def test_the_runs_are_sent_in_batches_of_a_bounded_window(small, monkeypatch):
+    _needs_distributed()
+    from flatvpc.report.campaign import dask_executor
+
+    monkeypatch.setattr(dask_executor, "MIN_IN_FLIGHT", 4)
+    monkeypatch.setattr(dask_executor, "IN_FLIGHT_PER_WORKER", 1)
+    runs = plan(small) * 3  # 18 runs (ids repeat: the identity rows are compared as a multiset)
+    with dask_executor.DaskExecutor("local", 1) as dask:
+        sizes: list[int] = []
+        real_map = dask._client.map
+
+        def recording_map(fn, batch, **kw):
+            sizes.append(len(batch))
+            assert kw.get("pure") is False
+            return real_map(fn, batch, **kw)
+
+        monkeypatch.setattr(dask._client, "map", recording_map)
+        rows = list(dask.map_unordered(identity, iter(runs)))
+    assert sorted(r["run_id"] for r in rows) == sorted(r.run_id for r in runs)
+    assert rows[0] == identity(next(r for r in runs if r.run_id == rows[0]["run_id"]))
+    assert sum(sizes) == 18 and sizes[0] == 4 and max(sizes) <= 4 and len(sizes) > 4
+
+
 def test_without_distributed_the_error_names_the_cluster_extra(monkeypatch):
     from flatvpc.report.campaign import dask_executor
 

@@ -16,7 +16,8 @@ missing there) is yielded as a ``failed`` row with the error, like a run that fa
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Iterator
+import itertools
+from collections.abc import Iterable, Iterator
 from types import ModuleType, TracebackType
 from typing import Any
 
@@ -25,6 +26,9 @@ from flatvpc.report.campaign.runs import RunSpec, failed_row
 
 #: How the ``cluster`` extra is installed; named by the ImportError of a missing ``distributed``.
 INSTALL_HINT = 'pip install "flatvpc[cluster]"'
+#: Runs submitted ahead per worker, and at least this many in all (see ``map_unordered``).
+IN_FLIGHT_PER_WORKER = 4
+MIN_IN_FLIGHT = 64
 
 
 def _distributed() -> ModuleType:
@@ -67,7 +71,7 @@ class DaskExecutor:
                 raise
         else:
             self._client = distributed.Client(address)
-        self._as_completed: Callable[..., Iterator[Any]] = distributed.as_completed
+        self._as_completed: Any = distributed.as_completed
 
     @property
     def workers(self) -> int:
@@ -84,27 +88,39 @@ class DaskExecutor:
     def map_unordered(self, fn: RunFn, runs: Iterable[RunSpec]) -> Iterator[dict[str, Any]]:
         """``fn(run)`` for every run, on the cluster; the rows as the runs finish.
 
-        ``pure=False``: every run is a task of its own, never merged with another by Dask's
-        hashing of the arguments, nor taken from a result another client left on a shared
-        scheduler. Abandoning the iterator (an interruption) cancels the runs not yet done.
+        The runs are submitted in batches, at most ``IN_FLIGHT_PER_WORKER`` per worker (and
+        at least ``MIN_IN_FLIGHT``) at a time: the scheduler is never sent a whole campaign
+        of 10^6 runs, and an interruption has little to cancel. ``pure=False``: every run
+        is a task of its own, never merged with another by Dask's hashing of the
+        arguments, nor taken from a result another client left on a shared scheduler.
+        Abandoning the iterator (an interruption) cancels the runs not yet done.
         """
-        runs = list(runs)
-        if not runs:
-            return
-        futures = self._client.map(fn, runs, pure=False)
-        pending = {f.key: (f, run) for f, run in zip(futures, runs, strict=True)}
-        completed = self._as_completed(futures)
-        del futures  # from here on, ``pending`` holds the only references: each run's
-        try:         # result is freed on the cluster once its row is yielded
-            for future in completed:
+        todo = iter(runs)
+        window = max(MIN_IN_FLIGHT, IN_FLIGHT_PER_WORKER * self.workers)
+        pending: dict[str, tuple[Any, RunSpec]] = {}
+        completed = self._as_completed(loop=self._client.loop)
+
+        def submit(count: int) -> None:
+            batch = list(itertools.islice(todo, count))
+            if batch:
+                futures = self._client.map(fn, batch, pure=False)
+                pending.update({f.key: (f, run) for f, run in zip(futures, batch, strict=True)})
+                completed.update(futures)
+
+        submit(window)
+        try:
+            while pending:
+                future = next(completed)
                 _, run = pending.pop(future.key)
                 if future.status == "finished":
                     row: dict[str, Any] = future.result()
                 else:
                     exc = future.exception()
                     row = failed_row(run, f"{type(exc).__name__}: {exc}")
-                future.release()
+                future.release()  # its result is freed on the cluster
                 del future
+                if len(pending) <= window // 2:
+                    submit(window - len(pending))
                 yield row
         finally:
             if pending:
