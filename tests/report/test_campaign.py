@@ -99,7 +99,8 @@ BAD = [
      "c.toml: vary.0.uniform: 3 pairs"),
     ('[[vary]]\nkey = "seed"\nchoice = [1, 2]', "c.toml: vary.0.key: 'seed' cannot be set"),
     ('[[grid]]\nkey = "controller.model"\nvalues = ["flat"]', "'controller.model' cannot be set"),
-    ('[[grid]]\nkey = "controller.Nc"\nvalues = [1, "two"]', "c.toml: grid.0.values: values must be of one kind"),
+    ('[[grid]]\nkey = "controller.Nc"\nvalues = [1, "two"]',
+     "c.toml: grid.0.values: values must be of one kind"),
     ('[[grid]]\nkey = "robot.theta0_deg"\nvalues = [1.0]\n[[vary]]\nkey = "robot.theta0_deg"\n'
      'uniform = [0.0, 1.0]', "'robot.theta0_deg' is also set by vary.0.key"),
     ('[set]\nrobot.theta0_deg = "north"', "c.toml: set.robot.theta0_deg: exp1.toml: robot.theta0_deg:"),
@@ -111,8 +112,10 @@ BAD = [
      "(measurement.noise_px = -"),
     # valid for the schema, refused when built: the robot starts outside the image
     ('[[grid]]\nkey = "robot.x0_m"\nvalues = [[0.0, 0.3], [5.0, 0.3]]',
-     "c.toml: grid.0.key: run 000001-flat (robot.x0_m = [5, 0.3]): robot.x0_m: the robot starts outside"),
-    ('[[grid]]\nkey = "controller.Nc"\nvalues = [1, 50]', "c.toml: grid.0.key: run 000001-flat (controller.Nc = 50): controller: Nc (50) must not exceed Np"),
+     "c.toml: grid.0.key: run 000001-flat (robot.x0_m = [5, 0.3]): robot.x0_m: the robot starts "
+     "outside"),
+    ('[[grid]]\nkey = "controller.Nc"\nvalues = [1, 50]',
+     "c.toml: grid.0.key: run 000001-flat (controller.Nc = 50): controller: Nc (50) must not exceed Np"),
 ]
 
 
@@ -132,7 +135,7 @@ def test_a_bad_campaign_is_refused_at_load_in_one_line_naming_the_key(tmp_path, 
 
 
 def test_unreadable_and_malformed_files_are_one_line_errors(tmp_path):
-    with pytest.raises(CampaignError, match="no-such.toml.*shipped campaigns: calibration-robustness"):
+    with pytest.raises(CampaignError, match=r"no-such\.toml.*shipped campaigns: calibration-robustness"):
         load_campaign(tmp_path / "no-such.toml")
     bad = write(tmp_path, "name = [")
     with pytest.raises(CampaignError, match="not valid TOML") as exc:
@@ -256,6 +259,27 @@ def test_the_rows_are_the_same_on_any_executor_and_any_completion_order(tmp_path
     assert rows == comparable(read_results(tmp_path / "reversed"))
 
 
+def dies_on_run_3(run):
+    """A run that kills its worker process (a crash in native code, the OOM killer)."""
+    if run.index == 3:
+        os._exit(3)
+    return R.execute(run)
+
+
+def test_a_run_that_kills_its_worker_is_failed_and_the_others_complete(tiny):
+    pool = PoolExecutor(2)
+    try:
+        rows = list(pool.map_unordered(dies_on_run_3, R.plan(tiny)))
+    finally:
+        pool.close()
+    by_id = {r["run_id"]: r for r in rows}
+    assert sorted(by_id) == [r.run_id for r in R.plan(tiny)]
+    assert by_id["000003-nonlinear"]["status"] == "failed"
+    assert "worker process running it died" in by_id["000003-nonlinear"]["error"]
+    others = [r for k, r in by_id.items() if k != "000003-nonlinear"]
+    assert all(r["status"] == "completed" for r in others)  # those in flight with it went again
+
+
 # ------------------------------------------------------------------------------ resuming
 def test_a_second_run_skips_everything_and_leaves_the_file_as_it_was(tmp_path, tiny):
     out = tmp_path / "out"
@@ -320,7 +344,7 @@ def test_more_samples_keep_the_runs_done_and_fewer_are_refused(tmp_path, tiny):
     run(tiny, out, samples_override=2)
     s = run(tiny, out)
     assert (s.skipped, s.ran) == (4, 2)
-    with pytest.raises(CampaignError, match="holds 2 runs this plan has not.*--samples 3 or more"):
+    with pytest.raises(CampaignError, match=r"holds 2 runs this plan has not.*--samples 3 or more"):
         run(tiny, out, samples_override=2)
 
 
@@ -361,7 +385,7 @@ def test_the_output_folder_rules(tmp_path, tiny):
     run(tiny, out)
     assert (out / MARKER).is_file() and (out / "campaign.json").is_file()
     other = load_campaign(write(tmp_path, TINY.replace("seed = 11", "seed = 5"), "other.toml"))
-    with pytest.raises(OutputError, match="holds the results of another campaign.*--overwrite"):
+    with pytest.raises(OutputError, match=r"holds the results of another campaign.*--overwrite"):
         run(other, out)
     s = run(other, out, overwrite=True)  # replaced whole: nothing of the first campaign is kept
     assert (s.skipped, s.ran) == (0, 6)

@@ -27,9 +27,6 @@ from flatvpc.report.campaign.runs import RunSpec, failed_row
 RunFn = Callable[[RunSpec], dict[str, Any]]
 #: Runs submitted ahead per worker (so that a worker never waits for the next one).
 AHEAD_PER_WORKER = 2
-#: Times a run is submitted again after the worker running it died (with every run in
-#: flight then, since a broken pool does not tell which one killed it).
-RETRIES = 1
 #: Seconds given to the workers to end after an interruption, before they are killed.
 STOP_GRACE_S = 2.0
 
@@ -94,57 +91,63 @@ class PoolExecutor:
         return self._pool
 
     def map_unordered(self, fn: RunFn, runs: Iterable[RunSpec]) -> Iterator[dict[str, Any]]:
+        """``fn(run)`` for every run, ``2 * workers`` submitted ahead. A worker that dies
+        breaks the whole pool without telling which run killed it: the runs in flight then
+        go again one at a time on a new pool, and the one that kills its worker alone gets a
+        ``failed`` row."""
         todo = iter(runs)
-        again: collections.deque[RunSpec] = collections.deque()
-        tries: dict[str, int] = {}
+        suspects: collections.deque[RunSpec] = collections.deque()
         pending: dict[Future[dict[str, Any]], RunSpec] = {}
+        alone = False  # whether the run in flight is a suspect, run by itself
         ahead = AHEAD_PER_WORKER * self.workers
 
         def fill() -> None:
+            nonlocal alone
             pool = self._start()
+            if suspects:
+                if not pending:
+                    run = suspects.popleft()
+                    pending[pool.submit(fn, run)] = run
+                    alone = True
+                return
+            alone = False
             while len(pending) < ahead:
-                run = again.popleft() if again else next(todo, None)
-                if run is None:
+                nxt = next(todo, None)
+                if nxt is None:
                     return
-                pending[pool.submit(fn, run)] = run
+                pending[pool.submit(fn, nxt)] = nxt
 
         stopped = True
         try:
             fill()
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                broken: list[RunSpec] = []
+                broken = False
                 for future in sorted(done, key=lambda f: pending[f].index):
-                    run = pending.pop(future)
+                    run = pending[future]
                     try:
                         row = future.result()
                     except BrokenProcessPool:
-                        broken.append(run)
+                        broken = True
                         continue
                     except Exception as exc:  # the run could not be sent or returned
                         row = failed_row(run, f"{type(exc).__name__}: {exc}")
+                    del pending[future]
                     yield row
                 if broken:
-                    for row in self._restart(broken + list(pending.values()), tries, again):
-                        yield row
+                    lost = sorted(pending.values(), key=lambda r: r.index)
                     pending.clear()
+                    self._kill()
+                    if alone:
+                        yield failed_row(lost[0], "the worker process running it died (it may "
+                                         "have run out of memory or crashed)")
+                    else:
+                        suspects.extend(lost)
                 fill()
             stopped = False
         finally:
             if stopped:
                 self._stop(pending)
-
-    def _restart(self, runs: list[RunSpec], tries: dict[str, int],
-                 again: collections.deque[RunSpec]) -> Iterator[dict[str, Any]]:
-        """A worker died: a new pool; the runs in flight go again once, then fail."""
-        self._kill()
-        for run in sorted(runs, key=lambda r: r.index):
-            tries[run.run_id] = tries.get(run.run_id, 0) + 1
-            if tries[run.run_id] > RETRIES:
-                yield failed_row(run, "the worker process running it died (it may have run out "
-                                 "of memory or crashed)")
-            else:
-                again.append(run)
 
     def _stop(self, pending: dict[Future[dict[str, Any]], RunSpec]) -> None:
         for future in pending:
