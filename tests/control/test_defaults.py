@@ -25,6 +25,7 @@ from flatvpc.control import (
     NonlinearModel,
     SolverOptions,
     VPCConfig,
+    build_model,
     model_names,
 )
 from flatvpc.sim import scenario as S
@@ -134,8 +135,12 @@ def test_the_schema_defaults_are_the_dataclass_defaults():
 @pytest.mark.parametrize("name", model_names())
 def test_each_model_by_name_gets_its_own_defaults(name):
     config = load(f'model = "{name}"\n').config
-    expected = {"flat": FlatModel(), "nonlinear": NonlinearModel()}[name]
-    assert_fields_equal(config.model, expected)
+    # every registered model (the baselines included) with its spec's own defaults
+    assert_fields_equal(config.model, build_model(name))
+    assert type(config.model) is type(build_model(name))
+    shipped = {"flat": FlatModel(), "nonlinear": NonlinearModel()}
+    if name in shipped:
+        assert_fields_equal(config.model, shipped[name])
     assert_fields_equal(config.solver, SolverOptions())
     assert_fields_equal(config.horizon, Horizon())
 

@@ -46,7 +46,7 @@ from flatvpc.models.camera import Camera
 from flatvpc.models.global_model import rollout
 from flatvpc.sim.runner import simulate
 from flatvpc.sim.scenario import load_shipped
-from tests.control.common import assert_jacobian_close
+from tests.control.common import assert_jacobian_close, typical_camera
 from tests.numerics import fd_jacobian
 from tests.strategies import camera_and_state, speeds
 
@@ -56,10 +56,17 @@ NC = [1, 2, 3]
 EXAMPLES = settings(max_examples=20, deadline=None)
 
 
+def prediction_models() -> tuple[str, ...]:
+    """The registered models that build a predictor: every name but those of the
+    baselines, whose spec builds its own controller (``build_controller``)."""
+    return tuple(n for n in model_names() if not hasattr(build_model(n), "build_controller"))
+
+
 def _variants() -> dict[str, ModelSpec]:
-    """Every registered model with its default options, then the variants; a variant equal
-    to a model already listed (``FlatModel()`` is the REFERENCE_VELOCITY tail) is left out."""
-    out: dict[str, ModelSpec] = {name: build_model(name) for name in model_names()}
+    """Every registered prediction model with its default options, then the variants; a
+    variant equal to a model already listed (``FlatModel()`` is the REFERENCE_VELOCITY
+    tail) is left out."""
+    out: dict[str, ModelSpec] = {name: build_model(name) for name in prediction_models()}
     extra: dict[str, ModelSpec] = {"nonlinear-tanh": NonlinearModel(InputTransform.TANH)}
     extra |= {f"flat-{tail.value}": FlatModel(flat_tail=tail) for tail in FlatTail}
     for key, spec in extra.items():
@@ -73,12 +80,20 @@ VARIANTS = _variants()
 
 def test_the_variants_cover_every_registered_model_and_option():
     names = {type(spec).name for spec in VARIANTS.values()}
-    assert names == set(model_names()) and len(names) >= 2
+    assert names == set(prediction_models()) and {"flat", "nonlinear"} <= names
     tails = {spec.flat_tail for spec in VARIANTS.values() if isinstance(spec, FlatModel)}
     assert tails == set(FlatTail)
     transforms = {spec.input_transform for spec in VARIANTS.values()
                   if isinstance(spec, NonlinearModel)}
     assert transforms == set(InputTransform)
+    # every one of them builds a predictor of the protocol
+    for spec in VARIANTS.values():
+        predictor = spec.build(typical_camera(), Horizon(5, 2, TE), LIMITS)
+        for method in ("initial_state", "advance", "posture", "output", "reset", "prepare",
+                       "commit", "costs", "constraints"):
+            assert callable(getattr(predictor, method)), method
+        assert isinstance(predictor.bounds_amplitude, bool)
+        assert predictor.horizon == Horizon(5, 2, TE)
 
 
 # --------------------------------------------------------------------------- drawn cases
@@ -446,7 +461,7 @@ def test_nonlinear_prediction_is_the_global_model_rollout_of_the_held_commands(v
 TRACKING_BOUND_PX = 4.0
 
 
-@pytest.mark.parametrize("name", model_names())
+@pytest.mark.parametrize("name", prediction_models())
 def test_closed_loop_on_a_shipped_scenario_tracks_the_reference(name):
     sc = load_shipped("exp1")
     sc = dataclasses.replace(sc, spec=sc.spec.model_copy(update={"duration_s": 3.0}))

@@ -38,7 +38,6 @@ from flatvpc.control import (
     NonlinearModel,
     StepState,
     build_model,
-    model_names,
 )
 from flatvpc.control import constraints as constraints_module
 from flatvpc.control import costs as costs_module
@@ -66,11 +65,19 @@ from flatvpc.control.rows import Evaluation, Rows, StepData
 from tests.control.common import assert_jacobian_close, config, typical_camera
 
 # the drawn predictor cases of the predictor contract (cameras, states, decisions)
-from tests.control.test_predictor_contract import LIMITS, TE, Case, cases, fd, smooth
+from tests.control.test_predictor_contract import (
+    LIMITS,
+    TE,
+    Case,
+    cases,
+    fd,
+    prediction_models,
+    smooth,
+)
 
 EXAMPLES = settings(max_examples=20, deadline=None)
 NC = [1, 2, 3]
-MODELS = {**{name: build_model(name) for name in model_names()},
+MODELS = {**{name: build_model(name) for name in prediction_models()},
           "nonlinear-tanh": NonlinearModel(InputTransform.TANH)}
 
 Q = np.array([[2.0, 0.5], [0.5, 1.0]])
