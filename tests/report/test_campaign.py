@@ -280,6 +280,22 @@ def test_a_run_that_kills_its_worker_is_failed_and_the_others_complete(tiny):
     assert all(r["status"] == "completed" for r in others)  # those in flight with it went again
 
 
+def cannot_start():
+    raise ImportError("a module the runs need is missing on this worker")
+
+
+def test_workers_that_cannot_start_are_an_error_not_a_campaign_of_failed_runs(tiny, monkeypatch):
+    from flatvpc.report.campaign import executors
+
+    monkeypatch.setattr(executors, "_worker_init", cannot_start)
+    pool = PoolExecutor(1)
+    try:
+        with pytest.raises(RuntimeError, match="worker processes die as they start"):
+            list(pool.map_unordered(R.execute, R.plan(tiny)))
+    finally:
+        pool.close()
+
+
 # ------------------------------------------------------------------------------ resuming
 def test_a_second_run_skips_everything_and_leaves_the_file_as_it_was(tmp_path, tiny):
     out = tmp_path / "out"

@@ -58,8 +58,9 @@ class Summary:
         return self.planned - self.skipped - self.ran
 
     def line(self, name: str) -> str:
-        rate = f", {self.ran / self.wall_s:.1f} runs/s on {self.workers} workers" \
-            if self.ran and self.wall_s > 0 else ""
+        workers = f"{self.workers} worker{'' if self.workers == 1 else 's'}"
+        rate = f", {self.ran / self.wall_s:.1f} runs/s on {workers}" if self.ran and self.wall_s > 0 \
+            else ""
         return (f"{name}: {self.planned} runs: {self.skipped} already done, {self.ran} run now in "
                 f"{self.wall_s:.1f} s{rate}; {self.completed} completed, {self.fault} fault, "
                 f"{self.failed} failed")

@@ -64,6 +64,11 @@ def _worker_init() -> None:
     warnings.simplefilter("ignore", RuntimeWarning)
 
 
+def _ready() -> bool:
+    """A worker's first task: it started and imported the runs' code."""
+    return True
+
+
 def _context() -> Any:
     """A start method without fork's hazards in a threaded parent (the progress bar, the
     pool's own threads): forkserver, its server preloaded with the runs' code."""
@@ -75,7 +80,9 @@ def _context() -> Any:
 
 
 class PoolExecutor:
-    """A local pool of ``workers`` processes (default: every core)."""
+    """A local pool of ``workers`` processes (default: every core), started by forkserver
+    (spawn where there is none): a script that uses it needs the main-module guard
+    ``if __name__ == "__main__":``, as with any non-fork start method."""
 
     def __init__(self, workers: int | None = None) -> None:
         count = (os.cpu_count() or 1) if workers is None else workers
@@ -85,9 +92,19 @@ class PoolExecutor:
         self._pool: ProcessPoolExecutor | None = None
 
     def _start(self) -> ProcessPoolExecutor:
+        """The pool, started and checked: a worker that cannot even start (an import that
+        fails there, a script without ``if __name__ == "__main__":``) is an error, never a
+        campaign of failed runs."""
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=_context(),
-                                             initializer=_worker_init)
+            pool = ProcessPoolExecutor(self.workers, mp_context=_context(),
+                                       initializer=_worker_init)
+            try:
+                pool.submit(_ready).result()
+            except BrokenProcessPool:
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise RuntimeError("the campaign's worker processes die as they start (a script "
+                                   "that runs a campaign needs 'if __name__ == \"__main__\":')") from None
+            self._pool = pool
         return self._pool
 
     def map_unordered(self, fn: RunFn, runs: Iterable[RunSpec]) -> Iterator[dict[str, Any]]:
