@@ -145,7 +145,9 @@ def test_run_with_nonlinear_controller_and_default_out(tmp_path):
 
 def test_run_rejects_an_unknown_controller(tmp_path):
     res = cli("run", short_exp1(tmp_path), "--controller", "linear", "--quiet", cwd=tmp_path)
-    assert_one_line_error(res, "--controller", "linear", prefix="flatvpc run: error:")  # argparse
+    # the registry decides (any registered model, the baselines included), not argparse
+    assert_one_line_error(res, "--controller", "linear", prefix="flatvpc: error:")
+    assert "ibvs" in res.stderr and "flat_feedback" in res.stderr
 
 
 @pytest.mark.parametrize(("mutate", "needle"), [(m, n) for _, m, n in MALFORMED],

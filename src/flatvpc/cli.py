@@ -258,7 +258,9 @@ def _sim_commands(sub: _Commands) -> None:
 
     run = sub.add_parser("run", help="simulate a scenario (shipped name or TOML file)")
     run.add_argument("scenario", metavar="SCENARIO_OR_FILE")
-    run.add_argument("--controller", choices=("flat", "nonlinear"), help="override the model")
+    run.add_argument("--controller", metavar="MODEL",
+                     help="override the model: any registered one (flat, nonlinear, ibvs, "
+                          "flat_feedback)")
     run.add_argument("--seed", type=int, help="random seed >= 0 (default: the scenario's)")
     run.add_argument("--out", help="output folder (default ./flatvpc-runs/NAME)")
     run.add_argument("--pdf", action="store_true", help="also write PDF figures")

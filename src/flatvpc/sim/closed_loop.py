@@ -9,7 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from flatvpc.control.vpc import StepResult, VisualPredictiveController
+from flatvpc.control.controllers import Controller
+from flatvpc.control.vpc import StepResult
 from flatvpc.models.camera import MIN_DEPTH_M, Camera
 from flatvpc.sim.process import Process
 
@@ -57,7 +58,7 @@ class ClosedLoopLog:
         return np.array([r.solve_time_s for r in self.results]) * 1e3
 
 
-def run_closed_loop(controller: VisualPredictiveController, process: Process | Camera,
+def run_closed_loop(controller: Controller, process: Process | Camera,
                     x0_m_rad: ArrayLike | None, reference: Callable[[ArrayLike], FloatArray],
                     steps: int, rng: np.random.Generator | None = None,
                     on_step: Callable[[int], None] | None = None) -> ClosedLoopLog:
