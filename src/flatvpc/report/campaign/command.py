@@ -199,6 +199,8 @@ def run_campaign(campaign: Campaign, out: str | Path, workers: int | None = None
     which signal it was (nothing is raised).
     """
     extra("pyarrow", "campaign")
+    if dask is not None:  # before the output folder is made: a missing extra leaves nothing
+        extra("distributed", "cluster")
     from flatvpc.report.campaign import results as R
 
     t0 = time.monotonic()
