@@ -503,7 +503,9 @@ def _config(c: ControllerSpec, camera: Camera, forbidden: tuple[ForbiddenArea, .
         imc=IMCOptions(c.disturbance_rate_gain))
 
 
-def _format(exc: ValidationError, source: str) -> str:
+def validation_message(exc: ValidationError) -> tuple[str, str, str]:
+    """The first error of a schema validation as (dotted key, message, pydantic type), in
+    this package's words ("unknown key", "missing key", a validator's own message)."""
     err = exc.errors()[0]
     loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
     msg = err["msg"]
@@ -515,6 +517,11 @@ def _format(exc: ValidationError, source: str) -> str:
         msg = str(err["ctx"]["error"])
     elif err["type"] == "string_pattern_mismatch":
         msg = "must be letters, digits, '.', '_' or '-' only (a file-name slug)"
+    return loc, msg, str(err["type"])
+
+
+def _format(exc: ValidationError, source: str) -> str:
+    loc, msg, _ = validation_message(exc)
     return _one_line(f"{source}: {loc}: {msg}")
 
 

@@ -31,12 +31,13 @@ measurement is missing), the same argument checks and the same ``StepResult``:
 from __future__ import annotations
 
 import time
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple, NoReturn
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from flatvpc.control.config import VPCConfig
+from flatvpc.control.options import Horizon, Limits
 from flatvpc.control.predictors import UnicycleInternalModel, register_model
 from flatvpc.control.solver import SolveStatus
 from flatvpc.control.vpc import (
@@ -103,6 +104,29 @@ class Sample(NamedTuple):
     @property
     def valid(self) -> bool:
         return self.disturbance.age == 1 and self.disturbance.seen
+
+
+class BaselineSpec:
+    """What the baselines' model specs share: a positive check of their real options, a
+    ``build`` that refuses to make a predictor, and ``build_controller`` making
+    ``controller`` (a ``BaselineController`` subclass, set by each spec)."""
+
+    name: ClassVar[str]
+    controller: ClassVar[type[BaselineController]]
+    positive: ClassVar[tuple[str, ...]] = ()
+
+    def _check_positive(self) -> None:
+        for option in self.positive:
+            object.__setattr__(self, option, check_real(option, getattr(self, option), 0.0,
+                                                        strict_min=True))
+
+    def build(self, camera: Camera, horizon: Horizon, limits: Limits) -> NoReturn:
+        raise ValueError(f"{self.name} is a baseline controller, not a predictor: build it "
+                         "with flatvpc.control.controllers.make_controller")
+
+    def build_controller(self, config: VPCConfig, camera: Camera, x0_m_rad: ArrayLike,
+                         u_prev: ArrayLike = (0.0, 0.0)) -> BaselineController:
+        return self.controller(config, camera, x0_m_rad, u_prev)
 
 
 class BaselineController:

@@ -28,17 +28,16 @@ speed integrator is the saturated command, so it cannot wind up). Visibility is 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar, NoReturn
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from flatvpc.control.baselines import BaselineController, Sample
+from flatvpc.control.baselines import BaselineController, BaselineSpec, Sample
 from flatvpc.control.config import VPCConfig
-from flatvpc.control.options import Horizon, Limits
 from flatvpc.models import flatness
 from flatvpc.models.camera import Camera
-from flatvpc.models.checks import check_instance, check_real
+from flatvpc.models.checks import check_instance
 from flatvpc.types import Command, FloatArray, Posture, Px2
 
 
@@ -59,7 +58,7 @@ def flat_command(camera: Camera, posture: Posture, v0_mps: float, V_pxps2: Px2,
 
 
 @dataclass(frozen=True)
-class FlatFeedbackModel:
+class FlatFeedbackModel(BaselineSpec):
     """The flatness-based PD tracker (module docstring). ``Kp_per_s2``, ``Kd_per_s``: the PD
     gains on the image error (1/s^2, 1/s); ``v_start_mps``: the creeping speed at rest;
     ``rest_tolerance_px``: at rest and within this of the target, the robot stays at rest
@@ -78,18 +77,10 @@ class FlatFeedbackModel:
     v_start_mps: float = 0.01
     rest_tolerance_px: float = 1.0
 
+    positive: ClassVar[tuple[str, ...]] = ("Kp_per_s2", "Kd_per_s", "v_start_mps", "rest_tolerance_px")
+
     def __post_init__(self) -> None:
-        for name in ("Kp_per_s2", "Kd_per_s", "v_start_mps", "rest_tolerance_px"):
-            object.__setattr__(self, name, check_real(name, getattr(self, name), 0.0,
-                                                      strict_min=True))
-
-    def build(self, camera: Camera, horizon: Horizon, limits: Limits) -> NoReturn:
-        raise ValueError("flat_feedback is a baseline controller, not a predictor: build it "
-                         "with flatvpc.control.controllers.make_controller")
-
-    def build_controller(self, config: VPCConfig, camera: Camera, x0_m_rad: ArrayLike,
-                         u_prev: ArrayLike = (0.0, 0.0)) -> FlatFeedbackController:
-        return FlatFeedbackController(config, camera, x0_m_rad, u_prev)
+        self._check_positive()
 
 
 class FlatFeedbackController(BaselineController):
@@ -146,3 +137,6 @@ class FlatFeedbackController(BaselineController):
 
 
 __all__ = ["FlatFeedbackController", "FlatFeedbackModel", "flat_command", "pd_acceleration"]
+
+
+FlatFeedbackModel.controller = FlatFeedbackController

@@ -38,16 +38,15 @@ when given, rate). Nothing handles visibility: image bounds and forbidden areas 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar, NoReturn, cast
+from typing import ClassVar, cast
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from flatvpc.control.baselines import BaselineController, Sample
+from flatvpc.control.baselines import BaselineController, BaselineSpec, Sample
 from flatvpc.control.config import VPCConfig
-from flatvpc.control.options import Horizon, Limits
 from flatvpc.models.camera import Camera
-from flatvpc.models.checks import check_instance, check_real
+from flatvpc.models.checks import check_instance
 from flatvpc.types import Command, FloatArray, Posture, Px2, PxN2
 
 #: Reference floor speeds (m/s) below this have no direction: the robot's heading is used.
@@ -73,7 +72,7 @@ def interaction_matrix(camera: Camera, posture: Posture,
 
 
 @dataclass(frozen=True)
-class IBVSModel:
+class IBVSModel(BaselineSpec):
     """Classical IBVS (module docstring). ``gain_per_s``: lambda, the error's decay rate
     (1/s, ``lambda Te < 1`` for a monotone discrete decay, < 2 for a stable one);
     ``lookahead_m``: ``d``, the distance of the servoed point ahead of the axle (m).
@@ -93,18 +92,10 @@ class IBVSModel:
     gain_per_s: float = 5.0
     lookahead_m: float = 0.03
 
+    positive: ClassVar[tuple[str, ...]] = ("gain_per_s", "lookahead_m")
+
     def __post_init__(self) -> None:
-        for name in ("gain_per_s", "lookahead_m"):
-            object.__setattr__(self, name, check_real(name, getattr(self, name), 0.0,
-                                                      strict_min=True))
-
-    def build(self, camera: Camera, horizon: Horizon, limits: Limits) -> NoReturn:
-        raise ValueError("ibvs is a baseline controller, not a predictor: build it with "
-                         "flatvpc.control.controllers.make_controller")
-
-    def build_controller(self, config: VPCConfig, camera: Camera, x0_m_rad: ArrayLike,
-                         u_prev: ArrayLike = (0.0, 0.0)) -> IBVSController:
-        return IBVSController(config, camera, x0_m_rad, u_prev)
+        self._check_positive()
 
 
 class IBVSController(BaselineController):
@@ -158,3 +149,6 @@ class IBVSController(BaselineController):
 
 
 __all__ = ["IBVSController", "IBVSModel", "interaction_matrix", "lookahead_point"]
+
+
+IBVSModel.controller = IBVSController

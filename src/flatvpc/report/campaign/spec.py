@@ -450,22 +450,14 @@ def _error(source: str, key: str, message: object) -> CampaignError:
 
 
 def _format(exc: ValidationError, source: str) -> str:
-    err = exc.errors()[0]
-    loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
-    msg = err["msg"]
-    if err["type"] == "extra_forbidden":
-        msg = "unknown key"
-    elif err["type"] == "missing":
-        msg = "missing key"
-    elif err["type"] == "value_error" and "error" in err.get("ctx", {}):
-        msg = str(err["ctx"]["error"])
+    loc, msg, kind = S.validation_message(exc)
+    if kind == "value_error":
         # a validator of a table that names the key itself: "vary.0.key: ..."
         named = re.match(r"^((?:set|vary|grid|controllers)\.[\w.]+|samples): (.*)$", msg)
         if named and (loc == "(top level)" or named.group(1).startswith(f"{loc}.")):
             loc, msg = named.group(1), named.group(2)
-    elif err["type"] == "string_pattern_mismatch":
-        msg = ("must be letters, digits, '.', '_' or '-' only (a file-name slug)" if loc == "name"
-               else "must be a dotted scenario key (names and indices joined by '.')")
+    elif kind == "string_pattern_mismatch" and loc != "name":
+        msg = "must be a dotted scenario key (names and indices joined by '.')"
     return _one_line(f"{source}: {loc}: {msg}")
 
 
