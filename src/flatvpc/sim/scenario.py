@@ -18,7 +18,15 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from flatvpc.control.config import VPCConfig
 from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse, ForbiddenArea
@@ -53,6 +61,17 @@ MAX_STEPS_DEFAULT = 1_000_000
 MAX_SCENARIO_BYTES = 1024 * 1024
 #: A scenario name is a safe file-name slug (it names output folders).
 NAME_PATTERN = r"^[A-Za-z0-9._-]+$"
+
+
+def _usable_name(name: str) -> str:
+    """A slug that is not '.' or '..' (it names an output folder)."""
+    if name in (".", ".."):
+        raise ValueError(f"'{name}' is not a usable name (letters, digits, '.', '_', '-')")
+    return name
+
+
+#: The name of a scenario or a campaign: a file-name slug (it names output folders).
+SafeName = Annotated[str, Field(pattern=NAME_PATTERN, max_length=128), AfterValidator(_usable_name)]
 #: Step (s) of the sampled geometry checks of the reference (finer when Te_s is).
 CHECK_DT_S = 0.02
 
@@ -364,7 +383,7 @@ class ScenarioSpec(_Strict):
     """A whole scenario (see the bounds of each table); ``duration_s`` is bounded by
     ``max_steps * Te_s`` (``build``), ``transient_s`` by MAX_TIME_S s."""
 
-    name: str = Field(pattern=NAME_PATTERN, max_length=128)
+    name: SafeName
     description: str = ""
     duration_s: float = Field(gt=0)
     transient_s: float = Field(2.0, ge=0, le=MAX_TIME_S)
@@ -377,13 +396,6 @@ class ScenarioSpec(_Strict):
     reference: ReferenceSpec
     controller: ControllerSpec = ControllerSpec()
     forbidden: Annotated[list[ForbiddenSpec], Field(max_length=MAX_FORBIDDEN)] = []
-
-    @field_validator("name")
-    @classmethod
-    def _safe_name(cls, name: str) -> str:
-        if name in (".", ".."):
-            raise ValueError(f"'{name}' is not a usable name (letters, digits, '.', '_', '-')")
-        return name
 
 
 @dataclass(frozen=True, eq=False)

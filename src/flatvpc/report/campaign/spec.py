@@ -229,7 +229,7 @@ def flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 class CampaignSpec(_Strict):
     """A whole campaign file."""
 
-    name: str = Field(pattern=S.NAME_PATTERN, max_length=128)
+    name: S.SafeName
     description: str = ""
     base: str = Field(min_length=1, max_length=S.MAX_FILE_CHARS)
     samples: int = Field(1, ge=1, le=MAX_SAMPLES)
@@ -238,13 +238,6 @@ class CampaignSpec(_Strict):
     overrides: dict[str, Any] = Field(default_factory=dict, alias="set")
     vary: list[VarySpec] = Field(default_factory=list, max_length=MAX_ENTRIES)
     grid: list[GridSpec] = Field(default_factory=list, max_length=MAX_ENTRIES)
-
-    @field_validator("name")
-    @classmethod
-    def _safe_name(cls, name: str) -> str:
-        if name in (".", ".."):
-            raise ValueError(f"'{name}' is not a usable name (letters, digits, '.', '_', '-')")
-        return name
 
     @field_validator("controllers")
     @classmethod
