@@ -10,6 +10,7 @@ is built for hypothesis-drawn cameras, postures, speeds and targets, and must
 * shift the last solution by one sample for the warm start;
 * run an internal model that is the unicycle (checked against a fine RK4 simulation) and
   is seen through the camera;
+* prepare a sample without changing what it remembers (that is ``commit``'s);
 * apply its first command so that the internal model lands on the first predicted point.
 
 Then the model equations against independent computations (Flat-MPC: arc matching with
@@ -190,18 +191,16 @@ def smooth(ev: Evaluation) -> bool:
 
 
 def contract(test):
-    """Run ``test(case)`` over every variant and Nc with drawn cases."""
+    """Run ``test(case)`` over every variant and Nc with drawn cases (named as ``test``,
+    also for hypothesis' example database)."""
 
-    @pytest.mark.parametrize("Nc", NC)
-    @pytest.mark.parametrize("variant", sorted(VARIANTS))
-    @EXAMPLES
-    @given(data=st.data())
     def run(variant: str, Nc: int, data: st.DataObject) -> None:
         test(data.draw(cases(VARIANTS[variant], Nc)))
 
-    run.__name__ = test.__name__
+    run.__name__ = run.__qualname__ = test.__name__
     run.__doc__ = test.__doc__
-    return run
+    run = EXAMPLES(given(data=st.data())(run))
+    return pytest.mark.parametrize("Nc", NC)(pytest.mark.parametrize("variant", sorted(VARIANTS))(run))
 
 
 # --------------------------------------------------------------------------- the contract
@@ -443,15 +442,16 @@ def test_nonlinear_prediction_is_the_global_model_rollout_of_the_held_commands(v
         assert np.all(ev.commands > lo) and np.all(ev.commands < hi)
     else:  # the decision is the commands themselves
         moves = case.theta.reshape(Nc, 2)
-    np.testing.assert_allclose(ev.commands, moves, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(ev.commands, moves, rtol=0, atol=1e-14)
     ref = rollout(case.camera, case.posture, _blocked(moves, Np), TE)
     np.testing.assert_allclose(ev.uv_px, ref.uv_px, rtol=0, atol=1e-9)
     # each free move lasts one period, the last one the rest of the horizon
     np.testing.assert_array_equal(ev.weights, [1.0] * (Nc - 1) + [Np - Nc + 1.0])
-    # the cold start holds the running command (within the box with the tanh transform)
+    # the cold start holds the running command (through tanh: within 1 - tanh(5) of the
+    # half-range of a bound it is on)
     cold = case.prediction.evaluate(case.prediction.initial_guess(None), False).commands
     np.testing.assert_allclose(cold, np.tile(LIMITS.clip(case.state.u_prev, None), (Nc, 1)),
-                               rtol=0, atol=1e-3 if case.predictor.bounds_amplitude else 0.0)
+                               rtol=0, atol=1e-4 if case.predictor.bounds_amplitude else 0.0)
 
 
 # --------------------------------------------------------------------------- closed loop

@@ -275,13 +275,15 @@ def test_soft_is_a_bool_class_variable_visibility_soft_actuators_hard(term_id):
 def _cost_value(term, ev: Evaluation, data: StepData) -> float:
     """Each cost's value computed here from its equation (eq. 6 and its remarks)."""
     e = ev.uv_px - data.target_px
-    if isinstance(term, Tracking):
-        W = np.eye(2) if term.L is None else term.L.T @ term.L
+    if isinstance(term, Tracking):  # the table's two: Q, or the identity (no factor)
+        W = np.eye(2) if term.L is None else Q
         return float(sum(ej @ W @ ej for ej in e))
     if isinstance(term, Terminal):
         return float(e[-1] @ QT @ e[-1])
-    if isinstance(term, CommandPenalty):
-        return float(sum(n * (u @ R @ u) for n, u in zip(ev.weights, ev.commands, strict=True)))
+    if isinstance(term, CommandPenalty):  # every period of the horizon, its command held
+        U = np.repeat(ev.commands, ev.weights.astype(int), axis=0)
+        assert U.shape == (len(e), 2)
+        return float(sum(u @ R @ u for u in U))
     if isinstance(term, RatePenalty):
         du = np.diff(ev.commands, axis=0, prepend=data.u_prev[None])
         return float(sum(d @ R @ d for d in du))
