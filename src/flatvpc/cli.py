@@ -308,7 +308,8 @@ def _realtime_command(sub: _Commands) -> None:
     rt.add_argument("--intrinsics", help="ROS camera_info or OpenCV YAML")
     rt.add_argument("--plane", help="floor pose YAML from 'flatvpc calibrate-plane'")
     rt.add_argument("--trajectory", help="reference CSV: t, u_px, v_px")
-    rt.add_argument("--controller", choices=("flat", "nonlinear"))
+    rt.add_argument("--controller", metavar="MODEL",
+                    help="the bench's model: any registered one (default flat)")
     rt.add_argument("--marker-size", type=float, default=0.05, help="marker side (m)")
     rt.add_argument("--marker-height", type=float, default=0.03, help="marker above the floor (m)")
     rt.add_argument("--theta0-deg", type=float, default=0.0, help="robot heading at the start")

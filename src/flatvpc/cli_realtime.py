@@ -163,7 +163,13 @@ def _bench_files(args: argparse.Namespace) -> tuple[BenchFiles, RunInfo, float]:
     duration = args.duration if args.duration is not None else reference.duration_s
     # the whole horizon of the last period must be seen too
     check_reference_in_image(reference, camera, duration + 10 * Te_s, str(args.trajectory))
-    info = RunInfo("bench", args.controller or "flat", Te_s, 1.0, 2.0)
+    controller = args.controller or "flat"
+    from flatvpc.control.predictors import model_names
+
+    if controller not in model_names():  # checked before anything is opened
+        raise UserError(f"--controller: unknown model '{controller}' "
+                        f"(known: {', '.join(model_names())})")
+    info = RunInfo("bench", controller, Te_s, 1.0, 2.0)
     return BenchFiles(camera, K, dist, reference), info, duration
 
 
@@ -183,9 +189,9 @@ def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, durat
                log: Path, guard: SignalGuard) -> Any:
     """The loop on a real bench: camera, Khepera on a serial port, calibration files."""
     from flatvpc.control.config import VPCConfig
+    from flatvpc.control.controllers import make_controller
     from flatvpc.control.options import Horizon, ImageBounds, Limits
     from flatvpc.control.predictors import build_model
-    from flatvpc.control.vpc import VisualPredictiveController
     from flatvpc.realtime.drivers import DriverError, KheperaDriver, SerialSettings
     from flatvpc.realtime.loop import LoopConfig, RealtimeLoop, stopped_before_start
     from flatvpc.realtime.vision import ArucoDetector, MarkerSpec, VideoSource
@@ -214,8 +220,8 @@ def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, durat
             return stopped_before_start(driver, log, guard, loop_config.stop_deadline_s)
         # the internal model starts where the marker is first seen, with the given heading
         xy = files.camera.back_project(first)
-        controller = VisualPredictiveController(config, files.camera,
-                                                [xy[0], xy[1], math.radians(args.theta0_deg)])
+        controller = make_controller(config, files.camera,
+                                     [xy[0], xy[1], math.radians(args.theta0_deg)])
         return RealtimeLoop(controller, source, detector, driver, files.reference, loop_config,
                             log).run(guard)
     finally:

@@ -38,6 +38,19 @@ def test_sil_exp1_tracks_through_rendered_frames_and_the_serial_driver(exp1, tmp
     assert m["latency_ms"]["p99"] > 0 and m["modes"]["tracking"] == 120
 
 
+@pytest.mark.parametrize("model", ["ibvs", "flat_feedback"])
+def test_sil_runs_a_baseline_controller_through_the_same_loop(exp1, tmp_path, model):
+    """The baselines are controllers like the VPC (make_controller): the same rig, the same
+    stop at the end, tracking through rendered frames and the driver."""
+    result = run_sil(exp1.with_model(model), tmp_path / "log.csv", duration_s=6.0,
+                     speedup=3.0)
+    assert result.ending is Ending.COMPLETED and result.error is None
+    assert result.stop_acknowledged
+    m = loop_metrics(result, exp1.spec.transient_s)
+    assert m["lost_frames"] == 0 and m["modes"]["tracking"] == 60
+    assert m["max_px_after_transient"] < 5.0
+
+
 def test_sil_fault_run_stops_safely_recovers_and_logs_every_period(exp1, tmp_path):
     faults = Faults(hide_marker=(4.0, 2.0), drop_link=(9.0, 1.0))
     result = run_sil(exp1, tmp_path / "log.csv", duration_s=16.0, speedup=3.0, faults=faults,

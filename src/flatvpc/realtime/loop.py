@@ -42,7 +42,8 @@ from typing import TYPE_CHECKING, Any, NotRequired, Protocol, TextIO, TypedDict
 import numpy as np
 from numpy.typing import ArrayLike
 
-from flatvpc.control.vpc import ModelLeftImageError, StepResult, VisualPredictiveController
+from flatvpc.control.controllers import Controller
+from flatvpc.control.vpc import ModelLeftImageError, StepResult
 from flatvpc.models.checks import check_int, check_real
 from flatvpc.realtime.signals import SignalGuard, interruption
 from flatvpc.types import Command, FloatArray, Posture, Px2, PxN2
@@ -360,7 +361,7 @@ class RealtimeLoop:
     ``truth()`` (optional) returns the true image point and posture for the log.
     """
 
-    def __init__(self, controller: VisualPredictiveController, source: Source, detector: Detector,
+    def __init__(self, controller: Controller, source: Source, detector: Detector,
                  driver: Driver, reference: Callable[[ArrayLike], PxN2], config: LoopConfig,
                  log_path: Path, world_tick: Callable[[int], None] | None = None,
                  truth: Callable[[], tuple[Px2, Posture]] | None = None,

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from flatvpc.control.config import VPCConfig
-from flatvpc.control.vpc import VisualPredictiveController
+from flatvpc.control.controllers import Controller, make_controller
 from flatvpc.realtime.drivers import KheperaDriver, SerialSettings
 from flatvpc.realtime.emulator import KheperaEmulator
 from flatvpc.realtime.loop import LoopConfig, LoopResult, RealtimeLoop
@@ -86,8 +86,7 @@ def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float
         renderer = SyntheticRenderer(scenario.true_camera, marker, noise_std=noise_std, rng=rng)
         K = scenario.true_camera.intrinsics.K  # the detector knows the lens (calibration)
         detector = ArucoDetector(K, None, marker, floor=scenario.true_camera)
-        controller = VisualPredictiveController(config, scenario.model_camera,
-                                                scenario.model_x0_m_rad)
+        controller = make_controller(config, scenario.model_camera, scenario.model_x0_m_rad)
         emulator = KheperaEmulator(scenario.x0_m_rad, scenario.actuator)
     with emulator:
         with guard.defer():
@@ -104,7 +103,7 @@ def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float
 
 def _sil_loop(scenario: Scenario, config: VPCConfig, loop_cfg: LoopConfig, faults: Faults,
               speedup: float, renderer: SyntheticRenderer, detector: ArucoDetector,
-              controller: VisualPredictiveController, emulator: KheperaEmulator,
+              controller: Controller, emulator: KheperaEmulator,
               driver: KheperaDriver, out_log: Path) -> RealtimeLoop:
     """The loop over the emulated world: the robot moves one period per tick, faults applied."""
     source = SyntheticSource(renderer, emulator)
