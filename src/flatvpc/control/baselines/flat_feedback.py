@@ -35,6 +35,7 @@ from numpy.typing import ArrayLike
 
 from flatvpc.control.baselines import BaselineController, BaselineSpec, Sample
 from flatvpc.control.config import VPCConfig
+from flatvpc.control.predictors.flat import start_speed
 from flatvpc.models import flatness
 from flatvpc.models.camera import Camera
 from flatvpc.models.checks import check_instance
@@ -98,27 +99,11 @@ class FlatFeedbackController(BaselineController):
     def _reset_memory(self) -> None:
         self._direction = 1.0
 
-    def _target_ahead(self, x: Posture, target_px: Px2, heading: FloatArray) -> float:
-        """How far ahead of the robot (m, along ``heading``) the floor point seen at
-        ``target_px`` is; 0 when it is on or above the horizon line (Flat-MPC's rule)."""
-        a, b, c = self.camera.horizon_line
-        if not a * target_px[0] + b * target_px[1] + c > 0:
-            return 0.0
-        p = self.camera.back_project(target_px, check=False)
-        return float((p - x[:2]) @ heading) if np.all(np.isfinite(p)) else 0.0
-
     def _speed(self, sample: Sample, heading: FloatArray) -> tuple[float, float]:
-        """The speed of the flat state and the direction of motion: the running speed, or
-        at rest ``+-v_start_mps`` towards the target (Flat-MPC's rule: the direction flips
-        only when the target is more than one period of creeping behind)."""
-        v0, v_start = float(sample.u_prev[0]), self.spec.v_start_mps
-        if abs(v0) >= v_start:
-            return v0, (1.0 if v0 > 0 else -1.0)
-        direction = self._direction
-        ahead = self._target_ahead(sample.x_start, sample.target_px[0], heading)
-        if ahead * direction < -v_start * self.config.Te_s:
-            direction = -direction
-        return v_start * direction, direction
+        """Flat-MPC's rule for the speed of the flat state and the direction of motion."""
+        return start_speed(self.camera, sample.x_start, float(sample.u_prev[0]),
+                           sample.target_px[0], self._direction, self.spec.v_start_mps,
+                           self.config.Te_s)
 
     def _command(self, sample: Sample) -> Command:
         x, spec = sample.x_start, self.spec

@@ -89,6 +89,30 @@ class FlatModel:
         return FlatPredictor(camera, horizon, self)
 
 
+def target_ahead_m(camera: Camera, x: Posture, target_px: Px2) -> float:
+    """How far ahead of the robot (m, along its heading) the floor point seen at
+    ``target_px`` is; 0 (no preference) when the target is on or above the horizon."""
+    a, b, c = camera.horizon_line
+    if not a * target_px[0] + b * target_px[1] + c > 0:
+        return 0.0
+    p = camera.back_project(target_px, check=False)
+    heading = np.array([np.cos(x[2]), np.sin(x[2])])
+    return float((p - x[:2]) @ heading) if np.all(np.isfinite(p)) else 0.0
+
+
+def start_speed(camera: Camera, x: Posture, v0_mps: float, target_px: Px2, direction: float,
+                v_start_mps: float, Te_s: float) -> tuple[float, float]:
+    """The speed that initialises the flat velocity and the direction of motion: the
+    running speed ``v0_mps``, or at rest ``+-v_start_mps`` towards the target (eq. 17 is
+    singular at v = 0). The direction flips only when the target is more than one period
+    of creeping behind, so that measurement noise cannot flip it back and forth."""
+    if abs(v0_mps) >= v_start_mps:
+        return v0_mps, (1.0 if v0_mps > 0 else -1.0)
+    if target_ahead_m(camera, x, target_px) * direction < -v_start_mps * Te_s:
+        direction = -direction
+    return v_start_mps * direction, direction
+
+
 def _wrap_half(a: FloatArray) -> FloatArray:
     """Angle wrapped to [-pi/2, pi/2): the turn between two directions of the same axis."""
     return (a + 0.5 * np.pi) % np.pi - 0.5 * np.pi
@@ -181,28 +205,9 @@ class FlatPredictor(UnicycleInternalModel):
         return False
 
     # ----------------------------------------------------------- one sample
-    def _target_ahead(self, x: Posture, target_px: Px2, heading: FloatArray) -> float:
-        """How far ahead of the robot (m, along ``heading``) the floor point seen at
-        ``target_px`` is; 0 (no preference) when the target is on or above the horizon."""
-        a, b, c = self.camera.horizon_line
-        if not a * target_px[0] + b * target_px[1] + c > 0:
-            return 0.0
-        p = self.camera.back_project(target_px, check=False)
-        return float((p - x[:2]) @ heading) if np.all(np.isfinite(p)) else 0.0
-
     def _speed(self, state: StepState, heading: FloatArray) -> tuple[float, float]:
-        """The speed that initialises the flat velocity and the direction of motion: the
-        running speed, or at rest ``+-v_start_mps`` towards the target (the direction flips
-        only when the target is more than one period of creeping behind)."""
-        v0 = float(state.u_prev[0])
-        v_start = self.model.v_start_mps
-        if abs(v0) >= v_start:
-            return v0, (1.0 if v0 > 0 else -1.0)
-        direction = self._direction
-        ahead = self._target_ahead(state.x, state.target_px[0], heading)
-        if ahead * direction < -v_start * self.horizon.Te_s:
-            direction = -direction
-        return v_start * direction, direction
+        return start_speed(self.camera, state.x, float(state.u_prev[0]), state.target_px[0],
+                           self._direction, self.model.v_start_mps, self.horizon.Te_s)
 
     def prepare(self, state: StepState) -> FlatPrediction | None:
         """The flat context of the sample; None at rest on the target (the flat inverse
