@@ -191,12 +191,11 @@ def run_campaign(campaign: Campaign, out: str | Path, workers: int | None = None
     """Run the campaign's missing runs into ``out`` and return what was done.
 
     ``workers``: the pool's processes (default every core; 0: in this process); ``dask``: a
-    scheduler's address or ``local``; ``samples_override``: the number of draws
-    (``--samples``); ``overwrite``: replace an earlier output whole; ``executor``: run on
-    this one (left open) instead of making one; ``flush_every``, ``flush_s``: how often the
-    partial results are written. An interruption (a terminating signal, KeyboardInterrupt)
-    stops the submissions: the finished rows are flushed, and ``Summary.interrupted`` says
-    which signal it was (nothing is raised).
+    scheduler's address or ``local``; ``samples_override``: ``--samples``; ``overwrite``:
+    replace an earlier output whole; ``executor``: run on this one (left open);
+    ``flush_every``, ``flush_s``: how often the partial results are written. An
+    interruption (a signal, KeyboardInterrupt) stops the submissions: the finished rows are
+    flushed, and ``Summary.interrupted`` says which signal it was (nothing is raised).
     """
     extra("pyarrow", "campaign")
     if dask is not None:  # before the output folder is made: a missing extra leaves nothing
