@@ -68,6 +68,10 @@ class NonlinearPredictor(UnicycleInternalModel):
         if tanh_bounds is not None:
             lo, hi = tanh_bounds
             self._tanh = (0.5 * (hi + lo), 0.5 * (hi - lo))
+        # without the transform the commands are the moves: d commands / d theta = I, once
+        # (read-only: every Evaluation shares it)
+        self._identity = np.eye(2 * horizon.Nc).reshape(horizon.Nc, 2, 2 * horizon.Nc)
+        self._identity.setflags(write=False)
 
     def reset(self) -> None:
         """Nothing is remembered between samples."""
@@ -117,7 +121,11 @@ class NonlinearPredictor(UnicycleInternalModel):
         if not jacobian or pred.duv_dU is None:
             return Evaluation(theta, pred.uv_px, None, moves, None, self.weights)
         # d uv_j / d move_m = sum over the samples that hold move m
-        duv = np.einsum("jaic,im->jamc", pred.duv_dU, self.blocking) * dmoves[None, None]
+        duv = np.einsum("jaic,im->jamc", pred.duv_dU, self.blocking)
+        if self._tanh is None:
+            return Evaluation(theta, pred.uv_px, duv.reshape(Np, 2, 2 * Nc), moves,
+                              self._identity, self.weights)
+        duv = duv * dmoves[None, None]
         dcmd = np.zeros((Nc, 2, Nc, 2))
         idx = np.arange(Nc)
         dcmd[idx, 0, idx, 0] = dmoves[:, 0]
