@@ -203,3 +203,31 @@ def test_sigterm_handler_is_restored_when_the_log_cannot_be_opened(tmp_path):
     assert result.ending is Ending.FAULT and "IsADirectoryError" in result.error
     assert result.stop_acknowledged and world.stops == 1  # the robot is stopped all the same
     assert signal.getsignal(signal.SIGTERM) == before
+
+
+def test_an_error_caused_by_a_signal_counts_as_the_interruption():
+    """A signal that lands while a C extension initialises comes back as an ImportError
+    ("initialization failed") caused by the Interrupted: the CLI must end with 128+n and
+    its one line, not an internal error (seen once under load, SIGINT 0.5 s after start)."""
+    import signal as _signal
+
+    from flatvpc.realtime.signals import Interrupted, interruption
+
+    sig = Interrupted(_signal.SIGTERM)
+    try:
+        try:
+            raise sig
+        except Interrupted as inner:
+            raise ImportError("initialization failed") from inner
+    except ImportError as exc:
+        caught = exc
+    it = interruption(caught)
+    assert it is sig and it.exit_code == 128 + _signal.SIGTERM
+    try:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise RuntimeError("during the clean-up") from None
+    except RuntimeError as exc:
+        assert interruption(exc) is None  # "from None": not caused by it
+    assert interruption(ValueError("x")) is None

@@ -48,11 +48,22 @@ class Interrupted(BaseException):
 
 
 def interruption(exc: BaseException) -> Interrupted | None:
-    """``exc`` as an ``Interrupted`` (``KeyboardInterrupt`` is SIGINT), else None."""
-    if isinstance(exc, Interrupted):
-        return exc
-    if isinstance(exc, KeyboardInterrupt):
-        return Interrupted(signal.SIGINT)
+    """``exc`` as an ``Interrupted`` (``KeyboardInterrupt`` is SIGINT), else None.
+
+    An error *caused* by one counts as it: a signal that arrives while a C extension
+    initialises (an import) comes back as ``ImportError: initialization failed`` with the
+    ``Interrupted`` as its cause."""
+    seen: set[int] = set()
+    cur: BaseException | None = exc
+    while cur is not None and id(cur) not in seen:
+        if isinstance(cur, Interrupted):
+            return cur
+        if isinstance(cur, KeyboardInterrupt):
+            return Interrupted(signal.SIGINT)
+        seen.add(id(cur))
+        # the chain Python would print: the cause, else the context unless suppressed
+        cur = cur.__cause__ if cur.__cause__ is not None else (
+            None if cur.__suppress_context__ else cur.__context__)
     return None
 
 
