@@ -22,7 +22,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -175,24 +175,169 @@ class _Inputs(NamedTuple):
     lead_s: float
 
 
-class _Sample(NamedTuple):
+class IMCSample(NamedTuple):
     """The IMC update of one sample, not yet committed to the controller."""
 
     x_now: FloatArray  # the internal model at sample k
     x_start: FloatArray  # where the new command takes effect (after lead_s)
     u_prev: Command  # the command running now
+    y_px: Px2 | None  # the measurement y_p(k) as given (None: not detected)
     y_m_px: Px2
     disturbance: Disturbance
     d_h: PxN2  # (Np, 2)
-    target_px: PxN2  # (Np, 2)
+    reference_px: PxN2  # (Np, 2) image_d(k+1..k+Np)
+    target_px: PxN2  # (Np, 2) the model's target image_d(j) - d_j
     lead_s: float
 
     @property
     def valid(self) -> bool:
         return self.disturbance.age == 1 and self.disturbance.seen
 
+    @property
+    def y_hat_px(self) -> Px2:
+        """The process image point: y_p(k) when measured, else y_m(k) + d."""
+        if self.valid and self.y_px is not None:
+            return self.y_px
+        return self.y_m_px + self.disturbance.d_px
 
-class VisualPredictiveController:
+
+class _InternalModel(Protocol):
+    """What the IMC loop needs of an internal model (a ``Predictor`` is one)."""
+
+    def initial_state(self, posture: Posture, u_prev: Command) -> FloatArray: ...
+
+    def advance(self, x: FloatArray, u: Command, dt_s: float) -> FloatArray: ...
+
+    def posture(self, x: FloatArray) -> Posture: ...
+
+    def output(self, x: FloatArray) -> Px2: ...
+
+
+class IMCLoop:
+    """The Internal Model Control bookkeeping every controller of the package shares
+    (Fig. 4): the internal model driven by the commands applied, the disturbance
+    ``d = y_p - y_m``, the checks of ``step``'s arguments, ``reset``. A controller sets
+    ``config``, ``camera``, ``_model`` (its internal model) and ``_steps`` (1..Np as a
+    column), then calls ``reset``; ``_reset_memory`` clears its own memory."""
+
+    config: VPCConfig
+    camera: Camera
+    _model: _InternalModel
+    _steps: FloatArray
+
+    def reset(self, x0_m_rad: ArrayLike, u_prev: ArrayLike = (0.0, 0.0)) -> None:
+        """Re-seed the internal model at the posture ``x0_m_rad`` (e.g. measured), with
+        ``u_prev`` the command running now: the disturbance (and its rate) and the
+        controller's memory are cleared, as for a new controller.
+
+        ``x0_m_rad`` is checked as by the constructor (3 finite numbers, in front of the
+        camera); on an error nothing changes. This recovers from ``ModelLeftImageError``.
+        """
+        x0 = _checked_posture(x0_m_rad)
+        u = _checked_pair("u_prev", u_prev)
+        if u is None:
+            raise TypeError("u_prev must be 2 numbers, got None")
+        u = self.config.limits.clip(u, None)
+        x = self._model.initial_state(x0, u)
+        try:
+            self._model.output(x)
+        except ValueError as exc:
+            raise ValueError(f"x0_m_rad: {exc}") from None
+        self._x, self._u_prev = x, u
+        self._disturbance = Disturbance(np.zeros(2), np.zeros(2))
+        self._x_prev: FloatArray | None = None  # where the last command took effect
+        self._lead_prev = 0.0
+        self._reset_memory()
+
+    def _reset_memory(self) -> None:
+        """Clear what the controller itself remembers between samples."""
+
+    @property
+    def model_state(self) -> Posture:
+        """Internal model posture x_m(k) (3,)."""
+        return self._model.posture(self._x)
+
+    @property
+    def last_command(self) -> Command:
+        return self._u_prev.copy()
+
+    def _output(self, x: FloatArray) -> Px2:
+        """The model's image point; ``ModelLeftImageError`` outside the projection domain."""
+        try:
+            return self._model.output(x)
+        except ValueError as exc:
+            raise ModelLeftImageError(
+                f"the internal model left the camera's projection domain ({exc}); call "
+                "reset(x0) with a measured posture to go on") from None
+
+    def _imc_update(self, inputs: _Inputs) -> IMCSample:
+        """The internal model at k (replayed with the command really applied, when given),
+        where the new command takes effect, and the disturbance over the horizon."""
+        x, u_prev = self._x, self._u_prev
+        if inputs.u_applied is not None:
+            if self._x_prev is not None:  # before the first step there is nothing to redo
+                x = self._model.advance(self._x_prev, inputs.u_applied,
+                                        self.config.Te_s - self._lead_prev)
+            u_prev = inputs.u_applied
+        try:
+            y_m = self._output(x)
+            x_start = x
+            if inputs.lead_s != 0.0:  # delay compensation: the robot when the command acts
+                x_start = self._model.advance(x, u_prev, inputs.lead_s)
+                self._output(x_start)
+        except ModelLeftImageError:
+            # what the robot really executed took the model out: keep it, so that the
+            # controller stays unusable until reset (no prediction from a stale model)
+            self._x, self._u_prev = x, u_prev
+            raise
+        disturbance = self._disturbance.update(inputs.y_px, y_m,
+                                               self.config.imc.disturbance_rate_gain)
+        d_h = disturbance.over_horizon(self._steps)
+        return IMCSample(x, x_start, u_prev, inputs.y_px, y_m, disturbance, d_h,
+                         inputs.reference_px, inputs.reference_px - d_h, inputs.lead_s)
+
+    def _advance(self, sample: IMCSample, u: Command) -> None:
+        """The new command applied to the internal model, to the next measurement."""
+        self._x_prev, self._lead_prev = sample.x_start, sample.lead_s
+        self._x = self._model.advance(sample.x_start, u, self.config.Te_s - sample.lead_s)
+        self._u_prev = u
+        self._disturbance = sample.disturbance
+    def _check_step_inputs(self, y_measured_px: ArrayLike | None, reference_px: ArrayLike,
+                           u_applied_prev: ArrayLike | None, lead_s: float) -> _Inputs:
+        """All of ``step``'s arguments checked before anything changes: the measurement (None
+        when not detected), the reference's first Np rows, the applied command, the lead."""
+        Np, Te = self.config.horizon.Np, self.config.Te_s
+        if type(reference_px) is np.ndarray and reference_px.dtype == np.float64:
+            ref = reference_px  # the loop's own array: only the shape and values to check
+        else:
+            ref = self._reference_array(reference_px)
+        if ref.ndim != 2 or ref.shape[1] != 2 or ref.shape[0] < Np:
+            raise ValueError(f"reference_px must have shape (>= Np={Np}, 2), got {ref.shape}")
+        ref = ref[:Np]
+        if not np.isfinite(ref).all():
+            raise ValueError("reference_px contains non-finite values")
+        if type(lead_s) is not float:  # the hot path passes a float: no generic check
+            lead_s = check_real("lead_s", lead_s)
+        if not 0.0 <= lead_s < Te:
+            raise ValueError(f"lead_s must be in [0, Te_s), got {lead_s}")
+        y = _checked_pair("y_measured_px", y_measured_px)
+        ua = _checked_pair("u_applied_prev", u_applied_prev)
+        if ua is not None and not np.all(np.isfinite(ua)):
+            raise ValueError(f"applied command must be finite, got {ua.tolist()}")
+        return _Inputs(y, ref, ua, lead_s)
+
+    @staticmethod
+    def _reference_array(reference_px: ArrayLike) -> FloatArray:
+        try:
+            return check_array("reference_px", reference_px, finite=False)
+        except TypeError:
+            raise TypeError("reference_px must be numbers of shape (>= Np, 2), got "
+                            f"{type(reference_px).__name__}") from None
+        except ValueError:
+            raise ValueError("reference_px must be numbers of shape (>= Np, 2)") from None
+
+
+class VisualPredictiveController(IMCLoop):
     """NL-MPC, Flat-MPC or any registered model in an IMC loop; build once, then ``step``."""
 
     def __init__(self, config: VPCConfig, camera: Camera, x0_m_rad: ArrayLike,
@@ -203,6 +348,7 @@ class VisualPredictiveController:
         self.config: VPCConfig = check_instance("config", config, VPCConfig)
         self.camera: Camera = check_instance("camera", camera, Camera)
         self.predictor: Predictor = config.model.build(camera, config.horizon, config.limits)
+        self._model = self.predictor
         costs, constraints = terms_for(config, self.predictor)
         self.costs: tuple[Cost, ...] = (*costs, *_terms("extra_costs", extra_costs, "residuals"))
         self.constraints: tuple[Constraint, ...] = (
@@ -211,78 +357,13 @@ class VisualPredictiveController:
         self._steps = np.arange(1.0, config.horizon.Np + 1.0)[:, None]  # samples ahead
         self.reset(x0_m_rad, u_prev)
 
-    def reset(self, x0_m_rad: ArrayLike, u_prev: ArrayLike = (0.0, 0.0)) -> None:
-        """Re-seed the internal model at the posture ``x0_m_rad`` (e.g. measured), with
-        ``u_prev`` the command running now: the warm start, the disturbance (and its rate)
-        and the predictor's memory are cleared, as for a new controller.
-
-        ``x0_m_rad`` is checked as by the constructor (3 finite numbers, in front of the
-        camera); on an error nothing changes. This recovers from ``ModelLeftImageError``.
-        """
-        x0 = _checked_posture(x0_m_rad)
-        u = _checked_pair("u_prev", u_prev)
-        if u is None:
-            raise TypeError("u_prev must be 2 numbers, got None")
-        u = self.config.limits.clip(u, None)
-        x = self.predictor.initial_state(x0, u)
-        try:
-            self.predictor.output(x)
-        except ValueError as exc:
-            raise ValueError(f"x0_m_rad: {exc}") from None
-        self._x, self._u_prev = x, u
-        self._disturbance = Disturbance(np.zeros(2), np.zeros(2))
-        self._x_prev: FloatArray | None = None  # where the last command took effect
-        self._lead_prev = 0.0
+    def _reset_memory(self) -> None:
+        """The warm start and the predictor's memory."""
         self._theta: Theta | None = None
         self.predictor.reset()
 
-    @property
-    def model_state(self) -> Posture:
-        """Internal model posture x_m(k) (3,)."""
-        return self.predictor.posture(self._x)
-
-    @property
-    def last_command(self) -> Command:
-        return self._u_prev.copy()
-
-    # ------------------------------------------------------------------ phase 1: IMC
-    def _output(self, x: FloatArray) -> Px2:
-        """The model's image point; ``ModelLeftImageError`` outside the projection domain."""
-        try:
-            return self.predictor.output(x)
-        except ValueError as exc:
-            raise ModelLeftImageError(
-                f"the internal model left the camera's projection domain ({exc}); call "
-                "reset(x0) with a measured posture to go on") from None
-
-    def _imc_update(self, inputs: _Inputs) -> _Sample:
-        """The internal model at k (replayed with the command really applied, when given),
-        where the new command takes effect, and the disturbance over the horizon."""
-        x, u_prev = self._x, self._u_prev
-        if inputs.u_applied is not None:
-            if self._x_prev is not None:  # before the first step there is nothing to redo
-                x = self.predictor.advance(self._x_prev, inputs.u_applied,
-                                           self.config.Te_s - self._lead_prev)
-            u_prev = inputs.u_applied
-        try:
-            y_m = self._output(x)
-            x_start = x
-            if inputs.lead_s != 0.0:  # delay compensation: the robot when the command acts
-                x_start = self.predictor.advance(x, u_prev, inputs.lead_s)
-                self._output(x_start)
-        except ModelLeftImageError:
-            # what the robot really executed took the model out: keep it, so that the
-            # controller stays unusable until reset (no prediction from a stale model)
-            self._x, self._u_prev = x, u_prev
-            raise
-        disturbance = self._disturbance.update(inputs.y_px, y_m,
-                                               self.config.imc.disturbance_rate_gain)
-        d_h = disturbance.over_horizon(self._steps)
-        return _Sample(x, x_start, u_prev, y_m, disturbance, d_h,
-                       inputs.reference_px - d_h, inputs.lead_s)
-
     # ------------------------------------------------------------------ phases 2-4
-    def _solve(self, sample: _Sample, prediction: Prediction) -> SolveOutcome | None:
+    def _solve(self, sample: IMCSample, prediction: Prediction) -> SolveOutcome | None:
         """The sample's problem and the solver's outcome (None when it could not start)."""
         problem = StepProblem(prediction, self.costs, self.constraints,
                               StepData(sample.target_px, sample.d_h, sample.u_prev))
@@ -296,7 +377,7 @@ class VisualPredictiveController:
             return None
 
     # ------------------------------------------------------------------ phase 5: apply
-    def _outcome_result(self, sample: _Sample, outcome: SolveOutcome | None,
+    def _outcome_result(self, sample: IMCSample, outcome: SolveOutcome | None,
                         policy: FailurePolicy) -> tuple[Command, StepStatus, SolveStatus,
                                                         PxN2, tuple[float, int, float, float]]:
         """The command to apply and the diagnostics, by the failure policy."""
@@ -319,12 +400,10 @@ class VisualPredictiveController:
         return (u, status, outcome.status, lin.evaluation.uv_px + sample.d_h,
                 (lin.cost, outcome.iterations, max(lin.hard_violation, soft), soft))
 
-    def _commit(self, sample: _Sample, u: Command, theta: Theta | None) -> None:
-        """The new command applied to the internal model, to the next measurement."""
-        self._x_prev, self._lead_prev = sample.x_start, sample.lead_s
-        self._x = self.predictor.advance(sample.x_start, u, self.config.Te_s - sample.lead_s)
-        self._u_prev, self._theta = u, theta
-        self._disturbance = sample.disturbance
+    def _commit(self, sample: IMCSample, u: Command, theta: Theta | None) -> None:
+        """The new command applied to the internal model; the warm start kept."""
+        self._advance(sample, u)
+        self._theta = theta
 
     # ------------------------------------------------------------------ the step
     def step(self, y_measured_px: ArrayLike | None, reference_px: ArrayLike,
@@ -368,7 +447,7 @@ class VisualPredictiveController:
                           pred, sample.y_m_px, sample.disturbance.d_px.copy(), cost, iters,
                           viol, soft, time.perf_counter() - t0, valid)
 
-    def _rest(self, t0: float, sample: _Sample) -> StepResult:
+    def _rest(self, t0: float, sample: IMCSample) -> StepResult:
         """Stay at rest (the zero command within the rate bounds), without a solve."""
         u = self.config.limits.clip(np.zeros(2), sample.u_prev)
         self._commit(sample, u, None)
@@ -379,37 +458,3 @@ class VisualPredictiveController:
                           SolveStatus.CONVERGED, sample.y_m_px + sample.d_h, sample.y_m_px,
                           sample.disturbance.d_px.copy(), cost, 0, 0.0, 0.0,
                           time.perf_counter() - t0, valid)
-
-    def _check_step_inputs(self, y_measured_px: ArrayLike | None, reference_px: ArrayLike,
-                           u_applied_prev: ArrayLike | None, lead_s: float) -> _Inputs:
-        """All of ``step``'s arguments checked before anything changes: the measurement (None
-        when not detected), the reference's first Np rows, the applied command, the lead."""
-        Np, Te = self.config.horizon.Np, self.config.Te_s
-        if type(reference_px) is np.ndarray and reference_px.dtype == np.float64:
-            ref = reference_px  # the loop's own array: only the shape and values to check
-        else:
-            ref = self._reference_array(reference_px)
-        if ref.ndim != 2 or ref.shape[1] != 2 or ref.shape[0] < Np:
-            raise ValueError(f"reference_px must have shape (>= Np={Np}, 2), got {ref.shape}")
-        ref = ref[:Np]
-        if not np.isfinite(ref).all():
-            raise ValueError("reference_px contains non-finite values")
-        if type(lead_s) is not float:  # the hot path passes a float: no generic check
-            lead_s = check_real("lead_s", lead_s)
-        if not 0.0 <= lead_s < Te:
-            raise ValueError(f"lead_s must be in [0, Te_s), got {lead_s}")
-        y = _checked_pair("y_measured_px", y_measured_px)
-        ua = _checked_pair("u_applied_prev", u_applied_prev)
-        if ua is not None and not np.all(np.isfinite(ua)):
-            raise ValueError(f"applied command must be finite, got {ua.tolist()}")
-        return _Inputs(y, ref, ua, lead_s)
-
-    @staticmethod
-    def _reference_array(reference_px: ArrayLike) -> FloatArray:
-        try:
-            return check_array("reference_px", reference_px, finite=False)
-        except TypeError:
-            raise TypeError("reference_px must be numbers of shape (>= Np, 2), got "
-                            f"{type(reference_px).__name__}") from None
-        except ValueError:
-            raise ValueError("reference_px must be numbers of shape (>= Np, 2)") from None

@@ -31,7 +31,7 @@ measurement is missing), the same argument checks and the same ``StepResult``:
 from __future__ import annotations
 
 import time
-from typing import ClassVar, NamedTuple, NoReturn
+from typing import ClassVar, NoReturn
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -41,19 +41,16 @@ from flatvpc.control.options import Horizon, Limits
 from flatvpc.control.predictors import UnicycleInternalModel, register_model
 from flatvpc.control.solver import SolveStatus
 from flatvpc.control.vpc import (
-    Disturbance,
     FailurePolicy,
-    ModelLeftImageError,
+    IMCLoop,
+    IMCSample,
     StepResult,
     StepStatus,
-    VisualPredictiveController,
-    _checked_pair,
-    _checked_posture,
 )
 from flatvpc.models.camera import Camera
 from flatvpc.models.checks import check_instance, check_real
 from flatvpc.models.global_model import rollout
-from flatvpc.types import Command, FloatArray, Posture, Px2, PxN2
+from flatvpc.types import Command, Px2, PxN2
 
 
 class ReferenceFit:
@@ -83,27 +80,8 @@ class _InternalModel(UnicycleInternalModel):
         self.camera = camera
 
 
-class Sample(NamedTuple):
-    """What a baseline knows when it chooses the command of sample k."""
-
-    x_now: FloatArray  # the internal model at sample k
-    x_start: FloatArray  # where the new command takes effect (after lead_s)
-    u_prev: Command  # the command running now
-    y_m_px: Px2  # the internal model's image point y_m(k)
-    y_hat_px: Px2  # the process image point: y_p(k) when measured, else y_m(k) + d
-    disturbance: Disturbance
-    d_h: PxN2  # (Np, 2) d at samples k+1..k+Np
-    reference_px: PxN2  # (Np, 2) image_d(k+1..k+Np)
-    lead_s: float
-
-    @property
-    def target_px(self) -> PxN2:
-        """The internal model's target ``image_d(j) - d_j`` (IMC), (Np, 2)."""
-        return self.reference_px - self.d_h
-
-    @property
-    def valid(self) -> bool:
-        return self.disturbance.age == 1 and self.disturbance.seen
+#: What a baseline knows when it chooses the command of sample k: the IMC loop's sample.
+Sample = IMCSample
 
 
 class BaselineSpec:
@@ -129,53 +107,21 @@ class BaselineSpec:
         return self.controller(config, camera, x0_m_rad, u_prev)
 
 
-class BaselineController:
-    """The common loop of the baselines (see the module docstring); a subclass gives the
-    control law, ``_command``, and may keep memory between samples (``_reset_memory``).
-    Its interface is ``control.controllers.Controller``'s, as ``VisualPredictiveController``'s.
+class BaselineController(IMCLoop):
+    """The common loop of the baselines (see the module docstring): the IMC bookkeeping of
+    every controller (``IMCLoop``); a subclass gives the control law, ``_command``, and may
+    keep memory between samples (``_reset_memory``). Its interface is
+    ``control.controllers.Controller``'s, as ``VisualPredictiveController``'s.
     """
 
     def __init__(self, config: VPCConfig, camera: Camera, x0_m_rad: ArrayLike,
                  u_prev: ArrayLike = (0.0, 0.0)) -> None:
         self.config: VPCConfig = check_instance("config", config, VPCConfig)
         self.camera: Camera = check_instance("camera", camera, Camera)
-        self.internal_model = _InternalModel(camera)
+        self._model = _InternalModel(camera)
         self.fit = ReferenceFit(config.horizon.Np, config.Te_s)
         self._steps = np.arange(1.0, config.horizon.Np + 1.0)[:, None]
         self.reset(x0_m_rad, u_prev)
-
-    # ------------------------------------------------------------------ the state
-    def reset(self, x0_m_rad: ArrayLike, u_prev: ArrayLike = (0.0, 0.0)) -> None:
-        """Re-seed the internal model at ``x0_m_rad`` with ``u_prev`` the command running
-        now; the disturbance and the law's memory are cleared (as ``VisualPredictiveController
-        .reset``; on an error nothing changes)."""
-        x0 = _checked_posture(x0_m_rad)
-        u = _checked_pair("u_prev", u_prev)
-        if u is None:
-            raise TypeError("u_prev must be 2 numbers, got None")
-        u = self.config.limits.clip(u, None)
-        x = self.internal_model.initial_state(x0, u)
-        try:
-            self.internal_model.output(x)
-        except ValueError as exc:
-            raise ValueError(f"x0_m_rad: {exc}") from None
-        self._x, self._u_prev = x, u
-        self._disturbance = Disturbance(np.zeros(2), np.zeros(2))
-        self._x_prev: FloatArray | None = None
-        self._lead_prev = 0.0
-        self._reset_memory()
-
-    def _reset_memory(self) -> None:
-        """Clear what the control law remembers between samples (nothing by default)."""
-
-    @property
-    def model_state(self) -> Posture:
-        """Internal model posture x_m(k) (3,)."""
-        return self.internal_model.posture(self._x)
-
-    @property
-    def last_command(self) -> Command:
-        return self._u_prev.copy()
 
     # ------------------------------------------------------------------ the law
     def _command(self, sample: Sample) -> Command:
@@ -190,10 +136,9 @@ class BaselineController:
         """One sample; the arguments are ``VisualPredictiveController.step``'s (``on_failure``
         is checked and has nothing to act on: there is no solver)."""
         t0 = time.perf_counter()
-        y, ref, u_applied, lead = self._check_inputs(y_measured_px, reference_px,
-                                                     u_applied_prev, lead_s)
+        inputs = self._check_step_inputs(y_measured_px, reference_px, u_applied_prev, lead_s)
         check_instance("on_failure", on_failure, FailurePolicy)
-        sample = self._imc_update(y, ref, u_applied, lead)
+        sample = self._imc_update(inputs)
         status = StepStatus.OK
         try:
             u = self._command(sample)
@@ -201,9 +146,7 @@ class BaselineController:
             u, status = sample.u_prev, StepStatus.SOLVER_FAILED
         u = self.config.limits.clip(u, sample.u_prev)
         predicted, cost, violation = self._prediction(sample, u)
-        self._x_prev, self._lead_prev = sample.x_start, sample.lead_s
-        self._x = self.internal_model.advance(sample.x_start, u, self.config.Te_s - sample.lead_s)
-        self._u_prev, self._disturbance = u, sample.disturbance
+        self._advance(sample, u)
         valid = sample.valid
         if status is StepStatus.OK and not valid:
             status = StepStatus.INVALID_MEASUREMENT
@@ -212,32 +155,6 @@ class BaselineController:
         return StepResult(u, status, solver_status, predicted, sample.y_m_px,
                           sample.disturbance.d_px.copy(), cost, 0, violation, 0.0,
                           time.perf_counter() - t0, valid)
-
-    def _imc_update(self, y: Px2 | None, ref: PxN2, u_applied: Command | None,
-                    lead_s: float) -> Sample:
-        """As the VPC's IMC update: the internal model at k (replayed with the command really
-        applied, when given), where the new command takes effect, the disturbance."""
-        x, u_prev = self._x, self._u_prev
-        if u_applied is not None:
-            if self._x_prev is not None:
-                x = self.internal_model.advance(self._x_prev, u_applied,
-                                                self.config.Te_s - self._lead_prev)
-            u_prev = u_applied
-        try:
-            y_m = self.internal_model.output(x)
-            x_start = x
-            if lead_s != 0.0:
-                x_start = self.internal_model.advance(x, u_prev, lead_s)
-                self.internal_model.output(x_start)
-        except ValueError as exc:
-            self._x, self._u_prev = x, u_prev
-            raise ModelLeftImageError(
-                f"the internal model left the camera's projection domain ({exc}); call "
-                "reset(x0) with a measured posture to go on") from None
-        disturbance = self._disturbance.update(y, y_m, self.config.imc.disturbance_rate_gain)
-        y_hat = y if disturbance.age == 1 and y is not None else y_m + disturbance.d_px
-        return Sample(x, x_start, u_prev, y_m, y_hat, disturbance,
-                      disturbance.over_horizon(self._steps), ref, lead_s)
 
     def _prediction(self, sample: Sample, u: Command) -> tuple[PxN2, float, float]:
         """The process prediction with ``u`` held, its eq. (6) cost, and its violation of
@@ -259,30 +176,6 @@ class BaselineController:
         for area in limits.forbidden:
             violation = max(violation, float(-np.min(area.clearance(predicted)[0])))
         return predicted, cost, violation
-
-    def _check_inputs(self, y_measured_px: ArrayLike | None, reference_px: ArrayLike,
-                      u_applied_prev: ArrayLike | None, lead_s: float
-                      ) -> tuple[Px2 | None, PxN2, Command | None, float]:
-        """``VisualPredictiveController.step``'s checks, with its messages."""
-        Np, Te = self.config.horizon.Np, self.config.Te_s
-        ref = (reference_px if type(reference_px) is np.ndarray
-               and reference_px.dtype == np.float64
-               else VisualPredictiveController._reference_array(reference_px))
-        if ref.ndim != 2 or ref.shape[1] != 2 or ref.shape[0] < Np:
-            raise ValueError(f"reference_px must have shape (>= Np={Np}, 2), got {ref.shape}")
-        ref = ref[:Np]
-        if not np.isfinite(ref).all():
-            raise ValueError("reference_px contains non-finite values")
-        lead_s = check_real("lead_s", lead_s)
-        if not 0.0 <= lead_s < Te:
-            raise ValueError(f"lead_s must be in [0, Te_s), got {lead_s}")
-        y = _checked_pair("y_measured_px", y_measured_px)
-        if y is not None and not np.all(np.isfinite(y)):
-            y = None
-        ua = _checked_pair("u_applied_prev", u_applied_prev)
-        if ua is not None and not np.all(np.isfinite(ua)):
-            raise ValueError(f"applied command must be finite, got {ua.tolist()}")
-        return y, ref, ua, lead_s
 
 
 # the baselines' modules use the loop above: imported, and registered, after it

@@ -39,7 +39,7 @@ from flatvpc.control.predictors.flat import start_speed
 from flatvpc.models import flatness
 from flatvpc.models.camera import Camera
 from flatvpc.models.checks import check_instance
-from flatvpc.types import Command, FloatArray, Posture, Px2
+from flatvpc.types import Command, Posture, Px2
 
 
 def pd_acceleration(z: Px2, dz: Px2, z_ref: Px2, dz_ref: Px2, ddz_ref: Px2,
@@ -99,7 +99,7 @@ class FlatFeedbackController(BaselineController):
     def _reset_memory(self) -> None:
         self._direction = 1.0
 
-    def _speed(self, sample: Sample, heading: FloatArray) -> tuple[float, float]:
+    def _speed(self, sample: Sample) -> tuple[float, float]:
         """Flat-MPC's rule for the speed of the flat state and the direction of motion."""
         return start_speed(self.camera, sample.x_start, float(sample.u_prev[0]),
                            sample.target_px[0], self._direction, self.spec.v_start_mps,
@@ -107,12 +107,11 @@ class FlatFeedbackController(BaselineController):
 
     def _command(self, sample: Sample) -> Command:
         x, spec = sample.x_start, self.spec
-        heading = np.array([np.cos(x[2]), np.sin(x[2])])
         target = sample.target_px
         if (abs(sample.u_prev[0]) < spec.v_start_mps
                 and np.abs(target - sample.y_m_px).max() <= spec.rest_tolerance_px):
             return np.zeros(2)  # at rest on the target: stay at rest
-        v0, direction = self._speed(sample, heading)
+        v0, direction = self._speed(sample)
         z, dz, _ = flatness.flat_from_state(self.camera, x, v0, float(sample.u_prev[1]), 0.0)
         z_ref, dz_ref, ddz_ref = self.fit.at_start(target)
         V = pd_acceleration(z, dz, z_ref, dz_ref, ddz_ref, spec.Kp_per_s2, spec.Kd_per_s)

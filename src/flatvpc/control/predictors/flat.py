@@ -205,7 +205,7 @@ class FlatPredictor(UnicycleInternalModel):
         return False
 
     # ----------------------------------------------------------- one sample
-    def _speed(self, state: StepState, heading: FloatArray) -> tuple[float, float]:
+    def _speed(self, state: StepState) -> tuple[float, float]:
         return start_speed(self.camera, state.x, float(state.u_prev[0]), state.target_px[0],
                            self._direction, self.model.v_start_mps, self.horizon.Te_s)
 
@@ -215,7 +215,7 @@ class FlatPredictor(UnicycleInternalModel):
         th = state.x[2]
         heading = np.array([np.cos(th), np.sin(th)])
         at_rest = abs(state.u_prev[0]) < self.model.v_start_mps
-        v0, direction = self._speed(state, heading)
+        v0, direction = self._speed(state)
         if at_rest and np.abs(state.target_px - state.y_m_px).max() <= self.model.rest_tolerance_px:
             return None
         z0, J = self._projection(state.x)
