@@ -244,6 +244,18 @@ class Camera:
         xy = check_array("xy_m", xy_m, (..., 2), finite=False)
         return homography.homogeneous_image(self.H, xy)[..., 2]
 
+    def image_and_depth(self, xy_m: FloatArray) -> tuple[FloatArray, float]:
+        """Pixels (2,) and depth (eq. 11, 12) of one floor point from one product with H,
+        without the checks of ``project`` and ``depth_m`` (the same numbers): the fast path
+        of the simulated process, whose ``xy_m`` is its own finite float array (2,). The
+        pixels are NaN unless the depth is > ``MIN_DEPTH_M`` (in front of the camera)."""
+        m = homography.homogeneous_image(self.H, xy_m)
+        depth = float(m[2])
+        if not depth > MIN_DEPTH_M:
+            return np.full(2, np.nan), depth
+        uv: FloatArray = m[:2] * (1.0 / depth)
+        return uv, depth
+
     # ---------------------------------------------------------------- projection
     def _check_front(self, xy_m: FloatArray, depth: FloatArray) -> None:
         i = _first_false(depth > MIN_DEPTH_M)

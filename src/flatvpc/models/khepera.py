@@ -36,16 +36,25 @@ class KheperaActuator:
 
     def wheel_speeds(self, u: ArrayLike) -> FloatArray:
         """(left, right) wheel speeds in m/s for ``u = (v, w)``, saturated and quantised."""
-        v, w = (float(a) for a in check_array("u", u, size=2))
-        half = 0.5 * self.wheel_base_m * w
-        wheels = np.array([v - half, v + half])
-        peak = float(np.abs(wheels).max())
+        v, w = check_array("u", u, size=2).tolist()
+        return np.array(self.wheel_speeds_of(v, w))
+
+    def wheel_speeds_of(self, v_mps: float, w_radps: float) -> tuple[float, float]:
+        """``wheel_speeds`` of one command given as two finite floats (no argument checks:
+        the simulation's own commands), in scalar arithmetic: the same numbers."""
+        half = 0.5 * self.wheel_base_m * w_radps
+        left, right = v_mps - half, v_mps + half
+        peak = max(abs(left), abs(right))
         if peak > self.wheel_max_mps:
-            wheels *= self.wheel_max_mps / peak
+            scale = self.wheel_max_mps / peak
+            left, right = left * scale, right * scale
         if self.quantise:
-            top = math.floor(self.wheel_max_mps / self.pulse_mps + 1e-9)  # whole pulses only
-            wheels = np.clip(np.round(wheels / self.pulse_mps), -top, top) * self.pulse_mps
-        return wheels
+            top = float(math.floor(self.wheel_max_mps / self.pulse_mps + 1e-9))  # whole pulses
+            # round half to even and clip to +-top, keeping the sign of a zero (as np.round)
+            left = math.copysign(min(float(round(abs(left) / self.pulse_mps)), top), left)
+            right = math.copysign(min(float(round(abs(right) / self.pulse_mps)), top), right)
+            left, right = left * self.pulse_mps, right * self.pulse_mps
+        return left, right
 
     def pulses(self, u: ArrayLike) -> tuple[int, int]:
         """Integer (left, right) speed in pulses, as the ``D,l,r`` command sends them."""
@@ -54,5 +63,10 @@ class KheperaActuator:
 
     def executed(self, u: ArrayLike) -> FloatArray:
         """The unicycle command the robot really executes for ``u``."""
-        left, right = self.wheel_speeds(u)
-        return np.array([0.5 * (left + right), (right - left) / self.wheel_base_m])
+        v, w = check_array("u", u, size=2).tolist()
+        return np.array(self.executed_of(v, w))
+
+    def executed_of(self, v_mps: float, w_radps: float) -> tuple[float, float]:
+        """``executed`` of one command given as two finite floats (no argument checks)."""
+        left, right = self.wheel_speeds_of(v_mps, w_radps)
+        return 0.5 * (left + right), (right - left) / self.wheel_base_m

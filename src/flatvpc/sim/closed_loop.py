@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -12,6 +12,7 @@ from numpy.typing import ArrayLike, NDArray
 from flatvpc.control.controllers import Controller
 from flatvpc.control.vpc import StepResult
 from flatvpc.models.camera import MIN_DEPTH_M, Camera
+from flatvpc.models.checks import check_instance, check_int
 from flatvpc.sim.process import Process
 
 FloatArray = NDArray[np.float64]
@@ -55,7 +56,13 @@ class ClosedLoopLog:
 
     @property
     def solve_ms(self) -> FloatArray:
-        return np.array([r.solve_time_s for r in self.results]) * 1e3
+        ms: FloatArray = np.array([r.solve_time_s for r in self.results]) * 1e3
+        return ms
+
+
+#: Steps whose reference rows are evaluated in one call of the reference.
+_REFERENCE_BLOCK_STEPS = 512
+_COLUMNS = {"ref": 2, "proc": 2, "meas": 2, "model": 2, "x": 3, "u": 2, "ue": 2}
 
 
 def run_closed_loop(controller: Controller, process: Process | Camera,
@@ -67,50 +74,66 @@ def run_closed_loop(controller: Controller, process: Process | Camera,
     ``process`` is a ``Process`` (or, for a perfect bench, the true ``Camera`` with the start
     posture ``x0_m_rad``). The process integrates eq. (1) exactly with the commands held
     over each period; the controller is told the command the robot executed.
+    ``reference`` maps a 1-D array of n times (s) to their image points (n, 2); a function
+    of time only, it is evaluated ahead, for blocks of steps at once (``reference_rows``).
     """
     if isinstance(process, Camera):
         if x0_m_rad is None:
             raise TypeError("x0_m_rad must be given when process is a Camera, got None")
         process = Process(process, x0_m_rad, controller.config.Te_s)
-    rng = rng if rng is not None else np.random.default_rng(0)
+    check_instance("process", process, Process)
+    steps = check_int("steps", steps, 0)
+    rng = check_instance("rng", rng if rng is not None else np.random.default_rng(0),
+                         np.random.Generator)
     Te, Np = controller.config.Te_s, controller.config.horizon.Np
-    cols: dict[str, list] = {k: [] for k in ("ref", "proc", "meas", "model", "x", "u", "ue", "res")}
+    cols = {key: np.empty((steps, width)) for key, width in _COLUMNS.items()}
+    results: list[StepResult] = []
     executed = None
+    # the internal model follows what the robot executed when it differs (actuator model)
+    follow = process.actuator is not None and process.delay_steps == 0
     ended = None
-    for k in range(steps):
-        t = k * Te
-        ended = _left_the_view(process, t, k)
-        if ended is not None:  # nothing can be measured or drawn from behind the camera
+    for k, ref in enumerate(reference_rows(reference, Te, Np, steps)):
+        y_true, depth = process.camera.image_and_depth(process.x[:2])
+        if not depth > MIN_DEPTH_M:  # nothing can be measured or drawn from behind the camera
+            ended = _behind_the_camera(process, k * Te, k)
             break
-        y_true = process.image_px
-        y = process.measure(rng)
-        res = controller.step(y, reference(t + Te * np.arange(1, Np + 1)), executed)
-        cols["ref"].append(reference(t))
-        cols["proc"].append(y_true)
-        cols["meas"].append(y)
-        cols["model"].append(res.model_uv_px)
-        cols["x"].append(process.x.copy())
-        cols["u"].append(res.u)
-        cols["res"].append(res)
+        y = process.measurement.measure(y_true, rng)
+        res = controller.step(y, ref[1:], executed)
+        cols["x"][k] = process.x
         ue = process.advance(res.u)
-        cols["ue"].append(ue)
-        # the internal model follows what the robot executed when it differs (actuator model)
-        executed = ue if process.actuator is not None and process.delay_steps == 0 else None
+        for key, row in (("ref", ref[0]), ("proc", y_true), ("meas", y),
+                         ("model", res.model_uv_px), ("u", res.u), ("ue", ue)):
+            cols[key][k] = row
+        results.append(res)
+        executed = ue if follow else None
         if on_step is not None:
             on_step(k)
-    n = len(cols["res"])
-    return ClosedLoopLog(np.arange(n, dtype=np.float64) * Te, np.array(cols["ref"]).reshape(n, 2),
-                         np.array(cols["proc"]).reshape(n, 2), np.array(cols["meas"]).reshape(n, 2),
-                         np.array(cols["model"]).reshape(n, 2), np.array(cols["x"]).reshape(n, 3),
-                         np.array(cols["u"]).reshape(n, 2), np.array(cols["ue"]).reshape(n, 2),
-                         tuple(cols["res"]), ended)
+    n = len(results)
+    logged = {key: col[:n] if n == steps else col[:n].copy() for key, col in cols.items()}
+    return ClosedLoopLog(np.arange(n, dtype=np.float64) * Te, logged["ref"], logged["proc"],
+                         logged["meas"], logged["model"], logged["x"], logged["u"],
+                         logged["ue"], tuple(results), ended)
 
 
-def _left_the_view(process: Process, t_s: float, k: int) -> str | None:
+def reference_rows(reference: Callable[[ArrayLike], FloatArray], Te_s: float, Np: int,
+                   steps: int) -> Iterator[FloatArray]:
+    """Row k (Np + 1, 2): ``reference`` at ``t``, then at ``t + Te_s * arange(1, Np + 1)``
+    with ``t = k Te_s`` (the same floating-point times as one call per step would use), for
+    k = 0..steps-1; evaluated in one call per block of steps (each point on its own, so the
+    same numbers as one call per instant)."""
+    offsets_s = np.concatenate(([0.0], Te_s * np.arange(1, Np + 1)))
+    for first in range(0, steps, _REFERENCE_BLOCK_STEPS):
+        k = np.arange(first, min(first + _REFERENCE_BLOCK_STEPS, steps))
+        t_s = ((k * Te_s)[:, None] + offsets_s).reshape(-1)
+        uv = np.asarray(reference(t_s), dtype=np.float64)
+        if uv.shape != (t_s.size, 2):
+            raise ValueError(f"reference must map {t_s.size} times to image points of shape "
+                             f"({t_s.size}, 2), got shape {uv.shape}")
+        yield from uv.reshape(k.size, Np + 1, 2)
+
+
+def _behind_the_camera(process: Process, t_s: float, k: int) -> str:
     """Why the run must end at step ``k``: the true robot went behind the camera (a
     controller driving it out of the view, a camera error that hides the workspace)."""
-    depth = float(process.camera.depth_m(process.x[:2]))
-    if depth > MIN_DEPTH_M:
-        return None
     return (f"the robot went behind the camera at t = {t_s:.2f} s (step {k}, floor point "
             f"{np.round(process.x[:2], 3).tolist()} m)")

@@ -39,17 +39,33 @@ class MeasurementModel:
 
     def measure(self, uv_px: ArrayLike, rng: np.random.Generator) -> FloatArray:
         """The measurement of the true image point ``uv_px`` (2,), drawn from ``rng``."""
-        uv_px = check_array("uv_px", uv_px, (2,))
-        check_instance("rng", rng, np.random.Generator)
-        # draw the same number of variates every sample so that runs stay aligned
-        noise = rng.normal(0.0, 1.0, 2) * self.noise_px
-        jump, angle, drop = rng.random(), rng.uniform(0.0, 2.0 * math.pi), rng.random()
-        y = uv_px + noise
-        if jump < self.outlier_prob:
-            y = y + self.outlier_px * np.array([math.cos(angle), math.sin(angle)])
+        u, v = _two_floats("uv_px", uv_px, shape=(2,))
+        if type(rng) is not np.random.Generator:  # the fast path: no generic check
+            check_instance("rng", rng, np.random.Generator)
+        # draw the same number of variates every sample so that runs stay aligned: a normal
+        # pair (noise), then three uniforms (outlier or not, its direction, dropout or not),
+        # the numbers rng.normal(0, 1, 2), rng.random(), rng.uniform(0, 2 pi), rng.random() give
+        g_u, g_v = rng.standard_normal(2).tolist()
+        jump, turn, drop = rng.random(3).tolist()
         if drop < self.dropout_prob:
-            y = np.full(2, np.nan)
-        return y
+            return np.full(2, np.nan)
+        u, v = u + g_u * self.noise_px, v + g_v * self.noise_px
+        if jump < self.outlier_prob:
+            angle = 2.0 * math.pi * turn
+            u, v = u + self.outlier_px * math.cos(angle), v + self.outlier_px * math.sin(angle)
+        return np.array([u, v])
+
+
+def _two_floats(name: str, value: ArrayLike, shape: tuple[int, ...] | None = None,
+                size: int | None = None) -> tuple[float, float]:
+    """``check_array(name, value, shape, size=size)`` (two entries) as two floats; a finite
+    float64 array (2,), the simulation's own, takes a fast path (the same numbers)."""
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (2,):
+        a, b = value.tolist()
+        if math.isfinite(a) and math.isfinite(b):
+            return a, b
+    a, b = check_array(name, value, shape, size=size).tolist()
+    return a, b
 
 
 class Process:
@@ -69,7 +85,7 @@ class Process:
         self.measurement = check_instance("measurement", measurement, MeasurementModel,
                                           allow_none=True) or MeasurementModel()
         self.delay_steps = check_int("delay_steps", delay_steps, 0, 1)
-        self._pending = np.zeros(2)  # command waiting one sample (delay)
+        self._pending = (0.0, 0.0)  # command (v, w) waiting one sample (delay)
 
     @property
     def image_px(self) -> FloatArray:
@@ -82,9 +98,11 @@ class Process:
 
     def advance(self, u_sent: ArrayLike) -> FloatArray:
         """Apply the command sent at k over [k, k+1); returns what the robot executed."""
-        u = check_array("u_sent", u_sent, size=2)
+        v, w = _two_floats("u_sent", u_sent, size=2)
         if self.delay_steps:
-            u, self._pending = self._pending, u
-        executed = self.actuator.executed(u) if self.actuator is not None else u
-        self.x = unicycle.step_exact(self.x, executed, self.Te_s)
+            (v, w), self._pending = self._pending, (v, w)
+        if self.actuator is not None:
+            v, w = self.actuator.executed_of(v, w)
+        executed = np.array([v, w])
+        self.x = unicycle.step_exact(self.x, executed, self.Te_s, check=False)
         return executed
