@@ -101,6 +101,20 @@ def test_vectorised_projection():
     assert np.allclose(cam.back_project(uv), P)
 
 
+@given(camera_and_state())
+def test_image_and_depth_is_project_and_depth_m_without_the_checks(cs):
+    cam, x = cs
+    uv, depth = cam.image_and_depth(x[:2])
+    assert np.array_equal(uv, cam.project(x[:2])) and depth == float(cam.depth_m(x[:2]))
+    assert isinstance(depth, float) and uv.shape == (2,)
+
+
+def test_image_and_depth_behind_the_camera_is_nan_with_the_depth():
+    cam = Camera.from_look_at(INTR, [0, 0, 1.0], [0, 2.0])  # looking along +y
+    uv, depth = cam.image_and_depth(np.array([0.0, -3.0]))
+    assert np.isnan(uv).all() and depth == float(cam.depth_m([0.0, -3.0])) < 0
+
+
 # ------------------------------------------------------------------ bad inputs
 def test_rejects_non_orthonormal_rotation():
     with pytest.raises(ValueError, match="not orthonormal"):

@@ -8,9 +8,10 @@ import pytest
 
 from flatvpc.control.vpc import VisualPredictiveController
 from flatvpc.models import unicycle
+from flatvpc.models.camera import MIN_DEPTH_M
 from flatvpc.report.metrics import metrics, write_log
 from flatvpc.sim import scenario as S
-from flatvpc.sim.closed_loop import run_closed_loop
+from flatvpc.sim.closed_loop import reference_rows, run_closed_loop
 from flatvpc.sim.process import Process
 from flatvpc.sim.runner import simulate
 
@@ -161,3 +162,83 @@ def test_camera_shortcut_equals_an_ideal_process():
     seen = []
     run_closed_loop(ctrl(), sc.true_camera, sc.x0_m_rad, sc.reference, 5, on_step=seen.append)
     assert seen == [0, 1, 2, 3, 4]
+
+
+# ---------------------------------------------------------------- fast paths: the same numbers
+def plain_loop(controller, process: Process, reference, steps: int, rng: np.random.Generator):
+    """The closed loop one call at a time through the checked entry points (reference at
+    each instant, ``depth_m``, ``image_px``, ``measure`` and ``advance`` of lists), as
+    ``run_closed_loop`` was written before its fast paths: (columns, step where it ended)."""
+    Te, Np = controller.config.Te_s, controller.config.horizon.Np
+    cols: dict[str, list] = {k: [] for k in ("ref", "proc", "meas", "model", "x", "u", "ue")}
+    executed = None
+    for k in range(steps):
+        t = k * Te
+        if not float(process.camera.depth_m(process.x[:2])) > MIN_DEPTH_M:
+            return cols, k
+        y_true = process.image_px
+        y = process.measurement.measure(y_true.tolist(), rng)
+        res = controller.step(y, reference(t + Te * np.arange(1, Np + 1)), executed)
+        for key, row in (("ref", reference(t)), ("proc", y_true), ("meas", y),
+                         ("model", res.model_uv_px), ("x", process.x.copy()), ("u", res.u)):
+            cols[key].append(row)
+        cols["ue"].append(process.advance(res.u.tolist()))
+        executed = cols["ue"][-1] if process.actuator is not None and not process.delay_steps else None
+    return cols, None
+
+
+def variant(name: str, duration_s: float | None, **changes) -> S.Scenario:
+    data = tomllib.loads(S.shipped_text(name))
+    if duration_s is not None:
+        data["duration_s"] = duration_s
+    for table, values in changes.items():
+        data.setdefault(table, {}).update(values)
+    return S.build(data, f"{name}-variant")
+
+
+@pytest.mark.parametrize("sc", [
+    variant("exp1", 4.0, measurement={"outlier_prob": 0.1, "dropout_prob": 0.1}),
+    variant("exp1", 4.0, measurement={"delay_steps": 1, "dropout_prob": 0.1}),
+    variant("table1-sim3", 4.0, measurement={"delay_steps": 1}),
+    variant("exp1", None, model_error={"roll_deg": 150.0}),  # driven behind the camera
+], ids=["actuator-outliers-dropouts", "actuator-delay", "no-actuator-delay", "behind-camera"])
+def test_loop_gives_the_numbers_of_the_plain_per_step_loop(sc):
+    def parts():
+        return (VisualPredictiveController(sc.config, sc.model_camera, sc.model_x0_m_rad),
+                Process(sc.true_camera, sc.x0_m_rad, sc.config.Te_s, sc.actuator,
+                        sc.measurement, sc.delay_steps), np.random.default_rng(sc.spec.seed))
+
+    controller, process, rng = parts()
+    log = run_closed_loop(controller, process, None, sc.reference, sc.steps, rng)
+    controller, process, rng = parts()
+    cols, ended_at = plain_loop(controller, process, sc.reference, sc.steps, rng)
+    assert (log.ended_early is None) == (ended_at is None)
+    if ended_at is not None:
+        assert len(log.t_s) == ended_at and f"(step {ended_at}," in log.ended_early
+    for key, got in (("ref", log.reference_px), ("proc", log.process_px), ("meas", log.measured_px),
+                     ("model", log.model_px), ("x", log.state_m_rad), ("u", log.u),
+                     ("ue", log.u_executed)):
+        assert np.array_equal(got, np.array(cols[key]).reshape(got.shape), equal_nan=True), key
+
+
+@pytest.mark.parametrize("name", ["exp1", "table1-sim3"])  # periodic; waits at its end
+def test_reference_rows_are_the_reference_at_each_instant(name):
+    sc = S.load(name)
+    Te, Np, steps = 0.1, 10, 1100  # across two blocks; past the end of table1-sim3's path
+    rows = list(reference_rows(sc.reference, Te, Np, steps))
+    assert len(rows) == steps
+    for k, row in enumerate(rows):
+        t = k * Te
+        assert np.array_equal(row[0], sc.reference(t))
+        assert np.array_equal(row[1:], sc.reference(t + Te * np.arange(1, Np + 1)))
+
+
+def test_loop_arguments_are_checked():
+    sc = short("exp1", 1.0)
+    ctrl = VisualPredictiveController(sc.config, sc.model_camera, sc.model_x0_m_rad)
+    with pytest.raises(ValueError, match="steps"):
+        run_closed_loop(ctrl, sc.true_camera, sc.x0_m_rad, sc.reference, -1)
+    with pytest.raises(TypeError, match="rng"):
+        run_closed_loop(ctrl, sc.true_camera, sc.x0_m_rad, sc.reference, 2, rng=1)
+    with pytest.raises(ValueError, match="reference"):
+        run_closed_loop(ctrl, sc.true_camera, sc.x0_m_rad, lambda t: np.zeros(3), 2)

@@ -99,6 +99,44 @@ def test_actuator_rejects_bad_parameters(kwargs):
         KheperaActuator(**kwargs)
 
 
+def wheel_speeds_by_arrays(a: KheperaActuator, u) -> np.ndarray:
+    """The wheel speeds as the array formula gives them (the implementation before the
+    scalar one): saturate keeping the ratio, np.round half to even, np.clip to whole pulses."""
+    v, w = (float(x) for x in u)
+    half = 0.5 * a.wheel_base_m * w
+    wheels = np.array([v - half, v + half])
+    peak = float(np.abs(wheels).max())
+    if peak > a.wheel_max_mps:
+        wheels *= a.wheel_max_mps / peak
+    if a.quantise:
+        top = math.floor(a.wheel_max_mps / a.pulse_mps + 1e-9)
+        wheels = np.clip(np.round(wheels / a.pulse_mps), -top, top) * a.pulse_mps
+    return wheels
+
+
+def same_bits(a, b) -> bool:
+    """Equal numbers and signs of zero."""
+    a, b = np.asarray(a), np.asarray(b)
+    return np.array_equal(a, b) and np.array_equal(np.signbit(a), np.signbit(b))
+
+
+ACTUATORS = [KheperaActuator(), KheperaActuator(quantise=False), KheperaActuator(wheel_max_mps=0.2),
+             KheperaActuator(pulse_mps=0.25, wheel_max_mps=4.0)]  # 0.25: exact ties of half pulses
+
+
+@given(st.tuples(st.floats(-5.0, 5.0), st.floats(-50.0, 50.0))
+       | st.tuples(st.integers(-40, 40).map(lambda n: n * 0.125), st.sampled_from([0.0, -0.0]))
+       | st.tuples(st.floats(-1e-3, 1e-3), st.floats(-1e-2, 1e-2)))
+def test_scalar_actuator_gives_the_numbers_of_the_array_formula(u):
+    for a in ACTUATORS:
+        wheels = wheel_speeds_by_arrays(a, u)
+        assert same_bits(a.wheel_speeds(u), wheels)
+        assert same_bits(a.wheel_speeds_of(*u), wheels)
+        left, right = wheels
+        executed = [0.5 * (left + right), (right - left) / a.wheel_base_m]
+        assert same_bits(a.executed(u), executed) and same_bits(a.executed_of(*u), executed)
+
+
 # ---------------------------------------------------------------- measurement
 def draws(model: MeasurementModel, n: int, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
@@ -153,6 +191,53 @@ def test_draw_count_does_not_depend_on_the_imperfection_probabilities():
     kept = ~np.isnan(dropped[:, 0])
     assert 150 < kept.sum() < 350
     assert np.array_equal(plain[kept], dropped[kept])
+
+
+def measure_by_the_numpy_formula(m: MeasurementModel, uv, rng) -> np.ndarray:
+    """The measurement as the array formula drew it (the implementation before the scalar
+    one): rng.normal(0, 1, 2), rng.random(), rng.uniform(0, 2 pi), rng.random()."""
+    noise = rng.normal(0.0, 1.0, 2) * m.noise_px
+    jump, angle, drop = rng.random(), rng.uniform(0.0, 2.0 * math.pi), rng.random()
+    y = np.asarray(uv, dtype=float) + noise
+    if jump < m.outlier_prob:
+        y = y + m.outlier_px * np.array([math.cos(angle), math.sin(angle)])
+    if drop < m.dropout_prob:
+        y = np.full(2, np.nan)
+    return y
+
+
+@pytest.mark.parametrize("m", [MeasurementModel(), MeasurementModel(noise_px=0.7),
+                               MeasurementModel(0.5, outlier_prob=0.3, outlier_px=15.0,
+                                                dropout_prob=0.2)])
+def test_measurement_draws_the_numbers_of_the_numpy_formula(m):
+    """The same variates in the same order as rng.normal / random / uniform: the same
+    measurements and the generator left in the same state."""
+    fast, plain = np.random.default_rng(11), np.random.default_rng(11)
+    points = np.random.default_rng(2).uniform(0.0, 640.0, (300, 2))
+    for uv in points:
+        assert np.array_equal(m.measure(uv, fast), measure_by_the_numpy_formula(m, uv, plain),
+                              equal_nan=True)
+    assert fast.bit_generator.state == plain.bit_generator.state
+
+
+def test_fast_and_checked_paths_give_the_same_numbers():
+    m = MeasurementModel(0.5, outlier_prob=0.3, dropout_prob=0.1)
+    assert np.array_equal([m.measure(UV, np.random.default_rng(4)) for _ in range(3)],
+                          [m.measure(UV.tolist(), np.random.default_rng(4)) for _ in range(3)])
+    act = KheperaActuator()
+    a = Process(camera(), [0.0, 0.5, 0.2], TE, actuator=act, delay_steps=1)
+    b = Process(camera(), [0.0, 0.5, 0.2], TE, actuator=act, delay_steps=1)
+    for u in ([0.1, 0.5], [0.2, -1.0], [0.05, 2.0]):
+        assert np.array_equal(a.advance(np.array(u)), b.advance(u))  # float64 pair, a list
+        assert np.array_equal(a.x, b.x)
+
+
+@pytest.mark.parametrize("bad", [np.array([np.nan, 1.0]), np.array([1.0, np.inf])])
+def test_non_finite_float_pairs_are_still_refused(bad):
+    with pytest.raises(ValueError, match="uv_px"):
+        MeasurementModel().measure(bad, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="u_sent"):
+        Process(camera(), [0.0, 0.5, 0.0], TE).advance(bad)
 
 
 @pytest.mark.parametrize("kwargs", [{"noise_px": -0.1}, {"outlier_px": -1.0},
