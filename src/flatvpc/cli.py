@@ -31,7 +31,7 @@ if TYPE_CHECKING:
     _Commands = argparse._SubParsersAction["_Parser"]
 
 #: Modules of the optional extras, and the extra that brings each.
-EXTRAS = {"cv2": "realtime", "serial": "realtime", "yaml": "realtime"}
+EXTRAS = {"cv2": "realtime", "serial": "realtime", "yaml": "realtime", "casadi": "bench"}
 #: The most characters of an error's text printed on its one line.
 MESSAGE_CHARS = 400
 
@@ -181,7 +181,8 @@ def _demo(args: argparse.Namespace, guard: SignalGuard) -> int:
 
 
 def _bench(args: argparse.Namespace, guard: SignalGuard) -> int:
-    """Per-step solve times of NL-MPC, Flat-MPC and the tanh variant (a benchmark)."""
+    """Per-step solve times of NL-MPC, Flat-MPC and the tanh variant (a benchmark); with
+    ``--against casadi``, beside CasADi's."""
     from flatvpc.report import bench
     from flatvpc.report.atomic import check_out_file
 
@@ -191,6 +192,8 @@ def _bench(args: argparse.Namespace, guard: SignalGuard) -> int:
         raise UserError(f"--repeats must be >= 1, got {args.repeats}")
     if args.steps * args.repeats > 10**6:
         raise UserError(f"--steps x --repeats must be <= 1000000, got {args.steps * args.repeats}")
+    if args.against == "casadi":
+        return _bench_against_casadi(args)
     path = None if args.json is None else check_out_file(args.json, args.overwrite, "--json")
     rows = bench.run_bench(steps=args.steps, reference_solver=not args.no_reference,
                            repeats=args.repeats)
@@ -198,6 +201,25 @@ def _bench(args: argparse.Namespace, guard: SignalGuard) -> int:
     print(f"machine: {bench.machine()}")
     if path is not None:
         bench.write_json(rows, path)
+        print(f"wrote {path}")
+    return 0
+
+
+def _bench_against_casadi(args: argparse.Namespace) -> int:
+    """flatvpc's controller beside our CasADi statement of the same step (the bench extra)."""
+    from flatvpc.report import bench_casadi
+    from flatvpc.report.atomic import check_out_file
+    from flatvpc.report.casadi_reference import casadi_module
+
+    if args.no_reference:
+        raise UserError("--no-reference applies to the flatvpc rows only, not with --against casadi")
+    casadi_module()  # missing: the one line naming the bench extra, before anything is done
+    path = None if args.json is None else check_out_file(args.json, args.overwrite, "--json")
+    rows = bench_casadi.run_against_casadi(steps=args.steps, repeats=args.repeats)
+    print(bench_casadi.table(rows))
+    print(f"machine: {bench_casadi.describe_machine()}")
+    if path is not None:
+        bench_casadi.write_json(rows, path)
         print(f"wrote {path}")
     return 0
 
@@ -334,6 +356,9 @@ def _tool_commands(sub: _Commands) -> None:
     bench.add_argument("--no-reference", action="store_true", help="skip the SLSQP rows")
     bench.add_argument("--repeats", type=int, default=3,
                        help="interleaved repetitions pooled into the time statistics")
+    bench.add_argument("--against", choices=["casadi"],
+                       help="time flatvpc beside our CasADi statement of the same step "
+                            "(sqpmethod over qpOASES and DAQP; the bench extra)")
     _overwrite(bench)
     bench.set_defaults(func=_bench)
 
