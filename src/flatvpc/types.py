@@ -27,3 +27,5 @@ Theta = NDArray[np.float64]
 Jacobian = NDArray[np.float64]
 #: (2, 2) a symmetric positive-definite weight.
 Weight2 = NDArray[np.float64]
+#: integer codes (e.g. the kinds of the compiled step's forbidden areas)
+IntArray = NDArray[np.int64]

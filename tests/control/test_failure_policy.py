@@ -57,8 +57,12 @@ def _best_iterate(model, u_prev, ref) -> SolveOutcome:
     u = ctrl.last_command
     prediction = ctrl.predictor.prepare(StepState(X0.copy(), Y0, u, ref))  # target: ref - 0
     assert prediction is not None
-    problem = StepProblem(prediction, ctrl.costs, ctrl.constraints,
-                          StepData(ref, np.zeros_like(ref), u))
+    data = StepData(ref, np.zeros_like(ref), u)
+    if ctrl.compiled is not None:  # the controller's own solver (same numbers to 1e-16)
+        out = ctrl.compiled.solve(prediction, data, prediction.initial_guess(None))
+        assert out is not None
+        return out
+    problem = StepProblem(prediction, ctrl.costs, ctrl.constraints, data)
     return solve_sqp(problem, prediction.initial_guess(None), ctrl.config.solver, ctrl.qp)
 
 

@@ -51,7 +51,8 @@ class Circle:
     def outline_px(self, n: int = 128) -> FloatArray:
         """(n, 2) points on the boundary (for drawing)."""
         a = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
-        return self.center_px + self.radius_px * np.column_stack((np.cos(a), np.sin(a)))
+        out: FloatArray = self.center_px + self.radius_px * np.column_stack((np.cos(a), np.sin(a)))
+        return out
 
     def clearance(self, uv_px: FloatArray) -> tuple[FloatArray, FloatArray]:
         d = uv_px - self.center_px

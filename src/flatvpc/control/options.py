@@ -278,6 +278,9 @@ class SolverOptions:
     with the constraint values seen at the trial point (the Maratos effect along the curved
     flat turn-rate rows). ``soft_penalty``: the exact penalty on the visibility slack.
     ``visibility_tol_px``: slack above which a step is flagged ``INFEASIBLE``.
+    ``compiled``: run the SQP as one compiled call (``control/compiled``) where it covers
+    the problem (NL-MPC and Flat-MPC with the built-in terms, DAQP); False: the
+    pure-Python step, the reference (same solution, about 10x slower).
     """
 
     method: SolverKind = SolverKind.SQP
@@ -290,8 +293,10 @@ class SolverOptions:
     tol_step: float = 1e-6
     soft_penalty: float = 1e6
     visibility_tol_px: float = 1e-3
+    compiled: bool = True
 
     def __post_init__(self) -> None:
+        check_instance("compiled", self.compiled, bool)
         for name, enum in (("method", SolverKind), ("qp_solver", QPSolverKind),
                            ("globalization", Globalization), ("hessian_approx", HessianApprox)):
             check_enum(self, name, enum)

@@ -27,6 +27,7 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
+from flatvpc.control.compiled import CompiledStep
 from flatvpc.control.config import VPCConfig
 from flatvpc.control.constraints import Constraint
 from flatvpc.control.costs import Cost
@@ -354,6 +355,8 @@ class VisualPredictiveController(IMCLoop):
         self.constraints: tuple[Constraint, ...] = (
             *constraints, *_terms("extra_constraints", extra_constraints, "rows"))
         self.qp = qp_solver(config.solver.qp_solver)
+        self.compiled = (CompiledStep.build(self.predictor, self.costs, self.constraints,
+                                            config.solver) if config.solver.compiled else None)
         self._steps = np.arange(1.0, config.horizon.Np + 1.0)[:, None]  # samples ahead
         self.reset(x0_m_rad, u_prev)
 
@@ -369,6 +372,8 @@ class VisualPredictiveController(IMCLoop):
                               StepData(sample.target_px, sample.d_h, sample.u_prev))
         theta0 = prediction.initial_guess(self._theta)
         opts = self.config.solver
+        if self.compiled is not None:
+            return self.compiled.solve(prediction, problem.data, theta0)
         try:
             if opts.method is SolverKind.SQP:
                 return solve_sqp(problem, theta0, opts, self.qp)

@@ -16,7 +16,8 @@ FloatArray = NDArray[np.float64]
 def homogeneous_image(M: FloatArray, p: ArrayLike) -> FloatArray:
     """``M @ (p, 1)`` for points ``p`` of shape (..., 2); returns shape (..., 3)."""
     p = np.asarray(p, dtype=float)
-    return p @ M[:, :2].T + M[:, 2]
+    out: FloatArray = p @ M[:, :2].T + M[:, 2]
+    return out
 
 
 def _reciprocal(m3: FloatArray) -> FloatArray:

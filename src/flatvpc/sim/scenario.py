@@ -355,6 +355,7 @@ class ControllerSpec(_Strict):
     hessian_approx: Literal["gauss_newton", "gauss_newton_bfgs"] = \
         default_of(SolverOptions, "hessian_approx").value
     max_iter: int = Field(default_of(SolverOptions, "max_iter"), ge=1)
+    compiled: bool = default_of(SolverOptions, "compiled")
     disturbance_rate_gain: float | None = Field(default_of(IMCOptions, "disturbance_rate_gain"),
                                                 gt=0, le=1)
 
@@ -511,7 +512,8 @@ def _config(c: ControllerSpec, camera: Camera, forbidden: tuple[ForbiddenArea, .
         limits=limits,
         solver=SolverOptions(qp_solver=QPSolverKind(c.qp_solver), max_iter=c.max_iter,
                              globalization=Globalization(c.globalization),
-                             hessian_approx=HessianApprox(c.hessian_approx)),
+                             hessian_approx=HessianApprox(c.hessian_approx),
+                             compiled=c.compiled),
         imc=IMCOptions(c.disturbance_rate_gain))
 
 

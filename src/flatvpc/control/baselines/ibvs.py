@@ -56,7 +56,9 @@ STILL_MPS = 1e-6
 def lookahead_point(posture: Posture, lookahead_m: float) -> FloatArray:
     """The floor point ``p + d (cos th, sin th)`` (2,) at ``d`` ahead of the axle."""
     th = float(posture[2])
-    return np.asarray(posture[:2], dtype=float) + lookahead_m * np.array([np.cos(th), np.sin(th)])
+    ahead: FloatArray = (np.asarray(posture[:2], dtype=float)
+                         + lookahead_m * np.array([np.cos(th), np.sin(th)]))
+    return ahead
 
 
 def interaction_matrix(camera: Camera, posture: Posture,

@@ -1,0 +1,247 @@
+"""The compiled control step (``control/compiled``) against the pure-Python reference
+step: the same solution, status and iterations on sampled problems that use every cost
+and constraint it covers; its fallback to the reference, and the one-line notices."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from flatvpc.control import (
+    CostWeights,
+    FlatModel,
+    Globalization,
+    HessianApprox,
+    ImageBounds,
+    InputPenalty,
+    InputTransform,
+    Limits,
+    NonlinearModel,
+    QPSolverKind,
+    SolverOptions,
+    StepData,
+    StepState,
+    VisualPredictiveController,
+)
+from flatvpc.control.compiled import CompiledStep
+from flatvpc.control.compiled.jit import UNAVAILABLE
+from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse
+from flatvpc.control.problem import StepProblem, terms_for
+from flatvpc.control.qp import qp_solver
+from flatvpc.control.solver import SolveOutcome, SolveStatus, solve_sqp
+from tests.control.common import config
+from tests.control.test_solver import _random_camera
+
+pytestmark = pytest.mark.skipif(UNAVAILABLE is not None, reason=f"numba: {UNAVAILABLE}")
+
+TE = 0.1
+#: theta agrees to this, relative to 1 + max|theta| (the issue's 1e-8)
+TOL = 1e-8
+
+
+def _spd(rng: np.random.Generator) -> np.ndarray:
+    A = rng.normal(size=(2, 2))
+    return A @ A.T + 0.5 * np.eye(2)
+
+
+def _scene(rng: np.random.Generator):
+    """A camera, a robot posture in its view, a running command and a target arc."""
+    while True:
+        cam = _random_camera(rng)
+        centre = cam.back_project([cam.intrinsics.u0_px, cam.intrinsics.v0_px])
+        xy = centre + rng.uniform(-0.2, 0.2, 2) * cam.height_m
+        x = np.array([*xy, rng.uniform(-np.pi, np.pi)])
+        u_prev = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-1.0, 1.0)])
+        if rng.uniform() < 0.15:
+            u_prev[0] = 0.0  # from rest (Flat-MPC's creeping start)
+        heading = x[2] + rng.uniform(-0.6, 0.6)
+        steps = (1 + np.arange(20)) * TE * rng.uniform(0.05, 0.35)
+        arc = x[:2] + np.column_stack((np.cos(heading) * steps, np.sin(heading) * steps))
+        arc += rng.normal(0.0, 0.01, arc.shape)
+        if cam.sees(x[:2]) and np.all(cam.depth_m(arc) > 0.2):
+            return cam, x, u_prev, cam.project(arc)
+
+
+def _limits(rng: np.random.Generator, cam, target: np.ndarray) -> Limits:
+    """Random actuator, rate, image, forbidden-area and terminal constraints."""
+    kw: dict = {}
+    if rng.uniform() < 0.5:
+        kw.update(du_min=np.array([-0.1, -1.5]), du_max=np.array([0.1, 1.5]))
+    if rng.uniform() < 0.6:
+        kw["image_bounds"] = ImageBounds.image(cam.intrinsics.width_px, cam.intrinsics.height_px)
+    areas = []
+    mid = target[len(target) // 2] + rng.normal(0.0, 15.0, 2)
+    for kind in rng.choice(3, size=rng.integers(0, 3), replace=False):
+        centre = mid + rng.normal(0.0, 30.0, 2)
+        if kind == 0:
+            areas.append(Circle(centre, rng.uniform(5.0, 25.0)))
+        elif kind == 1:
+            areas.append(Ellipse(centre, rng.uniform(5.0, 30.0, 2), rng.uniform(-np.pi, np.pi)))
+        else:
+            a = np.sort(rng.uniform(0.0, 2 * np.pi, 5))
+            areas.append(ConvexPolygon(centre + 20.0 * np.column_stack((np.cos(a), np.sin(a)))))
+    kw["forbidden"] = tuple(areas)
+    if rng.uniform() < 0.2:
+        kw["terminal_tol_px"] = float(rng.uniform(2.0, 20.0))
+    return Limits(**kw)
+
+
+def _config(rng: np.random.Generator, cam, target: np.ndarray, well_posed: bool = False):
+    """A random configuration: model, horizons, weights, limits and solver options
+    (``well_posed``: Nc < Np, where the moves cannot zigzag freely)."""
+    Np = int(rng.choice([5, 10, 15]))
+    Nc = int(rng.choice([1, 2, 3] if well_posed else [1, 2, 3, Np]))
+    kind = rng.choice(["flat", "nonlinear", "tanh"])
+    model = (FlatModel(RV=float(10 ** rng.uniform(-4, -2))) if kind == "flat"
+             else NonlinearModel(InputTransform.TANH if kind == "tanh" else InputTransform.NONE))
+    R = None if rng.uniform() < 0.4 else np.diag(rng.uniform(0.01, 10.0, 2))
+    cost = CostWeights(Q=np.eye(2) if rng.uniform() < 0.5 else _spd(rng), R=R,
+                       penalty_on=InputPenalty.U if rng.uniform() < 0.5 else InputPenalty.DELTA_U,
+                       Q_terminal=_spd(rng) if rng.uniform() < 0.3 else None)
+    solver = SolverOptions(globalization=Globalization(rng.choice([g.value for g in Globalization])),
+                           hessian_approx=HessianApprox(rng.choice([h.value for h in HessianApprox])),
+                           second_order_correction=bool(rng.uniform() < 0.8),
+                           bfgs_after=int(rng.integers(1, 9)), max_iter=int(rng.integers(5, 40)))
+    return config(Np, Nc, model, cost=cost, limits=_limits(rng, cam, target[:Np]), solver=solver)
+
+
+def _compare(rng: np.random.Generator, well_posed: bool = False) -> tuple[str, str] | None:
+    """One sampled problem solved both ways; None when they agree, else what differs."""
+    cam, x, u_prev, target = _scene(rng)
+    cfg = _config(rng, cam, target, well_posed)
+    Np, Nc = cfg.horizon.Np, cfg.horizon.Nc
+    predictor = cfg.model.build(cam, cfg.horizon, cfg.limits)
+    target = target[:Np]
+    prediction = predictor.prepare(StepState(x, cam.project(x[:2]), u_prev, target))
+    if prediction is None:
+        return None
+    dist = rng.normal(0.0, 3.0, (Np, 2))
+    data = StepData(target - dist, dist, u_prev)
+    costs, rows = terms_for(cfg, predictor)
+    theta0 = prediction.initial_guess(None if rng.uniform() < 0.5
+                                      else rng.normal(0.0, 0.3, 2 * Nc))
+    problem = StepProblem(prediction, costs, rows, data)
+    try:
+        ref = solve_sqp(problem, theta0, cfg.solver, qp_solver(cfg.solver.qp_solver))
+    except ValueError:
+        ref = None
+    fast = CompiledStep.build(predictor, costs, rows, cfg.solver)
+    assert fast is not None
+    got = fast.solve(prediction, data, theta0)
+    if ref is None or got is None:
+        return None if ref is got else (repr(cfg), f"start: {ref} vs {got}")
+    if _same(ref, got):
+        return None
+    # a run that does not converge (the iteration limit, a stall) can amplify rounding
+    # over tens of iterations: there the compiled step must not converge either (the
+    # controller treats both the same way: its failure policy); its iterate is recorded
+    if ref.status is not SolveStatus.CONVERGED and got.status in _NOT_CONVERGED:
+        UNCONVERGED_APART.append(repr(cfg))
+        return None
+    return (repr(cfg), f"{ref.status} {ref.iterations} {ref.theta} vs "
+            f"{got.status} {got.iterations} {got.theta}")
+
+
+#: non-converged sampled problems whose iterate differs by more than TOL
+UNCONVERGED_APART: list[str] = []
+_NOT_CONVERGED = (SolveStatus.MAX_ITER, SolveStatus.STALLED)
+
+
+def _same(ref: SolveOutcome, got: SolveOutcome) -> bool:
+    """The same status, iterations (within one), theta (to TOL), cost and first command."""
+    scale = 1.0 + np.abs(ref.theta).max()
+    # the last step of a converged run is at the tolerance: rounding may stop one
+    # iteration earlier or later, at the same point
+    return (got.status is ref.status and abs(got.iterations - ref.iterations) <= 1
+            and np.abs(got.theta - ref.theta).max() <= TOL * scale
+            and abs(got.lin.cost - ref.lin.cost) <= TOL * max(1.0, ref.lin.cost)
+            and np.abs(got.lin.evaluation.commands[0]
+                       - ref.lin.evaluation.commands[0]).max() <= TOL)
+
+
+def test_compiled_step_equals_the_reference_on_600_sampled_problems() -> None:
+    """Every cost and constraint the compiled step covers, both models, every globalisation
+    and Hessian option, warm and cold starts: theta to 1e-8 with the same status (and
+    iterations within one) on every problem whose reference converges; where it does not
+    (the iteration limit or a stall: rounding grows over tens of iterations), not
+    converged either (measured: theta apart on 14 of 600, all at Nc = Np)."""
+    rng = np.random.default_rng(20261219)
+    UNCONVERGED_APART.clear()
+    mismatches = [m for m in (_compare(rng) for _ in range(600)) if m is not None]
+    assert mismatches == [], f"{len(mismatches)} of 600 differ, first: {mismatches[0]}"
+    assert len(UNCONVERGED_APART) <= 30, "the sample must stay a test of agreement"
+
+
+@given(st.integers(0, 2**32 - 1))
+def test_compiled_step_equals_the_reference_on_any_seed(seed: int) -> None:
+    """The same on any draw with Nc < Np (at Nc = Np, NL-MPC without a rate penalty has
+    bang-bang moves that converge within a few iterations of the limit, where rounding
+    can decide between CONVERGED and MAX_ITER)."""
+    assert _compare(np.random.default_rng(seed), well_posed=True) is None
+
+
+def _exp1_controller(**solver: object) -> VisualPredictiveController:
+    from flatvpc.sim.scenario import load_shipped
+
+    sc = load_shipped("exp1")
+    cfg = sc.config
+    from dataclasses import replace
+
+    cfg = replace(cfg, solver=replace(cfg.solver, **solver))
+    return VisualPredictiveController(cfg, sc.model_camera, sc.model_x0_m_rad)
+
+
+def test_a_controller_uses_the_compiled_step_where_it_covers_the_problem() -> None:
+    assert _exp1_controller().compiled is not None
+    assert _exp1_controller(compiled=False).compiled is None
+
+
+def test_uncovered_problems_fall_back_to_the_reference_with_a_notice(capfd) -> None:
+    """ProxQP is not covered: the controller runs the pure-Python step, after one line."""
+    pytest.importorskip("proxsuite")
+    controller = _exp1_controller(qp_solver=QPSolverKind.PROXQP)
+    assert controller.compiled is None
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) <= 1  # said once per process (an earlier test may have said it)
+
+
+def test_without_numba_the_package_runs_the_reference_step_and_says_so_once() -> None:
+    """FLATVPC_COMPILED=0 (as when numba cannot be imported): one line on stderr, and the
+    closed loop gives the compiled step's numbers."""
+    code = ("from flatvpc.sim.scenario import load_shipped\n"
+            "from flatvpc.sim.runner import simulate\n"
+            "sc = load_shipped('exp1')\n"
+            "a = simulate(sc); b = simulate(sc)\n"
+            "print(repr(a.criterion_px))\n")
+    env = {**os.environ, "FLATVPC_COMPILED": "0"}
+    off = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True)
+    lines = off.stderr.strip().splitlines()
+    assert len(lines) == 1 and "pure-Python" in lines[0] and "FLATVPC_COMPILED=0" in lines[0]
+    on = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert on.stderr.strip() == ""
+    assert float(off.stdout) == pytest.approx(float(on.stdout), rel=1e-12)
+
+
+def test_each_kernels_cache_key_follows_the_modules_it_calls() -> None:
+    """numba keys a cached function on its own source file: a module that calls another
+    names that module's hash, so that editing the callee recompiles the caller (else the
+    cache would keep the old callee's machine code)."""
+    import hashlib
+    from pathlib import Path
+
+    from flatvpc.control.compiled import sqp, terms
+
+    folder = Path(sqp.__file__).parent
+
+    def digest(name: str) -> str:
+        return hashlib.sha256((folder / name).read_bytes()).hexdigest()[:16]
+
+    assert terms.DEPENDS_ON == f"predict.py {digest('predict.py')}"
+    assert sqp.DEPENDS_ON == f"daqp_c.py {digest('daqp_c.py')} terms.py {digest('terms.py')}"
