@@ -192,6 +192,7 @@ def _bench(args: argparse.Namespace, guard: SignalGuard) -> int:
         raise UserError(f"--repeats must be >= 1, got {args.repeats}")
     if args.steps * args.repeats > 10**6:
         raise UserError(f"--steps x --repeats must be <= 1000000, got {args.steps * args.repeats}")
+    _compile_step()  # a benchmark times the compiled step: never the fallback meanwhile
     if args.against == "casadi":
         return _bench_against_casadi(args)
     path = None if args.json is None else check_out_file(args.json, args.overwrite, "--json")
@@ -202,6 +203,28 @@ def _bench(args: argparse.Namespace, guard: SignalGuard) -> int:
     if path is not None:
         bench.write_json(rows, path)
         print(f"wrote {path}")
+    return 0
+
+
+def _compile_step() -> float | None:
+    """Compile (a cold cache: once per machine) or load the compiled control step in the
+    foreground; None, after the fallback's one line, when it cannot be used."""
+    from flatvpc.control.compiled import compile_now, notice
+
+    try:
+        return compile_now()
+    except RuntimeError as exc:
+        notice(f"{exc}; running the pure-Python step")
+        return None
+
+
+def _compile(args: argparse.Namespace, guard: SignalGuard) -> int:
+    """Compile the control step into numba's cache now (else the first controller built
+    on this machine starts it in the background)."""
+    seconds = _compile_step()
+    if seconds is None:
+        return 2
+    print(f"the compiled control step is ready ({seconds:.1f} s)")
     return 0
 
 
@@ -350,6 +373,9 @@ def _tool_commands(sub: _Commands) -> None:
     _overwrite(cp)
     cp.set_defaults(func=_calibrate_plane)
 
+    comp = sub.add_parser("compile", help="compile the fast control step now (once per "
+                          "machine; cached)")
+    comp.set_defaults(func=_compile)
     bench = sub.add_parser("bench", help="time the controllers per step (Table 1 and beyond)")
     bench.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
     bench.add_argument("--steps", type=int, default=300, help="closed-loop samples per row")

@@ -243,5 +243,5 @@ def test_each_kernels_cache_key_follows_the_modules_it_calls() -> None:
     def digest(name: str) -> str:
         return hashlib.sha256((folder / name).read_bytes()).hexdigest()[:16]
 
-    assert terms.DEPENDS_ON == f"predict.py {digest('predict.py')}"
-    assert sqp.DEPENDS_ON == f"daqp_c.py {digest('daqp_c.py')} terms.py {digest('terms.py')}"
+    assert f"predict.py {digest('predict.py')}" == terms.DEPENDS_ON
+    assert f"daqp_c.py {digest('daqp_c.py')} terms.py {digest('terms.py')}" == sqp.DEPENDS_ON

@@ -368,12 +368,12 @@ class VisualPredictiveController(IMCLoop):
     # ------------------------------------------------------------------ phases 2-4
     def _solve(self, sample: IMCSample, prediction: Prediction) -> SolveOutcome | None:
         """The sample's problem and the solver's outcome (None when it could not start)."""
-        problem = StepProblem(prediction, self.costs, self.constraints,
-                              StepData(sample.target_px, sample.d_h, sample.u_prev))
+        data = StepData(sample.target_px, sample.d_h, sample.u_prev)
         theta0 = prediction.initial_guess(self._theta)
-        opts = self.config.solver
         if self.compiled is not None:
-            return self.compiled.solve(prediction, problem.data, theta0)
+            return self.compiled.solve(prediction, data, theta0)
+        problem = StepProblem(prediction, self.costs, self.constraints, data)
+        opts = self.config.solver
         try:
             if opts.method is SolverKind.SQP:
                 return solve_sqp(problem, theta0, opts, self.qp)

@@ -81,6 +81,10 @@ _STALE_LOCK_S = 1800.0  # a compilation that has not finished by then died
 def _compile_in_background(kernel: object) -> None:
     """Start ``python -m flatvpc.control.compiled`` unless one is running already."""
     lock = _lock_path(kernel)
+    failed = lock.with_suffix(".failed")
+    if failed.exists():  # it failed on this machine: say why, do not retry every build
+        _fallback(f"its compilation failed: {failed.read_text(errors='replace').strip()}")
+        return
     try:
         lock.parent.mkdir(parents=True, exist_ok=True)
         if lock.exists() and time.time() - lock.stat().st_mtime > _STALE_LOCK_S:
@@ -126,7 +130,11 @@ def compile_now() -> float:
 
     t0 = time.perf_counter()
     kernel: Any = sqp.solve_step
-    kernel(*sample_arguments())
+    try:
+        kernel(*sample_arguments())
+    except Exception as exc:  # numba's own errors (typing, lowering, LLVM)
+        raise RuntimeError(f"numba could not compile the control step: "
+                           f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}") from exc
     kernel.disable_compile()  # one signature: a stray layout must not compile
     return time.perf_counter() - t0
 
@@ -184,8 +192,11 @@ class CompiledStep:
         if not _cached(self._kernel):
             _compile_in_background(self._kernel)
             return False
-        self._kernel(*sample_arguments())  # loads the cached machine code
-        self._kernel.disable_compile()  # one signature: a stray layout must not compile
+        try:
+            compile_now()  # loads the cached machine code
+        except RuntimeError as exc:
+            _fallback(str(exc))
+            return False
         return True
 
     def solve(self, prediction: Prediction, data: StepData, theta0: Theta) -> SolveOutcome | None:

@@ -20,6 +20,8 @@ def main() -> int:
         return 0
     except RuntimeError as exc:
         print(exc, file=sys.stderr)
+        if args.lock is not None:  # controllers then say why instead of starting it again
+            args.lock.with_suffix(".failed").write_text(str(exc))
         return 2
     finally:
         if args.lock is not None:

@@ -50,6 +50,7 @@ from flatvpc.control.predictors.nonlinear import NonlinearPredictor
 from flatvpc.control.qp import QPSolverKind
 from flatvpc.types import FloatArray, IntArray
 
+
 def _own(a: Any) -> FloatArray:
     """A writable C-ordered float copy: numba compiles a separate kernel for read-only or
     strided arrays (the camera's matrices are read-only), so every argument is one."""
