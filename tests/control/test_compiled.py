@@ -170,7 +170,7 @@ def test_compiled_step_equals_the_reference_on_600_sampled_problems() -> None:
     and Hessian option, warm and cold starts: theta to 1e-8 with the same status (and
     iterations within one) on every problem whose reference converges; where it does not
     (the iteration limit or a stall: rounding grows over tens of iterations), not
-    converged either (measured: theta apart on 14 of 600, all at Nc = Np)."""
+    converged either (measured: theta apart on 13 of 600, all at Nc = Np)."""
     rng = np.random.default_rng(20261219)
     UNCONVERGED_APART.clear()
     mismatches = [m for m in (_compare(rng) for _ in range(600)) if m is not None]

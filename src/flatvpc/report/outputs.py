@@ -42,16 +42,20 @@ class _ProgressState:
 
     total: int
     t0: float = field(default_factory=time.monotonic)
+    t_first_step: float = 0.0  # when step 0 ended (building the controller excluded)
     bar: Progress | None = None
     task: TaskID | None = None
 
 
 def _early_warning(state: _ProgressState, k: int, Te_s: float, label: str) -> None:
     """After the first steps: a controller slower than its period is said at once, with the
-    time the whole run will take, rather than after hours."""
+    time the whole run will take, rather than after hours. Timed from the end of the first
+    step: building the controller (loading the compiled step) is not a step."""
+    if k == 0:
+        state.t_first_step = time.monotonic()
     if k != EARLY_STEPS:
         return
-    per_step_s = (time.monotonic() - state.t0) / (EARLY_STEPS + 1)
+    per_step_s = (time.monotonic() - state.t_first_step) / EARLY_STEPS
     if per_step_s > Te_s:
         total_s = per_step_s * state.total
         print(f"flatvpc: warning: {label}: a step takes about {1e3 * per_step_s:.0f} ms, longer "
