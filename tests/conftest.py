@@ -1,3 +1,4 @@
+import pytest
 from hypothesis import HealthCheck, settings
 
 settings.register_profile(
@@ -6,10 +7,12 @@ settings.register_profile(
 settings.load_profile("default")
 
 
-def pytest_sessionstart(session: object) -> None:
+def pytest_configure(config: pytest.Config) -> None:
     """Compile (the first run on a machine) or load the compiled control step before the
     tests, so that every controller of the suite runs it (not the pure-Python fallback
-    while a background compilation runs) and results do not depend on timing."""
+    while a background compilation runs) and results do not depend on timing. Under
+    pytest-xdist only the controlling process compiles; its workers start after it and
+    load the cache."""
     from flatvpc.control.compiled import compile_now
     from flatvpc.control.compiled.jit import UNAVAILABLE
 

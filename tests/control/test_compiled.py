@@ -138,6 +138,13 @@ def _compare(rng: np.random.Generator, well_posed: bool = False) -> tuple[str, s
         return None if ref is got else (repr(cfg), f"start: {ref} vs {got}")
     if _same(ref, got):
         return None
+    # both converged, to points within the solver's own stopping tolerance of each other
+    # (a slowly converging run stops anywhere within tol_step of the optimum)
+    scale = 1.0 + np.abs(ref.theta).max()
+    if (ref.status is got.status is SolveStatus.CONVERGED
+            and np.abs(got.theta - ref.theta).max() <= 10.0 * cfg.solver.tol_step * scale):
+        CONVERGED_WITHIN_TOL.append(repr(cfg))
+        return None
     # a run that does not converge (the iteration limit, a stall) can amplify rounding
     # over tens of iterations: there the compiled step must not converge either (the
     # controller treats both the same way: its failure policy); its iterate is recorded
@@ -150,6 +157,8 @@ def _compare(rng: np.random.Generator, well_posed: bool = False) -> tuple[str, s
 
 #: non-converged sampled problems whose iterate differs by more than TOL
 UNCONVERGED_APART: list[str] = []
+#: converged problems whose solutions differ by more than TOL, within 10 tol_step
+CONVERGED_WITHIN_TOL: list[str] = []
 _NOT_CONVERGED = (SolveStatus.MAX_ITER, SolveStatus.STALLED)
 
 
@@ -173,8 +182,10 @@ def test_compiled_step_equals_the_reference_on_600_sampled_problems() -> None:
     converged either (measured: theta apart on 13 of 600, all at Nc = Np)."""
     rng = np.random.default_rng(20261219)
     UNCONVERGED_APART.clear()
+    CONVERGED_WITHIN_TOL.clear()
     mismatches = [m for m in (_compare(rng) for _ in range(600)) if m is not None]
     assert mismatches == [], f"{len(mismatches)} of 600 differ, first: {mismatches[0]}"
+    assert CONVERGED_WITHIN_TOL == []  # on this sample every converged pair is within 1e-8
     assert len(UNCONVERGED_APART) <= 30, "the sample must stay a test of agreement"
 
 
@@ -182,7 +193,8 @@ def test_compiled_step_equals_the_reference_on_600_sampled_problems() -> None:
 def test_compiled_step_equals_the_reference_on_any_seed(seed: int) -> None:
     """The same on any draw with Nc < Np (at Nc = Np, NL-MPC without a rate penalty has
     bang-bang moves that converge within a few iterations of the limit, where rounding
-    can decide between CONVERGED and MAX_ITER)."""
+    can decide between CONVERGED and MAX_ITER); a slowly converging pair may stop at points
+    within the solver's tolerance (10 tol_step) of each other."""
     assert _compare(np.random.default_rng(seed), well_posed=True) is None
 
 
