@@ -111,7 +111,8 @@ NOT_ARRAYS = [None, "12", b"12", True, np.bool_(False), [True, False], np.array(
               [1.0, "a"], [1.0, None], object(), {"a": 1.0}, {1.0, 2.0}, 1j, [1j, 2.0]]
 
 
-@pytest.mark.parametrize("value", NOT_ARRAYS, ids=lambda v: type(v).__name__ if type(v) is object else repr(v))
+@pytest.mark.parametrize("value", NOT_ARRAYS,
+                         ids=lambda v: "object()" if type(v) is object else repr(v))
 def test_check_array_refuses_what_is_not_real_numbers(value):
     with pytest.raises(TypeError, match=r"^position_m must be an array of real numbers, got "):
         check_array("position_m", value)
