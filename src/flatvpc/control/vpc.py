@@ -225,6 +225,7 @@ class IMCLoop:
     camera: Camera
     _model: _InternalModel
     _steps: FloatArray
+    _theta: Theta | None = None  # the warm start, for controllers that keep one
 
     def reset(self, x0_m_rad: ArrayLike, u_prev: ArrayLike = (0.0, 0.0)) -> None:
         """Re-seed the internal model at the posture ``x0_m_rad`` (e.g. measured), with
@@ -303,6 +304,27 @@ class IMCLoop:
         self._x = self._model.advance(sample.x_start, u, self.config.Te_s - sample.lead_s)
         self._u_prev = u
         self._disturbance = sample.disturbance
+    def _result(self, t0: float, sample: IMCSample, u: Command, status: StepStatus,
+                solver_status: SolveStatus, predicted_px: PxN2,
+                diagnostics: tuple[float, int, float, float]) -> StepResult:
+        """The ``StepResult`` of a step begun at ``t0`` (an invalid measurement flags it)."""
+        cost, iters, viol, soft = diagnostics
+        valid = sample.valid
+        return StepResult(u, status if valid else StepStatus.INVALID_MEASUREMENT, solver_status,
+                          predicted_px, sample.y_m_px, sample.disturbance.d_px.copy(), cost,
+                          iters, viol, soft, time.perf_counter() - t0, valid)
+
+    def _rest(self, t0: float, sample: IMCSample) -> StepResult:
+        """Stay at rest (the zero command within the rate bounds), without a solve; the
+        warm start is dropped."""
+        u = self.config.limits.clip(np.zeros(2), sample.u_prev)
+        self._advance(sample, u)
+        self._theta = None
+        e = sample.target_px - sample.y_m_px
+        cost = float(np.einsum("ja,ab,jb->", e, self.config.cost.Q_matrix, e))
+        return self._result(t0, sample, u, StepStatus.OK, SolveStatus.CONVERGED,
+                            sample.y_m_px + sample.d_h, (cost, 0, 0.0, 0.0))
+
     def _check_step_inputs(self, y_measured_px: ArrayLike | None, reference_px: ArrayLike,
                            u_applied_prev: ArrayLike | None, lead_s: float) -> _Inputs:
         """All of ``step``'s arguments checked before anything changes: the measurement (None
@@ -447,19 +469,4 @@ class VisualPredictiveController(IMCLoop):
         theta = outcome.theta if status is not StepStatus.SOLVER_FAILED and outcome else None
         self._commit(sample, u, theta)
         self.predictor.commit(prediction)
-        valid = sample.valid
-        return StepResult(u, status if valid else StepStatus.INVALID_MEASUREMENT, solver_status,
-                          pred, sample.y_m_px, sample.disturbance.d_px.copy(), cost, iters,
-                          viol, soft, time.perf_counter() - t0, valid)
-
-    def _rest(self, t0: float, sample: IMCSample) -> StepResult:
-        """Stay at rest (the zero command within the rate bounds), without a solve."""
-        u = self.config.limits.clip(np.zeros(2), sample.u_prev)
-        self._commit(sample, u, None)
-        e = sample.target_px - sample.y_m_px
-        cost = float(np.einsum("ja,ab,jb->", e, self.config.cost.Q_matrix, e))
-        valid = sample.valid
-        return StepResult(u, StepStatus.OK if valid else StepStatus.INVALID_MEASUREMENT,
-                          SolveStatus.CONVERGED, sample.y_m_px + sample.d_h, sample.y_m_px,
-                          sample.disturbance.d_px.copy(), cost, 0, 0.0, 0.0,
-                          time.perf_counter() - t0, valid)
+        return self._result(t0, sample, u, status, solver_status, pred, (cost, iters, viol, soft))

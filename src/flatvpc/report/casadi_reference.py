@@ -706,20 +706,4 @@ class CasadiController(IMCLoop):
         self._theta = (solved.theta if solved is not None and status is not StepStatus.SOLVER_FAILED
                        else None)
         self.predictor.commit(prediction)
-        valid = sample.valid
-        return StepResult(u, status if valid else StepStatus.INVALID_MEASUREMENT, solver_status,
-                          pred, sample.y_m_px, sample.disturbance.d_px.copy(), cost, iters,
-                          viol, soft, time.perf_counter() - t0, valid)
-
-    def _rest(self, t0: float, sample: IMCSample) -> StepResult:
-        """Stay at rest without a solve (as the VPC's)."""
-        u = self.config.limits.clip(np.zeros(2), sample.u_prev)
-        self._advance(sample, u)
-        self._theta = None
-        e = sample.target_px - sample.y_m_px
-        cost = float(np.einsum("ja,ab,jb->", e, self.config.cost.Q_matrix, e))
-        valid = sample.valid
-        return StepResult(u, StepStatus.OK if valid else StepStatus.INVALID_MEASUREMENT,
-                          SolveStatus.CONVERGED, sample.y_m_px + sample.d_h, sample.y_m_px,
-                          sample.disturbance.d_px.copy(), cost, 0, 0.0, 0.0,
-                          time.perf_counter() - t0, valid)
+        return self._result(t0, sample, u, status, solver_status, pred, (cost, iters, viol, soft))
