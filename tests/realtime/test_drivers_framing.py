@@ -82,7 +82,9 @@ def test_a_same_letter_late_reply_is_never_taken_for_the_next_one(delay_s, gap_s
 
 
 @settings(max_examples=12, deadline=None)
-@given(st.floats(1.02 * TIMEOUT_S, 6 * TIMEOUT_S))
+# at least 1.5 timeouts late: a reply 2 % late raced the driver's deadline when the
+# machine was loaded (tests on both cores), and then it was simply on time
+@given(st.floats(1.5 * TIMEOUT_S, 6 * TIMEOUT_S))
 def test_a_late_reply_of_another_command_never_passes_for_the_counters(delay_s):
     with KheperaEmulator([0.0, 0.0, 0.0]) as emu, \
             KheperaDriver(SerialSettings(emu.port, timeout_s=TIMEOUT_S)) as driver:
