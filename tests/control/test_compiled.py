@@ -217,10 +217,15 @@ def test_a_controller_uses_the_compiled_step_where_it_covers_the_problem() -> No
 def test_uncovered_problems_fall_back_to_the_reference_with_a_notice(capfd) -> None:
     """ProxQP is not covered: the controller runs the pure-Python step, after one line."""
     pytest.importorskip("proxsuite")
+    from flatvpc.control.compiled import notice
+
+    notice.cache_clear()  # once per process: forget what earlier tests were told
+    capfd.readouterr()
     controller = _exp1_controller(qp_solver=QPSolverKind.PROXQP)
     assert controller.compiled is None
+    _exp1_controller(qp_solver=QPSolverKind.PROXQP)  # a second controller: no second line
     err = capfd.readouterr().err.strip().splitlines()
-    assert len(err) <= 1  # said once per process (an earlier test may have said it)
+    assert len(err) == 1 and "does not cover the QP solver proxqp" in err[0], err
 
 
 def test_without_numba_the_package_runs_the_reference_step_and_says_so_once() -> None:

@@ -304,6 +304,7 @@ class IMCLoop:
         self._x = self._model.advance(sample.x_start, u, self.config.Te_s - sample.lead_s)
         self._u_prev = u
         self._disturbance = sample.disturbance
+
     def _result(self, t0: float, sample: IMCSample, u: Command, status: StepStatus,
                 solver_status: SolveStatus, predicted_px: PxN2,
                 diagnostics: tuple[float, int, float, float]) -> StepResult:

@@ -41,8 +41,7 @@ from flatvpc.types import FloatArray, Theta
 if TYPE_CHECKING:  # numba is imported only when a controller is built
     from flatvpc.control.compiled.pack import ModelArrays, SampleArrays, TermArrays
 
-_STATUS = (SolveStatus.CONVERGED, SolveStatus.MAX_ITER, SolveStatus.STALLED,
-           SolveStatus.QP_FAILED)
+_STATUS = tuple(SolveStatus)  # the kernel's status codes are these, in this order
 _EMPTY = np.zeros(0)
 
 
@@ -54,7 +53,7 @@ def notice(message: str) -> None:
 
 def _fallback(reason: str) -> None:
     notice(f"the compiled control step is not used ({reason}); running the pure-Python "
-           "step, about 10x slower")
+           "step (3-9x slower per step, docs/solver.md)")
 
 
 def _cached(kernel: object) -> bool:

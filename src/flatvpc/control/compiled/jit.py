@@ -28,13 +28,8 @@ if UNAVAILABLE is None:
     def njit(fn: F) -> F:
         """A compiled helper (cached); typed as the function itself."""
         return cast(F, numba.njit(cache=True, nogil=True)(fn))
-
-    def entry(fn: F) -> F:
-        """A compiled entry point called from Python (cached)."""
-        return cast(F, numba.njit(cache=True, nogil=True)(fn))
 else:
     def njit(fn: F) -> F:
         """Without numba: the function itself (never called on the hot path)."""
         return fn
 
-    entry = njit

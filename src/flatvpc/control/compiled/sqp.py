@@ -12,7 +12,7 @@ from typing import NamedTuple
 import numpy as np
 
 from flatvpc.control.compiled.daqp_c import DAQP_INF, solve_qp
-from flatvpc.control.compiled.jit import entry, njit
+from flatvpc.control.compiled.jit import njit
 from flatvpc.control.compiled.predict import ModelData
 from flatvpc.control.compiled.terms import Lin, TermData, linearise
 from flatvpc.control.solver import (
@@ -347,7 +347,7 @@ def solve(md: ModelData, td: TermData, theta0: FloatArray,
     return status, it, theta, lin
 
 
-@entry
+@njit
 def solve_step(flat: bool, M: FloatArray, Kp: FloatArray, Kv: FloatArray,
                weights: FloatArray, tanh: bool, mid_half: FloatArray, x0: FloatArray,
                zb: FloatArray, dzb: FloatArray, direction: float, target: FloatArray,
