@@ -7,10 +7,11 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flatvpc.control import (
@@ -35,6 +36,8 @@ from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse
 from flatvpc.control.problem import StepProblem, terms_for
 from flatvpc.control.qp import qp_solver
 from flatvpc.control.solver import SolveOutcome, SolveStatus, solve_sqp
+from flatvpc.control.vpc import FailurePolicy, SolveFailedError, StepResult
+from flatvpc.models import unicycle
 from tests.control.common import config
 from tests.control.test_solver import _random_camera
 
@@ -131,7 +134,7 @@ def _compare(rng: np.random.Generator, well_posed: bool = False) -> tuple[str, s
         ref = solve_sqp(problem, theta0, cfg.solver, qp_solver(cfg.solver.qp_solver))
     except ValueError:
         ref = None
-    fast = CompiledStep.build(predictor, costs, rows, cfg.solver)
+    fast = CompiledStep.build(cfg, predictor, costs, rows)
     assert fast is not None
     got = fast.solve(prediction, data, theta0)
     if ref is None or got is None:
@@ -253,12 +256,195 @@ def test_each_kernels_cache_key_follows_the_modules_it_calls() -> None:
     import hashlib
     from pathlib import Path
 
-    from flatvpc.control.compiled import sqp, terms
+    from flatvpc.control.compiled import layout, sqp, step, terms
 
     folder = Path(sqp.__file__).parent
 
-    def digest(name: str) -> str:
-        return hashlib.sha256((folder / name).read_bytes()).hexdigest()[:16]
+    def digest(*names: str) -> str:
+        return " ".join(f"{n} {hashlib.sha256((folder / n).read_bytes()).hexdigest()[:16]}"
+                        for n in names)
 
-    assert f"predict.py {digest('predict.py')}" == terms.DEPENDS_ON
-    assert f"daqp_c.py {digest('daqp_c.py')} terms.py {digest('terms.py')}" == sqp.DEPENDS_ON
+    assert digest("predict.py") == terms.DEPENDS_ON
+    assert digest("daqp_c.py", "terms.py") == sqp.DEPENDS_ON
+    assert digest("predict.py", "sqp.py", "terms.py") == layout.DEPENDS_ON
+    assert digest("layout.py", "sqp.py") == step.DEPENDS_ON
+
+
+# --------------------------------------------------------------------------- whole steps
+def _both(sc):
+    """The scenario's closed loop with the compiled step and with the reference step."""
+    from flatvpc.sim.runner import simulate
+
+    reference = replace(sc.config, solver=replace(sc.config.solver, compiled=False))
+    return simulate(sc), simulate(replace(sc, config=reference))
+
+
+def _agree(a, b) -> None:
+    """Every step's result the same (``_same_step``)."""
+    assert len(a.results) == len(b.results)
+    for ra, rb in zip(a.results, b.results, strict=True):
+        _same_step(ra, rb)
+
+
+@pytest.mark.parametrize("name", ["exp1", "exp2", "exp3"])
+def test_whole_compiled_steps_equal_the_reference_steps_on_the_experiments(name: str) -> None:
+    """``imc_step`` (IMC update, prepare, solve, policy, clip, commit in one call) against
+    ``VisualPredictiveController.step`` in Python, over the paper's closed loops."""
+    from flatvpc.sim.scenario import load_shipped
+
+    a, b = _both(load_shipped(name))
+    assert a.results[0].solve_time_s < 0.5  # the compiled path ran (a cold one would not)
+    _agree(a, b)
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_whole_compiled_steps_equal_the_reference_steps_on_any_loop(seed: int) -> None:
+    """Random controllers on a random loop: either model, tanh, Nc < Np, rate bounds, a
+    forbidden area, the disturbance rate, the flat tail; a lead, applied commands that
+    differ from those returned, lost measurements (None or NaN), every failure policy.
+    The reference controller runs the loop; before each of its steps the compiled one is
+    set to its state, and both steps agree (``_same_step``; so do the errors raised)."""
+    rng = np.random.default_rng(seed)
+    config, camera, reference = _random_controller(rng)
+    x0 = np.array([0.0, 0.0, 0.3])
+    fast, slow = (VisualPredictiveController(replace(config, solver=replace(
+        config.solver, compiled=c)), camera, x0) for c in (True, False))
+    assert fast.compiled is not None and slow.compiled is None
+    x, u_applied = x0.copy(), None
+    lead = float(rng.uniform(0.0, 0.05)) if rng.random() < 0.5 else 0.0
+    policy = rng.choice(list(FailurePolicy))
+    for k in range(40):
+        y = camera.project(x[:2]) + rng.normal(0.0, 0.3, 2)
+        y = None if rng.random() < 0.1 else np.full(2, np.nan) if rng.random() < 0.1 else y
+        ref = reference[k + 1:k + 1 + config.horizon.Np]
+        _sync(fast, slow)
+        got = [_step_or_error(c, y, ref, u_applied, lead, policy) for c in (fast, slow)]
+        if any(isinstance(g, SolveFailedError) for g in got):  # not converged (RAISE)
+            assert (all(isinstance(g, SolveFailedError) or _hard(g) for g in got)
+                    or abs(got[0].iterations - got[1].iterations) <= 1)
+        elif isinstance(got[1], Exception):
+            assert type(got[0]) is type(got[1]) and str(got[0]) == str(got[1])
+            break
+        else:
+            _same_step(*got, whole=True)
+        applied = got[1].u if isinstance(got[1], StepResult) else slow.last_command
+        u_applied = np.round(applied, 3) if rng.random() < 0.5 else None
+        x = unicycle.step_exact(x, applied if u_applied is None else u_applied, config.Te_s)
+
+
+def _sync(fast: VisualPredictiveController, slow: VisualPredictiveController) -> None:
+    """The compiled controller's state buffer (``compiled/step.py``) set to the reference
+    controller's state."""
+    from flatvpc.control.compiled import step as S
+
+    s, d = fast._state, slow._disturbance
+    s[S.S_X:S.S_X + 3], s[S.S_U:S.S_U + 2] = slow._x, slow._u_prev
+    s[S.S_HAS_X_PREV] = slow._x_prev is not None
+    s[S.S_X_PREV:S.S_X_PREV + 3] = 0.0 if slow._x_prev is None else slow._x_prev
+    s[S.S_LEAD_PREV] = slow._lead_prev
+    s[S.S_D:S.S_D + 2], s[S.S_RATE:S.S_RATE + 2] = d.d_px, d.rate_px
+    s[S.S_SEEN], s[S.S_AGE] = d.seen, d.age
+    s[S.S_DIRECTION] = getattr(slow.predictor, "_direction", 1.0)
+    s[S.S_HAS_THETA] = slow._theta is not None
+    if slow._theta is not None:
+        s[S.S_THETA:] = slow._theta
+
+
+def _step_or_error(controller, y, ref, u_applied, lead, policy):
+    try:
+        return controller.step(y, ref, u_applied, lead, policy)
+    except (ValueError, SolveFailedError) as exc:
+        return exc
+
+
+def _random_controller(rng: np.random.Generator):
+    """A configuration on exp1's camera with a figure-eight reference around the robot."""
+    from flatvpc.control import Horizon, IMCOptions
+    from flatvpc.control.predictors import FlatTail
+    from flatvpc.sim.scenario import load_shipped
+
+    sc = load_shipped("exp1")
+    cfg, camera = sc.config, sc.model_camera
+    Np = int(rng.choice([5, 10]))
+    Nc = int(rng.choice([1, 2, 3]))
+    flat = bool(rng.random() < 0.5)
+    model = (FlatModel(flat_tail=rng.choice(list(FlatTail))) if flat
+             else NonlinearModel(InputTransform.TANH if rng.random() < 0.3 else
+                                 InputTransform.NONE))
+    rate = rng.random() < 0.5
+    start = camera.project(np.zeros(2))
+    t = np.arange(200) * cfg.Te_s
+    reference = start + np.stack([60 * np.sin(0.3 * t), 30 * np.sin(0.6 * t)], axis=1)
+    limits = Limits(cfg.limits.u_min, cfg.limits.u_max,
+                    np.array([-0.05, -0.5]) if rate else None,
+                    np.array([0.05, 0.5]) if rate else None, cfg.limits.image_bounds,
+                    (Circle(start + np.array([40.0, 25.0]), 10.0),) if rng.random() < 0.5
+                    else ())
+    gain = float(rng.uniform(0.1, 0.9)) if rng.random() < 0.5 else None
+    R = np.diag([10.0, 0.1]) if Nc > 1 and not flat else None
+    config = replace(cfg, horizon=Horizon(Np, Nc, cfg.Te_s), model=model, limits=limits,
+                     cost=CostWeights(cfg.cost.Q, R, InputPenalty.DELTA_U),
+                     imc=IMCOptions(disturbance_rate_gain=gain))
+    return config, camera, reference
+
+
+#: the reference step's iterations up to which a step is well-conditioned. Beyond, or
+#: without convergence, the last bits of the arithmetic (loops against BLAS) decide where
+#: the iterations stop, as on the non-converging problems of the sample above
+_WELL_POSED_ITERATIONS = 6
+
+
+def _hard(result) -> bool:
+    """An ill-conditioned step (``_WELL_POSED_ITERATIONS``)."""
+    return (result.solver_status is not SolveStatus.CONVERGED
+            or result.iterations > _WELL_POSED_ITERATIONS)
+
+
+def _same_step(a, b, whole: bool = False) -> None:
+    """Two step results: the same IMC update; the same statuses and iterations, and
+    numbers to 1e-8 (relative to 1 + |value|, as the issue's test of the solutions).
+    ``whole``: steps of the closed loop, whose ill-conditioned solves are not compared."""
+    np.testing.assert_allclose(a.model_uv_px, b.model_uv_px, rtol=TOL, atol=TOL)
+    np.testing.assert_allclose(a.disturbance_px, b.disturbance_px, rtol=TOL, atol=TOL)
+    assert a.measurement_valid == b.measurement_valid
+    if whole and (_hard(a) or _hard(b)):
+        return
+    if whole and (a.solver_status, a.iterations) != (b.solver_status, b.iterations):
+        # one stops an iteration before the other (converged against stalled, say): the
+        # stop test's last bits, at the solver's tolerance
+        assert abs(a.iterations - b.iterations) <= 1
+        return
+    assert (a.status, a.solver_status, a.iterations) == (b.status, b.solver_status,
+                                                         b.iterations)
+    for x, y in ((a.u, b.u), (a.predicted_uv_px, b.predicted_uv_px),
+                 (a.model_uv_px, b.model_uv_px), (a.disturbance_px, b.disturbance_px)):
+        np.testing.assert_allclose(x, y, rtol=TOL, atol=TOL)
+    for x, y in ((a.cost, b.cost), (a.max_violation, b.max_violation),
+                 (a.soft_violation_px, b.soft_violation_px)):
+        assert np.isnan(x) == np.isnan(y)
+        assert np.isnan(x) or abs(x - y) <= TOL * (1.0 + abs(y))
+
+
+@pytest.mark.parametrize("policy", list(FailurePolicy))
+def test_the_compiled_steps_failure_policies_are_the_references(policy) -> None:
+    """One SQP iteration towards far targets (NL-MPC, whose problem is smooth enough to
+    compare): the same command, status and diagnostics, or the same SolveFailedError."""
+    from tests.control.common import CAM, X0, Y0
+
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        target = Y0 + rng.uniform(-150.0, 150.0, 2)
+        u_prev = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-4.0, 4.0)])
+        cfg = config(model=NonlinearModel(), limits=Limits(du_min=(-0.1, -1.0),
+                                                           du_max=(0.1, 1.0)),
+                     solver=SolverOptions(max_iter=1))
+        fast, slow = (VisualPredictiveController(replace(cfg, solver=replace(
+            cfg.solver, compiled=c)), CAM, X0, u_prev) for c in (True, False))
+        ref = np.tile(target, (10, 1))
+        got = [_step_or_error(c, Y0, ref, None, 0.0, policy) for c in (fast, slow)]
+        if isinstance(got[1], Exception):
+            assert type(got[0]) is type(got[1]) and str(got[0]) == str(got[1])
+            np.testing.assert_array_equal(fast.last_command, slow.last_command)
+        else:
+            _same_step(*got)

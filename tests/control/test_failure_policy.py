@@ -36,7 +36,11 @@ from tests.control.common import CAM, MODELS, X0, Y0, circle_reference, config
 
 FAR = Y0 + np.array([-150.0, -80.0])  # px: a target one SQP iteration cannot reach
 LIMITS = Limits(du_min=(-0.1, -1.0), du_max=(0.1, 1.0))
-ONE_ITERATION = SolverOptions(max_iter=1)
+#: one SQP iteration towards a far target. The policies' semantics are tested on the
+#: reference step: that problem is so ill-conditioned (for Flat-MPC from rest, 1e-13 px
+#: in the free response moves the iterate by 1 %) that only the same arithmetic gives the
+#: same iterate; ``test_compiled`` compares the compiled step's policies with these
+ONE_ITERATION = SolverOptions(max_iter=1, compiled=False)
 NOT_CONVERGED = (SolveStatus.MAX_ITER, SolveStatus.STALLED)
 
 #: targets 80 px or more from the robot's image point, in the image, below the horizon

@@ -22,7 +22,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol, cast
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -378,15 +378,19 @@ class VisualPredictiveController(IMCLoop):
         self.constraints: tuple[Constraint, ...] = (
             *constraints, *_terms("extra_constraints", extra_constraints, "rows"))
         self.qp = qp_solver(config.solver.qp_solver)
-        self.compiled = (CompiledStep.build(self.predictor, self.costs, self.constraints,
-                                            config.solver) if config.solver.compiled else None)
+        self.compiled = (CompiledStep.build(config, self.predictor, self.costs, self.constraints)
+                         if config.solver.compiled else None)
         self._steps = np.arange(1.0, config.horizon.Np + 1.0)[:, None]  # samples ahead
         self.reset(x0_m_rad, u_prev)
 
     def _reset_memory(self) -> None:
-        """The warm start and the predictor's memory."""
+        """The warm start and the predictor's memory; with the compiled step, the state
+        buffer it steps (``_x`` and ``_u_prev`` become views of it)."""
         self._theta: Theta | None = None
         self.predictor.reset()
+        if self.compiled is not None:
+            self._state = self.compiled.new_state(self._x, self._u_prev)
+            self._x, self._u_prev = self._state[0:3], self._state[3:5]
 
     # ------------------------------------------------------------------ phases 2-4
     def _solve(self, sample: IMCSample, prediction: Prediction) -> SolveOutcome | None:
@@ -455,6 +459,9 @@ class VisualPredictiveController(IMCLoop):
         ``reset(x0)`` recovers.
         """
         t0 = time.perf_counter()
+        if self.compiled is not None:
+            return self._compiled_step(t0, y_measured_px, reference_px, u_applied_prev,
+                                       lead_s, on_failure)
         inputs = self._check_step_inputs(y_measured_px, reference_px, u_applied_prev, lead_s)
         if type(on_failure) is not FailurePolicy:  # the hot path: no generic check
             check_instance("on_failure", on_failure, FailurePolicy)
@@ -471,3 +478,60 @@ class VisualPredictiveController(IMCLoop):
         self._commit(sample, u, theta)
         self.predictor.commit(prediction)
         return self._result(t0, sample, u, status, solver_status, pred, (cost, iters, viol, soft))
+
+    # ------------------------------------------------------------------ the compiled step
+    def _fast_inputs(self, y: ArrayLike | None, ref: ArrayLike, ua: ArrayLike | None,
+                     lead_s: float, on_failure: FailurePolicy) -> bool:
+        """Whether ``step``'s arguments are the hot path's own arrays (then only their
+        values are checked, in the compiled step)."""
+        Np = self.config.horizon.Np
+        return (type(ref) is np.ndarray and ref.dtype == np.float64 and ref.ndim == 2
+                and ref.shape[1] == 2 and ref.shape[0] >= Np and _is_pair(y) and _is_pair(ua)
+                and type(lead_s) is float and 0.0 <= lead_s < self.config.Te_s
+                and type(on_failure) is FailurePolicy)
+
+    def _compiled_step(self, t0: float, y: ArrayLike | None, ref: ArrayLike,
+                       ua: ArrayLike | None, lead_s: float,
+                       on_failure: FailurePolicy) -> StepResult:
+        """``step`` as one compiled call on the state buffer (``compiled/step.py``)."""
+        assert self.compiled is not None
+        if not self._fast_inputs(y, ref, ua, lead_s, on_failure):
+            y, ref, ua, lead_s = self._check_step_inputs(y, ref, ua, lead_s)
+            check_instance("on_failure", on_failure, FailurePolicy)
+        Np = self.config.horizon.Np
+        out = np.empty(13 + 2 * Np)  # new each step: the result's arrays are views of it
+        code = self.compiled.step(self._state, cast(FloatArray, ref),
+                                  _NAN2 if y is None else cast(FloatArray, y),
+                                  cast("FloatArray | None", ua), lead_s,
+                                  _POLICY_CODE[on_failure], out)
+        if code:
+            self._raise_compiled(code, ua, lead_s, out)
+        return StepResult(out[0:2], _STEP_STATUS[int(out[2])], _SOLVE_STATUS[int(out[3])],
+                          out[13:].reshape(Np, 2), out[8:10], out[10:12], float(out[4]),
+                          int(out[5]), float(out[6]), float(out[7]), time.perf_counter() - t0,
+                          bool(out[12]))
+
+    def _raise_compiled(self, code: int, ua: ArrayLike | None, lead_s: float,
+                        out: FloatArray) -> None:
+        """The error the reference step raises where the compiled step stopped (codes of
+        ``compiled/step.py``: 1 reference, 2 applied command, 3 model out, 4 RAISE)."""
+        if code == 1:
+            raise ValueError("reference_px contains non-finite values")
+        if code == 2:
+            raise ValueError(f"applied command must be finite, got {np.asarray(ua).tolist()}")
+        if code == 3:  # the model (replayed) is out: its own message
+            self._output(self._x)
+            self._output(self._model.advance(self._x, self._u_prev, lead_s))
+            raise ModelLeftImageError("the internal model left the camera's projection domain")
+        raise SolveFailedError(_SOLVE_STATUS[int(out[3])], int(out[5]))
+
+
+def _is_pair(value: object) -> bool:
+    """None, or a float array of 2 entries (the hot path's)."""
+    return value is None or (type(value) is np.ndarray and value.dtype == np.float64
+                             and value.shape == (2,))
+
+
+_NAN2 = np.full(2, np.nan)  # no measurement
+_STEP_STATUS, _SOLVE_STATUS = tuple(StepStatus), tuple(SolveStatus)  # the compiled codes
+_POLICY_CODE = {p: i for i, p in enumerate(FailurePolicy)}

@@ -29,20 +29,21 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from flatvpc.control.config import VPCConfig
 from flatvpc.control.constraints import Constraint
 from flatvpc.control.costs import Cost
-from flatvpc.control.options import SolverOptions
 from flatvpc.control.predictors.base import Prediction, Predictor
 from flatvpc.control.problem import Linearisation
 from flatvpc.control.rows import Evaluation, StepData
 from flatvpc.control.solver import SolveOutcome, SolveStatus
-from flatvpc.types import FloatArray, Theta
+from flatvpc.types import FloatArray, IntArray, Theta
 
 if TYPE_CHECKING:  # numba is imported only when a controller is built
-    from flatvpc.control.compiled.pack import ModelArrays, SampleArrays, TermArrays
+    from flatvpc.control.compiled.pack import SampleArrays
 
 _STATUS = tuple(SolveStatus)  # the kernel's status codes are these, in this order
 _EMPTY = np.zeros(0)
+_ZERO2 = np.zeros(2)  # the applied command's slot when there is none
 
 
 @cache
@@ -102,20 +103,31 @@ def _compile_in_background(kernel: object) -> None:
            "minutes); until it is ready, controllers run the pure-Python step")
 
 
-def sample_arguments() -> tuple[Any, ...]:
-    """Arguments of ``sqp.solve_step`` of the types every controller passes (a flat,
-    Np = 10, Nc = 1 problem on zeros): calling it once compiles the one signature."""
-    from flatvpc.control.compiled import daqp_c
+def sample_arguments() -> tuple[tuple[Any, ...], tuple[Any, ...]]:
+    """Arguments of ``step.solve_step`` and ``step.imc_step`` of the types every
+    controller passes (a flat, Np = 10, Nc = 1 problem on zeros): calling each once
+    compiles its one signature."""
+    from flatvpc.control.compiled import layout
 
     Np, z, K = 10, np.zeros((10, 2)), np.zeros((11, 1))
-    fterms = np.zeros(18)
-    fterms[0] = 0.1
-    return (True, np.eye(3), K, K, np.ones(Np), False, np.zeros((2, 2)), np.zeros(3),
-            np.zeros((11, 2)), np.zeros((11, 2)), 1.0, z, z, np.zeros(2), np.zeros(2),
-            fterms, np.zeros(9, dtype=np.int64), np.tile(np.eye(2), (3, 1, 1)),
-            np.zeros(0, dtype=np.int64), np.zeros((0, 7)), np.zeros((0, 2)), np.zeros(0),
-            np.array([0, 1, 8, 1, 30], dtype=np.int64), np.array([1e-6, 1e6]),
-            daqp_c.default_settings())
+    f = [np.eye(3), K, K, np.ones(Np), np.zeros((2, 2)), np.zeros(18), np.zeros((3, 2, 2)),
+         np.zeros((0, 7)), np.zeros((0, 2)), np.zeros(0), np.zeros(2), np.zeros(64),
+         np.eye(3), np.zeros(5), np.zeros((4, 2)), np.eye(2), np.zeros(3),
+         np.zeros((11, Np)), np.zeros((11, Np))]
+    i = [np.zeros(0, dtype=np.int64), np.zeros(9, dtype=np.int64),
+         np.zeros(5, dtype=np.int64), np.zeros(3, dtype=np.int64)]
+    sf, si = layout.pack(f, i)
+    solve = (sf, si, np.zeros(3), np.zeros((11, 2)), np.zeros((11, 2)), 1.0, z, z,
+             np.zeros(2), np.zeros(2))
+    state = np.zeros(step_state_size(1))
+    imc = (sf, si, state, z, np.full(2, np.nan), np.zeros(2), False, 0.0, 0,
+           np.zeros(13 + 2 * Np))
+    return solve, imc
+
+
+def step_state_size(Nc: int) -> int:
+    """The length of a controller's state buffer (``step.py``)."""
+    return 18 + 2 * Nc
 
 
 def compile_now() -> float:
@@ -125,34 +137,38 @@ def compile_now() -> float:
 
     if UNAVAILABLE is not None:
         raise RuntimeError(f"the compiled control step is unavailable: {UNAVAILABLE}")
-    from flatvpc.control.compiled import sqp
+    from flatvpc.control.compiled import step
 
     t0 = time.perf_counter()
-    kernel: Any = sqp.solve_step
+    kernels: tuple[Any, Any] = (step.solve_step, step.imc_step)
     try:
-        kernel(*sample_arguments())
+        for kernel, args in zip(kernels, sample_arguments(), strict=True):
+            kernel(*args)
     except Exception as exc:  # numba's own errors (typing, lowering, LLVM)
         raise RuntimeError(f"numba could not compile the control step: "
                            f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}") from exc
-    kernel.disable_compile()  # one signature: a stray layout must not compile
+    for kernel in kernels:
+        kernel.disable_compile()  # one signature: a stray layout must not compile
     return time.perf_counter() - t0
 
 
 class CompiledStep:
-    """The compiled solve of one controller's steps (its static arrays packed once)."""
+    """The compiled steps of one controller (its static data packed once): ``solve`` (one
+    sample's SQP) and ``step`` (a whole IMC step on a state buffer, ``state``)."""
 
-    def __init__(self, model: ModelArrays, sample: Callable[[Prediction], SampleArrays],
-                 terms: TermArrays, opts: tuple[object, ...]) -> None:
-        from flatvpc.control.compiled import sqp
+    def __init__(self, sf: FloatArray, si: IntArray,
+                 sample: Callable[[Prediction], SampleArrays], Nc: int) -> None:
+        from flatvpc.control.compiled import step
 
-        self._kernel: Any = sqp.solve_step  # a numba dispatcher (its signatures, its cache)
-        self._model, self._sample, self._static = model, sample, (*terms, *opts)
+        self._solve: Any = step.solve_step  # numba dispatchers (their signatures, cache)
+        self._step: Any = step.imc_step
+        self._sf, self._si, self._sample, self._Nc = sf, si, sample, Nc
 
     @classmethod
-    def build(cls, predictor: Predictor, costs: Sequence[Cost],
-              constraints: Sequence[Constraint], options: SolverOptions) -> CompiledStep | None:
+    def build(cls, config: VPCConfig, predictor: Predictor, costs: Sequence[Cost],
+              constraints: Sequence[Constraint]) -> CompiledStep | None:
         """The compiled step for this controller, or None (after a notice) when there is
-        none; the first build of a process loads (or compiles, once) the kernel."""
+        none; the first build of a process loads (or compiles, once) the kernels."""
         from flatvpc.control.compiled.jit import UNAVAILABLE
 
         if UNAVAILABLE is not None:
@@ -160,36 +176,20 @@ class CompiledStep:
             return None
         from flatvpc.control.compiled import daqp_c, pack
 
-        packer = pack.model_packer(predictor)
-        terms = pack.pack_terms(costs, constraints, predictor.horizon.Te_s)
-        opts = pack.pack_options(options, daqp_c.default_settings())
-        for part in (packer, terms, opts):
-            if isinstance(part, str):
-                _fallback(f"it does not cover {part}")
-                return None
-        assert not isinstance(packer, str) and not isinstance(terms, str)
-        assert not isinstance(opts, str)
-        step = cls(packer[0], packer[1], terms, opts)
-        return step if step._ready() else None
-
-    def _call(self, sample: SampleArrays, data: tuple[FloatArray, FloatArray, FloatArray],
-              theta0: Theta) -> tuple[int, int, Theta, float, float, float, FloatArray, FloatArray]:
-        args = (*self._model, *sample, *data, theta0, *self._static)
-        try:
-            result: tuple[int, int, Theta, float, float, float, FloatArray, FloatArray] = \
-                self._kernel(*args)
-        except TypeError:  # an array of another layout (read-only, strided): never compile
-            result = self._kernel(*(np.require(a, requirements=("C", "W"))
-                                    if isinstance(a, np.ndarray) else a for a in args))
-        return result
+        packed = pack.pack_all(config, predictor, costs, constraints, daqp_c.default_settings())
+        if isinstance(packed, str):
+            _fallback(f"it does not cover {packed}")
+            return None
+        compiled = cls(*packed, config.horizon.Nc)
+        return compiled if compiled._ready() else None
 
     def _ready(self) -> bool:
-        """Whether the kernel is loaded, or cached and now loaded (about a second);
-        otherwise its compilation is started in the background."""
-        if self._kernel.signatures:
+        """Whether the kernels are loaded, or cached and now loaded (about a second);
+        otherwise their compilation is started in the background."""
+        if self._step.signatures and self._solve.signatures:
             return True
-        if not _cached(self._kernel):
-            _compile_in_background(self._kernel)
+        if not (_cached(self._step) and _cached(self._solve)):
+            _compile_in_background(self._step)
             return False
         try:
             compile_now()  # loads the cached machine code
@@ -198,12 +198,42 @@ class CompiledStep:
             return False
         return True
 
+    def new_state(self, x: FloatArray, u_prev: FloatArray) -> FloatArray:
+        """A state buffer at the model state ``x`` with ``u_prev`` running, as after
+        ``reset``: no disturbance, no warm start, moving forward (``step.py``'s layout)."""
+        from flatvpc.control.compiled import step
+
+        state = np.zeros(step_state_size(self._Nc))
+        state[step.S_X:step.S_X + 3], state[step.S_U:step.S_U + 2] = x, u_prev
+        state[step.S_AGE], state[step.S_DIRECTION] = 1.0, 1.0
+        return state
+
+    def step(self, state: FloatArray, reference_px: FloatArray, y_px: FloatArray,
+             u_applied: FloatArray | None, lead_s: float, policy: int,
+             out: FloatArray) -> int:
+        """``step.imc_step`` (``y_px`` NaN: no measurement): its return code."""
+        has_ua = u_applied is not None
+        args = (self._sf, self._si, state, reference_px, y_px,
+                u_applied if u_applied is not None else _ZERO2, has_ua, lead_s, policy, out)
+        try:
+            code: int = self._step(*args)
+        except TypeError:  # an array of another layout (read-only, strided): never compile
+            code = self._step(*(np.require(a, requirements=("C", "W"))
+                                if isinstance(a, np.ndarray) and a is not state and a is not out
+                                else a for a in args))
+        return code
+
     def solve(self, prediction: Prediction, data: StepData, theta0: Theta) -> SolveOutcome | None:
         """``solver.solve_sqp`` on this step's problem; None when the prediction is
         undefined at the initial guess (where the reference raises ValueError)."""
-        status, it, theta, cost, hv, sv, cmd, uv = self._call(
-            self._sample(prediction), (data.target_px, data.disturbance_px, data.u_prev),
-            theta0)
+        args = (self._sf, self._si, *self._sample(prediction), data.target_px,
+                data.disturbance_px, data.u_prev, theta0)
+        try:
+            status, it, theta, cost, hv, sv, cmd, uv = self._solve(*args)
+        except TypeError:  # as in ``step``
+            status, it, theta, cost, hv, sv, cmd, uv = self._solve(
+                *(np.require(a, requirements=("C", "W")) if isinstance(a, np.ndarray) else a
+                  for a in args))
         if status >= len(_STATUS):
             return None
         ev = Evaluation(theta, uv, None, cmd, None, _EMPTY)

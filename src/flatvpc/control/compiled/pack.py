@@ -1,8 +1,9 @@
-"""The step's Python objects as the arrays ``sqp.solve_step`` takes: the predictor (its
-static arrays, and per sample what its ``Prediction`` holds), the cost and constraint
-objects, the options.
+"""A controller's Python objects as the buffers of ``layout.py`` that the compiled entry
+points (``step.py``) read: the predictor (its static arrays, and per sample what its
+``Prediction`` holds), the cost and constraint objects, the options, the IMC loop's
+numbers.
 
-Layouts (``sqp.solve_step`` reads them): ``fterms`` = [Te, sqrt RV, w_min, w_max, decision
+Layouts of the fields: ``fterms`` = [Te, sqrt RV, w_min, w_max, decision
 box limit, terminal box tol, amplitude lo (2), hi (2), rate lo (2), hi (2), image lo (2),
 hi (2)]; ``iterms`` = [Q is I, input penalty kind, terminal cost, amplitude rows, rate
 rows, end turn rate rows, decision box, image box, terminal box]; ``L`` = the Cholesky
@@ -22,6 +23,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from flatvpc.control.compiled import layout
 from flatvpc.control.compiled.sqp import FIXED_STEP, MERIT_BACKTRACKING, NONMONOTONE_MERIT
 from flatvpc.control.compiled.terms import (
     CIRCLE,
@@ -31,6 +33,7 @@ from flatvpc.control.compiled.terms import (
     PENALTY_U,
     POLYGON,
 )
+from flatvpc.control.config import VPCConfig
 from flatvpc.control.constraints import (
     Amplitude,
     Constraint,
@@ -45,7 +48,7 @@ from flatvpc.control.costs import CommandPenalty, Cost, RatePenalty, Smoothing, 
 from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse
 from flatvpc.control.options import Globalization, HessianApprox, SolverKind, SolverOptions
 from flatvpc.control.predictors.base import MovesPrediction, Prediction, Predictor
-from flatvpc.control.predictors.flat import FlatPrediction, FlatPredictor
+from flatvpc.control.predictors.flat import FlatModel, FlatPrediction, FlatPredictor
 from flatvpc.control.predictors.nonlinear import NonlinearPredictor
 from flatvpc.control.qp import QPSolverKind
 from flatvpc.types import FloatArray, IntArray
@@ -187,45 +190,95 @@ def pack_options(options: SolverOptions, settings: FloatArray
 
 #: what a ``Prediction`` gives per sample: (x0, z base, z' base, direction)
 SampleArrays = tuple[FloatArray, FloatArray, FloatArray, float]
-ModelArrays = tuple[bool, FloatArray, FloatArray, FloatArray, FloatArray, bool, FloatArray]
 
 
-def _flat(predictor: FlatPredictor) -> tuple[ModelArrays, Callable[[Prediction], SampleArrays]]:
-    static = (True, _own(predictor.camera.H_inv),
-              _own(predictor.Kp),
-              _own(predictor.Kv),
-              _own(predictor.weights), False, np.zeros((2, 2)))
+class ModelFields(NamedTuple):
+    """A predictor's static fields (``layout.py``) and its map from a ``Prediction`` to
+    the sample's arrays."""
+
+    floats: tuple[FloatArray, ...]  # M, Kp, Kv, weights, mid/half, tail maps, horizon, H
+    ints: IntArray  # [flat, tanh, has tail]
+    sample: Callable[[Prediction], SampleArrays]
+
+
+def _flat(predictor: FlatPredictor) -> ModelFields:
+    h = predictor.horizon
     x0 = np.zeros(3)
+    tail = predictor._tail_map
+    zeros = np.zeros((h.Np + 1, h.Np))
+    tail_p, tail_v = (zeros, zeros) if tail is None else tail
 
     def sample(prediction: Prediction) -> SampleArrays:
         assert isinstance(prediction, FlatPrediction)
         return (x0, np.ascontiguousarray(prediction.z_base_px, dtype=float),
                 np.ascontiguousarray(prediction.dz_base_pxps, dtype=float),
                 float(prediction.direction))
-    return static, sample
+    floats = (predictor.camera.H_inv, predictor.Kp, predictor.Kv, predictor.weights,
+              np.zeros((2, 2)), tail_p, tail_v, predictor.camera.horizon_line,
+              predictor.camera.H)
+    return ModelFields(floats, np.array([1, 0, tail is not None], dtype=np.int64), sample)
 
 
-def _nonlinear(predictor: NonlinearPredictor
-               ) -> tuple[ModelArrays, Callable[[Prediction], SampleArrays]]:
+def _nonlinear(predictor: NonlinearPredictor) -> ModelFields:
     h = predictor.horizon
     tanh = predictor._tanh
     mid_half = np.zeros((2, 2)) if tanh is None else np.array([tanh[0], tanh[1]], dtype=float)
     empty_k, empty_z = np.zeros((h.Np + 1, h.Nc)), np.zeros((h.Np + 1, 2))
-    static = (False, _own(predictor.camera.H), empty_k, empty_k,
-              _own(predictor.weights), tanh is not None, mid_half)
 
     def sample(prediction: Prediction) -> SampleArrays:
         assert isinstance(prediction, MovesPrediction)
         return np.ascontiguousarray(prediction.x0, dtype=float), empty_z, empty_z, 1.0
-    return static, sample
+    floats = (predictor.camera.H, empty_k, empty_k, predictor.weights, mid_half,
+              np.zeros((h.Np + 1, h.Np)), np.zeros((h.Np + 1, h.Np)), np.zeros(3),
+              predictor.camera.H)
+    return ModelFields(floats, np.array([0, tanh is not None, 0], dtype=np.int64), sample)
 
 
-def model_packer(predictor: Predictor
-                 ) -> tuple[ModelArrays, Callable[[Prediction], SampleArrays]] | str:
-    """The predictor's static arrays and the map from its ``Prediction`` to the sample's
-    arrays, or why there is none."""
+def model_fields(predictor: Predictor) -> ModelFields | str:
+    """The predictor's static fields, or why there are none."""
     if type(predictor) is FlatPredictor:
         return _flat(predictor)
     if type(predictor) is NonlinearPredictor:
         return _nonlinear(predictor)
     return f"the prediction model {type(predictor).__name__}"
+
+
+def _bound(value: FloatArray | None, sign: float) -> FloatArray:
+    return np.full(2, sign * np.inf) if value is None else np.asarray(value, dtype=float)
+
+
+def _loop_fields(config: VPCConfig) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """IMC [Te, rate gain (NaN: none), visibility tol, v_start, rest tol], the limits
+    (du_min, du_max, u_min, u_max rows) and Q."""
+    model, gain = config.model, config.imc.disturbance_rate_gain
+    flat = (model.v_start_mps, model.rest_tolerance_px) if isinstance(model, FlatModel) \
+        else (0.0, 0.0)
+    imc = np.array([config.Te_s, np.nan if gain is None else gain,
+                    config.solver.visibility_tol_px, *flat])
+    lim = config.limits
+    limits = np.stack([_bound(lim.du_min, -1.0), _bound(lim.du_max, 1.0),
+                       _bound(lim.u_min, -1.0), _bound(lim.u_max, 1.0)])
+    return imc, limits, np.asarray(config.cost.Q_matrix, dtype=float)
+
+
+def pack_all(config: VPCConfig, predictor: Predictor, costs: Sequence[Cost],
+             constraints: Sequence[Constraint], settings: FloatArray
+             ) -> tuple[FloatArray, IntArray, Callable[[Prediction], SampleArrays]] | str:
+    """The controller's buffers (``layout.pack``) and its sample map, or what the compiled
+    step does not cover."""
+    model = model_fields(predictor)
+    terms = pack_terms(costs, constraints, predictor.horizon.Te_s)
+    opts = pack_options(config.solver, settings)
+    for part in (model, terms, opts):
+        if isinstance(part, str):
+            return part
+    assert not isinstance(model, str) and not isinstance(terms, str)
+    assert not isinstance(opts, str)
+    M, Kp, Kv, weights, mid_half, tail_p, tail_v, hline, H = model.floats
+    imc, limits, Q = _loop_fields(config)
+    floats = (M, Kp, Kv, weights, mid_half, terms.fterms, terms.L, terms.shape, terms.normals,
+              terms.offsets, opts[1], opts[2], H, imc, limits, Q, hline,
+              tail_p, tail_v)
+    sf, si = layout.pack([_own(a) for a in floats],
+                         [terms.forbidden, terms.iterms, opts[0], model.ints])
+    return sf, si, model.sample

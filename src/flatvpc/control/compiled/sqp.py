@@ -25,7 +25,7 @@ from flatvpc.control.solver import (
     NONMONOTONE_AFTER,
     NONMONOTONE_MEMORY,
 )
-from flatvpc.types import FloatArray, IntArray
+from flatvpc.types import FloatArray
 
 #: numba keys a cached function on its own file only: this line changes whenever a module
 #: these functions call changes (``tests/control/test_compiled.py`` checks it), so that
@@ -345,28 +345,3 @@ def solve(md: ModelData, td: TermData, theta0: FloatArray,
     if status != CONVERGED and not best_is_lin and _better(best, lin):
         theta, lin = best_theta, best
     return status, it, theta, lin
-
-
-@njit
-def solve_step(flat: bool, M: FloatArray, Kp: FloatArray, Kv: FloatArray,
-               weights: FloatArray, tanh: bool, mid_half: FloatArray, x0: FloatArray,
-               zb: FloatArray, dzb: FloatArray, direction: float, target: FloatArray,
-               dist: FloatArray, u_prev: FloatArray, theta0: FloatArray, fterms: FloatArray,
-               iterms: IntArray, L: FloatArray, forbidden: IntArray, shape: FloatArray,
-               normals: FloatArray, offsets: FloatArray, oint: IntArray, ofloat: FloatArray,
-               settings: FloatArray
-               ) -> tuple[int, int, FloatArray, float, float, float, FloatArray, FloatArray]:
-    """One step's solve from plain arrays (cheap to pass from Python; the layouts are
-    ``pack.py``'s), returning only what the controller reads: (status, iterations, theta,
-    cost, hard violation, soft violation, commands (Nu, 2), image points (Np, 2))."""
-    md = ModelData(flat, Kp.shape[0] - 1, Kp.shape[1], fterms[0], M, x0, tanh, mid_half[0],
-                   mid_half[1], zb, dzb, Kp, Kv, direction, weights)
-    td = TermData(target, dist, u_prev, L[0], iterms[0] == 1, iterms[1], L[1], iterms[2] == 1,
-                  L[2], fterms[1], iterms[3] == 1, fterms[6:8], fterms[8:10], iterms[4] == 1,
-                  fterms[10:12], fterms[12:14], iterms[5] == 1, fterms[2], fterms[3],
-                  iterms[6] == 1, fterms[4], iterms[7] == 1, fterms[14:16], fterms[16:18],
-                  forbidden, shape, normals, offsets, iterms[8] == 1, fterms[5])
-    o = Opts(oint[0], oint[1] == 1, oint[2], oint[3] == 1, oint[4], ofloat[0], ofloat[1],
-             settings)
-    status, it, theta, lin = solve(md, td, theta0, o)
-    return status, it, theta, lin.cost, lin.hv, lin.sv, lin.ev.cmd, lin.ev.uv
