@@ -102,17 +102,16 @@ def _gradient(lin: Lin) -> FloatArray:
 
 @njit
 def _gauss_newton(lin: Lin) -> FloatArray:
-    """``2 Jr' Jr``."""
+    """``2 Jr' Jr``: one triangle, mirrored (the same sums, in the same order)."""
     Jr = lin.Jr
     n = Jr.shape[1]
-    B = np.zeros((n, n))
-    for i in range(Jr.shape[0]):
-        for a in range(n):
-            for b in range(n):
-                B[a, b] += Jr[i, a] * Jr[i, b]
+    B = np.empty((n, n))
     for a in range(n):
-        for b in range(n):
-            B[a, b] *= 2.0
+        for b in range(a, n):
+            acc = 0.0
+            for i in range(Jr.shape[0]):
+                acc += Jr[i, a] * Jr[i, b]
+            B[a, b] = B[b, a] = 2.0 * acc
     return B
 
 
