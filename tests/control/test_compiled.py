@@ -256,7 +256,7 @@ def test_each_kernels_cache_key_follows_the_modules_it_calls() -> None:
     import hashlib
     from pathlib import Path
 
-    from flatvpc.control.compiled import layout, sqp, step, terms
+    from flatvpc.control.compiled import daqp_c, layout, predict, sqp, step, terms
 
     folder = Path(sqp.__file__).parent
 
@@ -264,10 +264,12 @@ def test_each_kernels_cache_key_follows_the_modules_it_calls() -> None:
         return " ".join(f"{n} {hashlib.sha256((folder / n).read_bytes()).hexdigest()[:16]}"
                         for n in names)
 
-    assert digest("predict.py") == terms.DEPENDS_ON
-    assert digest("daqp_c.py", "terms.py") == sqp.DEPENDS_ON
-    assert digest("predict.py", "sqp.py", "terms.py") == layout.DEPENDS_ON
-    assert digest("layout.py", "sqp.py") == step.DEPENDS_ON
+    for module, callees in ((predict, ("jit.py",)), (daqp_c, ("jit.py",)),
+                            (terms, ("predict.py",)), (sqp, ("daqp_c.py", "terms.py")),
+                            (layout, ("predict.py", "sqp.py", "terms.py")),
+                            (step, ("layout.py", "sqp.py"))):
+        expected = digest(*callees)  # in this order: a callee's own line changes its hash
+        assert module.DEPENDS_ON == expected, f'{module.__name__}: DEPENDS_ON = "{expected}"
 
 
 # --------------------------------------------------------------------------- whole steps

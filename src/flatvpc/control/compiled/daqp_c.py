@@ -18,6 +18,11 @@ import numpy as np
 from flatvpc.control.compiled.jit import UNAVAILABLE, njit
 from flatvpc.types import FloatArray
 
+#: numba keys a cached function on its own file only: this line changes whenever the
+#: compiler's options (``jit.py``) change (``tests/control/test_compiled.py`` checks it),
+#: so that the machine code of every kernel module is compiled again
+DEPENDS_ON = "jit.py 1917403e2ed54bac"
+
 DAQP_INF = 1e30
 _lib = ctypes.CDLL(daqp.__file__)
 

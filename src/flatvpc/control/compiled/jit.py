@@ -26,8 +26,9 @@ else:
 
 if UNAVAILABLE is None:
     def njit(fn: F) -> F:
-        """A compiled helper (cached); typed as the function itself."""
-        return cast(F, numba.njit(cache=True, nogil=True)(fn))
+        """A compiled helper (cached); typed as the function itself. Division by zero
+        gives inf or NaN, as in numpy (the reference step's arithmetic), not an error."""
+        return cast(F, numba.njit(cache=True, nogil=True, error_model="numpy")(fn))
 else:
     def njit(fn: F) -> F:
         """Without numba: the function itself (never called on the hot path)."""

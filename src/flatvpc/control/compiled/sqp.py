@@ -30,7 +30,7 @@ from flatvpc.types import FloatArray
 #: numba keys a cached function on its own file only: this line changes whenever a module
 #: these functions call changes (``tests/control/test_compiled.py`` checks it), so that
 #: their machine code is compiled again
-DEPENDS_ON = "daqp_c.py b7e81a386c9b881b terms.py e0d194c317b322a0"
+DEPENDS_ON = "daqp_c.py f380fa80c3ab7f9b terms.py e0ace7b6c2e97748"
 
 # statuses, in the order of ``solver.SolveStatus``; START_FAILED: no prediction at the
 # initial guess nor at zero (the reference raises ValueError)
