@@ -269,7 +269,7 @@ def test_each_kernels_cache_key_follows_the_modules_it_calls() -> None:
                             (layout, ("predict.py", "sqp.py", "terms.py")),
                             (step, ("layout.py", "sqp.py"))):
         expected = digest(*callees)  # in this order: a callee's own line changes its hash
-        assert module.DEPENDS_ON == expected, f'{module.__name__}: DEPENDS_ON = "{expected}"'
+        assert expected == module.DEPENDS_ON, f'{module.__name__}: DEPENDS_ON = "{expected}"'
 
 
 # --------------------------------------------------------------------------- whole steps
