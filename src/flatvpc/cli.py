@@ -196,12 +196,14 @@ def _bench(args: argparse.Namespace, guard: SignalGuard) -> int:
     if args.against == "casadi":
         return _bench_against_casadi(args)
     path = None if args.json is None else check_out_file(args.json, args.overwrite, "--json")
+    before = bench.cpu_times()
     rows = bench.run_bench(steps=args.steps, reference_solver=not args.no_reference,
                            repeats=args.repeats)
+    steal = bench.steal_share(before, bench.cpu_times())
     print(bench.table(rows))
-    print(f"machine: {bench.machine()}")
+    print(f"machine: {bench.describe_run(steal)}")
     if path is not None:
-        bench.write_json(rows, path)
+        bench.write_json(rows, path, steal)
         print(f"wrote {path}")
     return 0
 
@@ -230,7 +232,7 @@ def _compile(args: argparse.Namespace, guard: SignalGuard) -> int:
 
 def _bench_against_casadi(args: argparse.Namespace) -> int:
     """flatvpc's controller beside our CasADi statement of the same step (the bench extra)."""
-    from flatvpc.report import bench_casadi
+    from flatvpc.report import bench, bench_casadi
     from flatvpc.report.atomic import check_out_file
     from flatvpc.report.casadi_reference import casadi_module
 
@@ -238,9 +240,12 @@ def _bench_against_casadi(args: argparse.Namespace) -> int:
         raise UserError("--no-reference applies to the flatvpc rows only, not with --against casadi")
     casadi_module()  # missing: the one line naming the bench extra, before anything is done
     path = None if args.json is None else check_out_file(args.json, args.overwrite, "--json")
+    before = bench.cpu_times()
     rows = bench_casadi.run_against_casadi(steps=args.steps, repeats=args.repeats)
+    steal = bench.steal_share(before, bench.cpu_times())
     print(bench_casadi.table(rows))
-    print(f"machine: {bench_casadi.describe_machine()}")
+    print(f"machine: {bench_casadi.describe_machine()}"
+          + ("" if steal is None else f"; CPU steal during the run {steal:.0%}"))
     if path is not None:
         bench_casadi.write_json(rows, path)
         print(f"wrote {path}")

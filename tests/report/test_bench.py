@@ -24,7 +24,7 @@ def test_rows_cover_every_controller_and_horizon_plus_the_reference(rows):
                       ("flat-slsqp", 10, 1), ("nonlinear-slsqp", 10, 1)]
     for r in rows:
         assert r.steps == 12 and r.repeats == 2
-        assert 0 < r.median_ms <= r.p95_ms <= r.max_ms
+        assert 0 < r.median_ms <= r.p95_ms <= r.p99_ms <= r.max_ms
         assert r.mean_ms <= r.max_ms and r.criterion_px > 0
         assert 0 <= r.not_converged <= r.steps and r.mean_iterations >= 1
 
@@ -44,8 +44,8 @@ def test_json_has_the_issue_fields(rows, tmp_path):
     assert isinstance(data["machine"], str) and data["machine"]
     assert len(data["rows"]) == len(rows)
     for row in data["rows"]:
-        for key in ("controller", "Np", "Nc", "criterion_px", "mean_ms", "median_ms", "p95_ms",
-                    "max_ms", "steps"):
+        for key in ("controller", "Np", "Nc", "criterion_px", "mean_ms", "median_ms",
+                    "p95_ms", "p99_ms", "max_ms", "steps"):
             assert key in row
         assert np.isfinite(row["median_ms"])
 
@@ -67,3 +67,13 @@ def test_cli_rejects_bad_bench_options_in_one_line(argv, message, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+
+
+def test_the_cpu_steal_is_the_stolen_share_of_the_ticks_between_two_readings():
+    assert bench.steal_share((10.0, 100.0), (40.0, 400.0)) == pytest.approx(0.1)
+    assert bench.steal_share(None, (40.0, 400.0)) is None
+    assert bench.steal_share((10.0, 100.0), (10.0, 100.0)) is None  # no time passed
+    now = bench.cpu_times()
+    if now is not None:  # Linux: steal is one of the ticks
+        assert 0.0 <= now[0] <= now[1]
+        assert "CPU steal during the run 25%" in bench.describe_run(0.25)

@@ -56,6 +56,7 @@ class BenchRow:
     mean_ms: float
     median_ms: float
     p95_ms: float
+    p99_ms: float
     max_ms: float
     steps: int  # closed-loop samples per repetition
     not_converged: int  # steps of one repetition that ended otherwise than CONVERGED
@@ -101,7 +102,7 @@ def run_bench(steps: int = 300, horizons: tuple[tuple[int, int], ...] = HORIZONS
         nc = sum(r.solver_status is not SolveStatus.CONVERGED for r in log.results)
         rows.append(BenchRow(label, Np, Nc, round(log.criterion_px, 3), float(ms.mean()),
                              float(np.median(ms)), float(np.percentile(ms, 95)),
-                             float(ms.max()), len(log.solve_ms), nc,
+                             float(np.percentile(ms, 99)), float(ms.max()), len(log.solve_ms), nc,
                              float(np.mean([r.iterations for r in log.results])), repeats))
     return rows
 
@@ -135,15 +136,41 @@ def machine() -> str:
 
 def table(rows: list[BenchRow]) -> str:
     head = ("| controller | Np | Nc | criterion (px) | mean (ms) | median (ms) | p95 (ms) | "
-            "max (ms) | steps x repeats | not converged |")
-    lines = [head, "|" + "---|" * 10]
+            "p99 (ms) | max (ms) | steps x repeats | not converged |")
+    lines = [head, "|" + "---|" * 11]
     for r in rows:
         lines.append(f"| {r.controller} | {r.Np} | {r.Nc} | {r.criterion_px:.1f} | {r.mean_ms:.3f} | "
-                     f"{r.median_ms:.3f} | {r.p95_ms:.3f} | {r.max_ms:.3f} | {r.steps} x {r.repeats} | "
-                     f"{r.not_converged} |")
+                     f"{r.median_ms:.3f} | {r.p95_ms:.3f} | {r.p99_ms:.3f} | {r.max_ms:.3f} | "
+                     f"{r.steps} x {r.repeats} | {r.not_converged} |")
     return "\n".join(lines)
 
 
-def write_json(rows: list[BenchRow], path: Path) -> None:
+def cpu_times() -> tuple[float, float] | None:
+    """(steal, total) CPU time of the machine so far, in clock ticks (``/proc/stat``);
+    None where it cannot be read. On a shared virtual machine the hypervisor's steal is
+    the share of time the benchmark's cores were given to others."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+        ticks = [float(x) for x in fields[1:9]]  # user nice system idle iowait irq softirq steal
+    except (OSError, IndexError, ValueError):
+        return None
+    return ticks[7], sum(ticks)
+
+
+def steal_share(before: tuple[float, float] | None,
+                after: tuple[float, float] | None) -> float | None:
+    """The share of CPU time stolen between two ``cpu_times`` readings (None: unknown)."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return (after[0] - before[0]) / (after[1] - before[1])
+
+
+def describe_run(steal: float | None) -> str:
+    """The machine line of a benchmark, with the CPU steal during it when known."""
+    return machine() + ("" if steal is None else f"; CPU steal during the run {steal:.0%}")
+
+
+def write_json(rows: list[BenchRow], path: Path, steal: float | None = None) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_file_atomic(path, dumps({"rows": [asdict(r) for r in rows], "machine": machine()}))
+    write_file_atomic(path, dumps({"rows": [asdict(r) for r in rows], "machine": machine(),
+                                   "cpu_steal": steal}))
