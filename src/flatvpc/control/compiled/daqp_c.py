@@ -16,7 +16,7 @@ import daqp
 import numpy as np
 
 from flatvpc.control.compiled.jit import UNAVAILABLE, njit
-from flatvpc.types import FloatArray
+from flatvpc.types import FloatArray, IntArray
 
 #: numba keys a cached function on its own file only: this line changes whenever the
 #: compiler's options (``jit.py``) change (``tests/control/test_compiled.py`` checks it),
@@ -51,12 +51,16 @@ def default_settings() -> FloatArray:
 
 @njit
 def solve_qp(H: FloatArray, f: FloatArray, A: FloatArray, bu: FloatArray, bl: FloatArray,
-             settings: FloatArray) -> tuple[int, FloatArray, FloatArray]:
+             settings: FloatArray, warm: IntArray) -> tuple[int, FloatArray, FloatArray]:
     """``blower <= [x; A x] <= bupper`` (the first ``f.size`` entries of the bounds are simple
-    bounds): DAQP's exit flag, x and the multipliers (bounds then rows)."""
+    bounds): DAQP's exit flag, x and the multipliers (bounds then rows).
+
+    ``warm`` (int32, one per bound and row, or empty): DAQP's ``sense`` flags of the
+    working set to start from (1 upper active, 3 lower active), updated to the solution's
+    active set. The QP is strictly convex: the start changes the path, not the solution."""
     n, m = f.size, bu.size
     x, lam = np.empty(n), np.empty(m)
-    sense = np.zeros(m, dtype=np.int32)
+    sense = warm.copy() if warm.size == m else np.zeros(m, dtype=np.int32)
     prob = np.zeros(16, dtype=np.int64)  # DAQPProblem (int n, m, ms; pointers; nh; type)
     p32 = prob.view(np.int32)
     p32[0], p32[1], p32[2] = n, m, m - A.shape[0]
@@ -74,4 +78,8 @@ def solve_qp(H: FloatArray, f: FloatArray, A: FloatArray, bu: FloatArray, bl: Fl
     # freed while DAQP writes into it (that corrupted the heap)
     if sense[0] + prob[0] + fresh[0] + res[0] == -1.0:
         return -1, x, lam
-    return res.view(np.int32)[8], x, lam
+    flag = res.view(np.int32)[8]
+    if warm.size == m and (flag == 1 or flag == 2):
+        for i in range(m):
+            warm[i] = 0 if lam[i] == 0.0 else (1 if lam[i] > 0.0 else 3)
+    return flag, x, lam

@@ -25,12 +25,12 @@ from flatvpc.control.solver import (
     NONMONOTONE_AFTER,
     NONMONOTONE_MEMORY,
 )
-from flatvpc.types import FloatArray
+from flatvpc.types import FloatArray, IntArray
 
 #: numba keys a cached function on its own file only: this line changes whenever a module
 #: these functions call changes (``tests/control/test_compiled.py`` checks it), so that
 #: their machine code is compiled again
-DEPENDS_ON = "daqp_c.py f380fa80c3ab7f9b terms.py e0ace7b6c2e97748"
+DEPENDS_ON = "daqp_c.py 62406f28f6bb9480 terms.py e0ace7b6c2e97748"
 
 # statuses, in the order of ``solver.SolveStatus``; START_FAILED: no prediction at the
 # initial guess nor at zero (the reference raises ValueError)
@@ -129,7 +129,7 @@ def _shifted_rows(g_trial: FloatArray, G: FloatArray, p: FloatArray) -> FloatArr
 
 @njit
 def _qp(lin: Lin, gh: FloatArray, gs: FloatArray, B: FloatArray, rho: float,
-        soften: bool, lm: float, settings: FloatArray) -> Step:
+        soften: bool, lm: float, settings: FloatArray, warm: IntArray) -> Step:
     """``solver._qp`` with ``DaqpSolver.solve``: the QP at ``lin`` (row values ``gh``,
     ``gs``) with the Hessian ``B``, the floor ``lm`` and the slack's penalty ``rho``."""
     n, ph, ps = lin.Jr.shape[1], gh.size, gs.size
@@ -158,19 +158,21 @@ def _qp(lin: Lin, gh: FloatArray, gs: FloatArray, B: FloatArray, rho: float,
         A[i, n] = -1.0 if (soften or not hard) else 0.0
         bu[n + 1 + i] = min(-(gh[i] if hard else gs[i - ph]), DAQP_INF)
         bl[n + 1 + i] = -DAQP_INF
-    flag, x, lam = solve_qp(H, f, A, bu, bl, settings)
+    flag, x, lam = solve_qp(H, f, A, bu, bl, settings, warm if not soften else warm[:0])
     ok = flag == 1 or flag == 2
     return Step(ok, x[:n], lam[n + 1:n + 1 + ph], lam[n + 1 + ph:], soften)
 
 
 @njit
-def _solve_qp(lin: Lin, B: FloatArray, rho: float, settings: FloatArray) -> Step:
-    """``solver._solve_qp``: more regularisation, then the actuator rows softened."""
-    step = _qp(lin, lin.gh, lin.gs, B, rho, False, _LM, settings)
+def _solve_qp(lin: Lin, B: FloatArray, rho: float, settings: FloatArray,
+              warm: IntArray) -> Step:
+    """``solver._solve_qp``: more regularisation, then the actuator rows softened (``warm``:
+    the working set DAQP starts from, the last QP's of the solve)."""
+    step = _qp(lin, lin.gh, lin.gs, B, rho, False, _LM, settings, warm)
     if not step.ok:
-        step = _qp(lin, lin.gh, lin.gs, B, rho, False, _LM_RETRY, settings)
+        step = _qp(lin, lin.gh, lin.gs, B, rho, False, _LM_RETRY, settings, warm)
     if not step.ok:
-        step = _qp(lin, lin.gh, lin.gs, B, _MU0, True, _LM_RETRY, settings)
+        step = _qp(lin, lin.gh, lin.gs, B, _MU0, True, _LM_RETRY, settings, warm)
     return step
 
 
@@ -232,7 +234,7 @@ def _corrected(md: ModelData, td: TermData, theta: FloatArray, lin: Lin, p: Floa
                o: Opts) -> tuple[bool, FloatArray, Lin]:
     """``_Search._corrected``: the QP with the rows seen at ``theta + p``, tried once."""
     step = _qp(lin, _shifted_rows(trial.gh, lin.Gh, p), _shifted_rows(trial.gs, lin.Gs, p),
-               B, o.soft_penalty, False, _LM, o.settings)
+               B, o.soft_penalty, False, _LM, o.settings, np.zeros(0, dtype=np.int32))
     if not step.ok:
         return False, theta, lin
     t_c = _along(theta, 1.0, step.p)
@@ -307,13 +309,15 @@ def solve(md: ModelData, td: TermData, theta0: FloatArray,
     Bk = np.zeros((theta.size, theta.size))
     best_theta, best, best_is_lin = theta, lin, True
     status, it = MAX_ITER, 0
+    # each QP starts from the working set of the last (the rows are the same all along)
+    warm = np.zeros(theta.size + 1 + lin.gh.size + lin.gs.size, dtype=np.int32)
     for it in range(1, o.max_iter + 1):
         B = Bk if bfgs_on else _gauss_newton(lin)
-        step = _solve_qp(lin, B, o.soft_penalty, o.settings)
+        step = _solve_qp(lin, B, o.soft_penalty, o.settings, warm)
         if not step.ok and bfgs_on:  # back to Gauss-Newton, for good
             bfgs_on, after = False, -1
             B = _gauss_newton(lin)
-            step = _solve_qp(lin, B, o.soft_penalty, o.settings)
+            step = _solve_qp(lin, B, o.soft_penalty, o.settings, warm)
         if not step.ok:
             status = QP_FAILED if it == 1 else STALLED
             break
