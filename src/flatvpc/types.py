@@ -29,3 +29,4 @@ Jacobian = NDArray[np.float64]
 Weight2 = NDArray[np.float64]
 #: integer codes (e.g. the kinds of the compiled step's forbidden areas)
 IntArray = NDArray[np.int64]
+Int32Array = NDArray[np.int32]  # C int buffers (DAQP's sense flags)

@@ -16,7 +16,7 @@ import daqp
 import numpy as np
 
 from flatvpc.control.compiled.jit import UNAVAILABLE, njit
-from flatvpc.types import FloatArray, IntArray
+from flatvpc.types import FloatArray, Int32Array
 
 #: numba keys a cached function on its own file only: this line changes whenever the
 #: compiler's options (``jit.py``) change (``tests/control/test_compiled.py`` checks it),
@@ -51,7 +51,7 @@ def default_settings() -> FloatArray:
 
 @njit
 def solve_qp(H: FloatArray, f: FloatArray, A: FloatArray, bu: FloatArray, bl: FloatArray,
-             settings: FloatArray, warm: IntArray) -> tuple[int, FloatArray, FloatArray]:
+             settings: FloatArray, warm: Int32Array) -> tuple[int, FloatArray, FloatArray]:
     """``blower <= [x; A x] <= bupper`` (the first ``f.size`` entries of the bounds are simple
     bounds): DAQP's exit flag, x and the multipliers (bounds then rows).
 

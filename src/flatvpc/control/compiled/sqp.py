@@ -25,12 +25,12 @@ from flatvpc.control.solver import (
     NONMONOTONE_AFTER,
     NONMONOTONE_MEMORY,
 )
-from flatvpc.types import FloatArray, IntArray
+from flatvpc.types import FloatArray, Int32Array
 
 #: numba keys a cached function on its own file only: this line changes whenever a module
 #: these functions call changes (``tests/control/test_compiled.py`` checks it), so that
 #: their machine code is compiled again
-DEPENDS_ON = "daqp_c.py 62406f28f6bb9480 terms.py e0ace7b6c2e97748"
+DEPENDS_ON = "daqp_c.py e51b4b1f29ff0ce0 terms.py e0ace7b6c2e97748"
 
 # statuses, in the order of ``solver.SolveStatus``; START_FAILED: no prediction at the
 # initial guess nor at zero (the reference raises ValueError)
@@ -129,7 +129,7 @@ def _shifted_rows(g_trial: FloatArray, G: FloatArray, p: FloatArray) -> FloatArr
 
 @njit
 def _qp(lin: Lin, gh: FloatArray, gs: FloatArray, B: FloatArray, rho: float,
-        soften: bool, lm: float, settings: FloatArray, warm: IntArray) -> Step:
+        soften: bool, lm: float, settings: FloatArray, warm: Int32Array) -> Step:
     """``solver._qp`` with ``DaqpSolver.solve``: the QP at ``lin`` (row values ``gh``,
     ``gs``) with the Hessian ``B``, the floor ``lm`` and the slack's penalty ``rho``."""
     n, ph, ps = lin.Jr.shape[1], gh.size, gs.size
@@ -165,7 +165,7 @@ def _qp(lin: Lin, gh: FloatArray, gs: FloatArray, B: FloatArray, rho: float,
 
 @njit
 def _solve_qp(lin: Lin, B: FloatArray, rho: float, settings: FloatArray,
-              warm: IntArray) -> Step:
+              warm: Int32Array) -> Step:
     """``solver._solve_qp``: more regularisation, then the actuator rows softened (``warm``:
     the working set DAQP starts from, the last QP's of the solve)."""
     step = _qp(lin, lin.gh, lin.gs, B, rho, False, _LM, settings, warm)
