@@ -280,7 +280,7 @@ class SolverOptions:
     ``visibility_tol_px``: slack above which a step is flagged ``INFEASIBLE``.
     ``compiled``: run the SQP as one compiled call (``control/compiled``) where it covers
     the problem (NL-MPC and Flat-MPC with the built-in terms, DAQP); False: the
-    pure-Python step, the reference (same solution, 3-9x slower per step).
+    pure-Python step, the reference (same solution, 8-28x slower per step).
     """
 
     method: SolverKind = SolverKind.SQP

@@ -54,7 +54,7 @@ def notice(message: str) -> None:
 
 def _fallback(reason: str) -> None:
     notice(f"the compiled control step is not used ({reason}); running the pure-Python "
-           "step (3-9x slower per step, docs/solver.md)")
+           "step (8-28x slower per step, docs/solver.md)")
 
 
 def _cached(kernel: object) -> bool:
