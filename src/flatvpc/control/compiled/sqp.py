@@ -128,10 +128,25 @@ def _shifted_rows(g_trial: FloatArray, G: FloatArray, p: FloatArray) -> FloatArr
 
 
 @njit
-def _qp(lin: Lin, gh: FloatArray, gs: FloatArray, B: FloatArray, rho: float,
-        soften: bool, lm: float, settings: FloatArray, warm: Int32Array) -> Step:
-    """``solver._qp`` with ``DaqpSolver.solve``: the QP at ``lin`` (row values ``gh``,
-    ``gs``) with the Hessian ``B``, the floor ``lm`` and the slack's penalty ``rho``."""
+def bound_rows(md: ModelData, td: TermData) -> int:
+    """The first of the 2 n hard rows that are simple bounds on theta (upper rows, then
+    lower), or -1: NL-MPC's amplitude rows without eq. (21) (its commands are theta),
+    the decision box with it. DAQP takes them as bounds, at a third less time per QP
+    than as rows (the same solution)."""
+    if md.flat:
+        return -1
+    if td.amp and not md.tanh:
+        return 0
+    if td.dbox:
+        return (4 * md.Nc if td.amp else 0) + (4 * md.Nc if td.rate else 0)
+    return -1
+
+
+@njit
+def _qp_data(lin: Lin, gh: FloatArray, gs: FloatArray, B: FloatArray, rho: float,
+             soften: bool, lm: float, nb0: int) -> tuple[FloatArray, ...]:
+    """``solver._qp``'s QP in DAQP's form: H, f, A and the bounds (the rows from ``nb0``
+    as simple bounds when ``nb0 >= 0``)."""
     n, ph, ps = lin.Jr.shape[1], gh.size, gs.size
     H = np.zeros((n + 1, n + 1))
     trace = 0.0
@@ -146,33 +161,63 @@ def _qp(lin: Lin, gh: FloatArray, gs: FloatArray, B: FloatArray, rho: float,
     f = np.empty(n + 1)
     f[:n] = _gradient(lin)
     f[n] = rho
-    A = np.zeros((ph + ps, n + 1))
-    bu, bl = np.empty(n + 1 + ph + ps), np.empty(n + 1 + ph + ps)
+    rows = ph + ps - (2 * n if nb0 >= 0 else 0)
+    A = np.zeros((rows, n + 1))
+    bu, bl = np.empty(n + 1 + rows), np.empty(n + 1 + rows)
     for i in range(n + 1):
         bu[i], bl[i] = DAQP_INF, -DAQP_INF
     bl[n] = 0.0
+    if nb0 >= 0:  # g_up + p <= 0 and g_low - p <= 0: g_low <= p <= -g_up
+        for i in range(n):
+            bu[i], bl[i] = min(-gh[nb0 + i], DAQP_INF), max(gh[nb0 + n + i], -DAQP_INF)
+    r = 0
     for i in range(ph + ps):
+        if nb0 >= 0 and nb0 <= i < nb0 + 2 * n:
+            continue
         hard = i < ph
         for k in range(n):
-            A[i, k] = lin.Gh[i, k] if hard else lin.Gs[i - ph, k]
-        A[i, n] = -1.0 if (soften or not hard) else 0.0
-        bu[n + 1 + i] = min(-(gh[i] if hard else gs[i - ph]), DAQP_INF)
-        bl[n + 1 + i] = -DAQP_INF
+            A[r, k] = lin.Gh[i, k] if hard else lin.Gs[i - ph, k]
+        A[r, n] = -1.0 if (soften or not hard) else 0.0
+        bu[n + 1 + r] = min(-(gh[i] if hard else gs[i - ph]), DAQP_INF)
+        bl[n + 1 + r] = -DAQP_INF
+        r += 1
+    return H, f, A, bu, bl
+
+
+@njit
+def _qp(lin: Lin, gh: FloatArray, gs: FloatArray, B: FloatArray, rho: float,
+        soften: bool, lm: float, settings: FloatArray, warm: Int32Array, nb0: int) -> Step:
+    """``solver._qp`` with ``DaqpSolver.solve``: the QP at ``lin`` (row values ``gh``,
+    ``gs``) with the Hessian ``B``, the floor ``lm`` and the slack's penalty ``rho``; the
+    bound rows (``bound_rows``) as simple bounds unless softened, their multipliers
+    returned as the rows' (an upper and a lower row each)."""
+    n, ph = lin.Jr.shape[1], gh.size
+    nb0 = -1 if soften else nb0
+    H, f, A, bu, bl = _qp_data(lin, gh, gs, B, rho, soften, lm, nb0)
     flag, x, lam = solve_qp(H, f, A, bu, bl, settings, warm if not soften else warm[:0])
     ok = flag == 1 or flag == 2
-    return Step(ok, x[:n], lam[n + 1:n + 1 + ph], lam[n + 1 + ph:], soften)
+    lam_hard = np.empty(ph)
+    r = n + 1
+    for i in range(ph):
+        if nb0 >= 0 and nb0 <= i < nb0 + 2 * n:
+            k = i - nb0
+            lam_hard[i] = max(lam[k], 0.0) if k < n else max(-lam[k - n], 0.0)
+        else:
+            lam_hard[i] = lam[r]
+            r += 1
+    return Step(ok, x[:n], lam_hard, lam[r:], soften)
 
 
 @njit
 def _solve_qp(lin: Lin, B: FloatArray, rho: float, settings: FloatArray,
-              warm: Int32Array) -> Step:
+              warm: Int32Array, nb0: int) -> Step:
     """``solver._solve_qp``: more regularisation, then the actuator rows softened (``warm``:
-    the working set DAQP starts from, the last QP's of the solve)."""
-    step = _qp(lin, lin.gh, lin.gs, B, rho, False, _LM, settings, warm)
+    the working set DAQP starts from, the last QP's of the solve; ``nb0``: the bound rows)."""
+    step = _qp(lin, lin.gh, lin.gs, B, rho, False, _LM, settings, warm, nb0)
     if not step.ok:
-        step = _qp(lin, lin.gh, lin.gs, B, rho, False, _LM_RETRY, settings, warm)
+        step = _qp(lin, lin.gh, lin.gs, B, rho, False, _LM_RETRY, settings, warm, nb0)
     if not step.ok:
-        step = _qp(lin, lin.gh, lin.gs, B, _MU0, True, _LM_RETRY, settings, warm)
+        step = _qp(lin, lin.gh, lin.gs, B, _MU0, True, _LM_RETRY, settings, warm, nb0)
     return step
 
 
@@ -234,7 +279,8 @@ def _corrected(md: ModelData, td: TermData, theta: FloatArray, lin: Lin, p: Floa
                o: Opts) -> tuple[bool, FloatArray, Lin]:
     """``_Search._corrected``: the QP with the rows seen at ``theta + p``, tried once."""
     step = _qp(lin, _shifted_rows(trial.gh, lin.Gh, p), _shifted_rows(trial.gs, lin.Gs, p),
-               B, o.soft_penalty, False, _LM, o.settings, np.zeros(0, dtype=np.int32))
+               B, o.soft_penalty, False, _LM, o.settings, np.zeros(0, dtype=np.int32),
+               bound_rows(md, td))
     if not step.ok:
         return False, theta, lin
     t_c = _along(theta, 1.0, step.p)
@@ -310,14 +356,16 @@ def solve(md: ModelData, td: TermData, theta0: FloatArray,
     best_theta, best, best_is_lin = theta, lin, True
     status, it = MAX_ITER, 0
     # each QP starts from the working set of the last (the rows are the same all along)
-    warm = np.zeros(theta.size + 1 + lin.gh.size + lin.gs.size, dtype=np.int32)
+    nb0 = bound_rows(md, td)
+    rows = lin.gh.size + lin.gs.size - (2 * theta.size if nb0 >= 0 else 0)
+    warm = np.zeros(theta.size + 1 + rows, dtype=np.int32)
     for it in range(1, o.max_iter + 1):
         B = Bk if bfgs_on else _gauss_newton(lin)
-        step = _solve_qp(lin, B, o.soft_penalty, o.settings, warm)
+        step = _solve_qp(lin, B, o.soft_penalty, o.settings, warm, nb0)
         if not step.ok and bfgs_on:  # back to Gauss-Newton, for good
             bfgs_on, after = False, -1
             B = _gauss_newton(lin)
-            step = _solve_qp(lin, B, o.soft_penalty, o.settings, warm)
+            step = _solve_qp(lin, B, o.soft_penalty, o.settings, warm, nb0)
         if not step.ok:
             status = QP_FAILED if it == 1 else STALLED
             break
