@@ -450,3 +450,63 @@ def test_the_compiled_steps_failure_policies_are_the_references(policy) -> None:
             np.testing.assert_array_equal(fast.last_command, slow.last_command)
         else:
             _same_step(*got)
+
+
+# --------------------------------------------------------------------------- background compile
+class _Kernel:
+    """What ``_compile_in_background`` reads of a numba dispatcher: its cache folder."""
+
+    def __init__(self, folder) -> None:
+        self._cache = type("Cache", (), {"_cache_path": str(folder)})()
+
+
+@pytest.fixture
+def started(monkeypatch):
+    """The processes ``_compile_in_background`` would start (none is)."""
+    from flatvpc.control import compiled
+
+    calls: list[list[str]] = []
+    monkeypatch.setattr(compiled.subprocess, "Popen", lambda args, **kw: calls.append(args))
+    compiled.notice.cache_clear()
+    yield calls
+    compiled.notice.cache_clear()
+
+
+def test_a_cold_cache_starts_one_background_compilation_and_says_so(tmp_path, started, capfd):
+    from flatvpc.control.compiled import _compile_in_background
+
+    _compile_in_background(_Kernel(tmp_path))
+    assert len(started) == 1 and started[0][1:4] == ["-m", "flatvpc.control.compiled", "--lock"]
+    assert (tmp_path / "flatvpc-compile.lock").exists()
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "compiling the fast control step in the background" in err[0]
+
+
+def test_a_compilation_under_way_is_not_started_again_but_said(tmp_path, started, capfd):
+    """Another process holds the lock: this one runs the pure-Python step and says so."""
+    from flatvpc.control.compiled import _compile_in_background
+
+    (tmp_path / "flatvpc-compile.lock").touch()
+    _compile_in_background(_Kernel(tmp_path))
+    assert started == []
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "being compiled in the background" in err[0]
+
+
+def test_a_stale_lock_is_taken_over_and_a_failed_compilation_is_said_not_retried(
+        tmp_path, started, capfd):
+    from flatvpc.control import compiled
+
+    lock = tmp_path / "flatvpc-compile.lock"
+    lock.touch()
+    old = lock.stat().st_mtime - compiled._STALE_LOCK_S - 1.0
+    os.utime(lock, (old, old))
+    compiled._compile_in_background(_Kernel(tmp_path))
+    assert len(started) == 1  # the dead compilation's lock was removed
+    compiled.notice.cache_clear()
+    lock.unlink()
+    lock.with_suffix(".failed").write_text("LLVM ran out of memory")
+    compiled._compile_in_background(_Kernel(tmp_path))
+    assert len(started) == 1  # not retried
+    err = capfd.readouterr().err.strip().splitlines()
+    assert "its compilation failed: LLVM ran out of memory" in err[-1]

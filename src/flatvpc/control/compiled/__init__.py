@@ -90,8 +90,10 @@ def _compile_in_background(kernel: object) -> None:
         if lock.exists() and time.time() - lock.stat().st_mtime > _STALE_LOCK_S:
             lock.unlink(missing_ok=True)
         fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-    except FileExistsError:
-        return  # another process compiles it
+    except FileExistsError:  # another process compiles it
+        notice("the fast control step is being compiled in the background (once per "
+               "machine); until it is ready, controllers run the pure-Python step")
+        return
     except OSError as exc:
         notice(f"cannot compile the control step in the background ({exc})")
         return
