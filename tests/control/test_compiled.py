@@ -406,7 +406,8 @@ def _hard(result) -> bool:
 def _same_step(a, b, whole: bool = False) -> None:
     """Two step results: the same IMC update; the same statuses and iterations, and
     numbers to 1e-8 (relative to 1 + |value|, as the issue's test of the solutions).
-    ``whole``: steps of the closed loop, whose ill-conditioned solves are not compared."""
+    ``whole``: steps of a random loop, whose ill-conditioned solves are not compared and
+    whose predictions and costs are compared to the solver's tolerance."""
     np.testing.assert_allclose(a.model_uv_px, b.model_uv_px, rtol=TOL, atol=TOL)
     np.testing.assert_allclose(a.disturbance_px, b.disturbance_px, rtol=TOL, atol=TOL)
     assert a.measurement_valid == b.measurement_valid
@@ -419,13 +420,17 @@ def _same_step(a, b, whole: bool = False) -> None:
         return
     assert (a.status, a.solver_status, a.iterations) == (b.status, b.solver_status,
                                                          b.iterations)
-    for x, y in ((a.u, b.u), (a.predicted_uv_px, b.predicted_uv_px),
-                 (a.model_uv_px, b.model_uv_px), (a.disturbance_px, b.disturbance_px)):
-        np.testing.assert_allclose(x, y, rtol=TOL, atol=TOL)
+    np.testing.assert_allclose(a.u, b.u, rtol=TOL, atol=TOL)
+    # the later moves of a converged solve are fixed only to the solver's tolerance (1e-6
+    # on theta): over 400 random loops one step had the same command (to 5e-17) but
+    # predictions 5e-6 px and a cost 1.4e-7 apart; the whole loops' runs are compared
+    # to 10 tol_step there, as converged pairs above
+    tol = 10 * 1e-6 if whole else TOL
+    np.testing.assert_allclose(a.predicted_uv_px, b.predicted_uv_px, rtol=tol, atol=tol)
     for x, y in ((a.cost, b.cost), (a.max_violation, b.max_violation),
                  (a.soft_violation_px, b.soft_violation_px)):
         assert np.isnan(x) == np.isnan(y)
-        assert np.isnan(x) or abs(x - y) <= TOL * (1.0 + abs(y))
+        assert np.isnan(x) or abs(x - y) <= tol * (1.0 + abs(y))
 
 
 @pytest.mark.parametrize("policy", list(FailurePolicy))
