@@ -13,15 +13,9 @@ medians, the p99s and whether the criteria are equal.
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
 import statistics
-import subprocess
-import sys
-from pathlib import Path
 
-HERE = Path(__file__).resolve().parents[1]
+from step_ratio import paired_runs  # the script's own folder is on sys.path
 
 PROBE = """
 import json
@@ -47,24 +41,8 @@ print(json.dumps(out))
 """
 
 
-def _probe(tree: Path) -> dict[str, list[float]]:
-    env = {**os.environ, "PYTHONPATH": str(tree / "src")}
-    done = subprocess.run([sys.executable, "-c", PROBE], env=env, cwd=tree, check=True,
-                          capture_output=True, text=True)
-    result: dict[str, list[float]] = json.loads(done.stdout.strip().splitlines()[-1])
-    return result
-
-
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("other", type=Path, help="the other checkout (its src/ is used)")
-    parser.add_argument("--pairs", type=int, default=8)
-    args = parser.parse_args()
-    other: list[dict[str, list[float]]] = []
-    this: list[dict[str, list[float]]] = []
-    for _ in range(args.pairs):
-        other.append(_probe(args.other.resolve()))
-        this.append(_probe(HERE))
+    _, other, this = paired_runs(__doc__ or "", PROBE)
     for row in this[0]:
         old, new = [r[row][0] for r in other], [r[row][0] for r in this]
         ratios = [n / o for o, n in zip(old, new, strict=True)]

@@ -42,31 +42,40 @@ print(json.dumps(out))
 """
 
 
-def _probe(tree: Path) -> dict[str, list[float]]:
+def probe(tree: Path, code: str = PROBE) -> dict[str, list[float]]:
+    """``code``'s JSON line, run in a fresh process of the checkout ``tree``."""
     env = {**os.environ, "PYTHONPATH": str(tree / "src")}
-    done = subprocess.run([sys.executable, "-c", PROBE], env=env, cwd=tree, check=True,
+    done = subprocess.run([sys.executable, "-c", code], env=env, cwd=tree, check=True,
                           capture_output=True, text=True)
     result: dict[str, list[float]] = json.loads(done.stdout.strip().splitlines()[-1])
     return result
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def paired_runs(doc: str, code: str = PROBE
+                ) -> tuple[int, list[dict[str, list[float]]], list[dict[str, list[float]]]]:
+    """The command line's checkout and pairs (``doc``: the script's docstring), and the
+    runs of ``code`` in it and in this tree, alternately: (pairs, other, this)."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
     parser.add_argument("other", type=Path, help="the other checkout (its src/ is used)")
     parser.add_argument("--pairs", type=int, default=8)
     args = parser.parse_args()
-    runs: dict[str, list[dict[str, list[float]]]] = {"other": [], "this": []}
+    other, this = [], []
     for _ in range(args.pairs):
-        runs["other"].append(_probe(args.other.resolve()))
-        runs["this"].append(_probe(HERE))
+        other.append(probe(args.other.resolve(), code))
+        this.append(probe(HERE, code))
+    return args.pairs, other, this
+
+
+def main() -> None:
+    pairs, other, this = paired_runs(__doc__ or "")
     for model in ("flat", "nonlinear"):
-        old = [r[model][0] for r in runs["other"]]
-        new = [r[model][0] for r in runs["this"]]
+        old = [r[model][0] for r in other]
+        new = [r[model][0] for r in this]
         ratios = [n / o for o, n in zip(old, new, strict=True)]
-        same = runs["other"][0][model][1] == runs["this"][0][model][1]
+        same = other[0][model][1] == this[0][model][1]
         print(f"{model}: median step {statistics.median(new):.3f} ms (this) against "
               f"{statistics.median(old):.3f} ms (other); median ratio this/other "
-              f"{statistics.median(ratios):.3f} over {args.pairs} pairs "
+              f"{statistics.median(ratios):.3f} over {pairs} pairs "
               f"(range {min(ratios):.3f}-{max(ratios):.3f}); criterion equal: {same}")
 
 
