@@ -91,6 +91,59 @@ def test_ros_camera_info_round_trip(tmp_path) -> None:
     assert (w, h) == (640, 480)
 
 
+#: what ``ros2 topic echo --once /camera_info`` prints (sensor_msgs/CameraInfo), the
+#: same camera as ROS_YAML
+ROS2_YAML = f"""\
+header:
+  stamp:
+    sec: 1734600000
+    nanosec: 0
+  frame_id: camera
+height: 480
+width: 640
+distortion_model: plumb_bob
+d:
+{"".join(f"- {x}" + chr(10) for x in DIST)}k:
+{"".join(f"- {x}" + chr(10) for x in K.reshape(-1))}r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+p: [812.5, 0.0, 318.25, 0.0, 0.0, 809.75, 241.5, 0.0, 0.0, 0.0, 1.0, 0.0]
+binning_x: 0
+binning_y: 0
+"""
+
+
+def test_ros2_camera_info_is_read(tmp_path) -> None:
+    path = tmp_path / "camera_info.yaml"
+    path.write_text(ROS2_YAML)
+    K_r, d_r, w, h = read_intrinsics(path)
+    np.testing.assert_allclose(K_r, K)
+    np.testing.assert_allclose(d_r, DIST)
+    assert (w, h) == (640, 480)
+    path.write_text(ROS2_YAML.replace("width: 640\n", ""))
+    with pytest.raises(ValueError, match=r"camera_info\.yaml: missing key 'width'"):
+        read_intrinsics(path)
+
+
+@pytest.mark.parametrize("model", ["equidistant", "fisheye", "Kannala_Brandt"])
+@pytest.mark.parametrize("text", ["ROS_YAML", "ROS2_YAML"])
+def test_a_fisheye_camera_info_is_refused_never_misread(tmp_path, model, text) -> None:
+    """Its four coefficients read as radial-tangential ones would be silently wrong."""
+    source = {"ROS_YAML": ROS_YAML, "ROS2_YAML": ROS2_YAML}[text]
+    path = tmp_path / "fish.yaml"
+    path.write_text(source.replace("distortion_model: plumb_bob", f"distortion_model: {model}"))
+    with pytest.raises(ValueError, match=rf"fish\.yaml: distortion_model '{model}' is a "
+                                         "fisheye model"):
+        read_intrinsics(path)
+
+
+def test_an_unknown_distortion_model_is_refused_and_a_pinhole_one_read(tmp_path) -> None:
+    path = tmp_path / "cam.yaml"
+    path.write_text(ROS_YAML.replace("plumb_bob", "tilted"))
+    with pytest.raises(ValueError, match="distortion_model 'tilted' is not supported"):
+        read_intrinsics(path)
+    path.write_text(ROS_YAML.replace("plumb_bob", "rational_polynomial"))
+    np.testing.assert_allclose(read_intrinsics(path)[0], K)
+
+
 def test_opencv_file_storage_round_trip(tmp_path) -> None:
     path = tmp_path / "camera.yml"
     write_intrinsics_opencv(path, K, DIST, 640, 480)

@@ -82,7 +82,33 @@ def _intrinsics_checked(path: Path, K: Any, dist: Any, w: Any, h: Any
     return K, dist, int(wf), int(hf)
 
 
+#: ROS distortion models of the pinhole camera with OpenCV's radial-tangential
+#: distortion (what ``cv2.undistortPoints`` and the rest of flatvpc use)
+PINHOLE_MODELS = ("plumb_bob", "rational_polynomial")
+#: fisheye models, whose coefficients mean something else: read as radial-tangential they
+#: would be silently wrong, so they are refused
+FISHEYE_MODELS = ("equidistant", "fisheye", "kannala_brandt")
+
+
+def _check_model(path: Path, model: Any) -> None:
+    """A ROS ``distortion_model`` flatvpc can use (none given: plumb_bob), else a one-line
+    error naming the file and the model."""
+    if model is None or model == "":
+        return
+    if not isinstance(model, str):
+        raise ValueError(f"{path}: distortion_model must be a name, got {model!r}")
+    if model.lower() in FISHEYE_MODELS:
+        raise ValueError(f"{path}: distortion_model '{model}' is a fisheye model, which flatvpc "
+                         f"does not support (its coefficients are not OpenCV's "
+                         f"radial-tangential ones); calibrate with {' or '.join(PINHOLE_MODELS)}")
+    if model.lower() not in PINHOLE_MODELS:
+        raise ValueError(f"{path}: distortion_model '{model}' is not supported (expected "
+                         f"{' or '.join(PINHOLE_MODELS)})")
+
+
 def _read_ros(path: Path, text: str) -> tuple[FloatArray, FloatArray, int, int]:
+    """ROS 1 camera_info YAML (``camera_matrix.data``, ``image_width``...) or a ROS 2
+    ``sensor_msgs/CameraInfo`` dump (lower-case ``k``, ``d``, ``width``, ``height``)."""
     doc = _load_yaml(path, text)
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: not a ROS camera_info or OpenCV intrinsics YAML file")
@@ -97,6 +123,10 @@ def _read_ros(path: Path, text: str) -> tuple[FloatArray, FloatArray, int, int]:
             raise ValueError(f"{path}: missing key '{key}.{sub}'")
         return node[sub]
 
+    _check_model(path, doc.get("distortion_model"))
+    if "camera_matrix" not in doc and "k" in doc:  # ROS 2 CameraInfo
+        return _intrinsics_checked(path, get("k"), doc.get("d") or [], get("width"),
+                                   get("height"))
     return _intrinsics_checked(path, get("camera_matrix", "data"),
                                get("distortion_coefficients", "data"),
                                get("image_width"), get("image_height"))
@@ -134,7 +164,9 @@ def _read_opencv_nodes(path: Path) -> list[Any]:
 def read_intrinsics(path: str | Path) -> tuple[FloatArray, FloatArray, int, int]:
     """``(K (3, 3), dist (N,), width_px, height_px)`` from a ROS camera_info YAML
     (``image_width``, ``image_height``, ``camera_matrix.data``,
-    ``distortion_coefficients.data``) or an OpenCV ``cv2.FileStorage`` file (``%YAML:1.0``
+    ``distortion_coefficients.data``), a ROS 2 ``CameraInfo`` dump (``width``, ``height``,
+    ``k``, ``d``), either with a pinhole ``distortion_model`` (a fisheye one is refused,
+    never misread), or an OpenCV ``cv2.FileStorage`` file (``%YAML:1.0``
     with ``!!opencv-matrix`` ``camera_matrix`` and ``distortion_coefficients``, as
     OpenCV's calibration sample writes it; OpenCV 5 writes ``%YAML 1.2``; XML and JSON
     too). An ``opencv-matrix`` type or a ``%YAML:``/XML header tells the OpenCV format."""
