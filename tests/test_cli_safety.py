@@ -469,3 +469,19 @@ def test_a_robot_that_never_answers_ends_realtime_as_a_fault(tmp_path):
     m = strict_load(tmp_path / "o" / "metrics.json")
     assert m["ending"] == "fault" and m["acknowledged_commands"] == 0
     assert m["stop_acknowledged"] is False and m["modes"]["link_down"] == m["steps"] == 10
+
+
+def test_realtime_runs_with_an_apriltag_marker_and_names_a_bad_dictionary_or_id(tmp_path):
+    """--dictionary selects any dictionary OpenCV ships (the rig renders that marker and
+    the detector finds it in every frame); a bad name or id: one line naming the option."""
+    res = flatvpc("realtime", "--sim", "exp1", "--duration", "1", "--speedup", "5",
+                  "--dictionary", "DICT_APRILTAG_36h11", "--marker-id", "3", "--out", "o",
+                  cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    m = strict_load(tmp_path / "o" / "metrics.json")
+    assert m["steps"] == 10 and m["lost_frames"] == 0
+    one_line(flatvpc("realtime", "--sim", "exp1", "--duration", "1", "--dictionary", "DICT_NO",
+                     "--out", "p", cwd=tmp_path), 2, "--dictionary", "DICT_NO")
+    one_line(flatvpc("realtime", "--sim", "exp1", "--duration", "1", "--marker-id", "50",
+                     "--out", "p", cwd=tmp_path), 2, "--marker-id", "[0, 49]")
+    assert not (tmp_path / "p").exists()

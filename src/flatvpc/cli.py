@@ -256,6 +256,7 @@ def _calibrate_plane(args: argparse.Namespace, guard: SignalGuard) -> int:
     import cv2
     import numpy as np
 
+    from flatvpc.cli_realtime import marker_spec
     from flatvpc.realtime.calibration import calibrate_plane, read_intrinsics, write_plane
     from flatvpc.report.atomic import atomic_file, check_out_file
 
@@ -267,8 +268,10 @@ def _calibrate_plane(args: argparse.Namespace, guard: SignalGuard) -> int:
     if image is None:
         raise UserError(f"{args.image}: cannot be read as an image")
     K, dist, _, _ = read_intrinsics(args.intrinsics)
+    marker_spec(args)  # the dictionary and id checked, each named
     try:
-        calib = calibrate_plane(image, K, dist, args.marker_size, marker_id=args.marker_id)
+        calib = calibrate_plane(image, K, dist, args.marker_size, args.dictionary,
+                                marker_id=args.marker_id)
     except ValueError as exc:
         raise UserError(f"{args.image}: {exc}") from None
     with atomic_file(out) as tmp:
@@ -291,6 +294,13 @@ def _max_steps(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--max-steps", type=int, default=MAX_STEPS_DEFAULT,
                         help=f"refuse runs longer than this many periods (default {MAX_STEPS_DEFAULT})")
+
+
+def _marker_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dictionary", default="DICT_4X4_50",
+                        help="the marker's dictionary as OpenCV names it: any ArUco or AprilTag "
+                             "one, e.g. DICT_APRILTAG_36h11 (default DICT_4X4_50)")
+    parser.add_argument("--marker-id", type=int, default=0, help="the marker's id in it")
 
 
 def _overwrite(parser: argparse.ArgumentParser) -> None:
@@ -362,6 +372,7 @@ def _realtime_command(sub: _Commands) -> None:
                     help="the bench's model: any registered one (default flat)")
     rt.add_argument("--marker-size", type=float, default=0.05, help="marker side (m)")
     rt.add_argument("--marker-height", type=float, default=0.03, help="marker above the floor (m)")
+    _marker_options(rt)
     rt.add_argument("--theta0-deg", type=float, default=0.0, help="robot heading at the start")
     _overwrite(rt)
     _max_steps(rt)
@@ -373,7 +384,7 @@ def _tool_commands(sub: _Commands) -> None:
     cp.add_argument("image")
     cp.add_argument("--intrinsics", required=True, help="ROS camera_info or OpenCV YAML")
     cp.add_argument("--marker-size", type=float, required=True, help="marker side (m)")
-    cp.add_argument("--marker-id", type=int, default=0)
+    _marker_options(cp)
     cp.add_argument("--out", required=True, help="plane YAML to write")
     _overwrite(cp)
     cp.set_defaults(func=_calibrate_plane)

@@ -23,6 +23,7 @@ from flatvpc.realtime.signals import Interrupted, SignalGuard
 if TYPE_CHECKING:  # imported where used: the extras are checked first, start-up stays quick
     from flatvpc.models.camera import Camera
     from flatvpc.realtime.loop import Detector, LoopResult, Source
+    from flatvpc.realtime.vision import MarkerSpec
     from flatvpc.sim.references import ImageReference
     from flatvpc.sim.scenario import Scenario
     from flatvpc.types import FloatArray, Px2
@@ -40,6 +41,24 @@ def _positive(name: str, value: float | None, minimum: float = 0.0, strict: bool
     if not ok:
         raise UserError(f"{name} must be a finite number {'>' if strict else '>='} {minimum:g}, "
                         f"got {value:g}")
+
+
+def marker_spec(args: argparse.Namespace) -> MarkerSpec:
+    """The marker of ``--dictionary``, ``--marker-id`` (and, where given, ``--marker-size``
+    and ``--marker-height``); a bad one is a one-line error naming the option."""
+    from flatvpc.realtime.vision import MarkerSpec, aruco_dictionary
+
+    try:
+        aruco_dictionary(args.dictionary)
+    except ValueError as exc:
+        raise UserError(f"--dictionary: {exc}") from None
+    try:
+        spec = MarkerSpec(args.dictionary, args.marker_id)
+    except ValueError as exc:
+        raise UserError(f"--marker-id: {exc}") from None
+    if getattr(args, "marker_height", None) is None:  # calibrate-plane: no marker height
+        return spec
+    return MarkerSpec(args.dictionary, args.marker_id, args.marker_size, args.marker_height)
 
 
 def check_options(args: argparse.Namespace) -> None:
@@ -135,7 +154,8 @@ def _run_sil(args: argparse.Namespace, scenario: Scenario, duration_s: float, lo
         hide_marker=None if args.hide_marker is None else tuple(args.hide_marker),
         drop_link=None if args.drop_link is None else tuple(args.drop_link))
     return run_sil(scenario, log, duration_s, args.speedup, args.te, faults,
-                   args.max_lost_steps, compensate_delay=args.compensate_delay, guard=guard)
+                   args.max_lost_steps, marker_spec(args),
+                   compensate_delay=args.compensate_delay, guard=guard)
 
 
 @dataclass(frozen=True)
@@ -194,7 +214,7 @@ def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, durat
     from flatvpc.control.predictors import build_model
     from flatvpc.realtime.drivers import DriverError, KheperaDriver, SerialSettings
     from flatvpc.realtime.loop import LoopConfig, RealtimeLoop, stopped_before_start
-    from flatvpc.realtime.vision import ArucoDetector, MarkerSpec, VideoSource
+    from flatvpc.realtime.vision import ArucoDetector, VideoSource
 
     i = files.camera.intrinsics
     config = VPCConfig(horizon=Horizon(Te_s=info.Te_s), model=build_model(info.controller),
@@ -202,9 +222,7 @@ def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, durat
     loop_config = LoopConfig(Te_s=info.Te_s, duration_s=duration_s,
                              max_lost_steps=args.max_lost_steps,
                              compensate_delay=args.compensate_delay)
-    detector = ArucoDetector(files.K, files.dist, MarkerSpec(size_m=args.marker_size,
-                                                             height_m=args.marker_height),
-                             floor=files.camera)
+    detector = ArucoDetector(files.K, files.dist, marker_spec(args), floor=files.camera)
     with guard.defer():
         source = VideoSource(int(args.camera) if str(args.camera).isdigit() else args.camera)
     driver = None

@@ -206,6 +206,17 @@ def test_calibrate_plane_recovers_the_camera_pose() -> None:
         assert calib.reprojection_error_px < 0.2
 
 
+@pytest.mark.parametrize("dictionary", ["DICT_APRILTAG_36h11", "DICT_6X6_250"])
+def test_calibrate_plane_with_another_dictionary(dictionary) -> None:
+    """Any dictionary OpenCV ships, AprilTag's included: the same pose."""
+    truth = Camera.from_look_at(CALIB_INTR, *POSES[1])
+    image = render_marker_on_floor(truth, 0.2, dictionary=dictionary, marker_id=7)
+    calib = calibrate_plane(image, CALIB_INTR.K, None, 0.2, dictionary, marker_id=7)
+    assert 1e3 * np.linalg.norm(calib.camera_center_m - truth.center_m) < 1.0
+    with pytest.raises(ValueError, match=r"no marker 7 \(DICT_4X4_50\) found"):
+        calibrate_plane(image, CALIB_INTR.K, None, 0.2, "DICT_4X4_50", marker_id=7)
+
+
 def test_calibrate_plane_errors(tmp_path) -> None:
     truth = Camera.from_look_at(CALIB_INTR, *POSES[0])
     image = render_marker_on_floor(truth, 0.2)
