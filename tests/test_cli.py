@@ -32,3 +32,26 @@ def test_console_script_runs_without_traceback():
                          text=True)
     assert res.returncode == 2
     assert "Traceback" not in res.stderr
+
+
+@pytest.mark.parametrize("args", [
+    ["realtime", "--sim", "exp1", "--duration", "1"],
+    ["calibrate-plane", "img.png", "--intrinsics", "cam.yaml", "--marker-size", "0.1",
+     "--out", "plane.yaml"],
+    ["calibrate-camera", "a.png", "b.png", "c.png", "--board", "chessboard:9x6:0.025",
+     "--out", "cam.yaml"]])
+def test_without_the_realtime_extra_its_commands_say_so_in_one_line(args, tmp_path):
+    """As after the first Quick-start line only (OpenCV missing): one line naming the
+    extra, exit 2, nothing written."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['cv2'] = None\n"
+            "from flatvpc.cli import main\n"
+            f"sys.exit(main({args!r}))\n")
+    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 2
+    assert res.stderr.splitlines() == [
+        'flatvpc: error: this command needs the realtime extra: pip install "flatvpc[realtime]"']
+    assert list(tmp_path.iterdir()) == []

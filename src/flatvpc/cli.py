@@ -284,6 +284,39 @@ def _calibrate_plane(args: argparse.Namespace, guard: SignalGuard) -> int:
     return 0
 
 
+def _calibrate_camera(args: argparse.Namespace, guard: SignalGuard) -> int:
+    """Intrinsics from images of a chessboard (``cv2.calibrateCamera``) as ROS camera_info
+    YAML, with the RMS reprojection error."""
+    import cv2
+    import numpy as np
+
+    from flatvpc.realtime.calibration import Board, calibrate_camera, camera_info_yaml
+    from flatvpc.report.atomic import atomic_file, check_out_file
+
+    try:
+        board = Board.parse(args.board)
+    except ValueError as exc:
+        raise UserError(f"--board: {exc}") from None
+    out = check_out_file(args.out, args.overwrite, "--out",
+                         inputs=tuple(Path(p) for p in args.images))
+    images = []
+    for name in args.images:
+        if not Path(name).is_file():  # also keeps cv2 from blocking on a FIFO
+            raise UserError(f"{name}: not a readable image file")
+        image = cv2.imread(name)
+        if image is None:
+            raise UserError(f"{name}: cannot be read as an image")
+        images.append((name, np.asarray(image, dtype=np.uint8)))
+    calib = calibrate_camera(images, board)
+    with atomic_file(out) as tmp:
+        tmp.write_text(camera_info_yaml(calib, Path(out).stem))
+    fx, fy, cx, cy = calib.K[0, 0], calib.K[1, 1], calib.K[0, 2], calib.K[1, 2]
+    print(f"board found in {calib.views_used} of {calib.views} images; fx {fx:.2f} fy {fy:.2f} "
+          f"cx {cx:.2f} cy {cy:.2f} px; RMS reprojection error {calib.rms_px:.3f} px")
+    print(f"wrote {out}")
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:  # one line, exit code 2
         self.exit(2, f"{self.prog}: error: {message}\n")
@@ -388,6 +421,15 @@ def _tool_commands(sub: _Commands) -> None:
     cp.add_argument("--out", required=True, help="plane YAML to write")
     _overwrite(cp)
     cp.set_defaults(func=_calibrate_plane)
+    cc = sub.add_parser("calibrate-camera", help="intrinsics (ROS camera_info YAML) from "
+                                                 "images of a chessboard")
+    cc.add_argument("images", nargs="+", metavar="IMAGE")
+    cc.add_argument("--board", required=True,
+                    help="chessboard:COLSxROWS:SQUARE_M, inner corners and square side (m), "
+                         "e.g. chessboard:9x6:0.025")
+    cc.add_argument("--out", required=True, help="camera_info YAML to write")
+    _overwrite(cc)
+    cc.set_defaults(func=_calibrate_camera)
 
     comp = sub.add_parser("compile", help="compile the fast control step now (once per "
                           "machine; cached)")

@@ -398,3 +398,88 @@ def test_missing_calibration_files_name_what_they_are(tmp_path) -> None:
         calibrate_plane(tmp_path / "floor.png", K, None, 0.05)
     with pytest.raises(ValueError, match=r": not a regular file \(a directory\)$"):
         calibrate_plane(tmp_path, K, None, 0.05)
+
+
+# ----------------------------------------------------------------------------- calibrate-camera
+#: views of a 9 x 6 board on the floor: position, look-at point, roll (tilted, turned,
+#: off-centre: the focal lengths and the distortion need varied views)
+BOARD_VIEWS = [([0.0, -0.25, 0.45], [0.0, 0.0], 0.0), ([0.2, -0.25, 0.4], [0.02, 0.0], 0.3),
+               ([-0.2, -0.25, 0.4], [-0.02, 0.01], -0.3), ([0.0, 0.25, 0.45], [0.0, 0.0], 0.2),
+               ([0.25, 0.1, 0.4], [0.0, 0.0], 1.2), ([-0.25, 0.05, 0.35], [0.0, 0.0], -1.0),
+               ([0.05, -0.1, 0.35], [0.0, 0.0], 0.1), ([0.1, 0.2, 0.5], [0.0, -0.02], 2.5)]
+
+
+def _board_views(dist=None):
+    from flatvpc.realtime.vision import render_chessboard_on_floor
+
+    intr = Intrinsics.from_matrix(K, 640, 480)
+    return [(f"view{k}.png", render_chessboard_on_floor(
+        Camera.from_look_at(intr, pos, look, roll), 9, 6, 0.025, dist_coeffs=dist))
+        for k, (pos, look, roll) in enumerate(BOARD_VIEWS)]
+
+
+@pytest.mark.parametrize("dist", [None, DIST])
+def test_calibrate_camera_recovers_the_intrinsics_of_rendered_views(dist) -> None:
+    """Views rendered through known intrinsics (and distortion): the focal lengths within
+    0.5 % (measured: 0.02 % without distortion), the principal point within 1 px."""
+    from flatvpc.realtime.calibration import Board, calibrate_camera
+
+    calib = calibrate_camera(_board_views(dist), Board.parse("chessboard:9x6:0.025"))
+    assert calib.views_used == calib.views == len(BOARD_VIEWS)
+    assert (calib.width_px, calib.height_px) == (640, 480)
+    np.testing.assert_allclose(np.diag(calib.K)[:2], np.diag(K)[:2], rtol=5e-3)
+    np.testing.assert_allclose(calib.K[:2, 2], K[:2, 2], atol=1.0)
+    assert calib.rms_px < 0.3
+    # the distortion by its effect (k1, k2, k3 trade off where no view reaches the corners):
+    # rays over the image's middle land within 1.5 px of where the true lens puts them
+    # (measured: 0.6-0.8 px, mostly the principal point's offset)
+    u, v = np.meshgrid(np.linspace(120, 520, 9), np.linspace(90, 390, 7))
+    rays = np.column_stack((u.ravel(), v.ravel(), np.ones(u.size))) @ np.linalg.inv(K).T
+    zero = np.zeros(3)
+    true_px = cv2.projectPoints(rays, zero, zero, K, DIST if dist is not None else None)[0]
+    got_px = cv2.projectPoints(rays, zero, zero, calib.K, calib.dist)[0]
+    assert np.abs(true_px - got_px).max() < 1.5
+
+
+def test_calibrate_camera_writes_a_camera_info_that_reads_back(tmp_path) -> None:
+    """The CLI end to end: images on disk, the YAML read back, the report line."""
+    from flatvpc import cli
+
+    names = []
+    for name, image in _board_views():
+        cv2.imwrite(str(tmp_path / name), image)
+        names.append(str(tmp_path / name))
+    out = tmp_path / "cam.yaml"
+    assert cli.main(["calibrate-camera", *names, "--board", "chessboard:9x6:0.025",
+                     "--out", str(out)]) == 0
+    K_r, d_r, w, h = read_intrinsics(out)
+    np.testing.assert_allclose(np.diag(K_r)[:2], np.diag(K)[:2], rtol=5e-3)
+    assert (w, h) == (640, 480) and d_r.size == 5
+
+
+@pytest.mark.parametrize("board, needle", [
+    ("chessboard:9x6", "expected chessboard:COLSxROWS:SQUARE_M"),
+    ("charuco:9x6:0.025", "expected chessboard"), ("chessboard:9x9:0.025", "square board"),
+    ("chessboard:9x6:-1", "must be > 0")])
+def test_calibrate_camera_names_a_bad_board(board, needle, tmp_path, capsys) -> None:
+    from flatvpc import cli
+
+    assert cli.main(["calibrate-camera", "x.png", "--board", board,
+                     "--out", str(tmp_path / "c.yaml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--board" in err[0] and needle in err[0]
+
+
+def test_calibrate_camera_names_a_bad_image_and_too_few_views(tmp_path, capsys) -> None:
+    from flatvpc import cli
+
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((480, 640, 3), 128, np.uint8))
+    (tmp_path / "text.png").write_text("not an image")
+    out = str(tmp_path / "c.yaml")
+    args = ["--board", "chessboard:9x6:0.025", "--out", out]
+    assert cli.main(["calibrate-camera", str(tmp_path / "text.png"), *args]) == 2
+    assert "text.png: cannot be read as an image" in capsys.readouterr().err
+    assert cli.main(["calibrate-camera", str(blank), str(blank), *args]) == 2
+    assert "found in 0 of 2 images; at least 3" in capsys.readouterr().err
+    assert not (tmp_path / "c.yaml").exists()

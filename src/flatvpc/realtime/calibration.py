@@ -320,3 +320,107 @@ def camera_from_files(intrinsics_path: str | Path, plane_path: str | Path) -> Ca
         return Camera.from_opencv(K, calib.rvec, calib.tvec, w, h)
     except ValueError as exc:  # the intrinsics are valid: the pose is not (with them)
         raise ValueError(f"{plane_path}: {exc} (with the intrinsics of {intrinsics_path})") from None
+
+
+# ----------------------------------------------------------------------------- intrinsics from images
+@dataclass(frozen=True)
+class Board:
+    """A chessboard of ``cols`` x ``rows`` inner corners, ``square_m`` apart."""
+
+    cols: int
+    rows: int
+    square_m: float
+
+    @classmethod
+    def parse(cls, text: str) -> Board:
+        """``chessboard:COLSxROWS:SQUARE_M`` (e.g. ``chessboard:9x6:0.025``); a
+        ``ValueError`` that quotes ``text`` otherwise."""
+        parts = text.split(":") if isinstance(text, str) else []
+        try:
+            if len(parts) != 3 or parts[0] != "chessboard":
+                raise ValueError
+            cols, rows = (int(n) for n in parts[1].lower().split("x"))
+            square = float(parts[2])
+        except ValueError:
+            raise ValueError(f"board {text!r}: expected chessboard:COLSxROWS:SQUARE_M, e.g. "
+                             "chessboard:9x6:0.025 (inner corners, square side in m)") from None
+        if not (2 <= cols <= 100 and 2 <= rows <= 100 and cols != rows):
+            raise ValueError(f"board {text!r}: 2 to 100 inner corners each way, not as many "
+                             "columns as rows (a square board's orientation is ambiguous)")
+        if not (np.isfinite(square) and square > 0):
+            raise ValueError(f"board {text!r}: the square side must be > 0 m")
+        return cls(cols, rows, square)
+
+    def object_points(self) -> NDArray[np.float32]:
+        """The inner corners (cols * rows, 3) in the board's frame, OpenCV's row order."""
+        i, j = np.meshgrid(np.arange(self.cols), np.arange(self.rows))
+        xy = np.column_stack((i.ravel(), j.ravel())) * self.square_m
+        return np.column_stack((xy, np.zeros(len(xy)))).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class CameraCalibration:
+    """``cv2.calibrateCamera``'s intrinsics (plumb_bob distortion) from views of a board."""
+
+    K: FloatArray
+    dist: FloatArray  # (5,) k1 k2 p1 p2 k3
+    width_px: int
+    height_px: int
+    rms_px: float  # RMS reprojection error over every corner of every view used
+    views_used: int
+    views: int
+
+
+def find_board(image: NDArray[np.uint8], board: Board) -> NDArray[np.float32] | None:
+    """The board's inner corners (N, 1, 2) refined to subpixel, or None when not found."""
+    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    found, corners = cv2.findChessboardCorners(grey, (board.cols, board.rows), flags=flags)
+    if not found:
+        return None
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
+    return np.asarray(cv2.cornerSubPix(grey, corners, (5, 5), (-1, -1), criteria),
+                      dtype=np.float32)
+
+
+#: fewer views with the board than this cannot fix focal lengths and distortion
+MIN_VIEWS = 3
+
+
+def calibrate_camera(images: list[tuple[str, NDArray[np.uint8]]], board: Board
+                     ) -> CameraCalibration:
+    """Intrinsics from named images of ``board`` (all of one size): a ``ValueError``
+    naming the image of another size, or saying how few views showed the board."""
+    if not images:
+        raise ValueError("no images given")
+    h, w = images[0][1].shape[:2]
+    image_points = []
+    for name, image in images:
+        if image.shape[:2] != (h, w):
+            raise ValueError(f"{name}: {image.shape[1]}x{image.shape[0]} px, the others are "
+                             f"{w}x{h}")
+        corners = find_board(image, board)
+        if corners is not None:
+            image_points.append(corners)
+    if len(image_points) < MIN_VIEWS:
+        raise ValueError(f"the board was found in {len(image_points)} of {len(images)} images; "
+                         f"at least {MIN_VIEWS} views of it are needed")
+    objects = [board.object_points()] * len(image_points)
+    rms, K, dist, _, _ = cv2.calibrateCamera(objects, image_points, (w, h), None, None)
+    return CameraCalibration(_f64(K), _f64(dist).reshape(-1)[:5], w, h, float(rms),
+                             len(image_points), len(images))
+
+
+def camera_info_yaml(calib: CameraCalibration, name: str = "camera") -> str:
+    """ROS camera_info YAML of ``calib`` (what ``read_intrinsics`` reads)."""
+    P = np.column_stack((calib.K, np.zeros(3)))
+
+    def matrix(rows: int, cols: int, data: FloatArray) -> dict[str, Any]:
+        return {"rows": rows, "cols": cols, "data": [float(x) for x in data.reshape(-1)]}
+
+    doc = {"image_width": calib.width_px, "image_height": calib.height_px, "camera_name": name,
+           "camera_matrix": matrix(3, 3, calib.K), "distortion_model": "plumb_bob",
+           "distortion_coefficients": matrix(1, calib.dist.size, calib.dist),
+           "rectification_matrix": matrix(3, 3, np.eye(3)),
+           "projection_matrix": matrix(3, 4, P)}
+    return yaml.safe_dump(doc, sort_keys=False)

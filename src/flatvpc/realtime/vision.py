@@ -523,6 +523,39 @@ def render_marker_on_floor(camera: Camera, size_m: float, pose_m_rad: ArrayLike 
     return out
 
 
+def chessboard_texture(cols: int, rows: int, cell_px: int) -> Image:
+    """A chessboard of ``cols`` x ``rows`` inner corners ((cols + 1) x (rows + 1) squares)
+    with a white margin of one square, a (H, W) uint8 grey texture."""
+    i, j = np.meshgrid(np.arange(cols + 3), np.arange(rows + 3))
+    inside = (i >= 1) & (i <= cols + 1) & (j >= 1) & (j <= rows + 1)
+    cells = np.where(inside & ((i + j) % 2 == 0), 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(np.kron(cells, np.ones((cell_px, cell_px), np.uint8)))
+
+
+def render_chessboard_on_floor(camera: Camera, cols: int, rows: int, square_m: float,
+                               dist_coeffs: ArrayLike | None = None, background: int = 128,
+                               supersample: int = 4) -> Image:
+    """The (H, W, 3) uint8 image of a chessboard (``cols`` x ``rows`` inner corners of
+    pitch ``square_m``, white margin included) lying on the floor, centred on its origin,
+    its rows along the floor's ``x``: synthetic views for camera calibration."""
+    if not (np.isfinite(square_m) and square_m > 0):
+        raise ValueError(f"square_m must be > 0, got {square_m}")
+    intr = camera.intrinsics
+    lens = _Lens(intr.K, _check_dist(dist_coeffs), intr.width_px, intr.height_px)
+    hx, hy = 0.5 * square_m * (cols + 3), 0.5 * square_m * (rows + 3)
+    corners = np.array([[-hx, hy, 0.0], [hx, hy, 0.0], [hx, -hy, 0.0], [-hx, -hy, 0.0]])
+    corners_cam = corners @ camera.R_plane_to_cam.T + camera.T_plane_to_cam_m
+    if np.any(corners_cam[:, 2] <= 1e-6):
+        raise ValueError("the chessboard is behind the camera")
+    span = np.ptp(lens.canvas_px(corners_cam), axis=0).max() * supersample / (cols + 3)
+    texture = chessboard_texture(cols, rows, int(np.clip(np.ceil(span), 8, 128)))
+    cw, ch = lens.canvas_size
+    canvas = np.full((ch, cw, 3), background, np.uint8)
+    out = lens.to_image(canvas)
+    _composite(lens, canvas, out, None, 0.0, [(texture, corners_cam)], supersample)
+    return out
+
+
 # ----------------------------------------------------------------------------- detection
 @dataclass(frozen=True, eq=False)
 class Detection:
