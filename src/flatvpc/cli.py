@@ -176,7 +176,7 @@ def _demo(args: argparse.Namespace, guard: SignalGuard) -> int:
         print(_summary(m))
         _warn_slow(m)
         print(f"  figures: {out / name}/image_plane.png, pixel_error.png, commands.png, "
-              "cost.png, floor_path.png")
+              "cost.png, floor_path.png, solve_time.png")
     return _fault(*(m for _, m in summaries))
 
 

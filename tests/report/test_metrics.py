@@ -167,3 +167,35 @@ def test_write_metrics_and_log(tmp_path):
     timing = list(csv.reader((tmp_path / "timing.csv").open()))
     assert timing[0] == ["k", "t_s", "solve_ms"] and len(timing) == 1 + 6
     assert float(timing[1][2]) == pytest.approx(1.0)
+
+
+def test_the_figures_leave_matplotlibs_backend_and_pyplot_alone(tmp_path):
+    """Importing and writing the figures never chooses a backend nor opens pyplot
+    figures (a notebook's plots stay as they were); six files are written."""
+    import subprocess
+    import sys
+
+    code = ("import matplotlib\n"
+            "matplotlib.use('svg')\n"
+            "import matplotlib.pyplot as plt\n"
+            "from dataclasses import replace\n"
+            "from pathlib import Path\n"
+            "from flatvpc.report.figures import write_figures\n"
+            "from flatvpc.sim.runner import simulate\n"
+            "from flatvpc.sim.scenario import load_shipped\n"
+            "sc = load_shipped('exp3')\n"
+            "sc = replace(sc, spec=sc.spec.model_copy(update={'duration_s': 2.0}))\n"
+            "log = simulate(sc)\n"
+            "paths = write_figures(log, sc.config, sc.true_camera, sc.forbidden, 1.0,\n"
+            f"                      Path({str(tmp_path)!r}), 'exp3')\n"
+            "assert matplotlib.get_backend() == 'svg', matplotlib.get_backend()\n"
+            "assert plt.get_fignums() == []\n"
+            "print(len(paths))\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "6"
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["commands.png", "cost.png", "floor_path.png", "image_plane.png",
+                     "pixel_error.png", "solve_time.png"]
+    assert all((tmp_path / n).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for n in names)

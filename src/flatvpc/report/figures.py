@@ -1,14 +1,20 @@
-"""Figures of a closed-loop run: image plane, pixel error, commands, cost, floor path."""
+"""Figures of a closed-loop run: image plane, pixel error, commands, cost, floor path, solve
+time.
+
+Drawn on ``matplotlib.figure.Figure`` objects with the Agg canvas, never through pyplot:
+importing this module (or writing figures) leaves matplotlib's backend and a notebook's
+figures alone. The reference is drawn dashed, on top of the curves that follow it; the
+legends sit outside the data.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 from matplotlib.patches import Polygon as PolygonPatch
 from matplotlib.patches import Rectangle
 
@@ -17,7 +23,19 @@ from flatvpc.control.forbidden import ForbiddenArea
 from flatvpc.models.camera import Camera
 from flatvpc.sim.closed_loop import ClosedLoopLog
 
-RED, BLUE, GREEN = "#d62728", "#1f77b4", "#2ca02c"
+RED, BLUE, GREEN, GREY = "#d62728", "#1f77b4", "#2ca02c", "0.45"
+#: the reference over what follows it: dashed, drawn last
+REFERENCE = {"color": RED, "lw": 1.6, "ls": (0, (5, 3)), "zorder": 5}
+LEGEND_OUTSIDE = {"loc": "upper left", "bbox_to_anchor": (1.02, 1.0), "fontsize": 8,
+                  "borderaxespad": 0.0}
+
+
+def _figure(width_in: float, height_in: float, rows: int = 1,
+            sharex: bool = False) -> tuple[Figure, Any]:
+    """A figure on its own Agg canvas and its axes (an array of ``rows`` when > 1)."""
+    fig = Figure(figsize=(width_in, height_in))
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(rows, 1, sharex=sharex)
 
 
 def _area_patch(area: ForbiddenArea) -> PolygonPatch:
@@ -26,30 +44,29 @@ def _area_patch(area: ForbiddenArea) -> PolygonPatch:
                         alpha=0.5, hatch="//")
 
 
-def _save(fig: plt.Figure, out: Path, name: str, pdf: bool) -> list[Path]:
-    fig.tight_layout()
-    paths = [out / f"{name}.png"]
-    fig.savefig(paths[0], dpi=120)
-    if pdf:
-        paths.append(out / f"{name}.pdf")
-        fig.savefig(paths[1])
-    plt.close(fig)
+def _save(fig: Figure, out: Path, name: str, pdf: bool) -> list[Path]:
+    """PNG (and PDF), cropped to what is drawn: the legends outside the axes included."""
+    paths = [out / f"{name}.png"] + ([out / f"{name}.pdf"] if pdf else [])
+    for path in paths:
+        fig.savefig(path, dpi=120, bbox_inches="tight", pad_inches=0.1)
     return paths
 
 
 def image_plane(log: ClosedLoopLog, camera: Camera, forbidden: tuple[ForbiddenArea, ...],
-                title: str) -> plt.Figure:
+                title: str, model_label: str = "internal model") -> Figure:
+    """The image: borders, forbidden areas, the robot, the internal model (``model_label``
+    says why it is off, e.g. a calibration error) and the reference on top."""
     w, h = camera.intrinsics.width_px, camera.intrinsics.height_px
-    fig, ax = plt.subplots(figsize=(7.5, 6))
+    fig, ax = _figure(9.0, 5.6)
     ax.add_patch(Rectangle((0, 0), w, h, fill=False, edgecolor="k", lw=1.5, label="image borders"))
     for i, area in enumerate(forbidden):
         patch = _area_patch(area)
         if i == 0:
             patch.set_label("forbidden area")
         ax.add_patch(patch)
-    ax.plot(*log.reference_px.T, color=RED, lw=1.5, label="reference")
     ax.plot(*log.process_px.T, color=BLUE, lw=1.2, label="process (robot)")
-    ax.plot(*log.model_px.T, color=GREEN, lw=1.0, ls="--", label="internal model")
+    ax.plot(*log.model_px.T, color=GREEN, lw=1.0, label=model_label)
+    ax.plot(*log.reference_px.T, label="reference", **REFERENCE)
     x0 = log.state_m_rad[0]
     p0 = camera.project(x0[:2])
     p1 = camera.project(x0[:2] + 0.05 * np.array([np.cos(x0[2]), np.sin(x0[2])]))
@@ -62,12 +79,12 @@ def image_plane(log: ClosedLoopLog, camera: Camera, forbidden: tuple[ForbiddenAr
     ax.set_xlabel("u (px)")
     ax.set_ylabel("v (px)")
     ax.set_title(title)
-    ax.legend(loc="best", fontsize=8)
+    ax.legend(**LEGEND_OUTSIDE)
     return fig
 
 
-def pixel_error(log: ClosedLoopLog, transient_s: float, title: str) -> plt.Figure:
-    fig, ax = plt.subplots(figsize=(7.5, 3.5))
+def pixel_error(log: ClosedLoopLog, transient_s: float, title: str) -> Figure:
+    fig, ax = _figure(9.0, 3.6)
     err = log.reference_px - log.process_px
     ax.plot(log.t_s, err[:, 0], lw=1, label="u error")
     ax.plot(log.t_s, err[:, 1], lw=1, label="v error")
@@ -77,26 +94,29 @@ def pixel_error(log: ClosedLoopLog, transient_s: float, title: str) -> plt.Figur
     ax.set_xlabel("t (s)")
     ax.set_ylabel("image error (px)")
     ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(**LEGEND_OUTSIDE)
     return fig
 
 
-def commands(log: ClosedLoopLog, config: VPCConfig, title: str) -> plt.Figure:
-    fig, axes = plt.subplots(2, 1, figsize=(7.5, 5), sharex=True)
+def commands(log: ClosedLoopLog, config: VPCConfig, title: str) -> Figure:
+    fig, axes = _figure(9.0, 5.0, rows=2, sharex=True)
     for i, (ax, label) in enumerate(zip(axes, ("v (m/s)", "w (rad/s)"), strict=True)):
         ax.step(log.t_s, log.u[:, i], where="post", color=BLUE, lw=1.2, label="command")
+        drawn = False
         for bound in (config.limits.u_min, config.limits.u_max):
             if bound is not None and np.isfinite(bound[i]):
-                ax.axhline(bound[i], color=RED, ls="--", lw=1)
+                ax.axhline(bound[i], color=RED, ls="--", lw=1,
+                           label=None if drawn else "bounds (eq. 7)")
+                drawn = True
         ax.set_ylabel(label)
+        ax.legend(**LEGEND_OUTSIDE)
     axes[0].set_title(title)
     axes[1].set_xlabel("t (s)")
-    axes[0].legend(["command", "bounds"], fontsize=8, loc="upper right")
     return fig
 
 
-def cost(log: ClosedLoopLog, title: str) -> plt.Figure:
-    fig, ax = plt.subplots(figsize=(7.5, 3.5))
+def cost(log: ClosedLoopLog, title: str) -> Figure:
+    fig, ax = _figure(9.0, 3.6)
     c = np.array([r.cost for r in log.results])
     ax.semilogy(log.t_s, np.maximum(c, 1e-6), color="k", lw=1)
     ax.set_xlabel("t (s)")
@@ -105,31 +125,64 @@ def cost(log: ClosedLoopLog, title: str) -> plt.Figure:
     return fig
 
 
-def floor_path(log: ClosedLoopLog, camera: Camera, title: str) -> plt.Figure:
-    fig, ax = plt.subplots(figsize=(6.5, 6))
+def floor_path(log: ClosedLoopLog, camera: Camera, title: str) -> Figure:
+    """The floor seen from above; the axes fit the paths (the camera, often far off, is
+    an arrow at the border towards it when it is outside them)."""
+    fig, ax = _figure(8.0, 5.6)
     ref_floor = camera.back_project(log.reference_px)
-    ax.plot(*ref_floor.T, color=RED, lw=1.5, label="reference (seen by the true camera)")
-    ax.plot(log.state_m_rad[:, 0], log.state_m_rad[:, 1], color=BLUE, lw=1.2, label="robot")
+    xy = log.state_m_rad[:, :2]
+    ax.plot(*xy.T, color=BLUE, lw=1.2, label="robot")
+    ax.plot(*ref_floor.T, label="reference (seen by the true camera)", **REFERENCE)
     x0 = log.state_m_rad[0]
     ax.arrow(x0[0], x0[1], 0.05 * np.cos(x0[2]), 0.05 * np.sin(x0[2]), color=BLUE, width=0.004)
+    pts = np.vstack((xy, ref_floor[np.all(np.isfinite(ref_floor), axis=1)]))
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    pad = 0.08 * max(float(np.max(hi - lo)), 0.1)
+    lo, hi = lo - pad, hi + pad
     c = camera.center_m
-    ax.plot(c[0], c[1], "k^", ms=9, label=f"camera ({c[2]:.2f} m high)")
+    shown = np.clip(c[:2], lo, hi)
+    off = c[:2] - shown  # where the camera is beyond the view: a border arrow towards it
+    marker = ("k^" if not off.any() else
+              ("k>" if off[0] > 0 else "k<") if abs(off[0]) >= abs(off[1]) else
+              ("k^" if off[1] > 0 else "kv"))
+    where = "" if not off.any() else f", off this view at ({c[0]:.2f}, {c[1]:.2f}) m"
+    ax.plot(*shown, marker, ms=9, clip_on=False, label=f"camera ({c[2]:.2f} m high{where})")
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(title)
-    ax.legend(loc="best", fontsize=8)
+    ax.legend(**LEGEND_OUTSIDE)
+    return fig
+
+
+def solve_time(log: ClosedLoopLog, Te_s: float, title: str) -> Figure:
+    """Each step's controller time against the period's budget ``Te_s`` (log scale)."""
+    fig, ax = _figure(9.0, 3.6)
+    ms = np.asarray(log.solve_ms)
+    ax.semilogy(log.t_s[:ms.size], ms, color=BLUE, lw=0.8, label="controller step")
+    ax.axhline(1e3 * Te_s, color=RED, ls="--", lw=1.2, label=f"period Te = {1e3 * Te_s:g} ms")
+    ax.axhline(float(np.median(ms)), color=GREY, ls=":", lw=1.2,
+               label=f"median {np.median(ms):.3f} ms")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("time per step (ms)")
+    ax.set_title(title)
+    ax.legend(**LEGEND_OUTSIDE)
     return fig
 
 
 def write_figures(log: ClosedLoopLog, config: VPCConfig, camera: Camera,
                   forbidden: tuple[ForbiddenArea, ...], transient_s: float, out: Path,
-                  title: str, pdf: bool = False) -> list[Path]:
-    """Write the five figures into ``out``; returns the files written."""
-    paths = []
-    paths += _save(image_plane(log, camera, forbidden, f"{title}: image plane"), out, "image_plane", pdf)
-    paths += _save(pixel_error(log, transient_s, f"{title}: pixel error"), out, "pixel_error", pdf)
-    paths += _save(commands(log, config, f"{title}: commands"), out, "commands", pdf)
-    paths += _save(cost(log, f"{title}: cost"), out, "cost", pdf)
-    paths += _save(floor_path(log, camera, f"{title}: floor path"), out, "floor_path", pdf)
-    return paths
+                  title: str, pdf: bool = False,
+                  model_label: str = "internal model") -> list[Path]:
+    """Write the six figures into ``out``; returns the files written."""
+    figures = {
+        "image_plane": image_plane(log, camera, forbidden, f"{title}: image plane", model_label),
+        "pixel_error": pixel_error(log, transient_s, f"{title}: pixel error"),
+        "commands": commands(log, config, f"{title}: commands"),
+        "cost": cost(log, f"{title}: cost"),
+        "floor_path": floor_path(log, camera, f"{title}: floor path"),
+        "solve_time": solve_time(log, config.Te_s, f"{title}: time per step"),
+    }
+    return [p for name, fig in figures.items() for p in _save(fig, out, name, pdf)]

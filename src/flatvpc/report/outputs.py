@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypedDict
 
+import numpy as np
 from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeRemainingColumn
 
 from flatvpc.report.atomic import write_json
@@ -111,8 +112,28 @@ def report(scenario: Scenario, log: ClosedLoopLog, out: Path, pdf: bool = False,
     if figures:
         write_figures(log, scenario.config, scenario.true_camera, scenario.forbidden,
                       scenario.spec.transient_s, out,
-                      f"{scenario.spec.name} ({scenario.config.model.name})", pdf)
+                      f"{scenario.spec.name} ({scenario.config.model.name})", pdf,
+                      model_label(scenario))
     return m
+
+
+def model_label(scenario: Scenario) -> str:
+    """The internal model's legend: why it is off the robot when the scenario says (its
+    camera's calibration error), e.g. ``internal model (its camera: alpha_u +20 %, alpha_v
+    +20 %)``."""
+    e = scenario.spec.model_error
+    names = ("alpha_u", "alpha_v", "u0", "v0")  # eq. (2)
+    parts = [f"{n} {r:+.0%}".replace("%", " %") for n, r in zip(names, e.intrinsics_rel,
+                                                                strict=True) if r != 0.0]
+    moved = float(np.linalg.norm(e.position_m))
+    if moved > 0:
+        parts.append(f"centre {1e3 * moved:.0f} mm off")
+    if any(e.look_at_m):
+        parts.append(f"aim {1e3 * float(np.linalg.norm(e.look_at_m)):.0f} mm off")
+    if e.roll_deg:
+        parts.append(f"roll {e.roll_deg:+g}°")
+    return (f"internal model\n(its camera: {', '.join(parts)})" if parts
+            else "internal model")
 
 
 TABLE1 = ("table1-sim1", "table1-sim2", "table1-sim3")
