@@ -485,3 +485,15 @@ def test_realtime_runs_with_an_apriltag_marker_and_names_a_bad_dictionary_or_id(
     one_line(flatvpc("realtime", "--sim", "exp1", "--duration", "1", "--marker-id", "50",
                      "--out", "p", cwd=tmp_path), 2, "--marker-id", "[0, 49]")
     assert not (tmp_path / "p").exists()
+
+
+def test_a_realtime_run_whose_periods_overran_is_flagged_degraded(tmp_path):
+    """Before: with --speedup 4 half the periods overran and the summary said `completed`.
+    A period of 2 ms (--speedup 50) is shorter than a software-in-the-loop period's work."""
+    res = flatvpc("realtime", "--sim", "exp1", "--duration", "2", "--speedup", "50",
+                  "--out", "o", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    m = strict_load(tmp_path / "o" / "metrics.json")
+    assert m["ending"] == "completed" and m["overruns"] > 0
+    assert m["degraded"][0].startswith(f"{m['overruns']} of {m['steps']} periods overran")
+    assert f"completed, DEGRADED ({m['overruns']} of {m['steps']} periods overran" in res.stdout

@@ -254,14 +254,17 @@ def _ms(x: float | None) -> str:
 
 
 def summary(m: dict[str, Any]) -> str:
-    """One line: how it ended, timing, overruns (count and share), faults."""
+    """One line: how it ended (DEGRADED, and why, when periods overran, frames were lost
+    or the robot was stopped for safety), timing, overruns (count and share), faults."""
     lat = m["latency_ms"]
     share = m["overrun_share"]
     track = (f"; tracking after {m['transient_s']:g} s max {_ms(m['max_px_after_transient'])} px"
              if "max_px_after_transient" in m else "")
     over = f"overruns {m['overruns']}" + (f" ({100 * share:.1f} %)" if share else "")
     stop = "stop acknowledged" if m["stop_acknowledged"] else "STOP NOT ACKNOWLEDGED"
-    return (f"{m['ending']}: {m['steps']} periods, latency median {_ms(lat['median'])} ms "
+    ending = m["ending"] + (f", DEGRADED ({'; '.join(m['degraded'])})" if m.get("degraded")
+                            else "")
+    return (f"{ending}: {m['steps']} periods, latency median {_ms(lat['median'])} ms "
             f"p99 {_ms(lat['p99'])} ms max {_ms(lat['max'])} ms, jitter p99 "
             f"{_ms(m['jitter_ms']['p99'])} ms, {over}, lost frames {m['lost_frames']}, "
             f"safe stops {m['safe_stops']}, {stop}{track}")

@@ -655,6 +655,21 @@ def loop_metrics(result: LoopResult, transient_s: float = 2.0) -> dict[str, Any]
         "safe_stops": result.safe_stops,
         "modes": {m.value: sum(r["mode"] == m.value for r in rows) for m in Mode},
     }
+    out["degraded"] = degraded(out)
     if rows and "true_u_px" in rows[0] and np.isfinite(rows[0]["true_u_px"]):
         out.update(_tracking_metrics(rows, transient_s))
     return out
+
+
+def degraded(m: dict[str, Any]) -> list[str]:
+    """What made a run worse than its period promised, from its metrics (empty: nothing):
+    overrun periods (their count and share), lost frames, safe stops."""
+    reasons = []
+    if m["overruns"]:
+        reasons.append(f"{m['overruns']} of {m['steps']} periods overran "
+                       f"({100 * m['overrun_share']:.1f} %)")
+    if m["lost_frames"]:
+        reasons.append(f"{m['lost_frames']} frames without the marker")
+    if m["safe_stops"]:
+        reasons.append(f"{m['safe_stops']} safe stops")
+    return reasons
