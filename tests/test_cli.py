@@ -55,3 +55,20 @@ def test_without_the_realtime_extra_its_commands_say_so_in_one_line(args, tmp_pa
     assert res.stderr.splitlines() == [
         'flatvpc: error: this command needs the realtime extra: pip install "flatvpc[realtime]"']
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_live_status_line_says_the_period_error_latency_overruns_and_link() -> None:
+    from flatvpc.cli_realtime import LiveStatus
+
+    row = {"k": 9, "ref_u_px": 103.0, "ref_v_px": 204.0, "meas_u_px": 100.0,
+           "meas_v_px": 200.0, "latency_ms": 8.26, "v_exec_mps": 0.1, "mode": "tracking",
+           "overrun": 1}
+    assert LiveStatus.line(row, 400, 2) == ("period 10/400  error 5.0 px  latency 8.3 ms  "
+                                            "overruns 2 (20.0 %)  tracking  link ok")
+    lost = {**row, "meas_u_px": float("nan"), "v_exec_mps": float("nan"), "mode": "link_down"}
+    assert LiveStatus.line(lost, 400, 2).endswith("error marker lost  latency 8.3 ms  "
+                                                  "overruns 2 (20.0 %)  link_down  LINK DOWN")
+    status = LiveStatus(400, enabled=True)  # the tests' stderr is no terminal: no live line
+    status(row)
+    assert status.overruns == 1 and status._live is None
+    status.close()

@@ -407,6 +407,7 @@ def _realtime_command(sub: _Commands) -> None:
     rt.add_argument("--marker-height", type=float, default=0.03, help="marker above the floor (m)")
     _marker_options(rt)
     rt.add_argument("--theta0-deg", type=float, default=0.0, help="robot heading at the start")
+    rt.add_argument("--quiet", action="store_true", help="no live status line")
     _overwrite(rt)
     _max_steps(rt)
     rt.set_defaults(func=realtime)

@@ -13,6 +13,7 @@ import math
 import os
 import stat
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -22,7 +23,7 @@ from flatvpc.realtime.signals import Interrupted, SignalGuard
 
 if TYPE_CHECKING:  # imported where used: the extras are checked first, start-up stays quick
     from flatvpc.models.camera import Camera
-    from flatvpc.realtime.loop import Detector, LoopResult, Source
+    from flatvpc.realtime.loop import Detector, LogRow, LoopResult, Source
     from flatvpc.realtime.vision import MarkerSpec
     from flatvpc.sim.references import ImageReference
     from flatvpc.sim.scenario import Scenario
@@ -147,7 +148,7 @@ def _sil(args: argparse.Namespace) -> tuple[Scenario, RunInfo, float]:
 
 
 def _run_sil(args: argparse.Namespace, scenario: Scenario, duration_s: float, log: Path,
-             guard: SignalGuard) -> LoopResult:
+             guard: SignalGuard, status: LiveStatus) -> LoopResult:
     from flatvpc.realtime.rig import Faults, run_sil
 
     faults = Faults(
@@ -155,7 +156,7 @@ def _run_sil(args: argparse.Namespace, scenario: Scenario, duration_s: float, lo
         drop_link=None if args.drop_link is None else tuple(args.drop_link))
     return run_sil(scenario, log, duration_s, args.speedup, args.te, faults,
                    args.max_lost_steps, marker_spec(args),
-                   compensate_delay=args.compensate_delay, guard=guard)
+                   compensate_delay=args.compensate_delay, guard=guard, on_period=status)
 
 
 @dataclass(frozen=True)
@@ -206,7 +207,7 @@ def _first_marker(source: Source, detector: Detector, guard: SignalGuard) -> Px2
 
 
 def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, duration_s: float,
-               log: Path, guard: SignalGuard) -> Any:
+               log: Path, guard: SignalGuard, status: LiveStatus) -> Any:
     """The loop on a real bench: camera, Khepera on a serial port, calibration files."""
     from flatvpc.control.config import VPCConfig
     from flatvpc.control.controllers import make_controller
@@ -241,12 +242,51 @@ def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, durat
         controller = make_controller(config, files.camera,
                                      [xy[0], xy[1], math.radians(args.theta0_deg)])
         return RealtimeLoop(controller, source, detector, driver, files.reference, loop_config,
-                            log).run(guard)
+                            log, on_period=status).run(guard)
     finally:
         with guard.defer():
             if driver is not None:
                 driver.close()
             source.close()
+
+
+class LiveStatus:
+    """One live line on a terminal's stderr while the loop runs (at most 4 updates a
+    second): the period, the image error, the latency, the overruns and the link's state.
+    Nothing when stderr is not a terminal, or with ``--quiet``."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        from rich.console import Console
+
+        self.total, self.overruns, self._last = total, 0, 0.0
+        console = Console(stderr=True)
+        self._live: Any = None
+        if enabled and console.is_terminal:
+            from rich.live import Live
+
+            self._live = Live("", console=console, transient=True, refresh_per_second=4)
+            self._live.start()
+
+    @staticmethod
+    def line(row: LogRow, total: int, overruns: int) -> str:
+        """The status of the period ``row``."""
+        k = row["k"] + 1
+        err = math.hypot(row["ref_u_px"] - row["meas_u_px"], row["ref_v_px"] - row["meas_v_px"])
+        error = f"{err:.1f} px" if math.isfinite(err) else "marker lost"
+        link = "link ok" if math.isfinite(row["v_exec_mps"]) else "LINK DOWN"
+        return (f"period {k}/{total}  error {error}  latency {row['latency_ms']:.1f} ms  "
+                f"overruns {overruns} ({100 * overruns / k:.1f} %)  {row['mode']}  {link}")
+
+    def __call__(self, row: LogRow) -> None:
+        self.overruns += row["overrun"]
+        now = time.monotonic()
+        if self._live is not None and now - self._last >= 0.25:
+            self._last = now
+            self._live.update(self.line(row, self.total, self.overruns))
+
+    def close(self) -> None:
+        if self._live is not None:
+            self._live.stop()
 
 
 def _ms(x: float | None) -> str:
@@ -309,11 +349,14 @@ def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
     out = check_out(args.out, args.overwrite, inputs=inputs)
     with atomic_dir(out, args.overwrite, guard, inputs) as tmp:
         log = tmp / "log.csv"
+        status = LiveStatus(round(duration / info.Te_s), not args.quiet)
         try:
-            result = (_run_sil(args, scenario, duration, log, guard) if args.sim
-                      else _run_bench(args, files, info, duration, log, guard))
+            result = (_run_sil(args, scenario, duration, log, guard, status) if args.sim
+                      else _run_bench(args, files, info, duration, log, guard, status))
         except Interrupted as exc:  # before the robot was connected: nothing was ever sent
             result = interrupted_before_connecting(log, exc)
+        finally:
+            status.close()
         _late_signal(result, guard)
         m = {"scenario": info.scenario, "controller": info.controller, "Te_s": info.Te_s,
              "speedup": info.speedup, **loop_metrics(result, info.transient_s)}

@@ -231,3 +231,4 @@ def test_an_error_caused_by_a_signal_counts_as_the_interruption():
     except RuntimeError as exc:
         assert interruption(exc) is None  # "from None": not caused by it
     assert interruption(ValueError("x")) is None
+

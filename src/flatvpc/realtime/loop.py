@@ -359,6 +359,8 @@ class RealtimeLoop:
     ``world_tick(k)`` (software-in-the-loop only) is called at the start of each period,
     before the frame is grabbed: there the simulated robot moves by one period.
     ``truth()`` (optional) returns the true image point and posture for the log.
+    ``on_period(row)`` (optional) sees each period's log row once it is written (a live
+    status); whatever it raises ends the run like any fault, with the robot stopped.
     """
 
     def __init__(self, controller: Controller, source: Source, detector: Detector,
@@ -366,7 +368,8 @@ class RealtimeLoop:
                  log_path: Path, world_tick: Callable[[int], None] | None = None,
                  truth: Callable[[], tuple[Px2, Posture]] | None = None,
                  clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
+                 sleep: Callable[[float], None] = time.sleep,
+                 on_period: Callable[[LogRow], None] | None = None) -> None:
         if abs(controller.config.Te_s - config.Te_s) > 1e-12:
             raise ValueError(f"controller Te_s {controller.config.Te_s} != loop Te_s {config.Te_s}")
         self.controller = controller
@@ -380,6 +383,7 @@ class RealtimeLoop:
         self.truth = truth
         self.clock = clock
         self.sleep = sleep
+        self.on_period = on_period  # e.g. a live status line; after each period is logged
 
     # ------------------------------------------------------------------ one period
     def _control(self, uv: Px2 | None, ref_h: PxN2, u_robot: Command, lead: float,
@@ -527,6 +531,8 @@ class RealtimeLoop:
             result.overruns += row["overrun"]
             result.lost_frames += 1 - row["found"]
             result.marker_seen += row["found"]
+            if self.on_period is not None:
+                self.on_period(row)
 
     def _end(self, result: LoopResult, exc: BaseException | None, guard: SignalGuard) -> None:
         """How the loop ended: a signal, a fault, or the last period done."""

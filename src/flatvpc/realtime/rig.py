@@ -13,6 +13,7 @@ another (in simulated seconds).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -23,7 +24,7 @@ from flatvpc.control.config import VPCConfig
 from flatvpc.control.controllers import Controller, make_controller
 from flatvpc.realtime.drivers import KheperaDriver, SerialSettings
 from flatvpc.realtime.emulator import KheperaEmulator
-from flatvpc.realtime.loop import LoopConfig, LoopResult, RealtimeLoop
+from flatvpc.realtime.loop import LogRow, LoopConfig, LoopResult, RealtimeLoop
 from flatvpc.realtime.signals import SignalGuard
 from flatvpc.realtime.vision import ArucoDetector, Frame, MarkerSpec, SyntheticRenderer
 from flatvpc.types import Posture, Px2
@@ -66,7 +67,8 @@ def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float
             Te_s: float | None = None, faults: Faults = Faults(), max_lost_steps: int = 5,
             marker: MarkerSpec | None = None, noise_std: float = 2.0,
             rng: np.random.Generator | None = None, compensate_delay: bool = False,
-            guard: SignalGuard | None = None) -> LoopResult:
+            guard: SignalGuard | None = None,
+            on_period: Callable[[LogRow], None] | None = None) -> LoopResult:
     """Run the scenario's controller in the software-in-the-loop rig.
 
     ``guard``: the caller's signal guard; signals during the start-up are deferred to the
@@ -75,7 +77,7 @@ def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float
     if guard is None:
         with SignalGuard() as own:
             return run_sil(scenario, out_log, duration_s, speedup, Te_s, faults, max_lost_steps,
-                           marker, noise_std, rng, compensate_delay, own)
+                           marker, noise_std, rng, compensate_delay, own, on_period)
     with guard.defer():
         config = scenario.config if Te_s is None else replace(
             scenario.config, horizon=replace(scenario.config.horizon, Te_s=Te_s))
@@ -94,7 +96,7 @@ def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float
                                    scenario.actuator)
         try:
             loop = _sil_loop(scenario, config, loop_cfg, faults, speedup, renderer, detector,
-                             controller, emulator, driver, out_log)
+                             controller, emulator, driver, out_log, on_period)
             return loop.run(guard)
         finally:
             with guard.defer():
@@ -104,7 +106,8 @@ def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float
 def _sil_loop(scenario: Scenario, config: VPCConfig, loop_cfg: LoopConfig, faults: Faults,
               speedup: float, renderer: SyntheticRenderer, detector: ArucoDetector,
               controller: Controller, emulator: KheperaEmulator,
-              driver: KheperaDriver, out_log: Path) -> RealtimeLoop:
+              driver: KheperaDriver, out_log: Path,
+              on_period: Callable[[LogRow], None] | None = None) -> RealtimeLoop:
     """The loop over the emulated world: the robot moves one period per tick, faults applied."""
     source = SyntheticSource(renderer, emulator)
     dropped = False  # the link is dropped once, at the window's start
@@ -124,4 +127,4 @@ def _sil_loop(scenario: Scenario, config: VPCConfig, loop_cfg: LoopConfig, fault
         return scenario.true_camera.project(x[:2]), x
 
     return RealtimeLoop(controller, source, detector, driver, scenario.reference, loop_cfg,
-                        out_log, world_tick=world_tick, truth=truth)
+                        out_log, world_tick=world_tick, truth=truth, on_period=on_period)
