@@ -196,9 +196,13 @@ def _bench(args: argparse.Namespace, guard: SignalGuard) -> int:
     if args.against == "casadi":
         return _bench_against_casadi(args)
     path = None if args.json is None else check_out_file(args.json, args.overwrite, "--json")
+    from flatvpc.report.outputs import progress_bar
+
     before = bench.cpu_times()
-    rows = bench.run_bench(steps=args.steps, reference_solver=not args.no_reference,
-                           repeats=args.repeats)
+    runs = args.repeats * bench.row_count(not args.no_reference)
+    with progress_bar(runs, "bench", not args.quiet) as on_run:
+        rows = bench.run_bench(steps=args.steps, reference_solver=not args.no_reference,
+                               repeats=args.repeats, on_run=on_run)
     steal = bench.steal_share(before, bench.cpu_times())
     print(bench.table(rows))
     print(f"machine: {bench.describe_run(steal)}")
@@ -439,6 +443,7 @@ def _tool_commands(sub: _Commands) -> None:
     bench.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
     bench.add_argument("--steps", type=int, default=300, help="closed-loop samples per row")
     bench.add_argument("--no-reference", action="store_true", help="skip the SLSQP rows")
+    bench.add_argument("--quiet", action="store_true", help="no progress bar")
     bench.add_argument("--repeats", type=int, default=3,
                        help="interleaved repetitions pooled into the time statistics")
     bench.add_argument("--against", choices=["casadi"],

@@ -4,6 +4,7 @@ closed-loop scenario (``exp1``), at the paper's settings and at longer control h
 from __future__ import annotations
 
 import platform
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -67,14 +68,22 @@ class BenchRow:
 BENCH_SCENARIO = "exp1"
 
 
+def row_count(reference_solver: bool = True,
+              horizons: tuple[tuple[int, int], ...] = HORIZONS) -> int:
+    """How many rows ``run_bench`` times."""
+    return len(horizons) * len(CONTROLLERS) + (len(REFERENCE_ROWS) if reference_solver else 0)
+
+
 def run_bench(steps: int = 300, horizons: tuple[tuple[int, int], ...] = HORIZONS,
-              reference_solver: bool = True, repeats: int = 3) -> list[BenchRow]:
+              reference_solver: bool = True, repeats: int = 3,
+              on_run: Callable[[int], None] | None = None) -> list[BenchRow]:
     """Time every row on the same closed loop: the shipped ``exp1`` scenario (an ellipse
     drawn in the image, Khepera actuator, 0.3 px noise, paper settings), cut to ``steps``.
 
     The rows are run ``repeats`` times, interleaved (all rows, then all rows again), and the
     per-step times of the repetitions are pooled: a burst of load on a shared machine then
-    touches a few steps of every row instead of the whole of one. The closed loop itself is
+    touches a few steps of every row instead of the whole of one (``on_run(i)``: run ``i``
+    of the ``repeats`` x rows is done, for a progress bar). The closed loop itself is
     deterministic (same seed), so the criterion and the solver statuses are those of any
     repetition."""
     if repeats < 1:
@@ -96,6 +105,8 @@ def run_bench(steps: int = 300, horizons: tuple[tuple[int, int], ...] = HORIZONS
             times[i].append(log.solve_ms)
             if rep == 0:
                 logs.append(log)
+            if on_run is not None:
+                on_run(rep * len(scenarios) + i)
     rows = []
     for (Np, Nc, label, *_), log, runs in zip(plan, logs, times, strict=True):
         ms = np.concatenate(runs)

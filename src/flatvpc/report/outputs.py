@@ -65,9 +65,11 @@ def _early_warning(state: _ProgressState, k: int, Te_s: float, label: str) -> No
 
 
 @contextmanager
-def _progress(total: int, label: str, enabled: bool,
+def progress_bar(total: int, label: str, enabled: bool,
               Te_s: float = float("inf")) -> Iterator[Callable[[int], None]]:
-    """A rich progress bar that only appears once the run has taken more than a second."""
+    """A rich progress bar of ``total`` steps (the callback takes the index of the step
+    done) that only appears once the work has taken more than a second; with a finite
+    ``Te_s``, the early warning of a run slower than real time."""
     state = _ProgressState(total)
 
     def on_step(k: int) -> None:
@@ -93,7 +95,7 @@ def run_scenario(scenario: Scenario, controller: str | None = None,
                  seed: int | None = None, progress: bool = True) -> tuple[Scenario, ClosedLoopLog]:
     if controller is not None:
         scenario = scenario.with_model(controller)
-    with _progress(scenario.steps, f"{scenario.spec.name} ({scenario.config.model.name})",
+    with progress_bar(scenario.steps, f"{scenario.spec.name} ({scenario.config.model.name})",
                    progress, scenario.config.Te_s) as on_step:
         log = simulate(scenario, seed, on_step)
     return scenario, log
