@@ -27,6 +27,9 @@ from flatvpc.cli_common import UserError, scenario_inputs
 from flatvpc.realtime.signals import TERMINATING, SignalGuard, interruption
 
 if TYPE_CHECKING:
+    from flatvpc.sim.closed_loop import ClosedLoopLog
+    from flatvpc.sim.scenario import Scenario
+
     #: The ``add_subparsers`` action of ``build_parser``: its ``add_parser`` makes a ``_Parser``.
     _Commands = argparse._SubParsersAction["_Parser"]
 
@@ -118,6 +121,8 @@ def _run(args: argparse.Namespace, guard: SignalGuard) -> int:
     from flatvpc.sim.scenario import load
 
     _check_seed(args.seed)
+    if args.video or args.gif:
+        import cv2  # noqa: F401  the realtime extra (it draws the frames), before anything runs
     scenario = load(args.scenario, max_steps=args.max_steps)
     inputs = scenario_inputs(args.scenario, scenario)
     out = check_out(args.out if args.out is not None else Path("flatvpc-runs") / scenario.spec.name,
@@ -126,10 +131,28 @@ def _run(args: argparse.Namespace, guard: SignalGuard) -> int:
         sc, log = run_scenario(scenario, _controller(args.controller), args.seed,
                                progress=not args.quiet)
         m = report(sc, log, tmp, pdf=args.pdf)
+        videos = _videos(args, sc, log, tmp)
     print(_summary(m))
     _warn_slow(m)
-    print(f"wrote {out}/metrics.json, log.csv and figures")
+    print(f"wrote {out}/metrics.json, log.csv and figures" + "".join(f", {v}" for v in videos))
     return _fault(m)
+
+
+def _videos(args: argparse.Namespace, scenario: Scenario, log: ClosedLoopLog,
+            out: Path) -> list[str]:
+    """``--video`` (MP4) and ``--gif`` of the run's image plane, a frame per step."""
+    from flatvpc.report import video
+
+    title = f"{scenario.spec.name} ({scenario.config.model.name})"
+    fps = 1.0 / scenario.config.Te_s
+    written = []
+    for flag, name, writer in ((args.video, "video.mp4", video.write_mp4),
+                               (args.gif, "video.gif", video.write_gif)):
+        if flag:
+            writer(out / name, video.frames(log, scenario.true_camera, scenario.forbidden,
+                                            title), fps)
+            written.append(name)
+    return written
 
 
 def _scenarios(_: argparse.Namespace, guard: SignalGuard) -> int:
@@ -362,6 +385,11 @@ def _sim_commands(sub: _Commands) -> None:
     run.add_argument("--out", help="output folder (default ./flatvpc-runs/NAME)")
     run.add_argument("--pdf", action="store_true", help="also write PDF figures")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--video", action="store_true",
+                     help="also write OUT/video.mp4 of the image plane, a frame per step "
+                          "(the realtime extra: OpenCV)")
+    run.add_argument("--gif", action="store_true",
+                     help="also write OUT/video.gif of it (the realtime extra too)")
     _overwrite(run)
     _max_steps(run)
     run.set_defaults(func=_run)
