@@ -34,7 +34,8 @@ if TYPE_CHECKING:
     _Commands = argparse._SubParsersAction["_Parser"]
 
 #: Modules of the optional extras, and the extra that brings each.
-EXTRAS = {"cv2": "realtime", "serial": "realtime", "yaml": "realtime", "casadi": "bench"}
+EXTRAS = {"cv2": "realtime", "serial": "realtime", "yaml": "realtime", "casadi": "bench",
+          "foxglove": "viewer", "mcap": "viewer"}
 #: The most characters of an error's text printed on its one line.
 MESSAGE_CHARS = 400
 
@@ -123,6 +124,8 @@ def _run(args: argparse.Namespace, guard: SignalGuard) -> int:
     _check_seed(args.seed)
     if args.video or args.gif:
         import cv2  # noqa: F401  the realtime extra (it draws the frames), before anything runs
+    if args.mcap:
+        import foxglove  # noqa: F401  the viewer extra, before anything runs
     scenario = load(args.scenario, max_steps=args.max_steps)
     inputs = scenario_inputs(args.scenario, scenario)
     out = check_out(args.out if args.out is not None else Path("flatvpc-runs") / scenario.spec.name,
@@ -132,6 +135,11 @@ def _run(args: argparse.Namespace, guard: SignalGuard) -> int:
                                progress=not args.quiet)
         m = report(sc, log, tmp, pdf=args.pdf)
         videos = _videos(args, sc, log, tmp)
+        if args.mcap:
+            from flatvpc.report.mcap_log import write_run_mcap
+
+            write_run_mcap(tmp / "run.mcap", log)
+            videos.append("run.mcap")
     print(_summary(m))
     _warn_slow(m)
     print(f"wrote {out}/metrics.json, log.csv and figures" + "".join(f", {v}" for v in videos))
@@ -390,6 +398,8 @@ def _sim_commands(sub: _Commands) -> None:
                           "(the realtime extra: OpenCV)")
     run.add_argument("--gif", action="store_true",
                      help="also write OUT/video.gif of it (the realtime extra too)")
+    run.add_argument("--mcap", action="store_true",
+                     help="also write OUT/run.mcap, which opens in Foxglove (the viewer extra)")
     _overwrite(run)
     _max_steps(run)
     run.set_defaults(func=_run)

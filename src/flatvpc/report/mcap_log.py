@@ -1,0 +1,120 @@
+"""A run's MCAP log that opens in Foxglove (the viewer extra: foxglove-sdk).
+
+Image points are ``foxglove.Point2`` (pixels), the overlay an ``foxglove.ImageAnnotations``
+(the reference ahead, the predicted horizon, the robot), the controller's numbers JSON
+messages with a JSON schema each; one message per step on every topic, at the step's
+time (from ``start_ns``, the run's start on the wall clock).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flatvpc.sim.closed_loop import ClosedLoopLog
+from flatvpc.types import FloatArray
+
+POINT_TOPICS = {"/image/reference": "reference image_d(k)",
+                "/image/process": "the robot's true image point",
+                "/image/measured": "the measurement (none when lost)",
+                "/image/model": "the internal model's image point"}
+ANNOTATIONS_TOPIC = "/image/annotations"
+#: JSON topics and their fields (all numbers but ``status`` and ``solver_status``)
+JSON_TOPICS: dict[str, tuple[str, ...]] = {
+    "/controller/command": ("v_mps", "w_radps", "v_exec_mps", "w_exec_radps"),
+    "/controller/error": ("error_px", "u_error_px", "v_error_px"),
+    "/controller/step": ("solve_ms", "iterations", "cost_px2", "status", "solver_status"),
+}
+_STRINGS = ("status", "solver_status")
+
+
+def _schema(foxglove: Any, topic: str, fields: tuple[str, ...]) -> Any:
+    props = {f: {"type": "string" if f in _STRINGS else "number"} for f in fields}
+    name = "flatvpc." + topic.rsplit("/", 1)[-1].capitalize()
+    doc = {"title": name, "type": "object", "properties": props}
+    return foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(doc).encode())
+
+
+def _num(x: float) -> float | None:
+    """A JSON number (None for NaN: strict JSON)."""
+    return float(x) if math.isfinite(float(x)) else None
+
+
+def _points(messages: Any, xy: FloatArray) -> list[Any]:
+    return [messages.Point2(x=float(p[0]), y=float(p[1])) for p in xy if np.all(np.isfinite(p))]
+
+
+def _annotations(messages: Any, log: ClosedLoopLog, k: int, stamp: Any) -> Any:
+    """The reference ahead (red), the predicted horizon (orange) and the robot (blue)."""
+    res = log.results[k]
+    Np = res.predicted_uv_px.shape[0]
+    strip = messages.PointsAnnotationType.LineStrip
+
+    def color(r: float, g: float, b: float) -> Any:
+        return messages.Color(r=r, g=g, b=b, a=1.0)
+
+    items = [messages.PointsAnnotation(timestamp=stamp, type=strip, thickness=2,
+                                       points=_points(messages, log.reference_px[k:k + Np + 1]),
+                                       outline_color=color(0.84, 0.15, 0.16)),
+             messages.PointsAnnotation(timestamp=stamp, type=strip, thickness=2,
+                                       points=_points(messages, res.predicted_uv_px),
+                                       outline_color=color(1.0, 0.5, 0.05))]
+    circles = [messages.CircleAnnotation(timestamp=stamp, diameter=10.0, thickness=2,
+                                         position=p, outline_color=color(0.12, 0.47, 0.71))
+               for p in _points(messages, log.process_px[k:k + 1])]
+    return messages.ImageAnnotations(points=items, circles=circles)
+
+
+def _rows(log: ClosedLoopLog, k: int) -> dict[str, dict[str, Any]]:
+    """The JSON messages of step ``k``."""
+    res = log.results[k]
+    e = log.reference_px[k] - log.process_px[k]
+    return {
+        "/controller/command": dict(zip(JSON_TOPICS["/controller/command"],
+                                        map(_num, (*log.u[k], *log.u_executed[k])),
+                                        strict=True)),
+        "/controller/error": {"error_px": _num(log.error_px[k]), "u_error_px": _num(e[0]),
+                              "v_error_px": _num(e[1])},
+        "/controller/step": {"solve_ms": _num(1e3 * res.solve_time_s),
+                             "iterations": res.iterations, "cost_px2": _num(res.cost),
+                             "status": res.status.value,
+                             "solver_status": res.solver_status.value},
+    }
+
+
+def write_run_mcap(path: Path, log: ClosedLoopLog, start_ns: int | None = None) -> dict[str, int]:
+    """Write ``path``; the messages written per topic."""
+    import foxglove
+    from foxglove import channels, messages
+
+    start = time.time_ns() if start_ns is None else start_ns
+    ctx = foxglove.Context()
+    writer = foxglove.open_mcap(str(path), allow_overwrite=True, context=ctx)
+    counts = dict.fromkeys([*POINT_TOPICS, ANNOTATIONS_TOPIC, *JSON_TOPICS], 0)
+    try:
+        points = {t: channels.Point2Channel(t, context=ctx) for t in POINT_TOPICS}
+        notes = channels.ImageAnnotationsChannel(ANNOTATIONS_TOPIC, context=ctx)
+        jsons = {t: foxglove.Channel(t, schema=_schema(foxglove, t, f), message_encoding="json",
+                                     context=ctx) for t, f in JSON_TOPICS.items()}
+        series = dict(zip(POINT_TOPICS, (log.reference_px, log.process_px, log.measured_px,
+                                         log.model_px), strict=True))
+        for k in range(len(log.results)):
+            t_ns = start + round(1e9 * float(log.t_s[k]))
+            stamp = messages.Timestamp(sec=t_ns // 10**9, nsec=t_ns % 10**9)
+            for topic, xy in series.items():
+                for p in _points(messages, xy[k:k + 1]):
+                    points[topic].log(p, log_time=t_ns)
+                    counts[topic] += 1
+            notes.log(_annotations(messages, log, k, stamp), log_time=t_ns)
+            counts[ANNOTATIONS_TOPIC] += 1
+            for topic, row in _rows(log, k).items():
+                jsons[topic].log(row, log_time=t_ns)
+                counts[topic] += 1
+    finally:
+        writer.close()
+    return counts
