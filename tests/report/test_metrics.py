@@ -11,7 +11,15 @@ from flatvpc.control import ImageBounds, Limits, VPCConfig
 from flatvpc.control.forbidden import Circle
 from flatvpc.control.solver import SolveStatus
 from flatvpc.control.vpc import StepResult, StepStatus
-from flatvpc.report.metrics import LOG_COLUMNS, metrics, violations, write_log, write_metrics, write_timing
+from flatvpc.report.metrics import (
+    LOG_COLUMNS,
+    horizon_columns,
+    metrics,
+    violations,
+    write_log,
+    write_metrics,
+    write_timing,
+)
 from flatvpc.sim.closed_loop import ClosedLoopLog
 
 AREA = Circle(np.array([320.0, 140.0]), 45.0)
@@ -156,9 +164,14 @@ def test_write_metrics_and_log(tmp_path):
     assert back["controller"] == "nonlinear" and back["steps"] == 6
     write_log(log, tmp_path / "log.csv")
     rows = list(csv.reader((tmp_path / "log.csv").open()))
-    assert tuple(rows[0]) == LOG_COLUMNS
+    Np = log.results[0].predicted_uv_px.shape[0]
+    assert tuple(rows[0]) == LOG_COLUMNS + horizon_columns(Np)
+    assert rows[0][-2:] == [f"pred_u_px_{Np}", f"pred_v_px_{Np}"]
     assert len(rows) == 1 + 6
-    col = {name: i for i, name in enumerate(LOG_COLUMNS)}
+    col = {name: i for i, name in enumerate(rows[0])}
+    for r, res in zip(rows[1:], log.results, strict=True):  # the horizon, point by point
+        assert [float(r[col[f"pred_{a}_px_{j + 1}"]]) for j in range(Np) for a in "uv"] == \
+            res.predicted_uv_px.reshape(-1).tolist()
     assert [int(r[col["k"]]) for r in rows[1:]] == list(range(6))
     assert [float(r[col["v_mps"]]) for r in rows[1:]] == [u[0] for u in U]
     assert float(rows[2][col["proc_u_px"]]) == 650.0

@@ -118,19 +118,28 @@ LOG_COLUMNS = ("k", "t_s", "ref_u_px", "ref_v_px", "proc_u_px", "proc_v_px", "me
                "iterations")
 
 
+def horizon_columns(Np: int) -> tuple[str, ...]:
+    """The predicted horizon's columns of ``log.csv``: the process point predicted at
+    samples k+1..k+Np, ``pred_u_px_1, pred_v_px_1, ..., pred_v_px_Np``."""
+    return tuple(f"pred_{a}_px_{j}" for j in range(1, Np + 1) for a in ("u", "v"))
+
+
 def write_log(log: ClosedLoopLog, path: Path) -> None:
-    """One row per sample; floats written with repr precision, so that two runs with the
+    """One row per sample (``LOG_COLUMNS``, then the predicted horizon's
+    ``horizon_columns``); floats written with repr precision, so that two runs with the
     same seed give the same bytes. The solve times (wall clock, never reproducible) go to
     ``timing.csv`` beside it (``write_timing``)."""
+    Np = log.results[0].predicted_uv_px.shape[0] if log.results else 0
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(LOG_COLUMNS)
+        w.writerow((*LOG_COLUMNS, *horizon_columns(Np)))
         for k, r in enumerate(log.results):
             w.writerow([k, repr(float(log.t_s[k])), *map(repr, log.reference_px[k].tolist()),
                         *map(repr, log.process_px[k].tolist()), *map(repr, log.measured_px[k].tolist()),
                         *map(repr, log.model_px[k].tolist()), *map(repr, log.state_m_rad[k].tolist()),
                         *map(repr, log.u[k].tolist()), *map(repr, log.u_executed[k].tolist()),
-                        repr(float(r.cost)), r.status.value, r.solver_status.value, r.iterations])
+                        repr(float(r.cost)), r.status.value, r.solver_status.value, r.iterations,
+                        *map(repr, r.predicted_uv_px.reshape(-1).tolist())])
 
 
 def write_timing(log: ClosedLoopLog, path: Path) -> None:
