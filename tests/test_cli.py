@@ -1,6 +1,7 @@
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from flatvpc import __version__
@@ -68,7 +69,9 @@ def test_the_live_status_line_says_the_period_error_latency_overruns_and_link() 
     lost = {**row, "meas_u_px": float("nan"), "v_exec_mps": float("nan"), "mode": "link_down"}
     assert LiveStatus.line(lost, 400, 2).endswith("error marker lost  latency 8.3 ms  "
                                                   "overruns 2 (20.0 %)  link_down  LINK DOWN")
+    from flatvpc.realtime.loop import PeriodRecord
+
     status = LiveStatus(400, enabled=True)  # the tests' stderr is no terminal: no live line
-    status(row)
+    status(PeriodRecord(row, None, np.zeros((0, 2))))
     assert status.overruns == 1 and status._live is None
     status.close()

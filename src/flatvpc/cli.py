@@ -450,6 +450,16 @@ def _realtime_command(sub: _Commands) -> None:
     _marker_options(rt)
     rt.add_argument("--theta0-deg", type=float, default=0.0, help="robot heading at the start")
     rt.add_argument("--quiet", action="store_true", help="no live status line")
+    rt.add_argument("--video", action="store_true",
+                    help="record OUT/video.mp4: the camera frames, annotated")
+    rt.add_argument("--mcap", action="store_true",
+                    help="record OUT/run.mcap for Foxglove, camera frames included (the "
+                         "viewer extra)")
+    rt.add_argument("--live", action="store_true",
+                    help="serve the same channels to the Foxglove app on 127.0.0.1 while "
+                         "running (the viewer extra)")
+    rt.add_argument("--live-port", type=int, default=8765,
+                    help="the live view's port (0: any free one)")
     _overwrite(rt)
     _max_steps(rt)
     rt.set_defaults(func=realtime)

@@ -14,6 +14,7 @@ import os
 import stat
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -23,8 +24,9 @@ from flatvpc.realtime.signals import Interrupted, SignalGuard
 
 if TYPE_CHECKING:  # imported where used: the extras are checked first, start-up stays quick
     from flatvpc.models.camera import Camera
-    from flatvpc.realtime.loop import Detector, LogRow, LoopResult, Source
+    from flatvpc.realtime.loop import Detector, LogRow, LoopResult, PeriodRecord, Source
     from flatvpc.realtime.vision import MarkerSpec
+    from flatvpc.report.recording import RealtimeRecorder
     from flatvpc.sim.references import ImageReference
     from flatvpc.sim.scenario import Scenario
     from flatvpc.types import FloatArray, Px2
@@ -76,6 +78,8 @@ def check_options(args: argparse.Namespace) -> None:
         raise UserError(f"--theta0-deg must be finite, got {args.theta0_deg:g}")
     if args.max_lost_steps < 0:
         raise UserError(f"--max-lost-steps must be >= 0, got {args.max_lost_steps}")
+    if not 0 <= args.live_port <= 65535:
+        raise UserError(f"--live-port must be in [0, 65535], got {args.live_port}")
     if args.baudrate <= 0:
         raise UserError(f"--baudrate must be > 0, got {args.baudrate}")
     if args.sim:
@@ -148,7 +152,7 @@ def _sil(args: argparse.Namespace) -> tuple[Scenario, RunInfo, float]:
 
 
 def _run_sil(args: argparse.Namespace, scenario: Scenario, duration_s: float, log: Path,
-             guard: SignalGuard, status: LiveStatus) -> LoopResult:
+             guard: SignalGuard, status: Callable[[PeriodRecord], None]) -> LoopResult:
     from flatvpc.realtime.rig import Faults, run_sil
 
     faults = Faults(
@@ -207,7 +211,7 @@ def _first_marker(source: Source, detector: Detector, guard: SignalGuard) -> Px2
 
 
 def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, duration_s: float,
-               log: Path, guard: SignalGuard, status: LiveStatus) -> Any:
+               log: Path, guard: SignalGuard, status: Callable[[PeriodRecord], None]) -> Any:
     """The loop on a real bench: camera, Khepera on a serial port, calibration files."""
     from flatvpc.control.config import VPCConfig
     from flatvpc.control.controllers import make_controller
@@ -277,7 +281,8 @@ class LiveStatus:
         return (f"period {k}/{total}  error {error}  latency {row['latency_ms']:.1f} ms  "
                 f"overruns {overruns} ({100 * overruns / k:.1f} %)  {row['mode']}  {link}")
 
-    def __call__(self, row: LogRow) -> None:
+    def __call__(self, record: PeriodRecord) -> None:
+        row = record.row
         self.overruns += row["overrun"]
         now = time.monotonic()
         if self._live is not None and now - self._last >= 0.25:
@@ -332,12 +337,27 @@ def _late_signal(result: LoopResult, guard: SignalGuard) -> None:
         result.signal_name, result.signal_code = first.name, first.exit_code
 
 
+def _recorder(args: argparse.Namespace, out: Path, Te_s: float) -> RealtimeRecorder | None:
+    """The recording the options ask for (``--video``, ``--mcap``, ``--live``), or None."""
+    if not (args.video or args.mcap or args.live):
+        return None
+    from flatvpc.report.recording import RealtimeRecorder
+
+    recorder = RealtimeRecorder(out, Te_s, args.video, args.mcap, args.live, args.live_port)
+    if recorder.live_address is not None:
+        print(f"live view: {recorder.live_address} (the Foxglove app: open a connection, "
+              "Foxglove WebSocket)", flush=True)
+    return recorder
+
+
 def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
     import flatvpc.realtime.rig  # noqa: F401  the extras, checked before anything is created
     from flatvpc.realtime.loop import loop_metrics
     from flatvpc.report.atomic import atomic_dir, check_out, write_json
 
     check_options(args)
+    if args.mcap or args.live:
+        import foxglove  # noqa: F401  the viewer extra, before anything is created
     check_out(args.out, args.overwrite)
     if args.sim:
         scenario, info, duration = _sil(args)
@@ -350,13 +370,22 @@ def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
     with atomic_dir(out, args.overwrite, guard, inputs) as tmp:
         log = tmp / "log.csv"
         status = LiveStatus(round(duration / info.Te_s), not args.quiet)
+        recorder = _recorder(args, tmp, info.Te_s)
+
+        def on_period(record: PeriodRecord) -> None:
+            status(record)
+            if recorder is not None:
+                recorder(record)
+
         try:
-            result = (_run_sil(args, scenario, duration, log, guard, status) if args.sim
-                      else _run_bench(args, files, info, duration, log, guard, status))
+            result = (_run_sil(args, scenario, duration, log, guard, on_period) if args.sim
+                      else _run_bench(args, files, info, duration, log, guard, on_period))
         except Interrupted as exc:  # before the robot was connected: nothing was ever sent
             result = interrupted_before_connecting(log, exc)
         finally:
             status.close()
+            if recorder is not None:
+                recorder.close()
         _late_signal(result, guard)
         m = {"scenario": info.scenario, "controller": info.controller, "Te_s": info.Te_s,
              "speedup": info.speedup, **loop_metrics(result, info.transient_s)}

@@ -37,10 +37,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum, StrEnum
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NotRequired, Protocol, TextIO, TypedDict
+from typing import TYPE_CHECKING, Any, NamedTuple, NotRequired, Protocol, TextIO, TypedDict
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from flatvpc.control.controllers import Controller
 from flatvpc.control.vpc import ModelLeftImageError, StepResult
@@ -310,6 +310,7 @@ class _Sensed:
     t_begin: float
     t_grab: float
     t_detect: float
+    image: NDArray[np.uint8] | None = None  # the frame grabbed (None: none came)
 
 
 @dataclass(frozen=True)
@@ -353,14 +354,24 @@ def _mode(link_good: int, link_trusted: bool, stop_for_marker: bool, found: bool
     return Mode.TRACKING
 
 
+class PeriodRecord(NamedTuple):
+    """What ``RealtimeLoop``'s ``on_period`` sees of a period: its log row, the frame it
+    grabbed (None when none came) and the process points its step predicted (Np, 2)."""
+
+    row: LogRow
+    image: NDArray[np.uint8] | None
+    predicted_uv_px: PxN2
+
+
 class RealtimeLoop:
     """Runs one controller against a frame source, a detector and a robot driver.
 
     ``world_tick(k)`` (software-in-the-loop only) is called at the start of each period,
     before the frame is grabbed: there the simulated robot moves by one period.
     ``truth()`` (optional) returns the true image point and posture for the log.
-    ``on_period(row)`` (optional) sees each period's log row once it is written (a live
-    status); whatever it raises ends the run like any fault, with the robot stopped.
+    ``on_period(record)`` (optional) sees each period's ``PeriodRecord`` once its row is
+    written (a live status, a recording); whatever it raises ends the run like any fault,
+    with the robot stopped.
     """
 
     def __init__(self, controller: Controller, source: Source, detector: Detector,
@@ -369,7 +380,7 @@ class RealtimeLoop:
                  truth: Callable[[], tuple[Px2, Posture]] | None = None,
                  clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = time.sleep,
-                 on_period: Callable[[LogRow], None] | None = None) -> None:
+                 on_period: Callable[[PeriodRecord], None] | None = None) -> None:
         if abs(controller.config.Te_s - config.Te_s) > 1e-12:
             raise ValueError(f"controller Te_s {controller.config.Te_s} != loop Te_s {config.Te_s}")
         self.controller = controller
@@ -384,6 +395,7 @@ class RealtimeLoop:
         self.clock = clock
         self.sleep = sleep
         self.on_period = on_period  # e.g. a live status line; after each period is logged
+        self._last: tuple[NDArray[np.uint8] | None, PxN2] = (None, np.zeros((0, 2)))
 
     # ------------------------------------------------------------------ one period
     def _control(self, uv: Px2 | None, ref_h: PxN2, u_robot: Command, lead: float,
@@ -415,6 +427,7 @@ class RealtimeLoop:
         period = _Period(k, k * self.config.Te_s, deadline, t_start, sensed, result, t_control,
                          acted, events)
         overrun = self._account(period, state)
+        self._last = (sensed.image, result.predicted_uv_px)
         return self._log_row(period, overrun)
 
     def _sense(self) -> _Sensed:
@@ -424,11 +437,13 @@ class RealtimeLoop:
         t_grab = self.clock()
         det = self.detector.detect(frame.image) if frame is not None else None
         t_detect = self.clock()
+        image = None if frame is None else frame.image
         if det is None or not det.found:
-            return _Sensed(False, np.full(2, np.nan), t_begin, t_grab, t_detect)
+            return _Sensed(False, np.full(2, np.nan), t_begin, t_grab, t_detect, image)
         if det.uv_px is None:  # a broken detector: the run ends as a fault, the robot stopped
             raise ValueError("the detector found the marker but gave no image point")
-        return _Sensed(True, np.asarray(det.uv_px, dtype=np.float64), t_begin, t_grab, t_detect)
+        return _Sensed(True, np.asarray(det.uv_px, dtype=np.float64), t_begin, t_grab, t_detect,
+                       image)
 
     def _plan(self, k: int, sensed: _Sensed, state: _LoopState, events: list[Event]) -> StepResult:
         """The controller's step towards the reference over its horizon; with the delay
@@ -532,7 +547,7 @@ class RealtimeLoop:
             result.lost_frames += 1 - row["found"]
             result.marker_seen += row["found"]
             if self.on_period is not None:
-                self.on_period(row)
+                self.on_period(PeriodRecord(row, *self._last))
 
     def _end(self, result: LoopResult, exc: BaseException | None, guard: SignalGuard) -> None:
         """How the loop ended: a signal, a fault, or the last period done."""

@@ -24,7 +24,7 @@ from flatvpc.control.config import VPCConfig
 from flatvpc.control.controllers import Controller, make_controller
 from flatvpc.realtime.drivers import KheperaDriver, SerialSettings
 from flatvpc.realtime.emulator import KheperaEmulator
-from flatvpc.realtime.loop import LogRow, LoopConfig, LoopResult, RealtimeLoop
+from flatvpc.realtime.loop import LoopConfig, LoopResult, PeriodRecord, RealtimeLoop
 from flatvpc.realtime.signals import SignalGuard
 from flatvpc.realtime.vision import ArucoDetector, Frame, MarkerSpec, SyntheticRenderer
 from flatvpc.types import Posture, Px2
@@ -68,7 +68,7 @@ def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float
             marker: MarkerSpec | None = None, noise_std: float = 2.0,
             rng: np.random.Generator | None = None, compensate_delay: bool = False,
             guard: SignalGuard | None = None,
-            on_period: Callable[[LogRow], None] | None = None) -> LoopResult:
+            on_period: Callable[[PeriodRecord], None] | None = None) -> LoopResult:
     """Run the scenario's controller in the software-in-the-loop rig.
 
     ``guard``: the caller's signal guard; signals during the start-up are deferred to the
@@ -107,7 +107,7 @@ def _sil_loop(scenario: Scenario, config: VPCConfig, loop_cfg: LoopConfig, fault
               speedup: float, renderer: SyntheticRenderer, detector: ArucoDetector,
               controller: Controller, emulator: KheperaEmulator,
               driver: KheperaDriver, out_log: Path,
-              on_period: Callable[[LogRow], None] | None = None) -> RealtimeLoop:
+              on_period: Callable[[PeriodRecord], None] | None = None) -> RealtimeLoop:
     """The loop over the emulated world: the robot moves one period per tick, faults applied."""
     source = SyntheticSource(renderer, emulator)
     dropped = False  # the link is dropped once, at the window's start

@@ -1,0 +1,168 @@
+"""Recording a realtime run as it goes: ``--video`` (the camera frames, annotated, as
+``video.mp4``), ``--mcap`` (``run.mcap``: the frames as JPEG ``foxglove.CompressedImage``,
+the image points, the predicted horizon as ``foxglove.ImageAnnotations``, the commands and
+the period's timing as JSON) and ``--live`` (the same channels served to the Foxglove app
+on 127.0.0.1).
+
+Each period is recorded after its command went out, so recording adds to the next
+period's work, never to the latency of the command (the summary's overruns say whether
+the period still held).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from flatvpc.realtime.loop import PeriodRecord
+from flatvpc.report.video import BGR_BLUE, BGR_GREEN, BGR_ORANGE, BGR_RED
+
+LIVE_HOST, LIVE_PORT = "127.0.0.1", 8765
+#: JSON topics of a realtime MCAP and their fields
+PERIOD_FIELDS = ("k", "latency_ms", "lateness_ms", "overrun", "error_px", "link_ok")
+COMMAND_FIELDS = ("v_mps", "w_radps", "v_exec_mps", "w_exec_radps")
+
+
+def _num(x: float) -> float | None:
+    return float(x) if math.isfinite(float(x)) else None
+
+
+def annotate(image: NDArray[np.uint8], record: PeriodRecord) -> NDArray[np.uint8]:
+    """A copy of the camera frame with the reference point, the detection, the predicted
+    horizon and the period's numbers drawn on it (ideal pinhole pixels, as the controller
+    sees them)."""
+    import cv2
+
+    colour = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    out: NDArray[np.uint8] = np.array(colour, dtype=np.uint8, copy=True)
+    row = record.row
+    horizon = record.predicted_uv_px[np.all(np.isfinite(record.predicted_uv_px), axis=1)]
+    if horizon.size:
+        pts = np.round(horizon).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(out, [pts], False, BGR_ORANGE, 2, cv2.LINE_AA)
+    for (u, v), color, r in (((row["ref_u_px"], row["ref_v_px"]), BGR_RED, 6),
+                             ((row["meas_u_px"], row["meas_v_px"]), BGR_GREEN, 5)):
+        if math.isfinite(u) and math.isfinite(v):
+            cv2.circle(out, (round(u), round(v)), r, color, 2, cv2.LINE_AA)
+    link = "link ok" if math.isfinite(row["v_exec_mps"]) else "LINK DOWN"
+    text = (f"k {row['k']}  t {row['t_s']:.1f} s  latency {row['latency_ms']:.1f} ms  "
+            f"v {row['v_cmd_mps']:+.3f} w {row['w_cmd_radps']:+.2f}  {row['mode']}  {link}")
+    cv2.rectangle(out, (0, 0), (out.shape[1], 28), (0, 0, 0), -1)  # a band the text reads on
+    cv2.putText(out, text, (8, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
+                cv2.LINE_AA)
+    cv2.putText(out, "red: reference  green: detection  orange: predicted horizon",
+                (8, out.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, BGR_BLUE, 1,
+                cv2.LINE_AA)
+    return out
+
+
+class RealtimeRecorder:
+    """The recording sinks of one realtime run (``out``: the run's folder, being written)."""
+
+    def __init__(self, out: Path, Te_s: float, video: bool, mcap: bool, live: bool,
+                 live_port: int = LIVE_PORT) -> None:
+        self.out, self.fps, self.video, self.live_port = out, 1.0 / Te_s, video, live_port
+        self._video: Any = None
+        self.frames = 0
+        self._sinks: list[Any] = []
+        self._channels: dict[str, Any] = {}
+        self.live_address: str | None = None
+        if mcap or live:
+            self._open_foxglove(mcap, live)
+
+    def _open_foxglove(self, mcap: bool, live: bool) -> None:
+        import foxglove
+        from foxglove import channels
+
+        ctx = self._context = foxglove.Context()  # kept: the channels and sinks meet in it
+        if mcap:
+            self._sinks.append(foxglove.open_mcap(str(self.out / "run.mcap"),
+                                                  allow_overwrite=True, context=ctx))
+        if live:
+            server = foxglove.start_server(name="flatvpc", host=LIVE_HOST,
+                                           port=self.live_port, context=ctx)
+            self._sinks.append(server)
+            self.live_address = f"ws://{LIVE_HOST}:{server.port}"
+        self._channels = {
+            "/camera/image": channels.CompressedImageChannel("/camera/image", context=ctx),
+            "/image/measured": channels.Point2Channel("/image/measured", context=ctx),
+            "/image/reference": channels.Point2Channel("/image/reference", context=ctx),
+            "/image/annotations": channels.ImageAnnotationsChannel("/image/annotations",
+                                                                   context=ctx),
+            "/loop/period": self._json(foxglove, ctx, "/loop/period", PERIOD_FIELDS),
+            "/controller/command": self._json(foxglove, ctx, "/controller/command",
+                                              COMMAND_FIELDS),
+        }
+
+    @staticmethod
+    def _json(foxglove: Any, ctx: Any, topic: str, fields: tuple[str, ...]) -> Any:
+        name = "flatvpc." + topic.rsplit("/", 1)[-1].capitalize()
+        doc = {"title": name, "type": "object",
+               "properties": {f: {"type": "number"} for f in fields}}
+        schema = foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(doc).encode())
+        return foxglove.Channel(topic, schema=schema, message_encoding="json", context=ctx)
+
+    def __call__(self, record: PeriodRecord) -> None:
+        if record.image is not None and self.video:
+            self._write_video(annotate(record.image, record))
+        if self._channels:
+            self._log(record, time.time_ns())
+
+    def _write_video(self, frame: NDArray[np.uint8]) -> None:
+        import cv2
+
+        if self._video is None:
+            h, w = frame.shape[:2]
+            self._video = cv2.VideoWriter(str(self.out / "video.mp4"),
+                                          cv2.VideoWriter.fourcc(*"mp4v"), self.fps, (w, h))
+            if not self._video.isOpened():
+                raise OSError(f"{self.out / 'video.mp4'}: OpenCV cannot write an MP4 here")
+        self._video.write(frame)
+        self.frames += 1
+
+    def _log(self, record: PeriodRecord, t_ns: int) -> None:
+        import cv2
+        from foxglove import messages
+
+        row, ch = record.row, self._channels
+        stamp = messages.Timestamp(sec=t_ns // 10**9, nsec=t_ns % 10**9)
+        if record.image is not None:
+            ok, jpeg = cv2.imencode(".jpg", record.image, [cv2.IMWRITE_JPEG_QUALITY, 80])
+            if ok:
+                ch["/camera/image"].log(messages.CompressedImage(
+                    timestamp=stamp, frame_id="camera", data=jpeg.tobytes(), format="jpeg"),
+                    log_time=t_ns)
+        for topic, (u, v) in (("/image/measured", (row["meas_u_px"], row["meas_v_px"])),
+                              ("/image/reference", (row["ref_u_px"], row["ref_v_px"]))):
+            if math.isfinite(u) and math.isfinite(v):
+                ch[topic].log(messages.Point2(x=float(u), y=float(v)), log_time=t_ns)
+        pts = [messages.Point2(x=float(p[0]), y=float(p[1])) for p in record.predicted_uv_px
+               if np.all(np.isfinite(p))]
+        ch["/image/annotations"].log(messages.ImageAnnotations(points=[messages.PointsAnnotation(
+            timestamp=stamp, type=messages.PointsAnnotationType.LineStrip, points=pts,
+            thickness=2, outline_color=messages.Color(r=1.0, g=0.5, b=0.05, a=1.0))]),
+            log_time=t_ns)
+        err = math.hypot(row["ref_u_px"] - row["meas_u_px"], row["ref_v_px"] - row["meas_v_px"])
+        ch["/loop/period"].log({"k": row["k"], "latency_ms": _num(row["latency_ms"]),
+                                "lateness_ms": _num(row["lateness_ms"]),
+                                "overrun": row["overrun"], "error_px": _num(err),
+                                "link_ok": int(math.isfinite(row["v_exec_mps"]))},
+                               log_time=t_ns)
+        ch["/controller/command"].log(dict(zip(COMMAND_FIELDS, map(_num, (
+            row["v_cmd_mps"], row["w_cmd_radps"], row["v_exec_mps"], row["w_exec_radps"])),
+            strict=True)), log_time=t_ns)
+
+    def close(self) -> None:
+        """Finish the video and the MCAP, stop the live server."""
+        if self._video is not None:
+            self._video.release()
+            self._video = None
+        for sink in self._sinks:
+            sink.stop() if hasattr(sink, "stop") else sink.close()
+        self._sinks = []
