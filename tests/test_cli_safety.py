@@ -214,6 +214,7 @@ def test_every_json_the_cli_writes_is_strict(tmp_path):
     one_line(flatvpc("bench", "--steps", "10", "--json", tmp_path / "bench.json", cwd=tmp_path),
              2, "--overwrite")
     assert flatvpc("table1", "--out", tmp_path / "t1", "--quiet", cwd=tmp_path).returncode == 0
+    assert (tmp_path / "t1" / "table1.png").read_bytes()[:4] == b"\x89PNG"
     written = sorted(tmp_path.rglob("*.json"))
     assert len(written) == 1 + 1 + 6 + 1 + 1  # run, realtime, six table1 runs, table1, bench
     for path in written:
@@ -494,6 +495,8 @@ def test_a_realtime_run_whose_periods_overran_is_flagged_degraded(tmp_path):
                   "--out", "o", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     m = strict_load(tmp_path / "o" / "metrics.json")
+    assert (tmp_path / "o" / "realtime.png").read_bytes()[:4] == b"\x89PNG"
+    assert "realtime.png" in res.stdout
     assert m["ending"] == "completed" and m["overruns"] > 0
     assert m["degraded"][0].startswith(f"{m['overruns']} of {m['steps']} periods overran")
     assert f"completed, DEGRADED ({m['overruns']} of {m['steps']} periods overran" in res.stdout

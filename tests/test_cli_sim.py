@@ -11,7 +11,7 @@ import pytest
 from flatvpc.sim import scenario as S
 from tests.sim.test_scenario import MALFORMED
 
-SHIPPED = ["exp1", "exp2", "exp3", "table1-sim1", "table1-sim2", "table1-sim3"]
+SHIPPED = ["bench", "exp1", "exp2", "exp3", "table1-sim1", "table1-sim2", "table1-sim3"]
 FIGURES = ["image_plane", "pixel_error", "commands", "cost", "floor_path"]
 METRIC_KEYS = ["scenario", "controller", "steps", "rms_px", "max_px", "criterion_px",
                "rms_px_after_transient", "max_px_after_transient", "violations",

@@ -186,7 +186,7 @@ def _table1(args: argparse.Namespace, guard: SignalGuard) -> int:
     with atomic_dir(out, args.overwrite, guard) as tmp:
         rows = table1(tmp, progress=not args.quiet)
     print(table1_markdown(rows))
-    print(f"wrote {out}/table1.md and table1.json")
+    print(f"wrote {out}/table1.md, table1.json and table1.png")
     return 0
 
 
@@ -443,6 +443,9 @@ def _realtime_command(sub: _Commands) -> None:
     rt.add_argument("--intrinsics", help="ROS camera_info or OpenCV YAML")
     rt.add_argument("--plane", help="floor pose YAML from 'flatvpc calibrate-plane'")
     rt.add_argument("--trajectory", help="reference CSV: t, u_px, v_px")
+    rt.add_argument("--scenario", metavar="SCENARIO_OR_FILE",
+                    help="(real bench) the controller and the reference of a scenario TOML, "
+                         "as 'run' reads it ('flatvpc scenario show bench' is a template)")
     rt.add_argument("--controller", metavar="MODEL",
                     help="the bench's model: any registered one (default flat)")
     rt.add_argument("--marker-size", type=float, default=0.05, help="marker side (m)")

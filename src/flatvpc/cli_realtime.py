@@ -23,6 +23,7 @@ from flatvpc.cli_common import UserError, scenario_inputs
 from flatvpc.realtime.signals import Interrupted, SignalGuard
 
 if TYPE_CHECKING:  # imported where used: the extras are checked first, start-up stays quick
+    from flatvpc.control.config import VPCConfig
     from flatvpc.models.camera import Camera
     from flatvpc.realtime.loop import Detector, LogRow, LoopResult, PeriodRecord, Source
     from flatvpc.realtime.vision import MarkerSpec
@@ -85,8 +86,9 @@ def check_options(args: argparse.Namespace) -> None:
     if args.sim:
         given = [f"--{n}" for n in ("camera", "robot", "intrinsics", "plane", "trajectory")
                  if getattr(args, n) is not None]
-        if given:
-            raise UserError(f"{', '.join(given)}: real-bench options, not used with --sim")
+        if given or args.scenario:
+            raise UserError(f"{', '.join(given + (['--scenario'] if args.scenario else []))}: "
+                            "real-bench options, not used with --sim")
     _check_camera(args.camera)
     for name in ("hide_marker", "drop_link"):
         window = getattr(args, name)
@@ -171,18 +173,24 @@ class BenchFiles:
     K: FloatArray
     dist: FloatArray
     reference: ImageReference
+    config: VPCConfig | None = None  # --scenario: its controller (else the defaults)
 
 
 def _bench_files(args: argparse.Namespace) -> tuple[BenchFiles, RunInfo, float]:
     from flatvpc.realtime.calibration import camera_from_files, read_intrinsics
     from flatvpc.sim.references import check_reference_in_image, from_csv
 
-    missing = [name for name in ("camera", "robot", "intrinsics", "plane", "trajectory")
-               if getattr(args, name) is None]
+    needed = ("camera", "robot", "intrinsics", "plane") + (() if args.scenario else ("trajectory",))
+    missing = [name for name in needed if getattr(args, name) is None]
     if missing:
         raise UserError("a real bench needs --" + ", --".join(missing) + " (or use --sim SCENARIO)")
+    if args.scenario and (args.trajectory or args.controller):
+        raise UserError("--scenario gives the reference and the controller: not with "
+                        "--trajectory or --controller")
     camera = camera_from_files(args.intrinsics, args.plane)
     K, dist, _, _ = read_intrinsics(args.intrinsics)
+    if args.scenario:
+        return _bench_scenario(args, camera, K, dist)
     reference = from_csv(args.trajectory)
     Te_s = args.te or 0.1
     duration = args.duration if args.duration is not None else reference.duration_s
@@ -196,6 +204,38 @@ def _bench_files(args: argparse.Namespace) -> tuple[BenchFiles, RunInfo, float]:
                         f"(known: {', '.join(model_names())})")
     info = RunInfo("bench", controller, Te_s, 1.0, 2.0)
     return BenchFiles(camera, K, dist, reference), info, duration
+
+
+def _bench_scenario(args: argparse.Namespace, camera: Camera, K: FloatArray,
+                    dist: FloatArray) -> tuple[BenchFiles, RunInfo, float]:
+    """A real bench set up from a scenario file: its controller (model, horizons, bounds,
+    rate limits, forbidden areas, solver) and its reference, seen by the bench's camera
+    (whose image gives the image bounds); the simulated camera and process are not used."""
+    from dataclasses import replace
+
+    from flatvpc.control.options import ImageBounds
+    from flatvpc.sim.references import check_reference_in_image
+    from flatvpc.sim.scenario import load
+
+    sc = load(args.scenario, max_steps=sys.maxsize)
+    kind = sc.spec.reference.kind
+    if kind.startswith("floor_"):  # drawn through the file's simulated [camera], not this one
+        raise UserError(f"{args.scenario}: reference.kind '{kind}' is a floor path, seen "
+                        "through the scenario's simulated camera; on a bench give the "
+                        "reference in image pixels (ellipse, circle, lemniscate, line, "
+                        "rounded_rectangle, csv)")
+    Te_s = args.te or sc.config.Te_s
+    i = camera.intrinsics
+    limits = sc.config.limits
+    if limits.image_bounds is not None:
+        margin = float(limits.image_bounds.u_min_px)  # the scenario's margin, on this image
+        limits = replace(limits, image_bounds=ImageBounds.image(i.width_px, i.height_px, margin))
+    config = replace(sc.config, limits=limits, horizon=replace(sc.config.horizon, Te_s=Te_s))
+    duration = args.duration if args.duration is not None else sc.spec.duration_s
+    check_reference_in_image(sc.reference, camera, duration + config.horizon.Np * Te_s,
+                             str(args.scenario))
+    info = RunInfo(sc.spec.name, sc.config.model.name, Te_s, 1.0, sc.spec.transient_s)
+    return BenchFiles(camera, K, dist, sc.reference, config), info, duration
 
 
 def _first_marker(source: Source, detector: Detector, guard: SignalGuard) -> Px2 | None:
@@ -222,8 +262,9 @@ def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, durat
     from flatvpc.realtime.vision import ArucoDetector, VideoSource
 
     i = files.camera.intrinsics
-    config = VPCConfig(horizon=Horizon(Te_s=info.Te_s), model=build_model(info.controller),
-                       limits=Limits(image_bounds=ImageBounds.image(i.width_px, i.height_px)))
+    config = files.config or VPCConfig(
+        horizon=Horizon(Te_s=info.Te_s), model=build_model(info.controller),
+        limits=Limits(image_bounds=ImageBounds.image(i.width_px, i.height_px)))
     loop_config = LoopConfig(Te_s=info.Te_s, duration_s=duration_s,
                              max_lost_steps=args.max_lost_steps,
                              compensate_delay=args.compensate_delay)
@@ -350,6 +391,18 @@ def _recorder(args: argparse.Namespace, out: Path, Te_s: float) -> RealtimeRecor
     return recorder
 
 
+def _figure(log: Path, info: RunInfo, out: Path) -> None:
+    """``realtime.png``: latency, jitter, error and mode of the periods logged."""
+    from flatvpc.realtime.loop import read_log
+    from flatvpc.report.figures import realtime_figure
+
+    rows = read_log(log) if log.exists() else []
+    if rows:
+        fig = realtime_figure(rows, info.Te_s, info.speedup,
+                              f"{info.scenario} ({info.controller}): realtime")
+        fig.savefig(out / "realtime.png", dpi=120, bbox_inches="tight", pad_inches=0.1)
+
+
 def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
     import flatvpc.realtime.rig  # noqa: F401  the extras, checked before anything is created
     from flatvpc.realtime.loop import loop_metrics
@@ -364,7 +417,9 @@ def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
         inputs = scenario_inputs(args.sim, scenario)
     else:
         files, info, duration = _bench_files(args)
-        inputs = tuple(Path(p) for p in (args.intrinsics, args.plane, args.trajectory))
+        inputs = tuple(Path(p) for p in (args.intrinsics, args.plane, args.trajectory,
+                                         args.scenario)
+                       if p is not None and Path(p).is_file())
     check_periods(duration, info.Te_s, args.max_steps)
     out = check_out(args.out, args.overwrite, inputs=inputs)
     with atomic_dir(out, args.overwrite, guard, inputs) as tmp:
@@ -390,8 +445,10 @@ def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
         m = {"scenario": info.scenario, "controller": info.controller, "Te_s": info.Te_s,
              "speedup": info.speedup, **loop_metrics(result, info.transient_s)}
         write_json(tmp / "metrics.json", m)
+        _figure(log, info, tmp)
     print(summary(m))
     if result.error:
         print(f"flatvpc: {result.ending.value}: {result.error}", file=sys.stderr)
-    print(f"wrote {out}/log.csv and metrics.json")
+    print(f"wrote {out}/log.csv, metrics.json" + (" and realtime.png"
+                                                    if (out / "realtime.png").exists() else ""))
     return int(result.exit_code)

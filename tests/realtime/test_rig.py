@@ -177,3 +177,51 @@ def test_bench_command_end_to_end_with_a_recorded_video_and_the_pty_robot(tmp_pa
     assert len(speed) >= 20 and speed[-1] == b"D,0,0\r"  # commands sent, then the final stop
     m = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert m["ending"] == "completed" and m["steps"] == 20
+
+
+def test_a_real_bench_set_up_from_a_scenario_file_runs_its_controller(tmp_path):
+    """``realtime --scenario``: the scenario's controller (Nc = 3, rate limits, a forbidden
+    area) and its own reference kind, on the bench path (frames from a recorded image
+    sequence, the robot the emulator's pty)."""
+    from scipy.spatial.transform import Rotation
+
+    from flatvpc.realtime.calibration import PlaneCalibration, write_plane
+    from flatvpc.realtime.emulator import KheperaEmulator
+    from flatvpc.realtime.vision import MarkerSpec, SyntheticRenderer
+    from flatvpc.sim import scenario as S
+
+    cam = Camera.from_look_at(Intrinsics(800, 800, 320, 240), [0.0, -1.2, 1.5], [0.0, 0.5])
+    x = np.array([0.0, 0.5, 0.3])
+    renderer = SyntheticRenderer(cam, MarkerSpec(size_m=0.05, height_m=0.03), noise_std=1.0,
+                                 rng=np.random.default_rng(0))
+    (tmp_path / "frames").mkdir()
+    for i in range(30):
+        cv2.imwrite(str(tmp_path / "frames" / f"{i:03d}.png"), renderer.render(x))
+    write_intrinsics_opencv(tmp_path / "cam.yaml", cam.intrinsics.K, np.zeros(5), 640, 480)
+    rvec = Rotation.from_matrix(cam.R_plane_to_cam).as_rotvec()
+    write_plane(tmp_path / "plane.yaml", PlaneCalibration(rvec, cam.T_plane_to_cam_m.copy(), 0.0))
+    text = S.shipped_text("exp3")
+    assert "Nc = 1\n" in text
+    text = text.replace("Nc = 1\n", "Nc = 3\ndv_max_mps = 0.05\ndw_max_radps = 1.0\n", 1)
+    path = tmp_path / "bench.toml"
+    path.write_text(text)
+    sc = S.load(str(path))
+    assert sc.config.horizon.Nc == 3 and sc.config.limits.forbidden
+    with KheperaEmulator(x) as robot:
+        res = subprocess.run([sys.executable, "-m", "flatvpc.cli", "realtime",
+                              "--camera", str(tmp_path / "frames" / "%03d.png"),
+                              "--robot", robot.port, "--intrinsics", str(tmp_path / "cam.yaml"),
+                              "--plane", str(tmp_path / "plane.yaml"), "--scenario", str(path),
+                              "--duration", "1.5", "--out", str(tmp_path / "out")],
+                             capture_output=True, text=True, timeout=120)
+        received = list(robot.received)
+    assert res.returncode == 0, res.stderr
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert m["scenario"] == "exp3" and m["controller"] == "flat" and m["steps"] == 15
+    rows = list(csv.DictReader((tmp_path / "out" / "log.csv").open()))
+    ref0 = sc.reference(np.array([0.0]))[0]
+    assert float(rows[0]["ref_u_px"]) == pytest.approx(ref0[0])  # the scenario's reference
+    v = [float(r["v_cmd_mps"]) for r in rows]
+    executed = [0.0, *(float(r["v_exec_mps"]) for r in rows[:-1])]  # the rate limit's base
+    assert max(abs(b - a) for a, b in zip(executed, v, strict=True)) <= 0.05 + 1e-9
+    assert received[-1] == b"D,0,0\r"

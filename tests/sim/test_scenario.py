@@ -11,7 +11,7 @@ from flatvpc.sim import references as refs
 from flatvpc.sim import scenario as S
 from flatvpc.sim.process import KheperaActuator
 
-SHIPPED = ("exp1", "exp2", "exp3", "table1-sim1", "table1-sim2", "table1-sim3")
+SHIPPED = ("bench", "exp1", "exp2", "exp3", "table1-sim1", "table1-sim2", "table1-sim3")
 
 
 def exp1() -> dict:

@@ -172,6 +172,64 @@ def solve_time(log: ClosedLoopLog, Te_s: float, title: str) -> Figure:
     return fig
 
 
+def table1_figure(rows: list[dict[str, Any]], title: str = "Table 1") -> Figure:
+    """Table 1 as bars: the criterion and the median time per step of each simulation,
+    NL-MPC beside Flat-MPC (``rows``: ``table1.json``'s)."""
+    fig, axes = _figure(9.0, 5.0, rows=2, sharex=True)
+    sims = list(dict.fromkeys(r["simulation"] for r in rows))
+    by = {(r["simulation"], r["controller"]): r for r in rows}
+    x = np.arange(len(sims))
+    for i, (model, color, label) in enumerate((("nonlinear", GREEN, "NL-MPC"),
+                                               ("flat", BLUE, "Flat-MPC"))):
+        for ax, key in zip(axes, ("criterion_px", "median_ms"), strict=True):
+            values = [by[(s, model)][key] for s in sims]
+            bars = ax.bar(x + (i - 0.5) * 0.38, values, 0.38, color=color, label=label)
+            ax.bar_label(bars, fmt="%.3g", fontsize=7, padding=1)
+    for ax in axes:
+        ax.margins(y=0.15)  # room for the bars' labels
+    axes[0].set_ylabel("criterion (px)")
+    axes[1].set_ylabel("median time per step (ms)")
+    axes[1].set_xticks(x, sims)
+    axes[0].set_title(title)
+    axes[0].legend(**LEGEND_OUTSIDE)
+    return fig
+
+
+#: the loop's modes, bottom to top, on the realtime figure's state axis
+MODES = ("link_down", "stopped", "coasting", "tracking")
+
+
+def realtime_figure(rows: list[dict[str, Any]], Te_s: float, speedup: float,
+                    title: str) -> Figure:
+    """A realtime run from its ``log.csv`` rows: the latency and the lateness of each
+    period against the period, the image error, and the loop's mode (link state)."""
+    fig, axes = _figure(9.0, 7.0, rows=3, sharex=True)
+    t = np.array([r["t_s"] for r in rows])
+    period_ms = 1e3 * Te_s / speedup
+    axes[0].plot(t, [r["latency_ms"] for r in rows], color=BLUE, lw=1, label="latency")
+    axes[0].plot(t, [abs(r["lateness_ms"]) for r in rows], color=GREY, lw=1,
+                 label="jitter (start lateness)")
+    axes[0].axhline(period_ms, color=RED, ls="--", lw=1.2, label=f"period {period_ms:g} ms")
+    over = [r["t_s"] for r in rows if r["overrun"]]
+    if over:
+        axes[0].plot(over, np.full(len(over), period_ms), "x", color=RED,
+                     label=f"overrun ({len(over)})")
+    axes[0].set_ylabel("ms")
+    err = [float(np.hypot(r["ref_u_px"] - r["meas_u_px"], r["ref_v_px"] - r["meas_v_px"]))
+           for r in rows]
+    axes[1].plot(t, err, color="k", lw=1, label="|reference - detection|")
+    axes[1].set_ylabel("image error (px)")
+    levels = [MODES.index(r["mode"]) if r["mode"] in MODES else -1 for r in rows]
+    axes[2].step(t, levels, where="post", color=BLUE, lw=1.2, label="mode")
+    axes[2].set_yticks(range(len(MODES)), MODES)
+    axes[2].set_ylim(-0.5, len(MODES) - 0.5)
+    axes[2].set_xlabel("t (s, loop time)")
+    axes[0].set_title(title)
+    for ax in axes:
+        ax.legend(**LEGEND_OUTSIDE)
+    return fig
+
+
 def write_figures(log: ClosedLoopLog, config: VPCConfig, camera: Camera,
                   forbidden: tuple[ForbiddenArea, ...], transient_s: float, out: Path,
                   title: str, pdf: bool = False,

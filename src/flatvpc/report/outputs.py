@@ -14,7 +14,7 @@ import numpy as np
 from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeRemainingColumn
 
 from flatvpc.report.atomic import write_json
-from flatvpc.report.figures import write_figures
+from flatvpc.report.figures import table1_figure, write_figures
 from flatvpc.report.metrics import metrics, write_log, write_metrics, write_timing
 from flatvpc.sim.closed_loop import ClosedLoopLog
 from flatvpc.sim.runner import simulate
@@ -159,6 +159,8 @@ def table1(out: Path, progress: bool = True) -> list[Table1Row]:
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "table1.json", {"rows": rows})
     (out / "table1.md").write_text(table1_markdown(rows) + "\n")
+    fig = table1_figure([dict(r) for r in rows])
+    fig.savefig(out / "table1.png", dpi=120, bbox_inches="tight", pad_inches=0.1)
     return rows
 
 
