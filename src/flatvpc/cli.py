@@ -124,8 +124,10 @@ def _run(args: argparse.Namespace, guard: SignalGuard) -> int:
     _check_seed(args.seed)
     if args.video or args.gif:
         import cv2  # noqa: F401  the realtime extra (it draws the frames), before anything runs
-    if args.mcap:
+    if args.mcap or args.live:
         import foxglove  # noqa: F401  the viewer extra, before anything runs
+    if not 0 <= args.live_port <= 65535:
+        raise UserError(f"--live-port must be in [0, 65535], got {args.live_port}")
     scenario = load(args.scenario, max_steps=args.max_steps)
     inputs = scenario_inputs(args.scenario, scenario)
     out = check_out(args.out if args.out is not None else Path("flatvpc-runs") / scenario.spec.name,
@@ -143,6 +145,12 @@ def _run(args: argparse.Namespace, guard: SignalGuard) -> int:
     print(_summary(m))
     _warn_slow(m)
     print(f"wrote {out}/metrics.json, log.csv and figures" + "".join(f", {v}" for v in videos))
+    if args.live:
+        from flatvpc.report.mcap_log import serve_run
+
+        serve_run(log, args.live_port, lambda address: print(
+            f"live view: {address} (the Foxglove app: open a connection, Foxglove WebSocket); "
+            f"replaying the run at real time, {log.t_s[-1] + sc.config.Te_s:g} s", flush=True))
     return _fault(m)
 
 
@@ -400,6 +408,11 @@ def _sim_commands(sub: _Commands) -> None:
                      help="also write OUT/video.gif of it (the realtime extra too)")
     run.add_argument("--mcap", action="store_true",
                      help="also write OUT/run.mcap, which opens in Foxglove (the viewer extra)")
+    run.add_argument("--live", action="store_true",
+                     help="then serve the run's channels to the Foxglove app on 127.0.0.1, "
+                          "replayed at real time (the viewer extra)")
+    run.add_argument("--live-port", type=int, default=8765,
+                     help="the live view's port (0: any free one)")
     _overwrite(run)
     _max_steps(run)
     run.set_defaults(func=_run)

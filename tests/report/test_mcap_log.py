@@ -72,3 +72,15 @@ def test_without_the_viewer_extra_mcap_says_so_in_one_line(tmp_path):
     assert res.stderr.splitlines() == [
         'flatvpc: error: this command needs the viewer extra: pip install "flatvpc[viewer]"']
     assert list(tmp_path.iterdir()) == []
+
+
+def test_run_live_serves_the_runs_channels_on_localhost_at_real_time(tmp_path, capsys):
+    import time
+
+    t0 = time.monotonic()
+    assert cli.main(["run", str(short_exp1(tmp_path, 1.0)), "--live", "--live-port", "0",
+                     "--out", str(tmp_path / "o"), "--quiet"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    live = [line for line in lines if line.startswith("live view: ws://127.0.0.1:")]
+    assert len(live) == 1 and "replaying the run at real time, 1 s" in live[0]
+    assert time.monotonic() - t0 >= 0.9  # ten steps of 0.1 s, paced

@@ -34,6 +34,13 @@ def test_realtime_records_the_annotated_frames_and_an_mcap_with_the_camera(tmp_p
                       "/loop/period": ("flatvpc.Period", 20),
                       "/controller/command": ("flatvpc.Command", 20)}
     assert b"\xff\xd8" in jpeg.data  # a JPEG inside the CompressedImage message
+    # the log holds each period's predicted horizon: Np = 10 "u v" pairs, finite pixels
+    import csv
+
+    rows = list(csv.DictReader((out / "log.csv").open()))
+    pairs = [[float(x) for x in p.split()] for p in rows[5]["predicted_px"].split(";")]
+    assert len(pairs) == 10 and all(len(p) == 2 and all(abs(x) < 2000 for x in p)
+                                    for p in pairs)
 
 
 def test_realtime_live_serves_on_localhost_and_says_where(tmp_path, capsys):

@@ -176,6 +176,7 @@ class LogRow(TypedDict):
     mode: str  # a Mode's value
     status: str  # the controller step's StepStatus value
     events: str  # ";"-separated
+    predicted_px: str  # the predicted horizon, "u v" pairs (px) ";"-separated, k+1..k+Np
     true_u_px: NotRequired[float]
     true_v_px: NotRequired[float]
     x_m: NotRequired[float]
@@ -186,7 +187,8 @@ class LogRow(TypedDict):
 LOG_COLUMNS = ("k", "t_s", "lateness_ms", "grab_ms", "detect_ms", "control_ms", "send_ms",
                "latency_ms", "overrun", "found", "meas_u_px", "meas_v_px", "ref_u_px", "ref_v_px",
                "model_u_px", "model_v_px", "v_cmd_mps", "w_cmd_radps", "v_exec_mps", "w_exec_radps",
-               "mode", "status", "events", "true_u_px", "true_v_px", "x_m", "y_m", "theta_rad")
+               "mode", "status", "events", "predicted_px", "true_u_px", "true_v_px", "x_m",
+               "y_m", "theta_rad")
 
 
 @dataclass
@@ -219,7 +221,7 @@ class LoopResult:
         return read_log(self.log_path)
 
 
-_TEXT_COLUMNS = frozenset({"mode", "status", "events"})
+_TEXT_COLUMNS = frozenset({"mode", "status", "events", "predicted_px"})
 _INT_COLUMNS = frozenset({"k", "overrun", "found"})
 
 
@@ -522,6 +524,7 @@ class RealtimeLoop:
             "v_cmd_mps": acted.u_cmd[0], "w_cmd_radps": acted.u_cmd[1],
             "v_exec_mps": acted.executed[0], "w_exec_radps": acted.executed[1],
             "mode": acted.mode.value, "status": res.status.value, "events": ";".join(p.events),
+            "predicted_px": ";".join(f"{u!r} {v!r}" for u, v in res.predicted_uv_px.tolist()),
         }
         if self.truth is not None:
             true_uv, x = self.truth()

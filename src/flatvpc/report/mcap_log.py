@@ -90,31 +90,65 @@ def _rows(log: ClosedLoopLog, k: int) -> dict[str, dict[str, Any]]:
 def write_run_mcap(path: Path, log: ClosedLoopLog, start_ns: int | None = None) -> dict[str, int]:
     """Write ``path``; the messages written per topic."""
     import foxglove
-    from foxglove import channels, messages
 
-    start = time.time_ns() if start_ns is None else start_ns
     ctx = foxglove.Context()
     writer = foxglove.open_mcap(str(path), allow_overwrite=True, context=ctx)
-    counts = dict.fromkeys([*POINT_TOPICS, ANNOTATIONS_TOPIC, *JSON_TOPICS], 0)
     try:
-        points = {t: channels.Point2Channel(t, context=ctx) for t in POINT_TOPICS}
-        notes = channels.ImageAnnotationsChannel(ANNOTATIONS_TOPIC, context=ctx)
-        jsons = {t: foxglove.Channel(t, schema=_schema(foxglove, t, f), message_encoding="json",
-                                     context=ctx) for t, f in JSON_TOPICS.items()}
-        series = dict(zip(POINT_TOPICS, (log.reference_px, log.process_px, log.measured_px,
-                                         log.model_px), strict=True))
-        for k in range(len(log.results)):
-            t_ns = start + round(1e9 * float(log.t_s[k]))
-            stamp = messages.Timestamp(sec=t_ns // 10**9, nsec=t_ns % 10**9)
-            for topic, xy in series.items():
-                for p in _points(messages, xy[k:k + 1]):
-                    points[topic].log(p, log_time=t_ns)
-                    counts[topic] += 1
-            notes.log(_annotations(messages, log, k, stamp), log_time=t_ns)
-            counts[ANNOTATIONS_TOPIC] += 1
-            for topic, row in _rows(log, k).items():
-                jsons[topic].log(row, log_time=t_ns)
-                counts[topic] += 1
+        return log_run(ctx, log, time.time_ns() if start_ns is None else start_ns)
     finally:
         writer.close()
+
+
+def serve_run(log: ClosedLoopLog, port: int, on_ready: Any = print) -> dict[str, int]:
+    """Serve the run's channels to the Foxglove app on 127.0.0.1:``port`` (0: any free
+    one), one step per period of real time, after ``on_ready(address)``; the messages
+    sent per topic."""
+    import foxglove
+
+    ctx = foxglove.Context()
+    server = foxglove.start_server(name="flatvpc", host="127.0.0.1", port=port, context=ctx)
+    try:
+        on_ready(f"ws://127.0.0.1:{server.port}")
+        period = float(log.t_s[1] - log.t_s[0]) if len(log.t_s) > 1 else 0.0
+        return log_run(ctx, log, time.time_ns(), pace_s=period)
+    finally:
+        server.stop()
+
+
+def _channels(ctx: Any) -> tuple[dict[str, Any], Any, dict[str, Any]]:
+    """The run's point, annotation and JSON channels in the context ``ctx``."""
+    import foxglove
+    from foxglove import channels
+
+    points = {t: channels.Point2Channel(t, context=ctx) for t in POINT_TOPICS}
+    notes = channels.ImageAnnotationsChannel(ANNOTATIONS_TOPIC, context=ctx)
+    jsons = {t: foxglove.Channel(t, schema=_schema(foxglove, t, f), message_encoding="json",
+                                 context=ctx) for t, f in JSON_TOPICS.items()}
+    return points, notes, jsons
+
+
+def log_run(ctx: Any, log: ClosedLoopLog, start_ns: int,
+            pace_s: float = 0.0) -> dict[str, int]:
+    """Every step's messages on the channels of the context ``ctx`` (its sinks: an MCAP
+    file, a live server), ``pace_s`` of wall clock apart; the messages per topic."""
+    from foxglove import messages
+
+    points, notes, jsons = _channels(ctx)
+    counts = dict.fromkeys([*POINT_TOPICS, ANNOTATIONS_TOPIC, *JSON_TOPICS], 0)
+    series = dict(zip(POINT_TOPICS, (log.reference_px, log.process_px, log.measured_px,
+                                     log.model_px), strict=True))
+    for k in range(len(log.results)):
+        t_ns = start_ns + round(1e9 * float(log.t_s[k]))
+        stamp = messages.Timestamp(sec=t_ns // 10**9, nsec=t_ns % 10**9)
+        for topic, xy in series.items():
+            for p in _points(messages, xy[k:k + 1]):
+                points[topic].log(p, log_time=t_ns)
+                counts[topic] += 1
+        notes.log(_annotations(messages, log, k, stamp), log_time=t_ns)
+        counts[ANNOTATIONS_TOPIC] += 1
+        for topic, row in _rows(log, k).items():
+            jsons[topic].log(row, log_time=t_ns)
+            counts[topic] += 1
+        if pace_s > 0:
+            time.sleep(pace_s)
     return counts
