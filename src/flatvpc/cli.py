@@ -200,17 +200,21 @@ def _table1(args: argparse.Namespace, guard: SignalGuard) -> int:
 
 def _demo(args: argparse.Namespace, guard: SignalGuard) -> int:
     from flatvpc.report.atomic import atomic_dir, check_out
-    from flatvpc.report.outputs import report, run_scenario
+    from flatvpc.report.outputs import progress_bar, report, run_scenario
     from flatvpc.sim.scenario import load
 
     out = check_out(args.out, args.overwrite)
     _print_model_demo()
     summaries = []
-    with atomic_dir(out, args.overwrite, guard) as tmp:
-        for name in ("exp1", "exp2", "exp3"):
-            sc, log = run_scenario(load(name), progress=not args.quiet)
+    names = ("exp1", "exp2", "exp3")
+    with atomic_dir(out, args.overwrite, guard) as tmp, \
+            progress_bar(len(names), "demo: experiments and their reports",
+                         not args.quiet) as done:
+        for i, name in enumerate(names):
+            sc, log = run_scenario(load(name), progress=False)
             m = report(sc, log, tmp / name, pdf=args.pdf)
             summaries.append((name, m))
+            done(i)
     for name, m in summaries:
         print(_summary(m))
         _warn_slow(m)

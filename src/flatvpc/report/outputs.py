@@ -146,22 +146,28 @@ TABLE1_MODELS = ("nonlinear", "flat")
 def table1(out: Path, progress: bool = True) -> list[Table1Row]:
     """The three Table 1 simulations with both controllers and the same solver."""
     rows: list[Table1Row] = []
-    for name in TABLE1:
-        sc = load(name)
-        for model in TABLE1_MODELS:
-            s2, log = run_scenario(sc, model, progress=progress)
-            m = report(s2, log, out / name / model, figures=False)
-            rows.append({"simulation": name, "controller": model,
-                         "criterion_px": m["criterion_px"], "mean_ms": m["solve_ms"]["mean"],
-                         "median_ms": m["solve_ms"]["median"], "p95_ms": m["solve_ms"]["p95"],
-                         "max_ms": m["solve_ms"]["max"],
-                         "not_converged_steps": m["not_converged_steps"]})
+    with progress_bar(len(TABLE1) * len(TABLE1_MODELS), "table1", progress) as done:
+        for name in TABLE1:
+            sc = load(name)
+            for model in TABLE1_MODELS:
+                rows.append(_table1_row(name, model, sc, out, progress=False))
+                done(len(rows) - 1)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "table1.json", {"rows": rows})
     (out / "table1.md").write_text(table1_markdown(rows) + "\n")
     fig = table1_figure([dict(r) for r in rows])
     fig.savefig(out / "table1.png", dpi=120, bbox_inches="tight", pad_inches=0.1)
     return rows
+
+
+def _table1_row(name: str, model: str, sc: Scenario, out: Path, progress: bool) -> Table1Row:
+    """One simulation of Table 1 by one controller, its report written."""
+    s2, log = run_scenario(sc, model, progress=progress)
+    m = report(s2, log, out / name / model, figures=False)
+    return {"simulation": name, "controller": model, "criterion_px": m["criterion_px"],
+            "mean_ms": m["solve_ms"]["mean"], "median_ms": m["solve_ms"]["median"],
+            "p95_ms": m["solve_ms"]["p95"], "max_ms": m["solve_ms"]["max"],
+            "not_converged_steps": m["not_converged_steps"]}
 
 
 def table1_markdown(rows: list[Table1Row]) -> str:
