@@ -68,3 +68,20 @@ def contract_tests(targets: dict[str, tuple[Callable[..., Any], dict[str, Any]]]
         assert_bad_argument(func, kwargs, bad, error, name)
 
     return good, bad
+
+
+def assert_needs_extra(module: str, extra: str, args: list[str], cwd: Path) -> None:
+    """``flatvpc ARGS`` in a process where ``module`` cannot be imported (as on a machine
+    without the extra): exactly one line naming ``extra``, exit 2, nothing written."""
+    import subprocess
+    import sys
+
+    code = (f"import sys; sys.modules[{module!r}] = None\n"
+            "from flatvpc.cli import main\n"
+            f"sys.exit(main({args!r}))\n")
+    res = subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.splitlines() == [
+        f'flatvpc: error: this command needs the {extra} extra: pip install "flatvpc[{extra}]"']
+    assert list(cwd.iterdir()) == []

@@ -44,18 +44,9 @@ def test_console_script_runs_without_traceback():
 def test_without_the_realtime_extra_its_commands_say_so_in_one_line(args, tmp_path):
     """As after the first Quick-start line only (OpenCV missing): one line naming the
     extra, exit 2, nothing written."""
-    import subprocess
-    import sys
+    from tests.helpers import assert_needs_extra
 
-    code = ("import sys; sys.modules['cv2'] = None\n"
-            "from flatvpc.cli import main\n"
-            f"sys.exit(main({args!r}))\n")
-    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
-                         text=True, timeout=120)
-    assert res.returncode == 2
-    assert res.stderr.splitlines() == [
-        'flatvpc: error: this command needs the realtime extra: pip install "flatvpc[realtime]"']
-    assert list(tmp_path.iterdir()) == []
+    assert_needs_extra("cv2", "realtime", args, tmp_path)
 
 
 def test_the_live_status_line_says_the_period_error_latency_overruns_and_link() -> None:

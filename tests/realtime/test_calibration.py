@@ -82,15 +82,6 @@ POSES = [([0.0, -0.5, 0.8], [0.0, 0.0], 0.0), ([0.3, -0.4, 0.8], [0.02, 0.02], 0
 
 
 # ----------------------------------------------------------------------------- intrinsics
-def test_ros_camera_info_round_trip(tmp_path) -> None:
-    path = tmp_path / "ost.yaml"
-    path.write_text(ROS_YAML)
-    K_r, d_r, w, h = read_intrinsics(path)
-    np.testing.assert_allclose(K_r, K)
-    np.testing.assert_allclose(d_r, DIST)
-    assert (w, h) == (640, 480)
-
-
 #: what ``ros2 topic echo --once /camera_info`` prints (sensor_msgs/CameraInfo), the
 #: same camera as ROS_YAML
 ROS2_YAML = f"""\
@@ -111,13 +102,18 @@ binning_y: 0
 """
 
 
-def test_ros2_camera_info_is_read(tmp_path) -> None:
+@pytest.mark.parametrize("text", ["ROS_YAML", "ROS2_YAML"])
+def test_ros_and_ros2_camera_info_are_read(tmp_path, text) -> None:
     path = tmp_path / "camera_info.yaml"
-    path.write_text(ROS2_YAML)
+    path.write_text({"ROS_YAML": ROS_YAML, "ROS2_YAML": ROS2_YAML}[text])
     K_r, d_r, w, h = read_intrinsics(path)
     np.testing.assert_allclose(K_r, K)
     np.testing.assert_allclose(d_r, DIST)
     assert (w, h) == (640, 480)
+
+
+def test_a_ros2_camera_info_names_a_missing_key(tmp_path) -> None:
+    path = tmp_path / "camera_info.yaml"
     path.write_text(ROS2_YAML.replace("width: 640\n", ""))
     with pytest.raises(ValueError, match=r"camera_info\.yaml: missing key 'width'"):
         read_intrinsics(path)

@@ -139,22 +139,9 @@ def test_realtime_cli_rejects_bad_fault_windows(tmp_path, window):
 def test_bench_command_end_to_end_with_a_recorded_video_and_the_pty_robot(tmp_path):
     """The real-bench path of 'flatvpc realtime': frames from an image sequence through
     cv2.VideoCapture, the calibration files, and the Khepera driver on the emulator's pty."""
-    from scipy.spatial.transform import Rotation
-
-    from flatvpc.realtime.calibration import PlaneCalibration, write_plane
     from flatvpc.realtime.emulator import KheperaEmulator
-    from flatvpc.realtime.vision import MarkerSpec, SyntheticRenderer
 
-    cam = Camera.from_look_at(Intrinsics(800, 800, 320, 240), [0.0, -1.2, 1.5], [0.0, 0.5])
-    x = np.array([0.0, 0.5, 0.3])
-    renderer = SyntheticRenderer(cam, MarkerSpec(size_m=0.05, height_m=0.03), noise_std=1.0,
-                                 rng=np.random.default_rng(0))
-    (tmp_path / "frames").mkdir()
-    for i in range(40):
-        cv2.imwrite(str(tmp_path / "frames" / f"{i:03d}.png"), renderer.render(x))
-    write_intrinsics_opencv(tmp_path / "cam.yaml", cam.intrinsics.K, np.zeros(5), 640, 480)
-    rvec = Rotation.from_matrix(cam.R_plane_to_cam).as_rotvec()
-    write_plane(tmp_path / "plane.yaml", PlaneCalibration(rvec, cam.T_plane_to_cam_m.copy(), 0.0))
+    cam, x = _recorded_bench(tmp_path, 40)
     uv0 = cam.project(x[:2])
     t = np.arange(0.0, 5.0, 0.1)
     with (tmp_path / "traj.csv").open("w") as fh:
@@ -183,23 +170,10 @@ def test_a_real_bench_set_up_from_a_scenario_file_runs_its_controller(tmp_path):
     """``realtime --scenario``: the scenario's controller (Nc = 3, rate limits, a forbidden
     area) and its own reference kind, on the bench path (frames from a recorded image
     sequence, the robot the emulator's pty)."""
-    from scipy.spatial.transform import Rotation
-
-    from flatvpc.realtime.calibration import PlaneCalibration, write_plane
     from flatvpc.realtime.emulator import KheperaEmulator
-    from flatvpc.realtime.vision import MarkerSpec, SyntheticRenderer
     from flatvpc.sim import scenario as S
 
-    cam = Camera.from_look_at(Intrinsics(800, 800, 320, 240), [0.0, -1.2, 1.5], [0.0, 0.5])
-    x = np.array([0.0, 0.5, 0.3])
-    renderer = SyntheticRenderer(cam, MarkerSpec(size_m=0.05, height_m=0.03), noise_std=1.0,
-                                 rng=np.random.default_rng(0))
-    (tmp_path / "frames").mkdir()
-    for i in range(30):
-        cv2.imwrite(str(tmp_path / "frames" / f"{i:03d}.png"), renderer.render(x))
-    write_intrinsics_opencv(tmp_path / "cam.yaml", cam.intrinsics.K, np.zeros(5), 640, 480)
-    rvec = Rotation.from_matrix(cam.R_plane_to_cam).as_rotvec()
-    write_plane(tmp_path / "plane.yaml", PlaneCalibration(rvec, cam.T_plane_to_cam_m.copy(), 0.0))
+    _, x = _recorded_bench(tmp_path, 30)
     text = S.shipped_text("exp3")
     assert "Nc = 1\n" in text
     text = text.replace("Nc = 1\n", "Nc = 3\ndv_max_mps = 0.05\ndw_max_radps = 1.0\n", 1)
@@ -225,3 +199,24 @@ def test_a_real_bench_set_up_from_a_scenario_file_runs_its_controller(tmp_path):
     executed = [0.0, *(float(r["v_exec_mps"]) for r in rows[:-1])]  # the rate limit's base
     assert max(abs(b - a) for a, b in zip(executed, v, strict=True)) <= 0.05 + 1e-9
     assert received[-1] == b"D,0,0\r"
+
+
+def _recorded_bench(tmp_path, frames: int):
+    """A bench's files: ``frames`` recorded images of the robot at rest (frames/NNN.png),
+    the calibration files (cam.yaml, plane.yaml); the camera and the posture."""
+    from scipy.spatial.transform import Rotation
+
+    from flatvpc.realtime.calibration import PlaneCalibration, write_plane
+    from flatvpc.realtime.vision import MarkerSpec, SyntheticRenderer
+
+    cam = Camera.from_look_at(Intrinsics(800, 800, 320, 240), [0.0, -1.2, 1.5], [0.0, 0.5])
+    x = np.array([0.0, 0.5, 0.3])
+    renderer = SyntheticRenderer(cam, MarkerSpec(size_m=0.05, height_m=0.03), noise_std=1.0,
+                                 rng=np.random.default_rng(0))
+    (tmp_path / "frames").mkdir()
+    for i in range(frames):
+        cv2.imwrite(str(tmp_path / "frames" / f"{i:03d}.png"), renderer.render(x))
+    write_intrinsics_opencv(tmp_path / "cam.yaml", cam.intrinsics.K, np.zeros(5), 640, 480)
+    rvec = Rotation.from_matrix(cam.R_plane_to_cam).as_rotvec()
+    write_plane(tmp_path / "plane.yaml", PlaneCalibration(rvec, cam.T_plane_to_cam_m.copy(), 0.0))
+    return cam, x

@@ -15,6 +15,7 @@ from flatvpc import cli
 from flatvpc.report.mcap_log import write_run_mcap
 from flatvpc.sim import scenario as S
 from flatvpc.sim.runner import simulate
+from tests.helpers import assert_needs_extra
 from tests.test_cli_sim import short_exp1
 
 EXPECTED = {"/image/reference": "foxglove.Point2", "/image/process": "foxglove.Point2",
@@ -60,18 +61,8 @@ def test_the_json_channels_hold_the_logs_numbers_in_strict_json(tmp_path):
 
 
 def test_without_the_viewer_extra_mcap_says_so_in_one_line(tmp_path):
-    import subprocess
-    import sys
-
-    code = ("import sys; sys.modules['foxglove'] = None\n"
-            "from flatvpc.cli import main\n"
-            "sys.exit(main(['run', 'exp1', '--mcap', '--out', 'o', '--quiet']))\n")
-    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
-                         text=True, timeout=120)
-    assert res.returncode == 2
-    assert res.stderr.splitlines() == [
-        'flatvpc: error: this command needs the viewer extra: pip install "flatvpc[viewer]"']
-    assert list(tmp_path.iterdir()) == []
+    assert_needs_extra("foxglove", "viewer", ["run", "exp1", "--mcap", "--out", "o", "--quiet"],
+                       tmp_path)
 
 
 def test_run_live_serves_the_runs_channels_on_localhost_at_real_time(tmp_path, capsys):

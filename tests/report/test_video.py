@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import pytest
 
 cv2 = pytest.importorskip("cv2")
@@ -12,6 +9,7 @@ cv2 = pytest.importorskip("cv2")
 from PIL import Image  # noqa: E402
 
 from flatvpc import cli  # noqa: E402
+from tests.helpers import assert_needs_extra  # noqa: E402
 from tests.test_cli_sim import short_exp1  # noqa: E402
 
 
@@ -34,12 +32,5 @@ def test_run_writes_a_video_and_a_gif_with_a_frame_per_step(tmp_path, capsys):
 
 
 def test_without_opencv_the_video_says_which_extra_and_nothing_runs(tmp_path):
-    code = ("import sys; sys.modules['cv2'] = None\n"
-            "from flatvpc.cli import main\n"
-            "sys.exit(main(['run', 'exp1', '--gif', '--out', 'o', '--quiet']))\n")
-    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
-                         text=True, timeout=120)
-    assert res.returncode == 2
-    assert res.stderr.splitlines() == [
-        'flatvpc: error: this command needs the realtime extra: pip install "flatvpc[realtime]"']
-    assert list(tmp_path.iterdir()) == []
+    assert_needs_extra("cv2", "realtime", ["run", "exp1", "--gif", "--out", "o", "--quiet"],
+                       tmp_path)
