@@ -209,21 +209,21 @@ def _bench_files(args: argparse.Namespace) -> tuple[BenchFiles, RunInfo, float]:
 def _bench_scenario(args: argparse.Namespace, camera: Camera, K: FloatArray,
                     dist: FloatArray) -> tuple[BenchFiles, RunInfo, float]:
     """A real bench set up from a scenario file: its controller (model, horizons, bounds,
-    rate limits, forbidden areas, solver) and its reference, seen by the bench's camera
-    (whose image gives the image bounds); the simulated camera and process are not used."""
+    rate limits, forbidden areas, solver) and its reference (of any kind: a floor path is
+    drawn through the bench's camera), the image bounds on the bench camera's image; the
+    file's simulated camera and process are not used."""
     from dataclasses import replace
 
     from flatvpc.control.options import ImageBounds
     from flatvpc.sim.references import check_reference_in_image
-    from flatvpc.sim.scenario import load
+    from flatvpc.sim.scenario import build_reference, load
 
     sc = load(args.scenario, max_steps=sys.maxsize)
-    kind = sc.spec.reference.kind
-    if kind.startswith("floor_"):  # drawn through the file's simulated [camera], not this one
-        raise UserError(f"{args.scenario}: reference.kind '{kind}' is a floor path, seen "
-                        "through the scenario's simulated camera; on a bench give the "
-                        "reference in image pixels (ellipse, circle, lemniscate, line, "
-                        "rounded_rectangle, csv)")
+    # the reference of any kind, a floor path too, as the bench's camera sees it (a CSV
+    # path is relative to the scenario file, as for 'run')
+    path = Path(args.scenario)
+    reference = build_reference(sc.spec.reference, camera,
+                                path.parent if path.is_file() else None)
     Te_s = args.te or sc.config.Te_s
     i = camera.intrinsics
     limits = sc.config.limits
@@ -232,10 +232,10 @@ def _bench_scenario(args: argparse.Namespace, camera: Camera, K: FloatArray,
         limits = replace(limits, image_bounds=ImageBounds.image(i.width_px, i.height_px, margin))
     config = replace(sc.config, limits=limits, horizon=replace(sc.config.horizon, Te_s=Te_s))
     duration = args.duration if args.duration is not None else sc.spec.duration_s
-    check_reference_in_image(sc.reference, camera, duration + config.horizon.Np * Te_s,
+    check_reference_in_image(reference, camera, duration + config.horizon.Np * Te_s,
                              str(args.scenario))
     info = RunInfo(sc.spec.name, sc.config.model.name, Te_s, 1.0, sc.spec.transient_s)
-    return BenchFiles(camera, K, dist, sc.reference, config), info, duration
+    return BenchFiles(camera, K, dist, reference, config), info, duration
 
 
 def _first_marker(source: Source, detector: Detector, guard: SignalGuard) -> Px2 | None:

@@ -168,12 +168,17 @@ def test_bench_command_end_to_end_with_a_recorded_video_and_the_pty_robot(tmp_pa
 
 def test_a_real_bench_set_up_from_a_scenario_file_runs_its_controller(tmp_path):
     """``realtime --scenario``: the scenario's controller (Nc = 3, rate limits, a forbidden
-    area) and its own reference kind, on the bench path (frames from a recorded image
-    sequence, the robot the emulator's pty)."""
+    area) and its own reference kind, on the bench path (the camera a recorded MP4 video,
+    the robot the emulator's pty)."""
     from flatvpc.realtime.emulator import KheperaEmulator
     from flatvpc.sim import scenario as S
 
     _, x = _recorded_bench(tmp_path, 30)
+    video = cv2.VideoWriter(str(tmp_path / "camera.mp4"), cv2.VideoWriter.fourcc(*"mp4v"),
+                            10.0, (640, 480))  # the camera is a video file
+    for i in range(30):
+        video.write(cv2.imread(str(tmp_path / "frames" / f"{i:03d}.png")))
+    video.release()
     text = S.shipped_text("exp3")
     assert "Nc = 1\n" in text
     text = text.replace("Nc = 1\n", "Nc = 3\ndv_max_mps = 0.05\ndw_max_radps = 1.0\n", 1)
@@ -183,7 +188,7 @@ def test_a_real_bench_set_up_from_a_scenario_file_runs_its_controller(tmp_path):
     assert sc.config.horizon.Nc == 3 and sc.config.limits.forbidden
     with KheperaEmulator(x) as robot:
         res = subprocess.run([sys.executable, "-m", "flatvpc.cli", "realtime",
-                              "--camera", str(tmp_path / "frames" / "%03d.png"),
+                              "--camera", str(tmp_path / "camera.mp4"),
                               "--robot", robot.port, "--intrinsics", str(tmp_path / "cam.yaml"),
                               "--plane", str(tmp_path / "plane.yaml"), "--scenario", str(path),
                               "--duration", "1.5", "--out", str(tmp_path / "out")],
@@ -192,6 +197,7 @@ def test_a_real_bench_set_up_from_a_scenario_file_runs_its_controller(tmp_path):
     assert res.returncode == 0, res.stderr
     m = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert m["scenario"] == "exp3" and m["controller"] == "flat" and m["steps"] == 15
+    assert m["lost_frames"] == 0  # the marker seen in every frame of the video
     rows = list(csv.DictReader((tmp_path / "out" / "log.csv").open()))
     ref0 = sc.reference(np.array([0.0]))[0]
     assert float(rows[0]["ref_u_px"]) == pytest.approx(ref0[0])  # the scenario's reference
@@ -220,3 +226,35 @@ def _recorded_bench(tmp_path, frames: int):
     rvec = Rotation.from_matrix(cam.R_plane_to_cam).as_rotvec()
     write_plane(tmp_path / "plane.yaml", PlaneCalibration(rvec, cam.T_plane_to_cam_m.copy(), 0.0))
     return cam, x
+
+
+def test_a_bench_scenarios_floor_reference_is_seen_through_the_bench_camera(tmp_path):
+    """A floor path of the scenario file is drawn through the bench's calibrated camera,
+    not through the file's simulated one (no device is opened to tell)."""
+    from flatvpc.cli import build_parser
+    from flatvpc.cli_realtime import _bench_files
+    from flatvpc.realtime.calibration import camera_from_files
+    from flatvpc.sim import references as refs
+    from flatvpc.sim import scenario as S
+
+    _recorded_bench(tmp_path, 1)
+    text = S.shipped_text("bench")
+    start = text.index("\n[reference]") + 1
+    end = text.index("\n[controller]") + 1
+    path = tmp_path / "bench.toml"
+    text = text[:start] + '[reference]\nkind = "floor_circle"\ncenter_m = [0.0, 0.5]\n' \
+        'radius_m = 0.15\nspeed_mps = 0.05\n\n' + text[end:]
+    assert "position_m = [0.0, -1.2, 1.5]" in text  # the file's simulated camera, moved
+    path.write_text(text.replace("position_m = [0.0, -1.2, 1.5]", "position_m = [0.3, -1.0, 1.4]"))
+    args = build_parser().parse_args([
+        "realtime", "--camera", "0", "--robot", "/dev/null", "--intrinsics",
+        str(tmp_path / "cam.yaml"), "--plane", str(tmp_path / "plane.yaml"),
+        "--scenario", str(path), "--duration", "2"])
+    files, info, duration = _bench_files(args)
+    assert info.scenario == "bench" and info.Te_s == 0.1
+    camera = camera_from_files(tmp_path / "cam.yaml", tmp_path / "plane.yaml")
+    expected = refs.floor_circle(camera, [0.0, 0.5], 0.15, 0.05)
+    t = np.linspace(0.0, 2.0, 5)
+    np.testing.assert_allclose(files.reference(t), expected(t), atol=1e-9)
+    assert not np.allclose(files.reference(t), S.load(str(path)).reference(t), atol=1.0)
+    assert files.config is not None and files.config.horizon.Nc == 3 and duration == 2.0

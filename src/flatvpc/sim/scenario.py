@@ -453,7 +453,8 @@ def _given(value: T | None) -> T:
     return value
 
 
-def _reference(spec: ReferenceSpec, camera: Camera, base: Path | None) -> refs.ImageReference:
+def build_reference(spec: ReferenceSpec, camera: Camera,
+                    base: Path | None) -> refs.ImageReference:
     k = spec.kind
     if k == "circle":
         return refs.circle(_given(spec.center_px), _given(spec.radius_px), _given(spec.speed_pxps),
@@ -653,7 +654,7 @@ def build(data: dict, source: str, base: Path | None = None, *,
         model_cam = _camera(spec.camera, spec.model_error)
     x0, mx0 = _start(spec, source, true_cam, model_cam)
     with _stage(source, "reference", (ValueError, ArithmeticError, OSError)):
-        reference = _reference(spec.reference, true_cam, base)
+        reference = build_reference(spec.reference, true_cam, base)
     _check_reference(spec, source, reference, true_cam, model_cam)
     forbidden = []
     for index, area in enumerate(spec.forbidden):
