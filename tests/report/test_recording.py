@@ -50,3 +50,16 @@ def test_realtime_live_serves_on_localhost_and_says_where(tmp_path, capsys):
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith("live view: ws://127.0.0.1:") and "Foxglove" in lines[0]
     assert int(lines[0].split("ws://127.0.0.1:")[1].split()[0]) > 0
+
+
+def test_a_live_port_in_use_is_one_line_naming_the_option(tmp_path, capsys):
+    import foxglove
+
+    busy = foxglove.start_server(host="127.0.0.1", port=0, context=foxglove.Context())
+    try:
+        assert cli.main(["run", "exp1", "--live", "--live-port", str(busy.port), "--out",
+                         str(tmp_path / "o"), "--quiet"]) == 2
+    finally:
+        busy.stop()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--live-port: cannot serve on 127.0.0.1:" in err[0]

@@ -105,8 +105,10 @@ def serve_run(log: ClosedLoopLog, port: int, on_ready: Any = print) -> dict[str,
     sent per topic."""
     import foxglove
 
+    from flatvpc.report.recording import start_live_server
+
     ctx = foxglove.Context()
-    server = foxglove.start_server(name="flatvpc", host="127.0.0.1", port=port, context=ctx)
+    server = start_live_server(foxglove, port, ctx)
     try:
         on_ready(f"ws://127.0.0.1:{server.port}")
         period = float(log.t_s[1] - log.t_s[0]) if len(log.t_s) > 1 else 0.0

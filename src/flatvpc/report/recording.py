@@ -62,6 +62,15 @@ def annotate(image: NDArray[np.uint8], record: PeriodRecord) -> NDArray[np.uint8
     return out
 
 
+def start_live_server(foxglove: Any, port: int, ctx: Any) -> Any:
+    """The Foxglove WebSocket server on 127.0.0.1:``port``; a port that cannot be bound is
+    an ``OSError`` naming ``--live-port`` (one line, exit 2, nothing started)."""
+    try:
+        return foxglove.start_server(name="flatvpc", host=LIVE_HOST, port=port, context=ctx)
+    except RuntimeError as exc:  # the SDK's FoxgloveError
+        raise OSError(f"--live-port: cannot serve on {LIVE_HOST}:{port} ({exc})") from None
+
+
 class RealtimeRecorder:
     """The recording sinks of one realtime run (``out``: the run's folder, being written)."""
 
@@ -85,8 +94,7 @@ class RealtimeRecorder:
             self._sinks.append(foxglove.open_mcap(str(self.out / "run.mcap"),
                                                   allow_overwrite=True, context=ctx))
         if live:
-            server = foxglove.start_server(name="flatvpc", host=LIVE_HOST,
-                                           port=self.live_port, context=ctx)
+            server = start_live_server(foxglove, self.live_port, ctx)
             self._sinks.append(server)
             self.live_address = f"ws://{LIVE_HOST}:{server.port}"
         self._channels = {
