@@ -68,10 +68,21 @@ class BenchRow:
 BENCH_SCENARIO = "exp1"
 
 
+def _plan(horizons: tuple[tuple[int, int], ...], reference_solver: bool
+          ) -> list[tuple[int, int, str, ModelSpec, bool, dict[str, object]]]:
+    """The rows ``run_bench`` times: (Np, Nc, label, model, smooths, solver options)."""
+    plan = [(Np, Nc, label, model, smooths, {"method": SolverKind.SQP, **opts})
+            for Np, Nc in horizons for label, model, smooths, opts in CONTROLLERS]
+    if reference_solver:
+        plan += [(10, 1, label, model, True, {"method": SolverKind.SLSQP})
+                 for label, model in REFERENCE_ROWS]
+    return plan
+
+
 def row_count(reference_solver: bool = True,
               horizons: tuple[tuple[int, int], ...] = HORIZONS) -> int:
     """How many rows ``run_bench`` times."""
-    return len(horizons) * len(CONTROLLERS) + (len(REFERENCE_ROWS) if reference_solver else 0)
+    return len(_plan(horizons, reference_solver))
 
 
 def run_bench(steps: int = 300, horizons: tuple[tuple[int, int], ...] = HORIZONS,
@@ -89,11 +100,7 @@ def run_bench(steps: int = 300, horizons: tuple[tuple[int, int], ...] = HORIZONS
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
     base = load_shipped(BENCH_SCENARIO)
-    plan = [(Np, Nc, label, model, smooths, {"method": SolverKind.SQP, **opts})
-            for Np, Nc in horizons for label, model, smooths, opts in CONTROLLERS]
-    if reference_solver:
-        plan += [(10, 1, label, model, True, {"method": SolverKind.SLSQP})
-                 for label, model in REFERENCE_ROWS]
+    plan = _plan(horizons, reference_solver)
     scenarios = [_variant(base, steps, Np, Nc, model, smooths, opts)
                  for Np, Nc, _, model, smooths, opts in plan]
     times: list[list[np.ndarray]] = [[] for _ in plan]

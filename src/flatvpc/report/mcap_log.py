@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,16 +34,35 @@ JSON_TOPICS: dict[str, tuple[str, ...]] = {
 _STRINGS = ("status", "solver_status")
 
 
-def _schema(foxglove: Any, topic: str, fields: tuple[str, ...]) -> Any:
+LIVE_HOST = "127.0.0.1"
+
+
+def json_channel(ctx: Any, topic: str, fields: tuple[str, ...]) -> Any:
+    """A JSON channel of ``ctx`` whose JSON schema (named ``flatvpc.<Last part of the
+    topic>``) lists ``fields``: numbers, but ``status`` and ``solver_status`` (text)."""
+    import foxglove
+
     props = {f: {"type": "string" if f in _STRINGS else "number"} for f in fields}
     name = "flatvpc." + topic.rsplit("/", 1)[-1].capitalize()
     doc = {"title": name, "type": "object", "properties": props}
-    return foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(doc).encode())
+    schema = foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(doc).encode())
+    return foxglove.Channel(topic, schema=schema, message_encoding="json", context=ctx)
 
 
-def _num(x: float) -> float | None:
+def strict_number(x: float) -> float | None:
     """A JSON number (None for NaN: strict JSON)."""
     return float(x) if math.isfinite(float(x)) else None
+
+
+def start_live_server(port: int, ctx: Any) -> Any:
+    """The Foxglove WebSocket server of ``ctx`` on 127.0.0.1:``port`` (0: any free one); a
+    port that cannot be bound is an ``OSError`` naming ``--live-port`` (one line, exit 2)."""
+    import foxglove
+
+    try:
+        return foxglove.start_server(name="flatvpc", host=LIVE_HOST, port=port, context=ctx)
+    except RuntimeError as exc:  # the SDK's FoxgloveError
+        raise OSError(f"--live-port: cannot serve on {LIVE_HOST}:{port} ({exc})") from None
 
 
 def _points(messages: Any, xy: FloatArray) -> list[Any]:
@@ -76,12 +96,12 @@ def _rows(log: ClosedLoopLog, k: int) -> dict[str, dict[str, Any]]:
     e = log.reference_px[k] - log.process_px[k]
     return {
         "/controller/command": dict(zip(JSON_TOPICS["/controller/command"],
-                                        map(_num, (*log.u[k], *log.u_executed[k])),
+                                        map(strict_number, (*log.u[k], *log.u_executed[k])),
                                         strict=True)),
-        "/controller/error": {"error_px": _num(log.error_px[k]), "u_error_px": _num(e[0]),
-                              "v_error_px": _num(e[1])},
-        "/controller/step": {"solve_ms": _num(1e3 * res.solve_time_s),
-                             "iterations": res.iterations, "cost_px2": _num(res.cost),
+        "/controller/error": {"error_px": strict_number(log.error_px[k]), "u_error_px": strict_number(e[0]),
+                              "v_error_px": strict_number(e[1])},
+        "/controller/step": {"solve_ms": strict_number(1e3 * res.solve_time_s),
+                             "iterations": res.iterations, "cost_px2": strict_number(res.cost),
                              "status": res.status.value,
                              "solver_status": res.solver_status.value},
     }
@@ -99,18 +119,17 @@ def write_run_mcap(path: Path, log: ClosedLoopLog, start_ns: int | None = None) 
         writer.close()
 
 
-def serve_run(log: ClosedLoopLog, port: int, on_ready: Any = print) -> dict[str, int]:
+def serve_run(log: ClosedLoopLog, port: int,
+              on_ready: Callable[[str], None] = print) -> dict[str, int]:
     """Serve the run's channels to the Foxglove app on 127.0.0.1:``port`` (0: any free
     one), one step per period of real time, after ``on_ready(address)``; the messages
     sent per topic."""
     import foxglove
 
-    from flatvpc.report.recording import start_live_server
-
     ctx = foxglove.Context()
-    server = start_live_server(foxglove, port, ctx)
+    server = start_live_server(port, ctx)
     try:
-        on_ready(f"ws://127.0.0.1:{server.port}")
+        on_ready(f"ws://{LIVE_HOST}:{server.port}")
         period = float(log.t_s[1] - log.t_s[0]) if len(log.t_s) > 1 else 0.0
         return log_run(ctx, log, time.time_ns(), pace_s=period)
     finally:
@@ -119,13 +138,11 @@ def serve_run(log: ClosedLoopLog, port: int, on_ready: Any = print) -> dict[str,
 
 def _channels(ctx: Any) -> tuple[dict[str, Any], Any, dict[str, Any]]:
     """The run's point, annotation and JSON channels in the context ``ctx``."""
-    import foxglove
     from foxglove import channels
 
     points = {t: channels.Point2Channel(t, context=ctx) for t in POINT_TOPICS}
     notes = channels.ImageAnnotationsChannel(ANNOTATIONS_TOPIC, context=ctx)
-    jsons = {t: foxglove.Channel(t, schema=_schema(foxglove, t, f), message_encoding="json",
-                                 context=ctx) for t, f in JSON_TOPICS.items()}
+    jsons = {t: json_channel(ctx, t, f) for t, f in JSON_TOPICS.items()}
     return points, notes, jsons
 
 

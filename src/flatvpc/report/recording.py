@@ -11,7 +11,6 @@ the period still held).
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from pathlib import Path
@@ -21,16 +20,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from flatvpc.realtime.loop import PeriodRecord
+from flatvpc.report.mcap_log import LIVE_HOST, json_channel, start_live_server, strict_number
 from flatvpc.report.video import BGR_BLUE, BGR_GREEN, BGR_ORANGE, BGR_RED
 
-LIVE_HOST, LIVE_PORT = "127.0.0.1", 8765
+LIVE_PORT = 8765
 #: JSON topics of a realtime MCAP and their fields
 PERIOD_FIELDS = ("k", "latency_ms", "lateness_ms", "overrun", "error_px", "link_ok")
 COMMAND_FIELDS = ("v_mps", "w_radps", "v_exec_mps", "w_exec_radps")
-
-
-def _num(x: float) -> float | None:
-    return float(x) if math.isfinite(float(x)) else None
 
 
 def annotate(image: NDArray[np.uint8], record: PeriodRecord) -> NDArray[np.uint8]:
@@ -62,15 +58,6 @@ def annotate(image: NDArray[np.uint8], record: PeriodRecord) -> NDArray[np.uint8
     return out
 
 
-def start_live_server(foxglove: Any, port: int, ctx: Any) -> Any:
-    """The Foxglove WebSocket server on 127.0.0.1:``port``; a port that cannot be bound is
-    an ``OSError`` naming ``--live-port`` (one line, exit 2, nothing started)."""
-    try:
-        return foxglove.start_server(name="flatvpc", host=LIVE_HOST, port=port, context=ctx)
-    except RuntimeError as exc:  # the SDK's FoxgloveError
-        raise OSError(f"--live-port: cannot serve on {LIVE_HOST}:{port} ({exc})") from None
-
-
 class RealtimeRecorder:
     """The recording sinks of one realtime run (``out``: the run's folder, being written)."""
 
@@ -94,7 +81,7 @@ class RealtimeRecorder:
             self._sinks.append(foxglove.open_mcap(str(self.out / "run.mcap"),
                                                   allow_overwrite=True, context=ctx))
         if live:
-            server = start_live_server(foxglove, self.live_port, ctx)
+            server = start_live_server(self.live_port, ctx)
             self._sinks.append(server)
             self.live_address = f"ws://{LIVE_HOST}:{server.port}"
         self._channels = {
@@ -103,18 +90,9 @@ class RealtimeRecorder:
             "/image/reference": channels.Point2Channel("/image/reference", context=ctx),
             "/image/annotations": channels.ImageAnnotationsChannel("/image/annotations",
                                                                    context=ctx),
-            "/loop/period": self._json(foxglove, ctx, "/loop/period", PERIOD_FIELDS),
-            "/controller/command": self._json(foxglove, ctx, "/controller/command",
-                                              COMMAND_FIELDS),
+            "/loop/period": json_channel(ctx, "/loop/period", PERIOD_FIELDS),
+            "/controller/command": json_channel(ctx, "/controller/command", COMMAND_FIELDS),
         }
-
-    @staticmethod
-    def _json(foxglove: Any, ctx: Any, topic: str, fields: tuple[str, ...]) -> Any:
-        name = "flatvpc." + topic.rsplit("/", 1)[-1].capitalize()
-        doc = {"title": name, "type": "object",
-               "properties": {f: {"type": "number"} for f in fields}}
-        schema = foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(doc).encode())
-        return foxglove.Channel(topic, schema=schema, message_encoding="json", context=ctx)
 
     def __call__(self, record: PeriodRecord) -> None:
         if record.image is not None and self.video:
@@ -157,12 +135,12 @@ class RealtimeRecorder:
             thickness=2, outline_color=messages.Color(r=1.0, g=0.5, b=0.05, a=1.0))]),
             log_time=t_ns)
         err = math.hypot(row["ref_u_px"] - row["meas_u_px"], row["ref_v_px"] - row["meas_v_px"])
-        ch["/loop/period"].log({"k": row["k"], "latency_ms": _num(row["latency_ms"]),
-                                "lateness_ms": _num(row["lateness_ms"]),
-                                "overrun": row["overrun"], "error_px": _num(err),
+        ch["/loop/period"].log({"k": row["k"], "latency_ms": strict_number(row["latency_ms"]),
+                                "lateness_ms": strict_number(row["lateness_ms"]),
+                                "overrun": row["overrun"], "error_px": strict_number(err),
                                 "link_ok": int(math.isfinite(row["v_exec_mps"]))},
                                log_time=t_ns)
-        ch["/controller/command"].log(dict(zip(COMMAND_FIELDS, map(_num, (
+        ch["/controller/command"].log(dict(zip(COMMAND_FIELDS, map(strict_number, (
             row["v_cmd_mps"], row["w_cmd_radps"], row["v_exec_mps"], row["w_exec_radps"])),
             strict=True)), log_time=t_ns)
 
