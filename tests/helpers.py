@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import os
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -85,3 +86,17 @@ def assert_needs_extra(module: str, extra: str, args: list[str], cwd: Path) -> N
     assert res.stderr.splitlines() == [
         f'flatvpc: error: this command needs the {extra} extra: pip install "flatvpc[{extra}]"']
     assert list(cwd.iterdir()) == []
+
+
+def wait_for_signal_handler(pid: int, sig: int, timeout_s: float = 60.0) -> None:
+    """Block until process ``pid`` catches ``sig`` (its bit in /proc/PID/status's SigCgt):
+    the observable state "its handler is installed", instead of a sleep that a loaded
+    machine can outrun."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with contextlib.suppress(FileNotFoundError, ProcessLookupError):
+            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                if line.startswith("SigCgt:") and int(line.split()[1], 16) >> (sig - 1) & 1:
+                    return
+        time.sleep(0.005)
+    raise AssertionError(f"process {pid} never caught signal {sig}")

@@ -18,6 +18,7 @@ import pytest
 from flatvpc import cli
 from flatvpc.report.atomic import MARKER
 from flatvpc.sim import scenario as S
+from tests.helpers import wait_for_signal_handler
 from tests.test_cli_sim import dumps, short_exp1
 
 PY = [sys.executable, "-m", "flatvpc.cli"]
@@ -375,11 +376,15 @@ def test_a_closed_stdout_ends_quietly(tmp_path):
     assert proc.returncode in (0, 141)
 
 
-@pytest.mark.parametrize("delay_s", [0.2, 0.5])
+@pytest.mark.parametrize("delay_s", [0.0, 0.3])
 def test_a_signal_right_after_the_start_is_one_line(tmp_path, delay_s):
-    # before: a traceback (Interrupted escaped the argument parsing and the imports)
+    # before: a traceback (Interrupted escaped the argument parsing and the imports). The
+    # signal goes once the command's guard is installed (it catches SIGTERM, which Python
+    # alone does not), then after delay_s: a fixed sleep from the spawn flaked under load,
+    # landing in the interpreter's own start-up
     proc = subprocess.Popen([*PY, "run", "exp1", "--out", "o", "--quiet"], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for_signal_handler(proc.pid, signal.SIGTERM)
     time.sleep(delay_s)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)

@@ -304,16 +304,17 @@ def _calibrate_plane(args: argparse.Namespace, guard: SignalGuard) -> int:
     import numpy as np
 
     from flatvpc.cli_realtime import marker_spec
-    from flatvpc.realtime.calibration import calibrate_plane, read_intrinsics, write_plane
+    from flatvpc.realtime.calibration import (
+        calibrate_plane,
+        read_image,
+        read_intrinsics,
+        write_plane,
+    )
     from flatvpc.report.atomic import atomic_file, check_out_file
 
     out = check_out_file(args.out, args.overwrite, "--out",
                          inputs=(Path(args.image), Path(args.intrinsics)))
-    if not Path(args.image).is_file():  # also keeps cv2 from blocking on a FIFO
-        raise UserError(f"{args.image}: not a readable image file")
-    image = cv2.imread(args.image)
-    if image is None:
-        raise UserError(f"{args.image}: cannot be read as an image")
+    image = read_image(args.image)  # its size from the header first; never blocks on a FIFO
     K, dist, _, _ = read_intrinsics(args.intrinsics)
     marker_spec(args)  # the dictionary and id checked, each named
     try:
@@ -321,7 +322,7 @@ def _calibrate_plane(args: argparse.Namespace, guard: SignalGuard) -> int:
                                 marker_id=args.marker_id)
     except ValueError as exc:
         raise UserError(f"{args.image}: {exc}") from None
-    with atomic_file(out) as tmp:
+    with atomic_file(out, "--out") as tmp:
         write_plane(tmp, calib)
     R = cv2.Rodrigues(np.asarray(calib.rvec, float))[0]
     centre = -R.T @ np.asarray(calib.tvec, float).reshape(3)
@@ -334,10 +335,12 @@ def _calibrate_plane(args: argparse.Namespace, guard: SignalGuard) -> int:
 def _calibrate_camera(args: argparse.Namespace, guard: SignalGuard) -> int:
     """Intrinsics from images of a chessboard (``cv2.calibrateCamera``) as ROS camera_info
     YAML, with the RMS reprojection error."""
-    import cv2
-    import numpy as np
-
-    from flatvpc.realtime.calibration import Board, calibrate_camera, camera_info_yaml
+    from flatvpc.realtime.calibration import (
+        Board,
+        calibrate_camera,
+        camera_info_yaml,
+        read_image,
+    )
     from flatvpc.report.atomic import atomic_file, check_out_file
 
     try:
@@ -346,19 +349,14 @@ def _calibrate_camera(args: argparse.Namespace, guard: SignalGuard) -> int:
         raise UserError(f"--board: {exc}") from None
     out = check_out_file(args.out, args.overwrite, "--out",
                          inputs=tuple(Path(p) for p in args.images))
-    images = []
-    for name in args.images:
-        if not Path(name).is_file():  # also keeps cv2 from blocking on a FIFO
-            raise UserError(f"{name}: not a readable image file")
-        image = cv2.imread(name)
-        if image is None:
-            raise UserError(f"{name}: cannot be read as an image")
-        images.append((name, np.asarray(image, dtype=np.uint8)))
+    # each image's size from its header first (too small, too big); never blocks on a FIFO
+    images = [(name, read_image(name)) for name in args.images]
     calib = calibrate_camera(images, board)
-    with atomic_file(out) as tmp:
+    with atomic_file(out, "--out") as tmp:
         tmp.write_text(camera_info_yaml(calib, Path(out).stem))
     fx, fy, cx, cy = calib.K[0, 0], calib.K[1, 1], calib.K[0, 2], calib.K[1, 2]
-    print(f"board found in {calib.views_used} of {calib.views} images; fx {fx:.2f} fy {fy:.2f} "
+    print(f"board found in {calib.views_used} of {calib.views} images ({calib.distinct_views} "
+          f"distinct orientations); fx {fx:.2f} fy {fy:.2f} "
           f"cx {cx:.2f} cy {cy:.2f} px; RMS reprojection error {calib.rms_px:.3f} px")
     print(f"wrote {out}")
     return 0
@@ -454,6 +452,11 @@ def _realtime_command(sub: _Commands) -> None:
                     help="(--sim) hide the marker over this window")
     rt.add_argument("--drop-link", type=float, nargs=2, metavar=("START_S", "DURATION_S"),
                     help="(--sim) drop the serial link over this window")
+    rt.add_argument("--stall-camera", type=float, nargs=2, metavar=("START_S", "DURATION_S"),
+                    help="(--sim) the camera sends nothing over this window (its read blocks)")
+    rt.add_argument("--stall-limit", type=float, default=1.0, metavar="S",
+                    help="seconds without a frame (the robot stopped meanwhile) before the run "
+                         "ends as a fault")
     rt.add_argument("--camera", help="camera index, video file or stream URL (real bench)")
     rt.add_argument("--robot", help="serial port of the Khepera II, e.g. /dev/ttyUSB0")
     rt.add_argument("--baudrate", type=int, default=9600)

@@ -25,8 +25,9 @@ from flatvpc.realtime.signals import Interrupted, SignalGuard
 if TYPE_CHECKING:  # imported where used: the extras are checked first, start-up stays quick
     from flatvpc.control.config import VPCConfig
     from flatvpc.models.camera import Camera
-    from flatvpc.realtime.loop import Detector, LogRow, LoopResult, PeriodRecord, Source
-    from flatvpc.realtime.vision import MarkerSpec
+    from flatvpc.realtime.grabber import FrameGrabber
+    from flatvpc.realtime.loop import Detector, LogRow, LoopResult, PeriodRecord
+    from flatvpc.realtime.vision import Frame, MarkerSpec
     from flatvpc.report.recording import RealtimeRecorder
     from flatvpc.sim.references import ImageReference
     from flatvpc.sim.scenario import Scenario
@@ -34,6 +35,8 @@ if TYPE_CHECKING:  # imported where used: the extras are checked first, start-up
 
 #: Periods waited for the first detection on a bench before giving up.
 FIRST_MARKER_FRAMES = 50
+#: The longest wait (s) for one of those first frames before the camera is deemed stalled.
+FIRST_FRAME_TIMEOUT_S = 5.0
 #: The longest fault window (s) of --hide-marker and --drop-link.
 MAX_WINDOW_S = 1e6
 
@@ -73,6 +76,9 @@ def check_options(args: argparse.Namespace) -> None:
     _positive("--speedup", args.speedup)
     if args.speedup > 1000:
         raise UserError(f"--speedup must be <= 1000, got {args.speedup:g}")
+    _positive("--stall-limit", args.stall_limit)
+    if args.stall_limit > MAX_WINDOW_S:
+        raise UserError(f"--stall-limit must be <= {MAX_WINDOW_S:g} s, got {args.stall_limit:g}")
     _positive("--marker-size", args.marker_size)
     _positive("--marker-height", args.marker_height, strict=False)
     if not math.isfinite(args.theta0_deg):
@@ -90,7 +96,7 @@ def check_options(args: argparse.Namespace) -> None:
             raise UserError(f"{', '.join(given + (['--scenario'] if args.scenario else []))}: "
                             "real-bench options, not used with --sim")
     _check_camera(args.camera)
-    for name in ("hide_marker", "drop_link"):
+    for name in ("hide_marker", "drop_link", "stall_camera"):
         window = getattr(args, name)
         option = f"--{name.replace('_', '-')}"
         if window is not None and not args.sim:
@@ -159,10 +165,12 @@ def _run_sil(args: argparse.Namespace, scenario: Scenario, duration_s: float, lo
 
     faults = Faults(
         hide_marker=None if args.hide_marker is None else tuple(args.hide_marker),
-        drop_link=None if args.drop_link is None else tuple(args.drop_link))
+        drop_link=None if args.drop_link is None else tuple(args.drop_link),
+        stall_camera=None if args.stall_camera is None else tuple(args.stall_camera))
     return run_sil(scenario, log, duration_s, args.speedup, args.te, faults,
                    args.max_lost_steps, marker_spec(args),
-                   compensate_delay=args.compensate_delay, guard=guard, on_period=status)
+                   compensate_delay=args.compensate_delay, guard=guard, on_period=status,
+                   stall_limit_s=args.stall_limit)
 
 
 @dataclass(frozen=True)
@@ -238,16 +246,35 @@ def _bench_scenario(args: argparse.Namespace, camera: Camera, K: FloatArray,
     return BenchFiles(camera, K, dist, reference, config), info, duration
 
 
-def _first_marker(source: Source, detector: Detector, guard: SignalGuard) -> Px2 | None:
-    """The marker's image point in one of the first frames; None when a signal came first."""
+class NoStartError(RuntimeError):
+    """The bench could not start (no marker, no frame): a fault, exit 1, robot stopped."""
+
+
+def _first_marker(grabber: FrameGrabber[Frame], detector: Detector, guard: SignalGuard,
+                  size_px: tuple[int, int]) -> Px2 | None:
+    """The marker's image point in one of the first frames; None when a signal came first.
+    Each frame is waited for at most ``FIRST_FRAME_TIMEOUT_S`` (a stalled camera is a fault,
+    and a signal, deferred here, is acted on within a slice); a frame of another size than
+    the intrinsics' is refused before any command."""
+    from flatvpc.realtime.grabber import Stalled
+    from flatvpc.realtime.loop import FrameSizeError, check_frame_size
+
     for _ in range(FIRST_MARKER_FRAMES):
+        frame = grabber.grab_until(FIRST_FRAME_TIMEOUT_S, lambda: guard.first is not None)
         if guard.first is not None:
             return None
-        frame = source.grab()
-        det = detector.detect(frame.image) if frame is not None else None
+        if isinstance(frame, Stalled):
+            raise NoStartError(f"--camera: no frame came in {FIRST_FRAME_TIMEOUT_S:g} s")
+        if frame is None:
+            continue
+        try:
+            check_frame_size(frame.image, size_px)
+        except FrameSizeError as exc:
+            raise UserError(f"--camera, --intrinsics: {exc}") from None
+        det = detector.detect(frame.image)
         if det is not None and det.found:
             return det.uv_px
-    raise UserError(f"the marker was not seen in the first {FIRST_MARKER_FRAMES} frames")
+    raise NoStartError(f"the marker was not seen in the first {FIRST_MARKER_FRAMES} frames")
 
 
 def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, duration_s: float,
@@ -258,6 +285,7 @@ def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, durat
     from flatvpc.control.options import Horizon, ImageBounds, Limits
     from flatvpc.control.predictors import build_model
     from flatvpc.realtime.drivers import DriverError, KheperaDriver, SerialSettings
+    from flatvpc.realtime.grabber import FrameGrabber
     from flatvpc.realtime.loop import LoopConfig, RealtimeLoop, stopped_before_start
     from flatvpc.realtime.vision import ArucoDetector, VideoSource
 
@@ -267,11 +295,14 @@ def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, durat
         limits=Limits(image_bounds=ImageBounds.image(i.width_px, i.height_px)))
     loop_config = LoopConfig(Te_s=info.Te_s, duration_s=duration_s,
                              max_lost_steps=args.max_lost_steps,
-                             compensate_delay=args.compensate_delay)
+                             compensate_delay=args.compensate_delay,
+                             stall_limit_s=args.stall_limit)
     detector = ArucoDetector(files.K, files.dist, marker_spec(args), floor=files.camera)
     with guard.defer():
         source = VideoSource(int(args.camera) if str(args.camera).isdigit() else args.camera)
     driver = None
+    grabber = FrameGrabber(source)
+    size_px = (i.width_px, i.height_px)
     try:
         with guard.defer():
             try:
@@ -279,20 +310,26 @@ def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, durat
             except DriverError as exc:  # the port cannot be opened
                 raise UserError(str(exc)) from None
         with guard.defer():
-            first = _first_marker(source, detector, guard)
+            try:
+                first = _first_marker(grabber, detector, guard, size_px)
+            except NoStartError as exc:  # a fault, the robot stopped and the stop acknowledged
+                return stopped_before_start(driver, log, guard, loop_config.stop_deadline_s,
+                                            fault=str(exc))
         if first is None:  # interrupted while waiting for the marker
             return stopped_before_start(driver, log, guard, loop_config.stop_deadline_s)
         # the internal model starts where the marker is first seen, with the given heading
         xy = files.camera.back_project(first)
         controller = make_controller(config, files.camera,
                                      [xy[0], xy[1], math.radians(args.theta0_deg)])
-        return RealtimeLoop(controller, source, detector, driver, files.reference, loop_config,
-                            log, on_period=status).run(guard)
+        return RealtimeLoop(controller, grabber, detector, driver, files.reference, loop_config,
+                            log, on_period=status, frame_size_px=size_px).run(guard)
     finally:
         with guard.defer():
             if driver is not None:
                 driver.close()
-            source.close()
+            if not grabber.outstanding:  # a read that never returned: OpenCV must not be
+                source.close()           # released under it (the process exit releases it)
+            grabber.close()
 
 
 class LiveStatus:

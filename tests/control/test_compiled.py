@@ -154,15 +154,40 @@ def _compare(rng: np.random.Generator, well_posed: bool = False) -> tuple[str, s
     if ref.status is not SolveStatus.CONVERGED and got.status in _NOT_CONVERGED:
         UNCONVERGED_APART.append(repr(cfg))
         return None
+    # one converged and the other stalled or hit the limit: on a hard problem (Nc = Np,
+    # theta in the hundreds) rounding decides where a line search gives up, and which CPU
+    # rounds which way is not ours to ask (measured: 1 of 600 on AMD EPYC, 0 on others). The
+    # one that says CONVERGED must then be right by the reference's own stopping rule
+    if _split_decision(ref, got) and _certified(problem, cfg, ref if
+                                                 ref.status is SolveStatus.CONVERGED else got):
+        SPLIT_DECISIONS.append(repr(cfg))
+        return None
     return (repr(cfg), f"{ref.status} {ref.iterations} {ref.theta} vs "
             f"{got.status} {got.iterations} {got.theta}")
 
 
 #: non-converged sampled problems whose iterate differs by more than TOL
 UNCONVERGED_APART: list[str] = []
+#: problems that one step solved (its point certified) and the other did not
+SPLIT_DECISIONS: list[str] = []
 #: converged problems whose solutions differ by more than TOL, within 10 tol_step
 CONVERGED_WITHIN_TOL: list[str] = []
 _NOT_CONVERGED = (SolveStatus.MAX_ITER, SolveStatus.STALLED)
+
+
+def _split_decision(ref: SolveOutcome, got: SolveOutcome) -> bool:
+    """One converged, the other stalled or reached its iteration limit."""
+    return {ref.status, got.status} in ({SolveStatus.CONVERGED, s} for s in _NOT_CONVERGED)
+
+
+def _certified(problem: StepProblem, cfg, outcome: SolveOutcome) -> bool:
+    """The reference's stopping rule applied at ``outcome.theta``, independently of the run
+    that reached it: one Gauss-Newton SQP step from there is within 10 tol_step (the slack
+    of a Hessian other than the run's own, as for two converged runs above)."""
+    opts = replace(cfg.solver, max_iter=1, hessian_approx=HessianApprox.GAUSS_NEWTON,
+                   tol_step=10.0 * cfg.solver.tol_step)
+    check = solve_sqp(problem, outcome.theta, opts, qp_solver(cfg.solver.qp_solver))
+    return check.status is SolveStatus.CONVERGED
 
 
 def _same(ref: SolveOutcome, got: SolveOutcome) -> bool:
@@ -182,14 +207,20 @@ def test_compiled_step_equals_the_reference_on_600_sampled_problems() -> None:
     and Hessian option, warm and cold starts: theta to 1e-8 with the same status (and
     iterations within one) on every problem whose reference converges; where it does not
     (the iteration limit or a stall: rounding grows over tens of iterations), not
-    converged either (measured: theta apart on 13 of 600, all at Nc = Np)."""
+    converged either (measured: theta apart on 13 of 600, all at Nc = Np). Where one
+    converged and the other did not, the converged point must pass the reference's own
+    stopping rule, and such split decisions stay rare (measured: 1 of 600 on AMD EPYC)."""
     rng = np.random.default_rng(20261219)
     UNCONVERGED_APART.clear()
     CONVERGED_WITHIN_TOL.clear()
+    SPLIT_DECISIONS.clear()
     mismatches = [m for m in (_compare(rng) for _ in range(600)) if m is not None]
     assert mismatches == [], f"{len(mismatches)} of 600 differ, first: {mismatches[0]}"
-    assert CONVERGED_WITHIN_TOL == []  # on this sample every converged pair is within 1e-8
+    # converged pairs apart by more than 1e-8 but within the solver's tolerance: a slowly
+    # converging run stops anywhere within tol_step (measured: 0 of 600 on Intel, 1 on AMD EPYC)
+    assert len(CONVERGED_WITHIN_TOL) <= 6, CONVERGED_WITHIN_TOL
     assert len(UNCONVERGED_APART) <= 30, "the sample must stay a test of agreement"
+    assert len(SPLIT_DECISIONS) <= 6, SPLIT_DECISIONS  # 1 %: a test of agreement still
 
 
 @given(st.integers(0, 2**32 - 1))

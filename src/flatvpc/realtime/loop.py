@@ -22,7 +22,19 @@ Safety:
   is written) and ``LoopResult.exit_code`` says how the loop ended (128 + signal);
 * a run in which the robot never acknowledged a command, whose final stop was not
   acknowledged, or whose marker was never seen ends as a fault, never "completed";
-* an internal model that went behind the camera is re-seeded where the marker is seen.
+* an internal model that went behind the camera is re-seeded where the marker is seen;
+* a camera that stops sending (the frame watchdog): frames are read in a worker thread
+  (``realtime/grabber.py``) and waited for at most ``frame_deadline_periods`` periods, so a
+  read that blocks never holds up the loop or a signal. A period whose frame did not come
+  commands a stop at once (event ``frame_stall``, mode ``stalled``): the robot's last command
+  is a stop within two periods of the last frame, and every period of the stall sends one;
+  a stall longer than ``stall_limit_s`` is a fault (exit 1); frames coming back resume the
+  tracking like a marker found again;
+* a frame whose size is not the calibration's (``frame_size_px``) is refused: the run ends as
+  a fault before the command of that period (on the first frame: before any command);
+* Ctrl-Z (SIGTSTP): between two periods the robot is stopped, the stop acknowledged, and
+  only then the process suspends; after SIGCONT the loop starts again on a fresh clock (no
+  burst of the missed periods), event ``suspended`` on the first period after it.
 
 The loop keeps no per-period rows in memory: ``log.csv`` is the record, and the metrics
 are computed from it.
@@ -45,7 +57,8 @@ from numpy.typing import ArrayLike, NDArray
 from flatvpc.control.controllers import Controller
 from flatvpc.control.vpc import ModelLeftImageError, StepResult
 from flatvpc.models.checks import check_int, check_real
-from flatvpc.realtime.signals import SignalGuard, interruption
+from flatvpc.realtime.grabber import FrameGrabber, Stalled
+from flatvpc.realtime.signals import SignalGuard, interruption, suspend_now
 from flatvpc.types import Command, FloatArray, Posture, Px2, PxN2
 
 if TYPE_CHECKING:  # the loop itself never touches OpenCV: the source and detector do
@@ -57,6 +70,7 @@ class Mode(Enum):
     COASTING = "coasting"  # marker lost: the internal model carries on
     STOPPED = "stopped"  # marker lost for too long: robot commanded to stop
     LINK_DOWN = "link_down"  # the driver cannot reach the robot
+    STALLED = "stalled"  # no frame came within its deadline: robot commanded to stop
 
 
 class Ending(Enum):
@@ -79,6 +93,8 @@ class Event(StrEnum):
     LINK_RESTORED = "link_restored"
     MODEL_RESET = "model_reset"  # the internal model re-seeded where the marker is seen
     OVERRUN = "overrun"
+    FRAME_STALL = "frame_stall"  # the period's frame did not come within its deadline
+    SUSPENDED = "suspended"  # Ctrl-Z: the robot was stopped and the process suspended before
 
 
 class FrameLike(Protocol):
@@ -106,6 +122,24 @@ class Source(Protocol):
     def grab(self) -> FrameLike | None: ...
 
 
+class FrameStalledError(RuntimeError):
+    """The camera sent no frame for longer than the loop's ``stall_limit_s``: a fault."""
+
+
+class FrameSizeError(ValueError):
+    """A frame's size is not the calibration's: its pixels would be misread."""
+
+
+def check_frame_size(image: Image, size_px: tuple[int, int] | None) -> None:
+    """Refuse an image whose (width, height) is not ``size_px`` (None: not checked)."""
+    if size_px is None:
+        return
+    h, w = image.shape[:2]
+    if (w, h) != tuple(size_px):
+        raise FrameSizeError(f"the camera's frames are {w}x{h} px but the intrinsics are for "
+                             f"{size_px[0]}x{size_px[1]} px")
+
+
 class Detector(Protocol):
     def detect(self, image: Image) -> DetectionLike | None: ...
 
@@ -126,12 +160,18 @@ class LoopConfig:
     resume_after_steps: int = 1  # good periods on the link before tracking resumes
     compensate_delay: bool = False  # plan from the instant the command takes effect
     stop_deadline_s: float = 2.0  # the final stop is retried this long for its acknowledgement
+    # a frame is waited for this many periods (Te_s, not scaled by speedup: a sped-up
+    # software-in-the-loop run on a loaded machine is not a stall), then the robot stopped
+    frame_deadline_periods: float = 1.0
+    stall_limit_s: float = 1.0  # wall time without a frame after which the run is a fault
 
     def __post_init__(self) -> None:
         # every field checked by type and range here, so that a bad value fails at once,
         # naming itself, and never halfway through a run
         for name, low, strict in (("Te_s", 1e-3, False), ("duration_s", 0.0, True),
-                                  ("speedup", 0.0, True), ("stop_deadline_s", 0.0, True)):
+                                  ("speedup", 0.0, True), ("stop_deadline_s", 0.0, True),
+                                  ("frame_deadline_periods", 0.0, True),
+                                  ("stall_limit_s", 0.0, True)):
             object.__setattr__(self, name, check_real(name, getattr(self, name), low,
                                                       strict_min=strict))
         object.__setattr__(self, "max_lost_steps", check_int("max_lost_steps", self.max_lost_steps, 0))
@@ -147,6 +187,10 @@ class LoopConfig:
     @property
     def steps(self) -> int:
         return max(1, round(self.duration_s / self.Te_s))
+
+    @property
+    def frame_timeout_s(self) -> float:
+        return self.frame_deadline_periods * self.Te_s
 
 
 class LogRow(TypedDict):
@@ -208,6 +252,9 @@ class LoopResult:
     stop_acknowledged: bool = False  # the final stop reached the robot
     signal_name: str | None = None  # the terminating signal, when interrupted
     signal_code: int = 130
+    stalled_periods: int = 0  # periods whose frame did not come in time (a stop sent)
+    suspensions: int = 0  # Ctrl-Z: times the robot was stopped and the process suspended
+    read_outstanding: bool = False  # a frame read never returned (the source must not be closed)
 
     @property
     def exit_code(self) -> int:
@@ -252,14 +299,17 @@ def stop_acknowledged(driver: Driver, deadline_s: float, clock: Callable[[], flo
 
 
 def stopped_before_start(driver: Driver, log_path: Path, guard: SignalGuard,
-                         deadline_s: float = 2.0) -> LoopResult:
-    """The result of a run interrupted during its start-up, before the loop could be built:
-    an empty log, the stop sent until acknowledged."""
+                         deadline_s: float = 2.0, fault: str | None = None) -> LoopResult:
+    """The result of a run interrupted during its start-up, before the loop could be built
+    (or, with ``fault``, one that could not start: a fault, exit 1): an empty log, the stop
+    sent until acknowledged."""
     with log_path.open("w", newline="") as fh:
         csv.DictWriter(fh, fieldnames=LOG_COLUMNS).writeheader()
     result = LoopResult(Ending.INTERRUPTED, None, log_path)
     first = guard.first
-    if first is not None:
+    if fault is not None and first is None:
+        result.ending, result.error = Ending.FAULT, fault
+    elif first is not None:
         result.error = f"interrupted by {first.name} during the start-up"
         result.signal_name, result.signal_code = first.name, first.exit_code
     ok, error = stop_acknowledged(driver, deadline_s)
@@ -287,6 +337,25 @@ class _LoopState:
     acked: int = 0  # commands the robot acknowledged
     safe_stops: int = 0
     link_error: str | None = None  # the last link error
+    stalled_since_s: float | None = None  # wall clock when the current frame stall began
+    stalled_for_s: float = 0.0  # how long the current stall has lasted (wall time)
+    stalled_periods: int = 0
+    resumed_from_suspend: bool = False  # the next row says so
+
+    def note_stall(self, sensed: _Sensed, events: list[Event]) -> None:
+        """A period without its frame: an event, a safe stop when the stall begins, and its
+        length in wall time (the frame deadline is wall time too)."""
+        if not sensed.stalled:
+            self.stalled_since_s, self.stalled_for_s = None, 0.0
+            return
+        now = time.monotonic()
+        events.append(Event.FRAME_STALL)
+        self.stalled_periods += 1
+        if self.stalled_since_s is None:
+            self.stalled_since_s = now - sensed.waited_s
+            events.append(Event.SAFE_STOP)
+            self.safe_stops += 1
+        self.stalled_for_s = now - self.stalled_since_s
 
     def note_marker(self, found: bool, max_lost_steps: int, events: list[Event]) -> None:
         """Count the periods without the marker; its loss, its return and the tracking
@@ -313,6 +382,8 @@ class _Sensed:
     t_grab: float
     t_detect: float
     image: NDArray[np.uint8] | None = None  # the frame grabbed (None: none came)
+    stalled: bool = False  # no frame within the deadline (the read still outstanding)
+    waited_s: float = 0.0  # wall time the read was waited for
 
 
 @dataclass(frozen=True)
@@ -345,10 +416,13 @@ class _Period:
         return self.acted.t_sent - self.sensed.t_begin
 
 
-def _mode(link_good: int, link_trusted: bool, stop_for_marker: bool, found: bool) -> Mode:
+def _mode(link_good: int, link_trusted: bool, stop_for_marker: bool, found: bool,
+          stalled: bool = False) -> Mode:
     """The loop's mode after the command went out."""
     if link_good == 0 or not link_trusted:  # down, or not trusted yet
         return Mode.LINK_DOWN
+    if stalled:
+        return Mode.STALLED
     if stop_for_marker:
         return Mode.STOPPED
     if not found:
@@ -373,20 +447,27 @@ class RealtimeLoop:
     ``truth()`` (optional) returns the true image point and posture for the log.
     ``on_period(record)`` (optional) sees each period's ``PeriodRecord`` once its row is
     written (a live status, a recording); whatever it raises ends the run like any fault,
-    with the robot stopped.
+    with the robot stopped. ``source`` may be a ``FrameGrabber`` already reading it (the
+    caller waited for a first frame through it); else the loop makes one.
+    ``frame_size_px`` (width, height): the calibration's image size, every frame checked.
     """
 
-    def __init__(self, controller: Controller, source: Source, detector: Detector,
+    def __init__(self, controller: Controller, source: Source | FrameGrabber[Any],
+                 detector: Detector,
                  driver: Driver, reference: Callable[[ArrayLike], PxN2], config: LoopConfig,
                  log_path: Path, world_tick: Callable[[int], None] | None = None,
                  truth: Callable[[], tuple[Px2, Posture]] | None = None,
                  clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = time.sleep,
-                 on_period: Callable[[PeriodRecord], None] | None = None) -> None:
+                 on_period: Callable[[PeriodRecord], None] | None = None,
+                 frame_size_px: tuple[int, int] | None = None) -> None:
         if abs(controller.config.Te_s - config.Te_s) > 1e-12:
             raise ValueError(f"controller Te_s {controller.config.Te_s} != loop Te_s {config.Te_s}")
         self.controller = controller
         self.source = source
+        self.grabber: FrameGrabber[Any] = (
+            source if isinstance(source, FrameGrabber) else FrameGrabber(source))
+        self.frame_size_px = frame_size_px
         self.detector = detector
         self.driver = driver
         self.reference = reference
@@ -421,8 +502,12 @@ class RealtimeLoop:
         events: list[Event] = []
         if self.world_tick is not None:
             self.world_tick(k)
+        if state.resumed_from_suspend:
+            events.append(Event.SUSPENDED)
+            state.resumed_from_suspend = False
         sensed = self._sense()
         state.note_marker(sensed.found, self.config.max_lost_steps, events)
+        state.note_stall(sensed, events)
         result = self._plan(k, sensed, state, events)
         t_control = self.clock()
         acted = self._act(k, result, sensed.found, state, events)
@@ -433,10 +518,17 @@ class RealtimeLoop:
         return self._log_row(period, overrun)
 
     def _sense(self) -> _Sensed:
-        """Grab a frame and detect the marker in it, timed."""
+        """Grab a frame (waited for at most the frame deadline) and detect the marker in
+        it, timed; a frame of another size than the calibration's is refused."""
         t_begin = self.clock()
-        frame = self.source.grab()
+        wall = time.monotonic()
+        frame = self.grabber.grab(self.config.frame_timeout_s)
         t_grab = self.clock()
+        if isinstance(frame, Stalled):
+            return _Sensed(False, np.full(2, np.nan), t_begin, t_grab, t_grab, None, True,
+                           time.monotonic() - wall)
+        if frame is not None:
+            check_frame_size(frame.image, self.frame_size_px)
         det = self.detector.detect(frame.image) if frame is not None else None
         t_detect = self.clock()
         image = None if frame is None else frame.image
@@ -465,15 +557,17 @@ class RealtimeLoop:
         or the link is not trusted yet (a safe stop is counted when the marker's begins)."""
         cfg = self.config
         stop_for_marker = state.lost > cfg.max_lost_steps
-        if stop_for_marker and state.lost == cfg.max_lost_steps + 1:
+        stalled = state.stalled_since_s is not None  # its safe stop is counted by note_stall
+        if stop_for_marker and state.lost == cfg.max_lost_steps + 1 and not stalled:
             events.append(Event.SAFE_STOP)
             state.safe_stops += 1
         link_trusted = state.link_good >= cfg.resume_after_steps
-        u_cmd = result.u if (not stop_for_marker and link_trusted) else np.zeros(2)
+        drive = not stop_for_marker and link_trusted and not stalled
+        u_cmd = result.u if drive else np.zeros(2)
         executed = self._send(k, u_cmd, state, events)
         t_sent = self.clock()
-        return _Acted(u_cmd, executed, _mode(state.link_good, link_trusted, stop_for_marker, found),
-                      t_sent)
+        return _Acted(u_cmd, executed,
+                      _mode(state.link_good, link_trusted, stop_for_marker, found, stalled), t_sent)
 
     def _send(self, k: int, u_cmd: Command, state: _LoopState, events: list[Event]) -> Command:
         """``u_cmd`` to the robot: what it executes, once acknowledged. A link that fails
@@ -533,15 +627,40 @@ class RealtimeLoop:
         return row
 
     # ------------------------------------------------------------------ the run
+    def _suspend(self, state: _LoopState) -> None:
+        """Ctrl-Z: the robot stopped and the stop acknowledged, then the process suspended;
+        a robot that does not acknowledge the stop is a fault (the run ends, never
+        suspended with a robot that may still drive)."""
+        ok, error = stop_acknowledged(self.driver, self.config.stop_deadline_s, self.clock,
+                                      self.sleep)
+        if not ok:
+            raise RuntimeError(f"SIGTSTP: the stop before suspending was not acknowledged "
+                               f"({error})")
+        state.u_robot = np.zeros(2)
+        state.resumed_from_suspend = True
+        suspend_now()
+
+    def _suspended(self, k: int, state: _LoopState, result: LoopResult) -> float:
+        """Suspend (Ctrl-Z), and the loop's new start once resumed: a fresh clock on which
+        period ``k`` starts now, so that the missed periods are not sent in a burst."""
+        self._suspend(state)
+        result.suspensions += 1
+        return self.clock() - k * self.config.period_s
+
     def _periods(self, writer: csv.DictWriter[str], fh: TextIO, result: LoopResult,
-                 state: _LoopState) -> None:
+                 state: _LoopState, guard: SignalGuard) -> None:
         cfg = self.config
         start = self.clock()
         for k in range(cfg.steps):
+            if guard.take_suspend():  # Ctrl-Z during the last period
+                start = self._suspended(k, state, result)
             deadline = start + k * cfg.period_s
             wait = deadline - self.clock()
             if wait > 0:
                 self.sleep(wait)
+                if guard.take_suspend():  # Ctrl-Z during the sleep
+                    start = self._suspended(k, state, result)
+                    deadline = start + k * cfg.period_s
             row = self._tick(k, deadline, state)
             writer.writerow({key: _fmt(v) for key, v in row.items()})
             fh.flush()
@@ -551,6 +670,9 @@ class RealtimeLoop:
             result.marker_seen += row["found"]
             if self.on_period is not None:
                 self.on_period(PeriodRecord(row, *self._last))
+            if state.stalled_for_s > cfg.stall_limit_s:
+                raise FrameStalledError(f"the camera sent no frame for {state.stalled_for_s:.1f} s "
+                                        f"(the stall limit is {cfg.stall_limit_s:g} s)")
 
     def _end(self, result: LoopResult, exc: BaseException | None, guard: SignalGuard) -> None:
         """How the loop ended: a signal, a fault, or the last period done."""
@@ -606,7 +728,8 @@ class RealtimeLoop:
                 fh.flush()
                 started = guard.first is None  # else a signal deferred during the start-up
                 if started:
-                    self._periods(writer, fh, result, state)
+                    with guard.accept_suspend():
+                        self._periods(writer, fh, result, state, guard)
                 self._end(result, None, guard)
                 if not started:
                     result.error = f"{result.error} during the start-up"
@@ -621,7 +744,10 @@ class RealtimeLoop:
             guard.hold()  # nothing may break the stop
             result.safe_stops = state.safe_stops
             result.acknowledged = state.acked
+            result.stalled_periods = state.stalled_periods
             self._final_stop(result)
+            result.read_outstanding = self.grabber.outstanding
+            self.grabber.close()
             if fh is not None:
                 fh.close()
         return result
@@ -677,6 +803,8 @@ def loop_metrics(result: LoopResult, transient_s: float = 2.0) -> dict[str, Any]
         "overrun_share": (sum(r["overrun"] for r in rows) / len(rows)) if rows else None,
         "lost_frames": int(sum(1 - r["found"] for r in rows)),
         "safe_stops": result.safe_stops,
+        "stalled_periods": int(sum(r["mode"] == Mode.STALLED.value for r in rows)),
+        "suspensions": result.suspensions,
         "modes": {m.value: sum(r["mode"] == m.value for r in rows) for m in Mode},
     }
     out["degraded"] = degraded(out)
@@ -696,4 +824,8 @@ def degraded(m: dict[str, Any]) -> list[str]:
         reasons.append(f"{m['lost_frames']} frames without the marker")
     if m["safe_stops"]:
         reasons.append(f"{m['safe_stops']} safe stops")
+    if m.get("stalled_periods"):
+        reasons.append(f"{m['stalled_periods']} periods without a frame (camera stall)")
+    if m.get("suspensions"):
+        reasons.append(f"suspended {m['suspensions']} times (Ctrl-Z)")
     return reasons

@@ -39,6 +39,7 @@ class Faults:
 
     hide_marker: tuple[float, float] | None = None
     drop_link: tuple[float, float] | None = None
+    stall_camera: tuple[float, float] | None = None  # the read blocks over the whole window
 
 
 def _inside(window: tuple[float, float] | None, t: float) -> bool:
@@ -46,16 +47,22 @@ def _inside(window: tuple[float, float] | None, t: float) -> bool:
 
 
 class SyntheticSource:
-    """Renders the emulator's robot as the true camera sees it, hiding the marker on demand."""
+    """Renders the emulator's robot as the true camera sees it, hiding the marker on demand;
+    ``stall_wall_s``: the next read blocks this long first (an IP camera that stops sending),
+    then renders the robot where it is by then."""
 
     def __init__(self, renderer: SyntheticRenderer, emulator: KheperaEmulator) -> None:
         self.renderer = renderer
         self.emulator = emulator
         self.hidden = False
+        self.stall_wall_s = 0.0
 
     def grab(self) -> Frame:
         import time
 
+        if self.stall_wall_s > 0.0:
+            stall, self.stall_wall_s = self.stall_wall_s, 0.0
+            time.sleep(stall)
         return Frame(self.renderer.render(self.emulator.state, hide_marker=self.hidden),
                      time.monotonic())
 
@@ -68,7 +75,8 @@ def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float
             marker: MarkerSpec | None = None, noise_std: float = 2.0,
             rng: np.random.Generator | None = None, compensate_delay: bool = False,
             guard: SignalGuard | None = None,
-            on_period: Callable[[PeriodRecord], None] | None = None) -> LoopResult:
+            on_period: Callable[[PeriodRecord], None] | None = None,
+            stall_limit_s: float = 1.0) -> LoopResult:
     """Run the scenario's controller in the software-in-the-loop rig.
 
     ``guard``: the caller's signal guard; signals during the start-up are deferred to the
@@ -77,12 +85,14 @@ def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float
     if guard is None:
         with SignalGuard() as own:
             return run_sil(scenario, out_log, duration_s, speedup, Te_s, faults, max_lost_steps,
-                           marker, noise_std, rng, compensate_delay, own, on_period)
+                           marker, noise_std, rng, compensate_delay, own, on_period,
+                           stall_limit_s)
     with guard.defer():
         config = scenario.config if Te_s is None else replace(
             scenario.config, horizon=replace(scenario.config.horizon, Te_s=Te_s))
         loop_cfg = LoopConfig(Te_s=config.Te_s, duration_s=duration_s, speedup=speedup,
-                              max_lost_steps=max_lost_steps, compensate_delay=compensate_delay)
+                              max_lost_steps=max_lost_steps, compensate_delay=compensate_delay,
+                              stall_limit_s=stall_limit_s)
         marker = marker or MarkerSpec(size_m=0.05, height_m=0.03, offset_m=(0.0, 0.0))
         rng = rng if rng is not None else np.random.default_rng(scenario.spec.seed)
         renderer = SyntheticRenderer(scenario.true_camera, marker, noise_std=noise_std, rng=rng)
@@ -111,9 +121,10 @@ def _sil_loop(scenario: Scenario, config: VPCConfig, loop_cfg: LoopConfig, fault
     """The loop over the emulated world: the robot moves one period per tick, faults applied."""
     source = SyntheticSource(renderer, emulator)
     dropped = False  # the link is dropped once, at the window's start
+    stalled = False  # the camera stalls once, at the window's start
 
     def world_tick(k: int) -> None:
-        nonlocal dropped
+        nonlocal dropped, stalled
         t = k * config.Te_s
         if k > 0:
             emulator.advance(config.Te_s)
@@ -121,10 +132,15 @@ def _sil_loop(scenario: Scenario, config: VPCConfig, loop_cfg: LoopConfig, fault
         if faults.drop_link is not None and not dropped and t >= faults.drop_link[0]:
             emulator.drop_link(faults.drop_link[1] / speedup)
             dropped = True
+        if faults.stall_camera is not None and not stalled and t >= faults.stall_camera[0]:
+            source.stall_wall_s = faults.stall_camera[1] / speedup
+            stalled = True
 
     def truth() -> tuple[Px2, Posture]:
         x = emulator.state
         return scenario.true_camera.project(x[:2]), x
 
+    i = scenario.true_camera.intrinsics
     return RealtimeLoop(controller, source, detector, driver, scenario.reference, loop_cfg,
-                        out_log, world_tick=world_tick, truth=truth, on_period=on_period)
+                        out_log, world_tick=world_tick, truth=truth, on_period=on_period,
+                        frame_size_px=(i.width_px, i.height_px))

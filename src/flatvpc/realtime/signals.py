@@ -10,11 +10,20 @@ or the normal end has begun the shutdown).
 
 The exit code of an interrupted command is the shell's ``128 + signal number``: 130 for
 SIGINT, 143 for SIGTERM, 129 for SIGHUP, 131 for SIGQUIT.
+
+Ctrl-Z (SIGTSTP) does not end a command, but a suspended process cannot command its
+robot: the last command would go on being executed. While a loop drives a robot it calls
+``suspend_point()`` (``accept_suspend``): a SIGTSTP is then only recorded by the handler and
+acted on by the loop at its next safe point (between two periods), which stops the robot,
+has the stop acknowledged, and only then suspends the process (SIGSTOP, which cannot be
+caught); after SIGCONT the loop restarts its clock. Outside such a loop nothing is driven,
+and the process is suspended at once, as the shell's default would.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import threading
 from collections.abc import Callable, Iterator
@@ -82,6 +91,8 @@ class SignalGuard:
         self._received: list[int] = []
         self._previous: dict[int, _Disposition] = {}
         self._lock = threading.Lock()
+        self._loop_suspends = False  # a loop acts on SIGTSTP at its safe points
+        self._suspend_pending = False
 
     # ------------------------------------------------------------------ state
     @property
@@ -118,6 +129,22 @@ class SignalGuard:
                 if self._received:
                     self._holding = True
 
+    @contextlib.contextmanager
+    def accept_suspend(self) -> Iterator[None]:
+        """Inside the block a SIGTSTP is left to the caller's ``suspend_pending`` checks (a
+        loop that must stop its robot before the process is suspended)."""
+        was = self._loop_suspends
+        self._loop_suspends = True
+        try:
+            yield
+        finally:
+            self._loop_suspends = was
+
+    def take_suspend(self) -> bool:
+        """True once for each SIGTSTP received inside ``accept_suspend``."""
+        pending, self._suspend_pending = self._suspend_pending, False
+        return pending
+
     def record(self, exc: BaseException) -> None:
         """Count an interruption that reached the program another way (KeyboardInterrupt)."""
         it = interruption(exc)
@@ -133,12 +160,20 @@ class SignalGuard:
             self._holding = True  # raise once: the shutdown it starts must not be broken
         raise Interrupted(signum)
 
+    def _suspend_handler(self, _signum: int, _frame: FrameType | None) -> None:
+        if self._loop_suspends:
+            self._suspend_pending = True  # the loop stops the robot, then suspends
+        else:
+            suspend_now()
+
     def __enter__(self) -> SignalGuard:
         if threading.current_thread() is not threading.main_thread():
             return self
         for sig in TERMINATING:
             with contextlib.suppress(ValueError, OSError):
                 self._previous[sig] = signal.signal(sig, self._handler)
+        with contextlib.suppress(ValueError, OSError):
+            self._previous[signal.SIGTSTP] = signal.signal(signal.SIGTSTP, self._suspend_handler)
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -147,3 +182,9 @@ class SignalGuard:
             with contextlib.suppress(ValueError, OSError, TypeError):
                 signal.signal(sig, handler)
         self._previous.clear()
+
+
+def suspend_now() -> None:
+    """Suspend this process as Ctrl-Z would (SIGSTOP: it cannot be caught); returns after
+    SIGCONT."""
+    os.kill(os.getpid(), signal.SIGSTOP)
