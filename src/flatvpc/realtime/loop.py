@@ -712,6 +712,8 @@ class RealtimeLoop:
         with contextlib.ExitStack() as stack:
             if own:
                 stack.enter_context(guard)
+            # Ctrl-Z is the loop's to act on until its final stop is acknowledged
+            stack.enter_context(guard.accept_suspend())
             return self._run_guarded(guard)
         raise AssertionError("unreachable")  # pragma: no cover - the with block returns
 
@@ -728,8 +730,7 @@ class RealtimeLoop:
                 fh.flush()
                 started = guard.first is None  # else a signal deferred during the start-up
                 if started:
-                    with guard.accept_suspend():
-                        self._periods(writer, fh, result, state, guard)
+                    self._periods(writer, fh, result, state, guard)
                 self._end(result, None, guard)
                 if not started:
                     result.error = f"{result.error} during the start-up"
@@ -748,6 +749,8 @@ class RealtimeLoop:
             self._final_stop(result)
             result.read_outstanding = self.grabber.outstanding
             self.grabber.close()
+            if guard.take_suspend():  # Ctrl-Z during the last period or the final stop:
+                suspend_now()  # the robot is stopped now
             if fh is not None:
                 fh.close()
         return result
@@ -827,5 +830,6 @@ def degraded(m: dict[str, Any]) -> list[str]:
     if m.get("stalled_periods"):
         reasons.append(f"{m['stalled_periods']} periods without a frame (camera stall)")
     if m.get("suspensions"):
-        reasons.append(f"suspended {m['suspensions']} times (Ctrl-Z)")
+        n = m["suspensions"]
+        reasons.append(f"suspended {n} time{'s' if n != 1 else ''} (Ctrl-Z)")
     return reasons
