@@ -6,6 +6,8 @@ Every ending is one line and an exit code, never a traceback:
 * a missing optional dependency: the extra to install, exit 2;
 * a terminating signal (SIGINT, SIGTERM, SIGHUP, SIGQUIT): exit 128 + its number
   (130, 143, 129, 131); the command's outputs are then left as they were;
+* a recording (``--video``, ``--gif``, ``--mcap``) that could not be made, a full disk
+  say: ``flatvpc: fault: OPTION: ...``, exit 1; the run's other outputs are written whole;
 * a bug: ``flatvpc: internal error: ...``, exit 1 (``FLATVPC_DEBUG=1`` shows the traceback).
 """
 
@@ -18,7 +20,8 @@ import os
 import signal
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
@@ -129,46 +132,103 @@ def _run(args: argparse.Namespace, guard: SignalGuard) -> int:
     if not 0 <= args.live_port <= 65535:
         raise UserError(f"--live-port must be in [0, 65535], got {args.live_port}")
     scenario = load(args.scenario, max_steps=args.max_steps)
+    _check_video_sizes(args, scenario)
     inputs = scenario_inputs(args.scenario, scenario)
     out = check_out(args.out if args.out is not None else Path("flatvpc-runs") / scenario.spec.name,
                     args.overwrite, inputs=inputs)
-    with atomic_dir(out, args.overwrite, guard, inputs) as tmp:
-        sc, log = run_scenario(scenario, _controller(args.controller), args.seed,
-                               progress=not args.quiet)
-        m = report(sc, log, tmp, pdf=args.pdf)
-        videos = _videos(args, sc, log, tmp)
-        if args.mcap:
-            from flatvpc.report.mcap_log import write_run_mcap
+    live = None
+    if args.live:  # the port bound before anything is simulated: a busy one is said first
+        from flatvpc.report.mcap_log import start_live
 
-            write_run_mcap(tmp / "run.mcap", log)
-            videos.append("run.mcap")
-    print(_summary(m))
-    _warn_slow(m)
-    print(f"wrote {out}/metrics.json, log.csv and figures" + "".join(f", {v}" for v in videos))
-    if args.live:
-        from flatvpc.report.mcap_log import serve_run
+        live = start_live(args.live_port)
+    try:
+        with atomic_dir(out, args.overwrite, guard, inputs) as tmp:
+            sc, log = run_scenario(scenario, _controller(args.controller), args.seed,
+                                   progress=not args.quiet)
+            m = report(sc, log, tmp, pdf=args.pdf)
+            videos, failures = _recordings(args, sc, log, tmp)
+        print(_summary(m))
+        _warn_slow(m)
+        print(f"wrote {out}/metrics.json, log.csv and figures" + "".join(f", {v}" for v in videos))
+        for line in failures:  # the run's outputs are whole: a fault, exit 1
+            print(f"flatvpc: fault: {line}", file=sys.stderr)
+        code = _fault(m) or (1 if failures else 0)
+        if live is not None:
+            return _replay(log, sc.config.Te_s, live, out, guard) or code
+        return code
+    finally:
+        if live is not None:
+            from flatvpc.report.mcap_log import stop_live_server
 
-        serve_run(log, args.live_port, lambda address: print(
-            f"live view: {address} (the Foxglove app: open a connection, Foxglove WebSocket); "
-            f"replaying the run at real time, {log.t_s[-1] + sc.config.Te_s:g} s", flush=True))
-    return _fault(m)
+            stop_live_server(live[1], lambda: guard.first is not None)
 
 
-def _videos(args: argparse.Namespace, scenario: Scenario, log: ClosedLoopLog,
-            out: Path) -> list[str]:
-    """``--video`` (MP4) and ``--gif`` of the run's image plane, a frame per step."""
+def _check_video_sizes(args: argparse.Namespace, scenario: Scenario) -> None:
+    """``--video`` and ``--gif`` frames that could not be drawn or held (a huge camera, a
+    GIF of a long run) are refused before anything runs, in one line naming the option."""
     from flatvpc.report import video
+
+    size = video.canvas_size(scenario.true_camera)
+    for flag, option in ((args.video, "--video"), (args.gif, "--gif")):
+        if flag:
+            video.check_frame_size(size, option)
+    if args.gif:
+        video.check_gif_length(scenario.steps, size)
+
+
+def _replay(log: ClosedLoopLog, Te_s: float, live: tuple[Any, Any], out: Path,
+            guard: SignalGuard) -> int | None:
+    """``--live``: the written run replayed at real time; a signal there ends it (its exit
+    code) and says that the folder is whole."""
+    from flatvpc.report.mcap_log import serve_run
+
+    try:
+        serve_run(log, live, lambda address: print(
+            f"live view: {address} (the Foxglove app: open a connection, Foxglove WebSocket); "
+            f"replaying the run at real time, {log.t_s[-1] + Te_s:g} s", flush=True))
+    except BaseException as exc:
+        it = interruption(exc)
+        if it is None:
+            raise
+        guard.hold()
+        guard.record(exc)
+        print(f"flatvpc: interrupted by {it.name} during the live view; {out} was written "
+              "whole", file=sys.stderr)
+        return it.exit_code
+    return None
+
+
+def _recordings(args: argparse.Namespace, scenario: Scenario, log: ClosedLoopLog,
+                out: Path) -> tuple[list[str], list[str]]:
+    """``--video`` (MP4), ``--gif`` of the run's image plane (a frame per step) and
+    ``--mcap``, each written and read back: the names written, and a line for each that
+    could not be (its file removed; the run's other outputs are kept)."""
+    from flatvpc.report import video
+    from flatvpc.report.readback import record
 
     title = f"{scenario.spec.name} ({scenario.config.model.name})"
     fps = 1.0 / scenario.config.Te_s
-    written = []
-    for flag, name, writer in ((args.video, "video.mp4", video.write_mp4),
-                               (args.gif, "video.gif", video.write_gif)):
-        if flag:
-            writer(out / name, video.frames(log, scenario.true_camera, scenario.forbidden,
-                                            title), fps)
+    def image_plane(writer: Callable[..., int]) -> Callable[[Path], object]:
+        return lambda path: writer(path, video.frames(log, scenario.true_camera,
+                                                      scenario.forbidden, title), fps)
+
+    jobs: list[tuple[str, str, Callable[[Path], object]]] = []
+    if args.video:
+        jobs.append(("--video", "video.mp4", image_plane(video.write_mp4)))
+    if args.gif:
+        jobs.append(("--gif", "video.gif", image_plane(video.write_gif)))
+    if args.mcap:
+        from flatvpc.report.mcap_log import write_run_mcap
+
+        jobs.append(("--mcap", "run.mcap", lambda path: write_run_mcap(path, log)))
+    written, failures = [], []
+    for option, name, job in jobs:
+        failure = record(option, out / name, partial(job, out / name))
+        if failure is None:
             written.append(name)
-    return written
+        else:
+            failures.append(failure)
+    return written, failures
 
 
 def _scenarios(_: argparse.Namespace, guard: SignalGuard) -> int:
@@ -255,13 +315,14 @@ def _bench(args: argparse.Namespace, guard: SignalGuard) -> int:
     return 0
 
 
-def _compile_step() -> float | None:
+def _compile_step(force: bool = False) -> float | None:
     """Compile (a cold cache: once per machine) or load the compiled control step in the
-    foreground; None, after the fallback's one line, when it cannot be used."""
+    foreground (``force``: afresh, the cache emptied first); None, after the fallback's one
+    line, when it cannot be used."""
     from flatvpc.control.compiled import compile_now, notice
 
     try:
-        return compile_now()
+        return compile_now(force=force)
     except RuntimeError as exc:
         notice(f"{exc}; running the pure-Python step")
         return None
@@ -269,8 +330,9 @@ def _compile_step() -> float | None:
 
 def _compile(args: argparse.Namespace, guard: SignalGuard) -> int:
     """Compile the control step into numba's cache now (else the first controller built
-    on this machine starts it in the background)."""
-    seconds = _compile_step()
+    on this machine starts it in the background); an unreadable cache is repaired, and
+    ``--force`` compiles afresh."""
+    seconds = _compile_step(force=args.force)
     if seconds is None:
         return 2
     print(f"the compiled control step is ready ({seconds:.1f} s)")
@@ -509,6 +571,8 @@ def _tool_commands(sub: _Commands) -> None:
 
     comp = sub.add_parser("compile", help="compile the fast control step now (once per "
                           "machine; cached)")
+    comp.add_argument("--force", action="store_true",
+                      help="empty numba's cache of the step first and compile it afresh")
     comp.set_defaults(func=_compile)
     bench = sub.add_parser("bench", help="time the controllers per step (Table 1 and beyond)")
     bench.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
@@ -536,7 +600,8 @@ def _campaign_command(sub: _Commands) -> None:
     cp.add_argument("campaign", metavar="CAMPAIGN_OR_FILE",
                     help="a shipped campaign (calibration-robustness) or a campaign TOML file")
     cp.add_argument("--out", help="output folder (default ./flatvpc-campaigns/NAME); the same "
-                    "command again resumes it")
+                    "command again resumes it, running again the runs that failed; one "
+                    "command at a time per folder")
     cp.add_argument("--workers", type=int, help="worker processes (default: every core; 0: in "
                     "this process); with --dask local, the local cluster's workers")
     cp.add_argument("--dask", metavar="ADDRESS|local", help="run on the Dask scheduler at ADDRESS, "
@@ -630,14 +695,67 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _failure(exc)
 
 
+class _Epilogue:
+    """The terminating signals outside ``main``'s guard: the instant its handlers are put
+    back, the end of ``entry`` and the interpreter's exit (half a second after ``table1``).
+
+    A clean ending (0) interrupted there exits ``128 + the signal's number``, with the line
+    ``_dispatch`` prints for a signal during the shutdown (the outputs are complete), as
+    the exit codes are documented; an ending that already has another code keeps it, so
+    that a late second Ctrl-C cannot turn it into a traceback or another code."""
+
+    def __init__(self) -> None:
+        self.code: int | None = None  # main's, once it returned
+        self.first: int | None = None
+
+    def install(self) -> None:
+        for sig in TERMINATING:
+            with contextlib.suppress(ValueError, OSError):
+                signal.signal(sig, self._handler)
+
+    @staticmethod
+    def _say(signum: int) -> None:
+        """The one line, written to the descriptor (a handler may interrupt a print)."""
+        line = (f"flatvpc: interrupted by {signal.Signals(signum).name} after the outputs "
+                "were complete\n")
+        with contextlib.suppress(OSError, ValueError):
+            os.write(sys.stderr.fileno(), line.encode())
+
+    def _handler(self, signum: int, _frame: object) -> None:
+        if self.first is None:
+            self.first = signum
+        if self.code == 0:  # after main ended cleanly: end now with the signal's code
+            for sig in TERMINATING:
+                with contextlib.suppress(ValueError, OSError):
+                    signal.signal(sig, signal.SIG_IGN)
+            self._say(signum)
+            with contextlib.suppress(Exception):
+                sys.stdout.flush()
+            os._exit(128 + signum)
+        # before main's guard, or main's code already says how it ended: recorded only
+
+    def finish(self, code: int) -> int:
+        """The exit code of ``main``'s ``code`` and the signals recorded meanwhile; then a
+        clean ending keeps the handler (the interpreter's exit puts the default back, which
+        ends with the signal), any other ignores the signals (its code stays)."""
+        if self.first is not None and code == 0:
+            self._say(self.first)
+            code = 128 + self.first
+        self.code = code
+        if code != 0:
+            for sig in TERMINATING:
+                with contextlib.suppress(ValueError, OSError):
+                    signal.signal(sig, signal.SIG_IGN)
+        return code
+
+
 def entry() -> None:
-    """The console script: ``main``, then the terminating signals ignored while the
-    interpreter exits, so that a late second Ctrl-C cannot turn a clean ending into a
-    traceback or another exit code."""
-    code = main()
-    for sig in TERMINATING:
-        with contextlib.suppress(ValueError, OSError):
-            signal.signal(sig, signal.SIG_IGN)
+    """The console script: ``main`` between the handlers of ``_Epilogue``, so that a signal
+    in the instant after ``main``'s own guard, or while the interpreter exits, gives the
+    documented exit code rather than a traceback or a 0."""
+    epilogue = _Epilogue()
+    epilogue.install()
+    code = epilogue.finish(main())
     with contextlib.suppress(BrokenPipeError, ValueError):
         sys.stdout.flush()
     sys.exit(code)

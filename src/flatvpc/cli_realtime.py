@@ -415,6 +415,16 @@ def _late_signal(result: LoopResult, guard: SignalGuard) -> None:
         result.signal_name, result.signal_code = first.name, first.exit_code
 
 
+def _check_video_size(args: argparse.Namespace, camera: Camera) -> None:
+    """``--video`` of a camera whose frames are too big to encode or hold: refused before
+    anything is opened, in one line naming the option."""
+    if args.video:
+        from flatvpc.report.video import check_frame_size
+
+        i = camera.intrinsics
+        check_frame_size((i.width_px, i.height_px), "--video", "the camera's frame")
+
+
 def _recorder(args: argparse.Namespace, out: Path, Te_s: float) -> RealtimeRecorder | None:
     """The recording the options ask for (``--video``, ``--mcap``, ``--live``), or None."""
     if not (args.video or args.mcap or args.live):
@@ -458,6 +468,7 @@ def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
                                          args.scenario)
                        if p is not None and Path(p).is_file())
     check_periods(duration, info.Te_s, args.max_steps)
+    _check_video_size(args, scenario.true_camera if args.sim else files.camera)
     out = check_out(args.out, args.overwrite, inputs=inputs)
     with atomic_dir(out, args.overwrite, guard, inputs) as tmp:
         log = tmp / "log.csv"
@@ -476,11 +487,13 @@ def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
             result = interrupted_before_connecting(log, exc)
         finally:
             status.close()
-            if recorder is not None:
-                recorder.close()
+            if recorder is not None:  # a stalled viewer never holds the end, nor a signal
+                recorder.close(lambda: guard.first is not None)
         _late_signal(result, guard)
+        failures = recorder.failures if recorder is not None else []
         m = {"scenario": info.scenario, "controller": info.controller, "Te_s": info.Te_s,
-             "speedup": info.speedup, **loop_metrics(result, info.transient_s)}
+             "speedup": info.speedup, **loop_metrics(result, info.transient_s),
+             "recording_errors": failures}
         write_json(tmp / "metrics.json", m)
         _figure(log, info, tmp)
     print(summary(m))
@@ -488,4 +501,6 @@ def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
         print(f"flatvpc: {result.ending.value}: {result.error}", file=sys.stderr)
     print(f"wrote {out}/log.csv, metrics.json" + (" and realtime.png"
                                                     if (out / "realtime.png").exists() else ""))
-    return int(result.exit_code)
+    for line in failures:  # the log and the metrics are whole: a fault, exit 1
+        print(f"flatvpc: fault: {line}", file=sys.stderr)
+    return int(result.exit_code) or (1 if failures else 0)

@@ -479,3 +479,141 @@ def test_calibrate_camera_names_a_bad_image_and_too_few_views(tmp_path, capsys) 
     assert cli.main(["calibrate-camera", str(blank), str(blank), *args]) == 2
     assert "found in 0 of 2 images; at least 3" in capsys.readouterr().err
     assert not (tmp_path / "c.yaml").exists()
+
+
+# ----------------------------------------------------------------------------- issue 23: 16-18
+def _written_views(tmp_path, views):
+    names = []
+    for name, image in views:
+        cv2.imwrite(str(tmp_path / name), image)
+        names.append(str(tmp_path / name))
+    return names
+
+
+@pytest.mark.parametrize("how, overwrite", [("same path", False), ("same path", True),
+                                            ("other spelling", True), ("symlink", True),
+                                            ("hard link", True)])
+def test_calibrate_camera_never_writes_over_an_input_image(tmp_path, capsys, how,
+                                                           overwrite) -> None:
+    from flatvpc import cli
+
+    names = _written_views(tmp_path, _board_views()[:3])
+    before = (tmp_path / "view0.png").read_bytes()
+    out = {"same path": names[0], "other spelling": str(tmp_path / "." / ".." / tmp_path.name
+                                                         / "view0.png"),
+           "symlink": str(tmp_path / "link.png"), "hard link": str(tmp_path / "hard.png")}[how]
+    if how == "symlink":
+        (tmp_path / "link.png").symlink_to(names[0])
+    if how == "hard link":
+        os.link(names[0], tmp_path / "hard.png")
+    args = ["calibrate-camera", *names, "--board", "chessboard:9x6:0.025", "--out", out]
+    assert cli.main(args + (["--overwrite"] if overwrite else [])) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--out" in err[0] and "is the input" in err[0], err
+    assert (tmp_path / "view0.png").read_bytes() == before
+
+
+def test_the_same_view_three_times_is_refused_saying_how_many_are_needed(tmp_path,
+                                                                          capsys) -> None:
+    """Before: accepted, fx 652 fy 595 (the truth 812.5, 809.75) at RMS 0.05 px."""
+    from flatvpc import cli
+
+    names = _written_views(tmp_path, _board_views()[:1])
+    out = tmp_path / "cam.yaml"
+    assert cli.main(["calibrate-camera", *names * 3, "--board", "chessboard:9x6:0.025",
+                     "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "in 1 distinct orientation " in err[0], err
+    assert "at least 3 distinct views are needed" in err[0] and not out.exists()
+
+
+def test_views_whose_board_planes_are_alike_are_refused() -> None:
+    """Three views from camera positions 10 cm apart, all looking at the board's centre: its
+    plane turns by 2 to 7 degrees between them, and cy came out 24 px off (fx 2 %); views
+    13 to 21 degrees apart pass (fx within 1 %); so do 8 varied views, each counted."""
+    from flatvpc.realtime.calibration import MIN_TILT_DEG, Board, calibrate_camera
+    from flatvpc.realtime.vision import render_chessboard_on_floor
+
+    board = Board.parse("chessboard:9x6:0.025")
+    intr = Intrinsics.from_matrix(K, 640, 480)
+    shifted = [(f"s{i}.png", render_chessboard_on_floor(
+        Camera.from_look_at(intr, [0.1 * i, -0.25, 0.45], [0.0, 0.0], 0.0), 9, 6, 0.025))
+        for i in range(3)]
+    with pytest.raises(ValueError, match=r"in [12] distinct orientations? \(at least 10 degrees"):
+        calibrate_camera(shifted, board)
+    assert MIN_TILT_DEG == 10.0
+    calib = calibrate_camera(_board_views()[:3], board)
+    assert calib.distinct_views == 3
+    np.testing.assert_allclose(np.diag(calib.K)[:2], np.diag(K)[:2], rtol=0.01)
+    assert calibrate_camera(_board_views(), board).distinct_views >= 5
+
+
+def test_distinct_orientations_counts_planes_at_least_the_angle_apart() -> None:
+    from flatvpc.realtime.calibration import distinct_orientations
+
+    def tilt(deg: float) -> np.ndarray:
+        return np.array([np.radians(deg), 0.0, 0.0])
+
+    # 0, 4 and 9 degrees: one plane; 0 and 10: two; a turn about the normal: the same plane
+    assert distinct_orientations([tilt(0), tilt(4), tilt(9)], 10.0) == 1
+    assert distinct_orientations([tilt(0), tilt(10.5), tilt(21), tilt(5)], 10.0) == 3
+    assert distinct_orientations([tilt(0), np.array([0.0, 0.0, 1.0])], 10.0) == 1
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG of a ``width`` x ``height`` header and no pixel data (a few bytes that claim a
+    huge image: decoding it would be an image bomb)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (struct.pack(">I", len(data)) + kind + data
+                + struct.pack(">I", zlib.crc32(kind + data)))
+
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2,
+                                                              0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(b"")) + chunk(b"IEND", b""))
+
+
+@pytest.mark.parametrize("command", ["calibrate-camera", "calibrate-plane"])
+@pytest.mark.parametrize("size, needle", [((1, 1), "1x1 px, too small to calibrate with"),
+                                          ((20, 480), "20x480 px, too small"),
+                                          ((8000, 8000), "8000x8000 px, larger than the "
+                                                         "limit of 50 Mpx"),
+                                          ((16000, 16000), "larger than the limit of 50 Mpx "
+                                                           "(Image size (256000000 pixels)")])
+def test_images_too_small_or_too_big_are_refused_naming_the_file(tmp_path, capsys, monkeypatch,
+                                                                 command, size, needle) -> None:
+    """Before: a 1 x 1 image gave an internal error from OpenCV; a 16,000 x 16,000 PNG was
+    decoded (768 MB) before anything was said. The size is read from the header: the big
+    one is never decoded (cv2.imread is not called)."""
+    from flatvpc import cli
+
+    path = tmp_path / "img.png"
+    if size[0] >= 8000:
+        path.write_bytes(_png_header(*size))
+        monkeypatch.setattr(cv2, "imread", lambda *a, **k: pytest.fail("decoded"))
+    else:
+        cv2.imwrite(str(path), np.full((size[1], size[0], 3), 128, np.uint8))
+    write_intrinsics_opencv(tmp_path / "cam.yaml", K, None, 640, 480)
+    args = (["calibrate-camera", str(path), str(path), str(path), "--board",
+             "chessboard:9x6:0.025"] if command == "calibrate-camera" else
+            ["calibrate-plane", str(path), "--intrinsics", str(tmp_path / "cam.yaml"),
+             "--marker-size", "0.2"])
+    assert cli.main([*args, "--out", str(tmp_path / "out.yaml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{path}: {needle}" in err[0], err
+    assert not (tmp_path / "out.yaml").exists()
+
+
+def test_read_image_refuses_a_file_opencv_cannot_decode_in_one_line(tmp_path) -> None:
+    from flatvpc.realtime.calibration import read_image
+
+    path = tmp_path / "cut.png"
+    cv2.imwrite(str(path), np.full((480, 640, 3), 128, np.uint8))
+    path.write_bytes(path.read_bytes()[:60])  # the header whole, the pixels cut
+    with pytest.raises(ValueError, match=r"cut\.png: cannot be read as an image$"):
+        read_image(path)
+    grey = tmp_path / "grey.png"
+    cv2.imwrite(str(grey), np.zeros((480, 640), np.uint8))
+    assert read_image(grey).shape == (480, 640, 3)  # grey read as BGR, as cv2.imread does

@@ -258,3 +258,40 @@ def test_a_bench_scenarios_floor_reference_is_seen_through_the_bench_camera(tmp_
     np.testing.assert_allclose(files.reference(t), expected(t), atol=1e-9)
     assert not np.allclose(files.reference(t), S.load(str(path)).reference(t), atol=1.0)
     assert files.config is not None and files.config.horizon.Nc == 3 and duration == 2.0
+
+
+@pytest.mark.parametrize("option", ["--mcap", "--video"])
+def test_a_bench_recording_onto_a_full_disk_keeps_the_log_and_metrics(tmp_path, capsys,
+                                                                      monkeypatch, option):
+    """Issue 23 case 11, before: on a bench (the emulator's pty), ``--mcap`` or ``--video``
+    onto a full disk lost the log and the metrics, and the run exited 2. Now the recording
+    is dropped (its file removed), the loop goes on, the robot is stopped as always, the
+    folder keeps log.csv and metrics.json, one line names the option, exit 1 (a fault)."""
+    from flatvpc import cli
+    from flatvpc.realtime.emulator import KheperaEmulator
+    from tests.report.full_disk import full_mcap, truncated_video
+
+    full_mcap(monkeypatch) if option == "--mcap" else truncated_video(monkeypatch)
+    cam, x = _recorded_bench(tmp_path, 20)
+    uv0 = cam.project(x[:2])
+    (tmp_path / "traj.csv").write_text("t,u_px,v_px\n" + "".join(
+        f"{t:.1f},{uv0[0] + 4.0 * t},{uv0[1]}\n" for t in np.arange(0.0, 3.0, 0.1)))
+    out = tmp_path / "out"
+    with KheperaEmulator(x) as robot:
+        code = cli.main(["realtime", "--camera", str(tmp_path / "frames" / "%03d.png"),
+                         "--robot", robot.port, "--intrinsics", str(tmp_path / "cam.yaml"),
+                         "--plane", str(tmp_path / "plane.yaml"), "--trajectory",
+                         str(tmp_path / "traj.csv"), "--theta0-deg", "17.19", "--duration",
+                         "1", "--quiet", option, "--out", str(out)])
+        received = list(robot.received)
+    cap = capsys.readouterr()
+    assert code == 1, cap.err
+    err = cap.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"flatvpc: fault: {option}: "), err
+    name = "run.mcap" if option == "--mcap" else "video.mp4"
+    assert name in err[0] and not (out / name).exists()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["ending"] == "completed" and m["steps"] == 10 and m["stop_acknowledged"]
+    assert m["recording_errors"] == [err[0].removeprefix("flatvpc: fault: ")]
+    assert len((out / "log.csv").read_text().splitlines()) == 1 + 10
+    assert received[-1] == b"D,0,0\r"  # the final stop reached the robot

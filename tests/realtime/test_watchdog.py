@@ -60,14 +60,14 @@ class StallingWorld(World):
         return u
 
 
-def _loop(tmp_path, world: World, steps: int, **cfg) -> RealtimeLoop:
+def _loop(tmp_path, world: World, steps: int, size_px=(320, 240), **cfg) -> RealtimeLoop:
     clock = FakeClock()
     controller = VisualPredictiveController(VPCConfig(model=FlatModel()), CAM, X0)
     ref = floor_circle(CAM, (0.0, 0.5), 0.3, 0.15, start_rad=0.0)
     return RealtimeLoop(controller, world, world, world, ref,
                         LoopConfig(Te_s=TE, duration_s=steps * TE, **cfg), tmp_path / "log.csv",
                         world_tick=world.tick, clock=clock, sleep=clock.sleep,
-                        frame_size_px=(320, 240))
+                        frame_size_px=size_px)
 
 
 def test_a_stalled_camera_stops_the_robot_every_period_then_tracking_resumes(tmp_path):
@@ -181,3 +181,23 @@ def test_the_grabber_never_has_two_reads_outstanding(delay_s, waits):
             got.append(frame)
     grabber.close()
     assert got == list(range(1, len(got) + 1)) and source.reads == len(got)
+
+
+class _BrokenDetector(World):
+    def __init__(self, uv) -> None:
+        super().__init__()
+        self.uv = uv
+
+    def detect(self, image: np.ndarray) -> FakeDetection:
+        return FakeDetection(self.uv, True)
+
+
+@pytest.mark.parametrize("uv", [None, [1.0, 2.0, 3.0], [np.nan, 2.0], "ab", [[1.0, 2.0]]])
+def test_a_broken_detector_is_named_and_the_robot_stopped(tmp_path, uv):
+    # issue 23 case 25, before: a bad detection was reported as the controller's
+    # "y_measured_px must be 2 numbers", which the caller never passed
+    world = _BrokenDetector(uv)
+    result = _loop(tmp_path, world, steps=5, size_px=None).run()
+    assert result.ending is Ending.FAULT and "_BrokenDetector.detect(...).uv_px" in result.error
+    assert "y_measured_px" not in result.error
+    assert world.sent == [] and world.stops == 1

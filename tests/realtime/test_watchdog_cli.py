@@ -170,3 +170,39 @@ def test_a_marker_never_seen_on_a_bench_is_a_fault_exit_1_with_the_stop_acknowle
     m = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert m["ending"] == "fault" and m["stop_acknowledged"] is True
     assert received and received[-1] == b"D,0,0\r"
+
+
+def test_a_viewer_that_stops_reading_never_holds_up_the_run_or_its_end(tmp_path):
+    """Issue 23 case 4 through the command: ``realtime --live`` with a viewer that
+    subscribes to every channel and never reads again (its receive buffer small, so the
+    server's sends back up at once). Before: the command hung after its last period until
+    the viewer went away, deaf to signals. Now it ends with its metrics and the stop
+    acknowledged while the viewer is still connected and unread."""
+    import socket
+    import threading
+
+    from tests.report.viewer_client import stalled_viewer
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    proc = subprocess.Popen([*PY, "realtime", "--sim", "exp1", "--quiet", "--duration", "30",
+                             "--speedup", "20", "--live", "--live-port", str(port), "--out",
+                             str(tmp_path / "rt")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    viewer: dict[str, socket.socket] = {}
+    thread = threading.Thread(target=lambda: viewer.update(sock=stalled_viewer(port, 6, 60.0)),
+                              daemon=True)
+    thread.start()
+    try:
+        _, err = proc.communicate(timeout=120)
+        assert "sock" in viewer  # the viewer was connected and subscribed, never read
+        assert proc.returncode == 0, err
+        m = json.loads((tmp_path / "rt" / "metrics.json").read_text())
+        assert m["ending"] == "completed" and m["stop_acknowledged"] is True
+        assert m["steps"] == 300
+    finally:
+        proc.kill()
+        thread.join(5)
+        if "sock" in viewer:
+            viewer["sock"].close()

@@ -454,3 +454,280 @@ def test_a_missing_extra_is_named_in_one_line(tmp_path, monkeypatch, capsys, mod
     assert main(["campaign", "c.toml", "--out", "out", "--quiet", *args]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and f'pip install "flatvpc[{extra}]"' in err, err
+
+
+# ------------------------------------------------------------------------------ issue 23
+class Nested(SerialExecutor):
+    """While its first run goes, a second command on the same folder is tried."""
+
+    def __init__(self, second) -> None:
+        self.second, self.outcome = second, None
+
+    def map_unordered(self, fn, runs):
+        for k, r in enumerate(runs):
+            if k == 0:
+                try:
+                    self.outcome = self.second()
+                except OutputError as exc:
+                    self.outcome = exc
+            yield fn(r)
+
+
+@pytest.mark.parametrize("overwrite", [False, True], ids=["resume", "overwrite"])
+def test_a_second_command_on_a_folder_in_use_is_refused_and_the_first_loses_nothing(
+        tmp_path, tiny, overwrite):
+    out = tmp_path / "out"
+    if overwrite:
+        run(tiny, out, samples_override=1)  # a folder to resume, or to replace whole
+    nested = Nested(lambda: run(tiny, out, overwrite=overwrite))
+    s = run(tiny, out, executor=nested)
+    assert isinstance(nested.outcome, OutputError), nested.outcome
+    assert str(nested.outcome).startswith(f"--out: {out} is in use by another flatvpc campaign")
+    assert (s.ran, s.completed) == (4 if overwrite else 6, 6)
+    assert read_results(out).num_rows == 6
+    again = run(tiny, out)  # the lock ends with the command
+    assert (again.skipped, again.ran) == (6, 0)
+
+
+CSV_BASE_REFERENCE = '[reference]\nkind = "csv"\nfile = "ref.csv"\n'
+
+
+def _csv_campaign(tmp_path: Path, radius: float) -> Path:
+    """A campaign on exp1 whose reference is a CSV file beside the base scenario."""
+    exp1 = resources.files("flatvpc").joinpath("scenarios/exp1.toml").read_text()
+    head, _, rest = exp1.partition("[reference]")
+    tail = rest[rest.index("\n["):]
+    (tmp_path / "base.toml").write_text(head + CSV_BASE_REFERENCE + tail)
+    import numpy as np
+
+    t = np.arange(0.0, 3.0, 0.1)
+    u, v = 320 + radius * np.cos(t), 260 + 0.6 * radius * np.sin(t)
+    (tmp_path / "ref.csv").write_text("t,u_px,v_px\n" + "".join(
+        f"{a:.3f},{b:.3f},{c:.3f}\n" for a, b, c in zip(t, u, v, strict=True)))
+    return write(tmp_path, TINY.replace('base = "exp1"', 'base = "base.toml"')
+                 .replace("samples = 3", "samples = 1"))
+
+
+def test_a_resume_after_the_reference_csv_changed_is_refused_naming_the_file(tmp_path):
+    path = _csv_campaign(tmp_path, 150.0)
+    first = load_campaign(path)
+    out = tmp_path / "out"
+    run(first, out)
+    _csv_campaign(tmp_path, 100.0)  # the reference edited, nothing else
+    edited = load_campaign(path)
+    with pytest.raises(OutputError) as exc:
+        run(edited, out)
+    assert f"before {tmp_path / 'ref.csv'} changed" in str(exc.value), exc.value
+    assert read_results(out).num_rows == 2  # nothing mixed in
+    assert edited.spec_hash != first.spec_hash
+    assert str(tmp_path / "ref.csv") in first.input_digests
+    assert load_campaign(path).spec_hash == edited.spec_hash  # the same file, the same hash
+
+
+def test_a_failed_run_is_run_again_on_resume_and_the_line_says_so(tmp_path, tiny, monkeypatch):
+    real = R.simulate
+    lost = {"worker": True}
+
+    def transient(scenario, seed=None, on_step=None):
+        if lost["worker"] and scenario.config.model.name == "nonlinear" and seed == R.plan(tiny)[3].seed:
+            raise RuntimeError("worker lost")
+        return real(scenario, seed, on_step)
+
+    monkeypatch.setattr(R, "simulate", transient)
+    out = tmp_path / "out"
+    s = run(tiny, out)
+    assert (s.ran, s.failed) == (6, 1)
+    lost["worker"] = False
+    s = run(tiny, out)
+    assert (s.skipped, s.ran, s.completed, s.failed) == (5, 1, 6, 0)
+    assert s.retried == 1
+    assert "1 run now (of them 1 that had failed, run again)" in s.line("tiny")
+    rows = read_results(out).to_pylist()
+    assert [r["run_id"] for r in rows] == [r.run_id for r in R.plan(tiny)]  # replaced, not added
+    assert {r["status"] for r in rows} == {"completed"}
+    kept = run(tiny, out, retry_failed=False)
+    assert (kept.ran, kept.retried) == (0, 0)
+
+
+def test_a_vary_description_is_accepted_and_an_unknown_key_is_refused_with_a_hint(tmp_path, tiny):
+    described = TINY.replace('key = "robot.theta0_deg"\n',
+                             'key = "robot.theta0_deg"\ndescription = "the start heading"\n')
+    c = load_campaign(write(tmp_path, described, "d.toml"))
+    assert c.spec.vary[0].description == "the start heading"
+    assert c.spec_hash == tiny.spec_hash  # a description changes no run
+    bad = write(tmp_path, TINY.replace('key = "robot.theta0_deg"\n',
+                                       'key = "robot.theta0_deg"\ncolour = "red"\n'), "e.toml")
+    with pytest.raises(CampaignError) as exc:
+        load_campaign(bad)
+    assert str(exc.value) == (f"{bad}: vary.0.colour: unknown key (a vary entry takes: key, "
+                              "description, uniform, normal, choice)")
+
+
+def test_a_results_file_without_a_metric_column_is_one_line_exit_2(tmp_path, tiny, monkeypatch,
+                                                                   capsys):
+    import pyarrow.parquet as pq
+
+    from flatvpc.cli import main
+
+    write(tmp_path, TINY)
+    monkeypatch.chdir(tmp_path)
+    assert main(["campaign", "c.toml", "--out", "out", "--workers", "0", "--quiet",
+                 "--samples", "1"]) == 0
+    path = tmp_path / "out" / "results.parquet"
+    table = pq.read_table(path)
+    pq.write_table(table.drop_columns(["rms_px"]), path)  # the metadata (the hash) is kept
+    capsys.readouterr()
+    assert main(["campaign", "c.toml", "--out", "out", "--workers", "0", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err == (f"flatvpc: error: {path.resolve()}: no column rms_px: give --overwrite to "
+                   "start again\n"), err
+
+
+def test_a_full_disk_names_the_folder_and_keeps_what_was_flushed(tmp_path, tiny, monkeypatch):
+    import errno
+
+    from flatvpc.report.campaign import results
+
+    out = tmp_path / "out"
+    real = results.pq.write_table
+    writes = []
+
+    def full_after_one(table, where):
+        writes.append(table.num_rows)
+        if len(writes) > 1:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(table, where)
+
+    monkeypatch.setattr(results.pq, "write_table", full_after_one)
+    with pytest.raises(OutputError) as exc:
+        run(tiny, out, flush_every=2)
+    assert str(exc.value) == (f"--out: {out}: cannot write there (No space left on device); the "
+                              "runs flushed before are kept, and the same command resumes from them")
+    assert writes == [2, 4, 4] and read_results(out).num_rows == 2  # the end tried once more
+    assert not list(out.glob(".*partial*"))
+    monkeypatch.setattr(results.pq, "write_table", real)
+
+    def no_room_for_the_summary(table, campaign, folder):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(C, "SUMMARY_MODULE", "full_summary")
+    monkeypatch.setitem(sys.modules, "full_summary", type(sys)("full_summary"))
+    sys.modules["full_summary"].write_summary = no_room_for_the_summary  # type: ignore[attr-defined]
+    with pytest.raises(OutputError, match=rf"^--out: {out}: cannot write there \(No space left"):
+        run(tiny, out)
+    assert read_results(out).num_rows == 6  # the results are whole, only the summary is not
+
+
+def test_a_huge_campaign_validates_a_sample_and_starts_without_planning_every_run(
+        tmp_path, monkeypatch):
+    from flatvpc.report.campaign import spec
+    from flatvpc.sim import scenario as S
+
+    assert spec.validation_sample(5, 8) == [0, 1, 2, 3, 4]
+    assert spec.validation_sample(1000, 6) == [0, 1, 2, 3, 501, 999]
+    gridded = load_campaign(write(tmp_path, TINY.replace("samples = 3", "samples = 2") + GRID, "g.toml"))
+    runs = R.plan(gridded)
+    assert len(runs) == 2 * 6 * 2
+    assert [R.run_at(gridded, i) for i in range(len(runs))] == runs  # one run, as planned
+    monkeypatch.setattr(spec, "VALIDATE_ALL", 40)
+    built = []
+    real = S.build
+
+    def counting(*a, **kw):
+        built.append(1)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(S, "build", counting)
+    huge = load_campaign(write(tmp_path, TINY)).with_samples(500_000)  # 10^6 runs
+    assert huge.runs == 1_000_000 and 40 <= len(built) <= 2 * 40 + 2  # the templates, the samples
+    last = R.run_at(huge, 999_999)
+    assert (last.run_id, last.draw) == ("999999-nonlinear", 499_999)
+    s = run(huge, tmp_path / "out", executor=StopsAfter(3))
+    assert (s.planned, s.ran, s.interrupted.exit_code) == (1_000_000, 3, 130)
+    assert read_results(tmp_path / "out").num_rows == 3
+
+
+GRID = """
+[[grid]]
+key = "controller.Nc"
+values = [1, 2]
+[[grid]]
+key = "measurement.noise_px"
+values = [0.1, 0.2, 0.3]
+"""
+
+
+#: Runs the CLI with a flush every 2 runs (so that a test sees the first flush at once);
+#: ``hang`` makes the pool's stop hang, as a pool that never shuts down would.
+DRIVER = """
+import sys, threading
+from flatvpc.report.campaign import command, executors, results
+results.FLUSH_EVERY = 2
+if sys.argv[1] == "hang":
+    command.EXIT_GRACE_S = 1.0
+    executors.PoolExecutor._kill = lambda self: threading.Event().wait()
+from flatvpc.cli import main
+raise SystemExit(main(sys.argv[2:]))
+"""
+
+
+def _hangup_after_the_first_flush(tmp_path: Path, mode: str, group: bool):
+    """Start a campaign (two workers) in a session of its own, send SIGHUP (to its whole
+    process group, as a closed terminal does, or to it alone) once results.parquet exists;
+    returns (exit code, stderr, seconds from the signal to the exit, the group's id)."""
+    import time
+
+    write(tmp_path, TINY.replace("samples = 3", "samples = 300"))
+    results = tmp_path / "out" / "results.parquet"
+    proc = subprocess.Popen([sys.executable, "-c", DRIVER, mode, "campaign", "c.toml", "--out",
+                             "out", "--workers", "2", "--quiet"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 90
+        while not results.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert results.exists(), proc.communicate(timeout=30)
+        t0 = time.monotonic()
+        if group:
+            os.killpg(proc.pid, signal.SIGHUP)
+        else:
+            proc.send_signal(signal.SIGHUP)
+        _, err = proc.communicate(timeout=30)
+        return proc.returncode, err, time.monotonic() - t0, proc.pid
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+
+
+def _group_gone(pgid: int) -> bool:
+    import time
+
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_a_closed_terminal_after_the_first_flush_ends_cleanly_with_129(tmp_path):
+    code, err, seconds, group = _hangup_after_the_first_flush(tmp_path, "plain", group=True)
+    assert code == 129, err
+    assert _group_gone(group)  # no worker or helper process is left behind
+    assert "Traceback" not in err and "died unexpectedly" not in err, err  # no helper died
+    assert "flatvpc: interrupted by SIGHUP: " in err and seconds < 10.0, (seconds, err)
+    done = read_results(tmp_path / "out").num_rows
+    assert done >= 2 and f"{done} of 600 runs done" in err
+
+
+def test_a_signal_ends_the_command_in_seconds_even_when_stopping_the_workers_hangs(tmp_path):
+    code, err, seconds, group = _hangup_after_the_first_flush(tmp_path, "hang", group=False)
+    assert _group_gone(group)
+    assert code == 129, err
+    assert "the workers did not stop within 1 s and were killed" in err, err
+    assert seconds < 10.0, seconds
+    assert read_results(tmp_path / "out").num_rows >= 2  # what was flushed is whole

@@ -360,3 +360,77 @@ def test_a_bad_address_or_worker_count_is_refused_before_connecting():
     for workers in (0, -1, True, 1.5):
         with pytest.raises(ValueError, match="--workers"):
             DaskExecutor("local", workers)
+
+
+# ----------------------------------------------------------------------------------------
+# --dask at an address with no scheduler behind it (issue 23): bounded, one line naming it
+
+
+def _fake_server(kind: str) -> int:
+    """A local TCP server on a free port that is not a Dask scheduler: ``silent`` accepts
+    and never answers, ``ssh`` sends an SSH banner, ``http`` answers 400 and closes;
+    ``closed``: a port nothing listens on."""
+    import socket
+    import threading
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = int(sock.getsockname()[1])
+    if kind == "closed":
+        sock.close()
+        return port
+    sock.listen(8)
+    held = []
+
+    def serve() -> None:
+        while True:
+            conn, _ = sock.accept()
+            held.append(conn)
+            if kind == "ssh":
+                conn.sendall(b"SSH-2.0-OpenSSH_9.6p1 Ubuntu-3ubuntu13\r\n")
+            elif kind == "http":
+                conn.recv(65536)
+                conn.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n")
+                conn.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return port
+
+
+@pytest.mark.parametrize("kind", ["silent", "ssh", "http", "closed", "no port"])
+def test_dask_at_an_address_with_no_scheduler_ends_in_seconds_naming_dask(kind, monkeypatch):
+    _needs_distributed()
+    import threading
+    import time
+
+    from flatvpc.cli_common import UserError
+    from flatvpc.report.campaign import dask_executor
+    from flatvpc.report.campaign.command import make_executor
+
+    monkeypatch.setattr(dask_executor, "CONNECT_TIMEOUT_S", 2.0, raising=False)
+    monkeypatch.setattr(dask_executor, "HANDSHAKE_TIMEOUT_S", 1.0, raising=False)
+    address = "127.0.0.1" if kind == "no port" else f"tcp://127.0.0.1:{_fake_server(kind)}"
+    outcome: list[BaseException | object] = []
+
+    def connect() -> None:
+        try:
+            outcome.append(make_executor(None, address))
+        except BaseException as exc:  # the outcome is what is tested
+            outcome.append(exc)
+
+    t0 = time.monotonic()
+    worker = threading.Thread(target=connect, daemon=True)
+    worker.start()
+    worker.join(20.0)
+    assert not worker.is_alive(), f"--dask {address} ({kind}) still waiting after 20 s"
+    assert time.monotonic() - t0 < 10.0
+    error = outcome[0]
+    assert isinstance(error, UserError), repr(error)
+    message = str(error)
+    assert message.startswith(f"--dask {address}: ") and "\n" not in message, message
+    assert "memory" not in message and "allocate" not in message
+    expected = {"silent": "no answer to the handshake within 3 s",
+                "ssh": "does not answer as a Dask scheduler", "http": "does not answer as a Dask "
+                "scheduler",
+                "closed": "nothing listens at 127.0.0.1:", "no port": "no port: give the scheduler"}
+    assert expected[kind] in message, message

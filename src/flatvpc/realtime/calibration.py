@@ -8,6 +8,7 @@ centre is the floor origin, its ``x`` axis (towards the printed marker's right) 
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,14 @@ FloatArray = NDArray[np.float64]
 
 #: Largest calibration file read (bytes).
 MAX_CALIBRATION_BYTES = 10 * 1024 * 1024
+#: The smallest image side read for a calibration (px): a chessboard's or a marker's corners
+#: need a few pixels per square and cornerSubPix's 11 px search window; OpenCV's calls
+#: fail with internal errors on a 1 x 1 image
+MIN_IMAGE_SIDE_PX = 32
+#: The most pixels of an image read for a calibration (a 50 Mpx still; an 8K frame is 33
+#: Mpx): decoded as BGR and grey it takes 4 bytes a pixel, 200 MB at the limit, where a
+#: 16,000 x 16,000 PNG of a few kilobytes would take a gigabyte
+MAX_IMAGE_PIXELS = 50_000_000
 
 
 def _read_bytes(path: Path, what: str) -> bytes:
@@ -52,6 +61,58 @@ def _load_yaml(path: Path, text: str) -> Any:
         raise ValueError(f"{path}: not a YAML file ({str(exc).splitlines()[0]})") from None
     except RecursionError:
         raise ValueError(f"{path}: not a YAML file (nested too deeply)") from None
+
+
+# ----------------------------------------------------------------------------- images
+def image_size_from_header(path: Path) -> tuple[int, int] | None:
+    """``(width, height)`` of the image file ``path`` read from its header alone (Pillow's
+    lazy open decodes no pixel), or None when Pillow does not know the format (OpenCV may:
+    it then decodes, under the checks of ``read_image``)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with warnings.catch_warnings():  # Pillow's bomb warning: ours is the error below
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                width, height = im.size
+    except Image.DecompressionBombError as exc:  # Pillow's own refusal, over ours too
+        raise ValueError(f"{path}: larger than the limit of {MAX_IMAGE_PIXELS / 1e6:g} Mpx "
+                         f"({str(exc).split(',')[0]})") from None
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
+        return None
+    return int(width), int(height)
+
+
+def check_image_size(name: str, width: int, height: int) -> None:
+    """A ``ValueError`` naming the image when it is too small or too big to calibrate with
+    (``MIN_IMAGE_SIDE_PX``, ``MAX_IMAGE_PIXELS``)."""
+    if min(width, height) < MIN_IMAGE_SIDE_PX:
+        raise ValueError(f"{name}: {width}x{height} px, too small to calibrate with (at least "
+                         f"{MIN_IMAGE_SIDE_PX} px each way)")
+    if width * height > MAX_IMAGE_PIXELS:
+        raise ValueError(f"{name}: {width}x{height} px, larger than the limit of "
+                         f"{MAX_IMAGE_PIXELS / 1e6:g} Mpx")
+
+
+def read_image(path: str | Path) -> NDArray[np.uint8]:
+    """The BGR pixels of the image file ``path``, for a calibration: a regular file only (a
+    FIFO would block ``cv2.imread``), its size checked from the header before anything is
+    decoded (``check_image_size``), and again once decoded; every error is one
+    ``ValueError`` naming the file, never OpenCV's own."""
+    name = str(check_regular_file(path, "image file"))
+    size = image_size_from_header(Path(name))
+    if size is not None:
+        check_image_size(name, *size)
+    try:
+        read = cv2.imread(name, cv2.IMREAD_COLOR)
+    except (cv2.error, MemoryError) as exc:
+        detail = " ".join(str(exc).split())[:200] or type(exc).__name__
+        raise ValueError(f"{name}: cannot be decoded ({detail})") from None
+    if read is None:
+        raise ValueError(f"{name}: cannot be read as an image")
+    pixels = np.asarray(read, dtype=np.uint8)
+    check_image_size(name, pixels.shape[1], pixels.shape[0])
+    return pixels
 
 
 # ----------------------------------------------------------------------------- intrinsics
@@ -244,11 +305,8 @@ def calibrate_plane(image: NDArray[Any] | str | Path, K: ArrayLike, dist: ArrayL
         raise ValueError(f"marker_size_m must be > 0, got {marker_size_m}")
     name = "the image"
     if isinstance(image, str | Path):
-        name = str(check_regular_file(image, "image file"))  # cv2.imread would block on a FIFO
-        read = cv2.imread(name, cv2.IMREAD_COLOR)
-        if read is None:
-            raise ValueError(f"cannot read the image {name}")
-        pixels: NDArray[Any] = np.asarray(read)
+        name = str(image)
+        pixels: NDArray[Any] = read_image(image)
     else:
         pixels = np.asarray(image)
     if pixels.ndim not in (2, 3) or pixels.size == 0:
@@ -369,6 +427,7 @@ class CameraCalibration:
     rms_px: float  # RMS reprojection error over every corner of every view used
     views_used: int
     views: int
+    distinct_views: int = 0  # views of the board's plane in distinct orientations
 
 
 def find_board(image: NDArray[np.uint8], board: Board) -> NDArray[np.float32] | None:
@@ -385,6 +444,13 @@ def find_board(image: NDArray[np.uint8], board: Board) -> NDArray[np.float32] | 
 
 #: fewer views with the board than this cannot fix focal lengths and distortion
 MIN_VIEWS = 3
+#: Board planes whose orientations differ by less than this (degrees) count as one view.
+#: A view of a plane constrains the intrinsics only through the plane's orientation (the
+#: images of its circular points, Zhang 2000): views that differ by a shift, or by a few
+#: degrees, repeat the same constraints, and the estimate is then wrong whatever its RMS
+#: (three copies of one view gave fx 652 for 812.5 at RMS 0.05 px; three views 2 to 7
+#: degrees apart put cy 24 px off; 13 to 21 degrees apart gave fx within 1 %).
+MIN_TILT_DEG = 10.0
 
 
 def calibrate_camera(images: list[tuple[str, NDArray[np.uint8]]], board: Board
@@ -406,9 +472,29 @@ def calibrate_camera(images: list[tuple[str, NDArray[np.uint8]]], board: Board
         raise ValueError(f"the board was found in {len(image_points)} of {len(images)} images; "
                          f"at least {MIN_VIEWS} views of it are needed")
     objects = [board.object_points()] * len(image_points)
-    rms, K, dist, _, _ = cv2.calibrateCamera(objects, image_points, (w, h), None, None)
+    rms, K, dist, rvecs, _ = cv2.calibrateCamera(objects, image_points, (w, h), None, None)
+    distinct = distinct_orientations([np.asarray(r, dtype=float) for r in rvecs], MIN_TILT_DEG)
+    if distinct < MIN_VIEWS:
+        raise ValueError(
+            f"the {len(image_points)} views of the board show its plane in {distinct} distinct "
+            f"orientation{'s' if distinct != 1 else ''} (at least {MIN_TILT_DEG:g} degrees "
+            f"apart); at least {MIN_VIEWS} distinct views are needed: tilt or turn the board "
+            "differently in each (the same view repeated, or shifted, fixes nothing new)")
     return CameraCalibration(_f64(K), _f64(dist).reshape(-1)[:5], w, h, float(rms),
-                             len(image_points), len(images))
+                             len(image_points), len(images), distinct)
+
+
+def distinct_orientations(rvecs: list[FloatArray], min_angle_deg: float) -> int:
+    """How many of the board poses (Rodrigues rotations, board to camera) have planes at
+    least ``min_angle_deg`` apart: each pose counts when its plane's normal is that far from
+    the normal of every pose counted before it (a greedy count, in the order given)."""
+    cos_max = np.cos(np.radians(min_angle_deg))
+    kept: list[FloatArray] = []
+    for rvec in rvecs:
+        normal = _f64(cv2.Rodrigues(rvec.reshape(3))[0])[:, 2]
+        if all(abs(float(normal @ other)) < cos_max for other in kept):
+            kept.append(normal)
+    return len(kept)
 
 
 def camera_info_yaml(calib: CameraCalibration, name: str = "camera") -> str:

@@ -534,10 +534,21 @@ class RealtimeLoop:
         image = None if frame is None else frame.image
         if det is None or not det.found:
             return _Sensed(False, np.full(2, np.nan), t_begin, t_grab, t_detect, image)
-        if det.uv_px is None:  # a broken detector: the run ends as a fault, the robot stopped
-            raise ValueError("the detector found the marker but gave no image point")
-        return _Sensed(True, np.asarray(det.uv_px, dtype=np.float64), t_begin, t_grab, t_detect,
-                       image)
+        return _Sensed(True, self._detected_point(det.uv_px), t_begin, t_grab, t_detect, image)
+
+    def _detected_point(self, uv_px: object) -> Px2:
+        """A detection's image point, checked here so that a broken detector is named (not
+        the controller's ``y_measured_px``); the run then ends as a fault, the robot stopped."""
+        name = f"{type(self.detector).__name__}.detect(...).uv_px"
+        if uv_px is None:
+            raise ValueError(f"{name}: the marker was found but no image point was given")
+        try:
+            uv = np.asarray(uv_px, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be 2 finite numbers, got {uv_px!r}") from None
+        if uv.shape != (2,) or not np.all(np.isfinite(uv)):
+            raise ValueError(f"{name} must be 2 finite numbers, got {uv_px!r}")
+        return uv
 
     def _plan(self, k: int, sensed: _Sensed, state: _LoopState, events: list[Event]) -> StepResult:
         """The controller's step towards the reference over its horizon; with the delay

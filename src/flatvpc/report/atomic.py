@@ -37,6 +37,27 @@ class OutputError(ValueError):
     """An output place that cannot be used; one line naming the path."""
 
 
+def _umask() -> int:
+    """The process's umask. ``/proc/self/status`` tells it without changing it (Linux);
+    elsewhere it is read by setting it and putting it back at once."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _as_umask_allows(path: Path, folder: bool) -> None:
+    """Give a temporary output the mode a plain ``mkdir`` or ``open`` would have: ``tempfile``
+    makes folders 0700 and files 0600 whatever the umask, and the rename into place would
+    keep that mode, so the outputs would be hidden from the user's group."""
+    os.chmod(path, (0o777 if folder else 0o666) & ~_umask())
+
+
 def _inside(path: Path, folder: Path) -> bool:
     try:
         return path.resolve().is_relative_to(folder.resolve())
@@ -136,6 +157,7 @@ def atomic_dir(final: str | Path, overwrite: bool = False, guard: SignalGuard | 
     try:
         top = _make_parents(final.parent)
         tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.partial-", dir=final.parent))
+        _as_umask_allows(tmp, folder=True)
     except OSError as exc:
         raise OutputError(f"{option}: {final}: {exc.strerror or exc}") from None
     try:
@@ -180,15 +202,31 @@ def check_out_file(path: str | Path, overwrite: bool, option: str,
 
 
 @contextlib.contextmanager
-def atomic_file(path: Path) -> Iterator[Path]:
-    """Yield a temporary sibling path to write; on a normal exit it is renamed over ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.partial-", dir=path.parent)
-    os.close(fd)
-    tmp = Path(name)
+def atomic_file(path: Path, option: str | None = None) -> Iterator[Path]:
+    """Yield a temporary sibling path to write; on a normal exit it is renamed over ``path``.
+
+    ``option``: the option that named ``path``; then a place where the file cannot be made
+    (``/proc``, a read-only or full disk) is an ``OutputError`` naming the option and the
+    path, rather than an ``OSError`` naming the temporary file."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(prefix=f".{path.name}.partial-", dir=path.parent)
+        os.close(fd)
+        tmp = Path(name)
+        _as_umask_allows(tmp, folder=False)
+    except OSError as exc:
+        if option is None:
+            raise
+        raise OutputError(f"{option}: {path}: {exc.strerror or exc}") from None
     try:
         yield tmp
         os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        if option is None:
+            raise
+        raise OutputError(f"{option}: {path}: {exc.strerror or exc}; nothing was written") from None
     except BaseException:
         with contextlib.suppress(OSError):
             tmp.unlink()

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from flatvpc.report.readback import check_mcap, checked_mcap, quiet_sdk
 from flatvpc.sim.closed_loop import ClosedLoopLog
 from flatvpc.types import FloatArray
 
@@ -35,6 +36,11 @@ _STRINGS = ("status", "solver_status")
 
 
 LIVE_HOST = "127.0.0.1"
+#: Messages queued for a viewer before the oldest are dropped (about 40 periods of every
+#: channel: more is stale for a live view).
+LIVE_BACKLOG = 256
+#: The longest wait (s) for the live server to stop once the run is over.
+LIVE_STOP_DEADLINE_S = 2.0
 
 
 def json_channel(ctx: Any, topic: str, fields: tuple[str, ...]) -> Any:
@@ -56,13 +62,36 @@ def strict_number(x: float) -> float | None:
 
 def start_live_server(port: int, ctx: Any) -> Any:
     """The Foxglove WebSocket server of ``ctx`` on 127.0.0.1:``port`` (0: any free one); a
-    port that cannot be bound is an ``OSError`` naming ``--live-port`` (one line, exit 2)."""
+    port that cannot be bound is an ``OSError`` naming ``--live-port`` (one line, exit 2).
+
+    Each viewer is sent at most ``LIVE_BACKLOG`` messages ahead of what it has read: the
+    server drops the oldest beyond that, so a viewer that stops reading never holds up
+    the loop, and costs a bounded memory."""
     import foxglove
 
     try:
-        return foxglove.start_server(name="flatvpc", host=LIVE_HOST, port=port, context=ctx)
+        return foxglove.start_server(name="flatvpc", host=LIVE_HOST, port=port, context=ctx,
+                                     message_backlog_size=LIVE_BACKLOG)
     except RuntimeError as exc:  # the SDK's FoxgloveError
         raise OSError(f"--live-port: cannot serve on {LIVE_HOST}:{port} ({exc})") from None
+
+
+def stop_live_server(server: Any, interrupted: Callable[[], bool] = lambda: False) -> bool:
+    """Stop ``server``, waiting at most ``LIVE_STOP_DEADLINE_S``, and not at all once
+    ``interrupted()`` says a signal came; whether it stopped in time.
+
+    The SDK's ``stop`` waits for every viewer to take what it was sent: a viewer that
+    stopped reading (a frozen app) would hold the command forever, deaf to signals (the
+    call does not return to Python). It runs in a thread of its own, left behind if it does
+    not end in time; the process exits without it."""
+    import threading
+
+    thread = threading.Thread(target=server.stop, name="flatvpc-live-stop", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + LIVE_STOP_DEADLINE_S
+    while thread.is_alive() and not interrupted() and time.monotonic() < deadline:
+        thread.join(0.05)
+    return not thread.is_alive()
 
 
 def _points(messages: Any, xy: FloatArray) -> list[Any]:
@@ -108,32 +137,45 @@ def _rows(log: ClosedLoopLog, k: int) -> dict[str, dict[str, Any]]:
 
 
 def write_run_mcap(path: Path, log: ClosedLoopLog, start_ns: int | None = None) -> dict[str, int]:
-    """Write ``path``; the messages written per topic."""
+    """Write ``path``, then read it back (``readback.check_mcap``); the messages written
+    per topic. A write that failed (a full disk) is raised as its own ``OSError``, once,
+    the SDK's log of it kept off the terminal."""
     import foxglove
 
     ctx = foxglove.Context()
-    writer = foxglove.open_mcap(str(path), allow_overwrite=True, context=ctx)
+    fh, close = checked_mcap(path)
     try:
-        return log_run(ctx, log, time.time_ns() if start_ns is None else start_ns)
+        writer = foxglove.open_mcap(fh, context=ctx)
+    except BaseException:
+        fh.close()
+        raise
+    try:
+        with quiet_sdk():
+            counts = log_run(ctx, log, time.time_ns() if start_ns is None else start_ns)
     finally:
-        writer.close()
+        close(writer)
+    check_mcap(path, counts)
+    return counts
 
 
-def serve_run(log: ClosedLoopLog, port: int,
+def start_live(port: int) -> tuple[Any, Any]:
+    """A context and its live server on 127.0.0.1:``port``, started before the run so that
+    a busy port is said before anything is simulated."""
+    import foxglove
+
+    ctx = foxglove.Context()
+    return ctx, start_live_server(port, ctx)
+
+
+def serve_run(log: ClosedLoopLog, live: tuple[Any, Any],
               on_ready: Callable[[str], None] = print) -> dict[str, int]:
-    """Serve the run's channels to the Foxglove app on 127.0.0.1:``port`` (0: any free
-    one), one step per period of real time, after ``on_ready(address)``; the messages
-    sent per topic."""
-    import foxglove
-
-    ctx = foxglove.Context()
-    server = start_live_server(port, ctx)
-    try:
-        on_ready(f"ws://{LIVE_HOST}:{server.port}")
-        period = float(log.t_s[1] - log.t_s[0]) if len(log.t_s) > 1 else 0.0
-        return log_run(ctx, log, time.time_ns(), pace_s=period)
-    finally:
-        server.stop()
+    """Serve the run's channels on ``live`` (``start_live``: its context and server), one
+    step per period of real time, after ``on_ready(address)``; the messages sent per
+    topic. The caller stops the server (``stop_live_server``)."""
+    ctx, server = live
+    on_ready(f"ws://{LIVE_HOST}:{server.port}")
+    period = float(log.t_s[1] - log.t_s[0]) if len(log.t_s) > 1 else 0.0
+    return log_run(ctx, log, time.time_ns(), pace_s=period)
 
 
 def _channels(ctx: Any) -> tuple[dict[str, Any], Any, dict[str, Any]]:

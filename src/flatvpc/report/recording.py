@@ -11,8 +11,10 @@ the period still held).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,8 +22,23 @@ import numpy as np
 from numpy.typing import NDArray
 
 from flatvpc.realtime.loop import PeriodRecord
-from flatvpc.report.mcap_log import LIVE_HOST, json_channel, start_live_server, strict_number
-from flatvpc.report.video import BGR_BLUE, BGR_GREEN, BGR_ORANGE, BGR_RED
+from flatvpc.report.mcap_log import (
+    LIVE_HOST,
+    json_channel,
+    start_live_server,
+    stop_live_server,
+    strict_number,
+)
+from flatvpc.report.readback import (
+    CheckedFile,
+    RecordingError,
+    check_mcap,
+    check_mp4,
+    checked_mcap,
+    failed,
+    quiet_sdk,
+)
+from flatvpc.report.video import BGR_BLUE, BGR_GREEN, BGR_ORANGE, BGR_RED, check_frame_size
 
 LIVE_PORT = 8765
 #: JSON topics of a realtime MCAP and their fields
@@ -59,15 +76,26 @@ def annotate(image: NDArray[np.uint8], record: PeriodRecord) -> NDArray[np.uint8
 
 
 class RealtimeRecorder:
-    """The recording sinks of one realtime run (``out``: the run's folder, being written)."""
+    """The recording sinks of one realtime run (``out``: the run's folder, being written).
+
+    A recording never ends the run: a sink whose write fails (a full disk) is dropped at
+    once, its file removed (its space given back to the log), and the failure kept as one
+    line in ``failures``; at ``close`` each file is read back (``readback``) before the
+    folder is renamed. The loop, the stop and the log go on as without it."""
 
     def __init__(self, out: Path, Te_s: float, video: bool, mcap: bool, live: bool,
                  live_port: int = LIVE_PORT) -> None:
         self.out, self.fps, self.video, self.live_port = out, 1.0 / Te_s, video, live_port
         self._video: Any = None
+        self._video_size = (0, 0)
         self.frames = 0
-        self._sinks: list[Any] = []
+        self._server: Any = None
+        self._mcap: Any = None
+        self._mcap_file: CheckedFile | None = None
+        self._close_mcap: Any = None
+        self._counts: dict[str, int] = {}
         self._channels: dict[str, Any] = {}
+        self.failures: list[str] = []
         self.live_address: str | None = None
         if mcap or live:
             self._open_foxglove(mcap, live)
@@ -78,12 +106,11 @@ class RealtimeRecorder:
 
         ctx = self._context = foxglove.Context()  # kept: the channels and sinks meet in it
         if mcap:
-            self._sinks.append(foxglove.open_mcap(str(self.out / "run.mcap"),
-                                                  allow_overwrite=True, context=ctx))
+            self._mcap_file, self._close_mcap = checked_mcap(self.out / "run.mcap")
+            self._mcap = foxglove.open_mcap(self._mcap_file, context=ctx)
         if live:
-            server = start_live_server(self.live_port, ctx)
-            self._sinks.append(server)
-            self.live_address = f"ws://{LIVE_HOST}:{server.port}"
+            self._server = start_live_server(self.live_port, ctx)
+            self.live_address = f"ws://{LIVE_HOST}:{self._server.port}"
         self._channels = {
             "/camera/image": channels.CompressedImageChannel("/camera/image", context=ctx),
             "/image/measured": channels.Point2Channel("/image/measured", context=ctx),
@@ -93,24 +120,54 @@ class RealtimeRecorder:
             "/loop/period": json_channel(ctx, "/loop/period", PERIOD_FIELDS),
             "/controller/command": json_channel(ctx, "/controller/command", COMMAND_FIELDS),
         }
+        self._counts = dict.fromkeys(self._channels, 0)
 
     def __call__(self, record: PeriodRecord) -> None:
         if record.image is not None and self.video:
-            self._write_video(annotate(record.image, record))
+            try:
+                self._write_video(annotate(record.image, record))
+            except Exception as exc:  # the recording, not the run
+                self._drop_video(exc)
         if self._channels:
-            self._log(record, time.time_ns())
+            with quiet_sdk():
+                self._log(record, time.time_ns())
+            if self._mcap_file is not None and self._mcap_file.error is not None:
+                self._drop_mcap(self._mcap_file.error)
 
     def _write_video(self, frame: NDArray[np.uint8]) -> None:
         import cv2
 
         if self._video is None:
             h, w = frame.shape[:2]
+            check_frame_size((w, h), "--video", "the camera's frame")
+            self._video_size = (w, h)
             self._video = cv2.VideoWriter(str(self.out / "video.mp4"),
                                           cv2.VideoWriter.fourcc(*"mp4v"), self.fps, (w, h))
             if not self._video.isOpened():
-                raise OSError(f"{self.out / 'video.mp4'}: OpenCV cannot write an MP4 here")
+                raise RecordingError("--video: video.mp4: OpenCV cannot write an MP4 here")
         self._video.write(frame)
         self.frames += 1
+
+    def _drop_video(self, exc: BaseException) -> None:
+        """The video stops here, its file removed, the failure kept."""
+        self.video = False
+        if self._video is not None:
+            self._video.release()
+            self._video = None
+        with contextlib.suppress(OSError):
+            (self.out / "video.mp4").unlink()
+        self.failures.append(str(failed("--video", self.out / "video.mp4", exc)))
+
+    def _drop_mcap(self, exc: BaseException) -> None:
+        """The MCAP stops here (the live view goes on), its file removed, the failure kept."""
+        writer, close = self._mcap, self._close_mcap
+        self._mcap = self._mcap_file = self._close_mcap = None
+        if writer is not None and close is not None:
+            with contextlib.suppress(Exception):
+                close(writer)
+        with contextlib.suppress(OSError):
+            (self.out / "run.mcap").unlink()
+        self.failures.append(str(failed("--mcap", self.out / "run.mcap", exc)))
 
     def _log(self, record: PeriodRecord, t_ns: int) -> None:
         import cv2
@@ -124,10 +181,12 @@ class RealtimeRecorder:
                 ch["/camera/image"].log(messages.CompressedImage(
                     timestamp=stamp, frame_id="camera", data=jpeg.tobytes(), format="jpeg"),
                     log_time=t_ns)
+                self._counts["/camera/image"] += 1
         for topic, (u, v) in (("/image/measured", (row["meas_u_px"], row["meas_v_px"])),
                               ("/image/reference", (row["ref_u_px"], row["ref_v_px"]))):
             if math.isfinite(u) and math.isfinite(v):
                 ch[topic].log(messages.Point2(x=float(u), y=float(v)), log_time=t_ns)
+                self._counts[topic] += 1
         pts = [messages.Point2(x=float(p[0]), y=float(p[1])) for p in record.predicted_uv_px
                if np.all(np.isfinite(p))]
         ch["/image/annotations"].log(messages.ImageAnnotations(points=[messages.PointsAnnotation(
@@ -143,12 +202,29 @@ class RealtimeRecorder:
         ch["/controller/command"].log(dict(zip(COMMAND_FIELDS, map(strict_number, (
             row["v_cmd_mps"], row["w_cmd_radps"], row["v_exec_mps"], row["w_exec_radps"])),
             strict=True)), log_time=t_ns)
+        for topic in ("/image/annotations", "/loop/period", "/controller/command"):
+            self._counts[topic] += 1
 
-    def close(self) -> None:
-        """Finish the video and the MCAP, stop the live server."""
+    def close(self, interrupted: Callable[[], bool] = lambda: False) -> None:
+        """Finish the video and the MCAP and read them back (a failure is dropped like one
+        during the run), then stop the live server: at most ``LIVE_STOP_DEADLINE_S``, and
+        not at all once ``interrupted()`` (a viewer that stopped reading never holds the
+        command, nor its signals)."""
         if self._video is not None:
             self._video.release()
             self._video = None
-        for sink in self._sinks:
-            sink.stop() if hasattr(sink, "stop") else sink.close()
-        self._sinks = []
+            try:
+                check_mp4(self.out / "video.mp4", self.frames, self._video_size)
+            except RecordingError as exc:
+                self._drop_video(exc)
+        if self._mcap is not None and self._close_mcap is not None:
+            try:
+                self._close_mcap(self._mcap)
+                self._mcap = None
+                check_mcap(self.out / "run.mcap", self._counts)
+            except Exception as exc:  # a full disk at the last chunk, a file cut short
+                self._mcap = None
+                self._drop_mcap(exc)
+        if self._server is not None:
+            server, self._server = self._server, None
+            stop_live_server(server, interrupted)

@@ -2,7 +2,9 @@
 forbidden areas, the reference (the whole path faint, the horizon ahead dashed), the
 robot's past path, the predicted horizon and the robot, with the time, the error and the
 command overlaid. MP4 through ``cv2.VideoWriter`` (the realtime extra), GIF through
-Pillow (matplotlib's own dependency): no encoder of ours.
+Pillow (matplotlib's own dependency): no encoder of ours. Each file is read back once
+written (``readback``), and the sizes are checked before the run: a frame too big to
+encode, or a GIF too long to hold, is refused up front in one line naming the option.
 """
 
 from __future__ import annotations
@@ -15,11 +17,56 @@ from numpy.typing import NDArray
 
 from flatvpc.control.forbidden import ForbiddenArea
 from flatvpc.models.camera import Camera
+from flatvpc.report.readback import RecordingError, check_gif, check_mp4, open_recording
 from flatvpc.sim.closed_loop import ClosedLoopLog
 
 Frame = NDArray[np.uint8]  # (H, W, 3) BGR
 MARGIN_PX = 40  # around the image, so that points just outside it are seen
+#: The longest side (px) of a video frame: MPEG-4's own limit is under 8192, and a frame
+#: that big already takes 200 MB to draw; a 4K camera with its margin fits.
+MAX_FRAME_SIDE_PX = 4096
+#: A GIF's frames are at most this wide (for a README or a slide).
+GIF_WIDTH_PX = 480
+#: The most pixels of a GIF, all its frames together: Pillow keeps every frame until the
+#: file is written (about 2.3 bytes a pixel), so this bounds its memory near 500 MB, about
+#: 110 s of a 640x480 camera at 10 frames a second.
+GIF_MAX_PIXELS = 200_000_000
 BGR_RED, BGR_BLUE, BGR_GREEN, BGR_ORANGE = (40, 39, 214), (180, 119, 31), (44, 160, 44), (14, 127, 255)
+
+
+def canvas_size(camera: Camera) -> tuple[int, int]:
+    """The (width, height) of the frames ``frames`` draws for ``camera``: its image and
+    the margin around it."""
+    i = camera.intrinsics
+    return i.width_px + 2 * MARGIN_PX, i.height_px + 2 * MARGIN_PX
+
+
+def check_frame_size(size_px: tuple[int, int], option: str,
+                     what: str = "the image plane's frame") -> None:
+    """Refuse, before anything runs, a frame too big to encode or to hold in memory
+    (``ValueError``: one line naming ``option``)."""
+    w, h = size_px
+    if max(w, h) > MAX_FRAME_SIDE_PX:
+        raise ValueError(f"{option}: {what}, {w}x{h} px, is larger than a video frame may be "
+                         f"(at most {MAX_FRAME_SIDE_PX} px a side)")
+
+
+def gif_size(size_px: tuple[int, int], width_px: int = GIF_WIDTH_PX) -> tuple[int, int]:
+    """The size of a GIF frame made from a frame of ``size_px``."""
+    w, h = size_px
+    return (w, h) if w <= width_px else (width_px, max(1, round(h * width_px / w)))
+
+
+def check_gif_length(frames: int, size_px: tuple[int, int], option: str = "--gif") -> None:
+    """Refuse, before anything runs, a GIF whose frames would not fit ``GIF_MAX_PIXELS``
+    (``ValueError``: one line naming ``option``), rather than run out of memory after the
+    whole simulation."""
+    gw, gh = gif_size(size_px)
+    if frames * gw * gh > GIF_MAX_PIXELS:
+        raise ValueError(f"{option}: {frames} frames of {gw}x{gh} px are too many for a GIF "
+                         f"(at most about {GIF_MAX_PIXELS // (gw * gh)}, "
+                         f"{GIF_MAX_PIXELS / 1e6:g} Mpx in all): use --video for a run this "
+                         "long, or shorten it")
 
 
 def _px(points: NDArray[np.float64]) -> NDArray[np.int32]:
@@ -83,39 +130,48 @@ def frames(log: ClosedLoopLog, camera: Camera, forbidden: tuple[ForbiddenArea, .
         yield frame
 
 
-def write_mp4(path: Path, stream: Iterator[Frame], fps: float) -> int:
-    """The frames as an MP4 (``mp4v``); how many were written."""
+def write_mp4(path: Path, stream: Iterator[Frame], fps: float, option: str = "--video") -> int:
+    """The frames as an MP4 (``mp4v``), read back (``readback.check_mp4``: OpenCV never
+    reports a failed write); how many were written."""
     import cv2
 
     writer = None
     n = 0
+    size = (0, 0)
     try:
         for frame in stream:
             if writer is None:
-                h, w = frame.shape[:2]
-                writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), fps, (w, h))
+                size = (frame.shape[1], frame.shape[0])
+                writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), fps, size)
                 if not writer.isOpened():
-                    raise OSError(f"{path}: OpenCV cannot write an MP4 video here")
+                    raise RecordingError(f"{option}: {path.name}: OpenCV cannot write an MP4 "
+                                         "video here")
             writer.write(frame)
             n += 1
     finally:
         if writer is not None:
             writer.release()
+    if n:
+        check_mp4(path, n, size, option)
     return n
 
 
-def write_gif(path: Path, stream: Iterator[Frame], fps: float, width_px: int = 480) -> int:
-    """The frames as a looping GIF at most ``width_px`` wide (for a README or a slide);
-    how many were written."""
+def write_gif(path: Path, stream: Iterator[Frame], fps: float,
+              width_px: int = GIF_WIDTH_PX) -> int:
+    """The frames as a looping GIF at most ``width_px`` wide (for a README or a slide),
+    read back; how many were written. Pillow holds every frame until the file is written:
+    ``check_gif_length`` bounds them before the run."""
     from PIL import Image
 
     images = []
     for frame in stream:
         img = Image.fromarray(frame[:, :, ::-1])
         if img.width > width_px:
-            img = img.resize((width_px, round(img.height * width_px / img.width)))
+            img = img.resize(gif_size((img.width, img.height), width_px))
         images.append(img.convert("P", palette=Image.Palette.ADAPTIVE, colors=64))
     if images:
-        images[0].save(path, save_all=True, append_images=images[1:],
-                       duration=round(1000 / fps), loop=0, optimize=True)
+        with open_recording(path) as fh:
+            images[0].save(fh, "GIF", save_all=True, append_images=images[1:],
+                           duration=round(1000 / fps), loop=0, optimize=True)
+        check_gif(path, len(images))
     return len(images)

@@ -52,6 +52,32 @@ def notice(message: str) -> None:
     print(f"flatvpc: {message}", file=sys.stderr, flush=True)
 
 
+def _probe() -> None:
+    """A function of this folder for ``cache_problem`` to ask numba where it would cache."""
+
+
+@cache
+def cache_problem() -> str | None:
+    """Why the compiled step cannot be used here (None when it can): numba missing or
+    disabled (``jit.UNAVAILABLE``), or no writable folder for numba's cache (the package
+    read-only, no writable user cache, an unusable ``NUMBA_CACHE_DIR``). numba refuses
+    ``cache=True`` there when a function is decorated, so the step's modules could not even
+    be imported: this asks first, on a function of this folder (decorating compiles
+    nothing), so that the pure-Python step runs after one line instead."""
+    from flatvpc.control.compiled.jit import UNAVAILABLE
+
+    if UNAVAILABLE is not None:
+        return UNAVAILABLE
+    import numba
+
+    try:
+        numba.njit(cache=True)(_probe)
+    except RuntimeError:  # "cannot cache function ...: no locator available for file ..."
+        return ("numba has no writable folder for its cache (the package's __pycache__ and "
+                "the user cache are read-only; NUMBA_CACHE_DIR can name a writable one)")
+    return None
+
+
 def _fallback(reason: str) -> None:
     notice(f"the compiled control step is not used ({reason}); running the pure-Python "
            "step (8-28x slower per step, docs/solver.md)")
@@ -59,10 +85,20 @@ def _fallback(reason: str) -> None:
 
 def _cached(kernel: object) -> bool:
     """Whether numba's cache holds the kernel for these sources (False when that cannot
-    be told: then the kernel is compiled in the background)."""
+    be told: then the kernel is compiled in the background). An index numba cannot read
+    (truncated, overwritten) is removed with the cache's other unreadable files, in one
+    line (``numba_cache.repair``), so that the compilation started next can write it again."""
+    from flatvpc.control.compiled import numba_cache
+
     try:
         return bool(kernel._cache._cache_file._load_index())  # type: ignore[attr-defined]
-    except (AttributeError, OSError, EOFError, ValueError):
+    except AttributeError:
+        return False
+    except Exception:  # a damaged pickle raises about anything
+        folder = numba_cache.cache_folder(kernel)
+        bad = numba_cache.repair(folder) if folder is not None and folder.is_dir() else []
+        if bad and folder is not None:
+            notice(numba_cache.describe(folder, bad))
         return False
 
 
@@ -80,8 +116,13 @@ _STALE_LOCK_S = 1800.0  # a compilation that has not finished by then died
 
 def _compile_in_background(kernel: object) -> None:
     """Start ``python -m flatvpc.control.compiled`` unless one is running already."""
+    from flatvpc.control.compiled import numba_cache
+
     lock = _lock_path(kernel)
     failed = lock.with_suffix(".failed")
+    bad = numba_cache.repair(lock.parent) if failed.exists() and lock.parent.is_dir() else []
+    if bad:  # it failed on an unreadable cache, now removed (with the marker): retry
+        notice(numba_cache.describe(lock.parent, bad))
     if failed.exists():  # it failed on this machine: say why, do not retry every build
         _fallback(f"its compilation failed: {failed.read_text(errors='replace').strip()}")
         return
@@ -132,25 +173,37 @@ def step_state_size(Nc: int) -> int:
     return 18 + 2 * Nc
 
 
-def compile_now() -> float:
+def compile_now(force: bool = False, rebuild: bool = True) -> float:
     """Compile (or load) the kernel in this process, in the foreground; the seconds it
-    took. Raises ``RuntimeError`` when numba cannot be used."""
-    from flatvpc.control.compiled.jit import UNAVAILABLE
+    took. Raises ``RuntimeError`` when numba cannot be used.
 
-    if UNAVAILABLE is not None:
-        raise RuntimeError(f"the compiled control step is unavailable: {UNAVAILABLE}")
-    from flatvpc.control.compiled import step
+    A cache numba cannot read is repaired (``numba_cache.call_repairing``, one line) and, with
+    ``rebuild``, compiled again here; without it ``numba_cache.CacheRepairedError`` is raised (a
+    controller then compiles in the background rather than for minutes in the
+    foreground). ``force``: the cache is emptied first, everything compiled afresh."""
+    unavailable = cache_problem()
+    if unavailable is not None:
+        raise RuntimeError(f"the compiled control step is unavailable: {unavailable}")
+    from flatvpc.control.compiled import numba_cache, step
 
-    t0 = time.perf_counter()
     kernels: tuple[Any, Any] = (step.solve_step, step.imc_step)
+    folder = numba_cache.cache_folder(step.imc_step)
+    if force and folder is not None and folder.is_dir():
+        notice(f"removed {numba_cache.clear(folder)} files of numba's cache in {folder}; compiling "
+               "the control step afresh (a few minutes)")
+    t0 = time.perf_counter()
     try:
-        for kernel, args in zip(kernels, sample_arguments(), strict=True):
-            kernel(*args)
+        numba_cache.call_repairing(list(zip(kernels, sample_arguments(), strict=True)), folder,
+                             rebuild, notice)
+    except numba_cache.CacheRepairedError:
+        raise
     except Exception as exc:  # numba's own errors (typing, lowering, LLVM)
         raise RuntimeError(f"numba could not compile the control step: "
                            f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}") from exc
     for kernel in kernels:
         kernel.disable_compile()  # one signature: a stray layout must not compile
+    if folder is not None:  # a marker of an earlier failure is obsolete now
+        (folder / numba_cache.FAILED_MARKER).unlink(missing_ok=True)
     return time.perf_counter() - t0
 
 
@@ -171,10 +224,9 @@ class CompiledStep:
               constraints: Sequence[Constraint]) -> CompiledStep | None:
         """The compiled step for this controller, or None (after a notice) when there is
         none; the first build of a process loads (or compiles, once) the kernels."""
-        from flatvpc.control.compiled.jit import UNAVAILABLE
-
-        if UNAVAILABLE is not None:
-            _fallback(UNAVAILABLE)
+        unavailable = cache_problem()
+        if unavailable is not None:
+            _fallback(unavailable)
             return None
         from flatvpc.control.compiled import daqp_c, pack
 
@@ -193,8 +245,13 @@ class CompiledStep:
         if not (_cached(self._step) and _cached(self._solve)):
             _compile_in_background(self._step)
             return False
+        from flatvpc.control.compiled.numba_cache import CacheRepairedError
+
         try:
-            compile_now()  # loads the cached machine code
+            compile_now(rebuild=False)  # loads the cached machine code
+        except CacheRepairedError:  # unreadable files removed: compiled again in the background
+            _compile_in_background(self._step)
+            return False
         except RuntimeError as exc:
             _fallback(str(exc))
             return False

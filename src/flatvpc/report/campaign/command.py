@@ -4,6 +4,15 @@
 executor (a local process pool, or Dask with ``dask``), flushes the rows as they come, and
 writes the summary at the end. A terminating signal stops the submissions; what finished
 is flushed, and the same command resumes from there.
+
+Resuming runs what is missing, and runs again every run whose row is ``failed`` (it could
+not run: a worker lost, a transient error); the summary line says how many. A ``fault``
+(the run ended early) is a result, and is kept. While a command writes a folder, the folder
+is locked (``lock``): a second command on the same ``--out`` is refused.
+
+The command ends within ``EXIT_GRACE_S`` of a terminating signal whatever it is doing:
+past that, a watchdog kills the workers and helpers left and ends the process with the
+signal's exit code, once any flush under way has finished (the results file is never torn).
 """
 
 from __future__ import annotations
@@ -11,8 +20,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import multiprocessing
+import os
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,7 +33,8 @@ from typing import Any
 from flatvpc.cli_common import UserError
 from flatvpc.realtime.signals import Interrupted, SignalGuard, interruption
 from flatvpc.report.campaign.executors import Executor, PoolExecutor, SerialExecutor
-from flatvpc.report.campaign.runs import RunSpec, execute, plan
+from flatvpc.report.campaign.lock import FolderLock
+from flatvpc.report.campaign.runs import RunSpec, execute, iter_plan
 from flatvpc.report.campaign.spec import Campaign, load_campaign
 
 #: The default folder of a campaign's outputs (``--out``): ``flatvpc-campaigns/NAME``.
@@ -30,6 +44,10 @@ MAX_WORKERS = 4096
 #: The module that writes ``summary.md`` and ``figures/`` (optional).
 SUMMARY_MODULE = "flatvpc.report.campaign.summary"
 DASK_MODULE = "flatvpc.report.campaign.dask_executor"
+#: Seconds from a terminating signal to the end of the command, at the most (a flush under
+#: way is let finish first, for at most FLUSH_GRACE_S more).
+EXIT_GRACE_S = 10.0
+FLUSH_GRACE_S = 60.0
 
 
 @dataclass(frozen=True)
@@ -52,6 +70,7 @@ class Summary:
     interrupted: Interrupted | None = None
     summary: Path | None = None
     note: str | None = None
+    retried: int = 0
 
     @property
     def missing(self) -> int:
@@ -61,9 +80,10 @@ class Summary:
         workers = f"{self.workers} worker{'' if self.workers == 1 else 's'}"
         rate = f", {self.ran / self.wall_s:.1f} runs/s on {workers}" if self.ran and self.wall_s > 0 \
             else ""
-        return (f"{name}: {self.planned} runs: {self.skipped} already done, {self.ran} run now in "
-                f"{self.wall_s:.1f} s{rate}; {self.completed} completed, {self.fault} fault, "
-                f"{self.failed} failed")
+        again = (f" (of them {self.retried} that had failed, run again)" if self.retried else "")
+        return (f"{name}: {self.planned} runs: {self.skipped} already done, {self.ran} run now"
+                f"{again} in {self.wall_s:.1f} s{rate}; {self.completed} completed, {self.fault} "
+                f"fault, {self.failed} failed")
 
 
 def extra(module: str, name: str) -> Any:
@@ -83,6 +103,9 @@ def make_executor(workers: int | None, dask: str | None) -> Executor:
         try:
             module = importlib.import_module(DASK_MODULE)
             executor: Executor = module.DaskExecutor(dask, workers)
+        except (OSError, ValueError) as exc:  # the address: one line naming --dask
+            text = " ".join(str(exc).split())
+            raise UserError(text if text.startswith("--") else f"--dask {dask}: {text}") from None
         except ModuleNotFoundError as exc:
             top = (exc.name or "").split(".")[0]
             if top in ("distributed", "dask"):
@@ -142,18 +165,23 @@ def _write_summary(table: Any, campaign: Campaign, folder: Path) -> tuple[Path |
         if exc.name != SUMMARY_MODULE:
             raise
         return None, "no summary: this flatvpc has no campaign summary module"
-    path = module.write_summary(table, campaign, folder)
+    try:
+        path = module.write_summary(table, campaign, folder)
+    except OSError as exc:  # a full disk: the results are whole, the summary is not written
+        from flatvpc.report.campaign.results import write_error
+
+        raise write_error(folder, exc) from None
     return Path(path), None
 
 
-def _run_missing(todo: list[RunSpec], total: int, store: Any, executor: Executor,
+def _run_missing(todo: Iterator[RunSpec], total: int, done: int, store: Any, executor: Executor,
                  label: str, progress: bool, guard: SignalGuard | None) -> tuple[int, Interrupted | None]:
     """Run ``todo`` on ``executor``, adding each row to ``store`` (flushed when due, and at
     the end whatever happens); returns the runs finished and the interruption, if any."""
     defer = guard.defer if guard is not None else contextlib.nullcontext
     stopped: Interrupted | None = None
     ran = 0
-    bar = _Bar(label, total, total - len(todo), progress)
+    bar = _Bar(label, total, done, progress)
     rows = executor.map_unordered(execute, todo)
     try:
         for row in rows:
@@ -174,12 +202,14 @@ def _run_missing(todo: list[RunSpec], total: int, store: Any, executor: Executor
             guard.record(exc)
     finally:
         with defer():
-            close = getattr(rows, "close", None)
-            if close is not None:  # a generator left at a yield: stop its submissions
-                with contextlib.suppress(Exception):
-                    close()
-            bar.stop()
-            store.flush()
+            try:
+                store.flush()  # first: what finished is kept, whatever stopping the rest does
+            finally:
+                close = getattr(rows, "close", None)
+                if close is not None:  # a generator left at a yield: stop its submissions
+                    with contextlib.suppress(Exception):
+                        close()
+                bar.stop()
     return ran, stopped
 
 
@@ -187,39 +217,57 @@ def run_campaign(campaign: Campaign, out: str | Path, workers: int | None = None
                  dask: str | None = None, samples_override: int | None = None,
                  progress: bool = True, guard: SignalGuard | None = None, *,
                  overwrite: bool = False, executor: Executor | None = None,
-                 flush_every: int | None = None, flush_s: float | None = None) -> Summary:
+                 flush_every: int | None = None, flush_s: float | None = None,
+                 retry_failed: bool = True) -> Summary:
     """Run the campaign's missing runs into ``out`` and return what was done.
 
     ``workers``: the pool's processes (default every core; 0: in this process); ``dask``: a
     scheduler's address or ``local``; ``samples_override``: ``--samples``; ``overwrite``:
     replace an earlier output whole; ``executor``: run on this one (left open);
-    ``flush_every``, ``flush_s``: how often the partial results are written. An
+    ``flush_every``, ``flush_s``: how often the partial results are written;
+    ``retry_failed``: run the runs read back as ``failed`` again (the default). An
     interruption (a signal, KeyboardInterrupt) stops the submissions: the finished rows are
-    flushed, and ``Summary.interrupted`` says which signal it was (nothing is raised).
+    flushed, and ``Summary.interrupted`` says which signal it was (nothing is raised). The
+    folder is locked while this runs: another command on it is refused (``OutputError``).
     """
     extra("pyarrow", "campaign")
     if dask is not None:  # before the output folder is made: a missing extra leaves nothing
         extra("distributed", "cluster")
     from flatvpc.report.campaign import results as R
 
-    t0 = time.monotonic()
     if samples_override is not None:
         campaign = campaign.with_samples(samples_override)
-    runs = plan(campaign)
-    folder = R.open_folder(out, campaign, overwrite, guard)
-    store = R.ResultsStore(folder, campaign, runs,
+    lock = FolderLock()
+    try:
+        return _run_locked(campaign, out, workers, dask, progress, guard, overwrite, executor,
+                           flush_every, flush_s, retry_failed, lock, R)
+    finally:
+        lock.release()
+
+
+def _run_locked(campaign: Campaign, out: str | Path, workers: int | None, dask: str | None,
+                progress: bool, guard: SignalGuard | None, overwrite: bool,
+                executor: Executor | None, flush_every: int | None, flush_s: float | None,
+                retry_failed: bool, lock: FolderLock, R: Any) -> Summary:
+    """``run_campaign``'s work, with ``lock`` taken on the folder as it is opened."""
+    t0 = time.monotonic()
+    folder = R.open_folder(out, campaign, overwrite, guard, lock=lock)
+    store = R.ResultsStore(folder, campaign,
                            flush_every=R.FLUSH_EVERY if flush_every is None else flush_every,
-                           flush_s=R.FLUSH_S if flush_s is None else flush_s)
-    todo = [r for r in runs if r.run_id not in store.finished]
+                           flush_s=R.FLUSH_S if flush_s is None else flush_s,
+                           retry_failed=retry_failed)
+    finished = frozenset(store.finished)
+    missing = campaign.runs - len(finished)
+    todo = (r for r in iter_plan(campaign) if r.run_id not in finished)
     stopped: Interrupted | None = None
     ran, used = 0, 0
-    if todo:
+    if missing:
         own = executor is None
         run_on = make_executor(workers, dask) if executor is None else executor
         try:
             t0 = time.monotonic()
-            ran, stopped = _run_missing(todo, len(runs), store, run_on, campaign.name, progress,
-                                        guard)
+            ran, stopped = _run_missing(todo, campaign.runs, len(finished), store, run_on,
+                                        campaign.name, progress, guard)
             with contextlib.suppress(Exception):
                 used = int(getattr(run_on, "workers", 1))
         finally:
@@ -240,9 +288,54 @@ def run_campaign(campaign: Campaign, out: str | Path, workers: int | None = None
                 if stopped is None:
                     raise
                 summary_path = None
-    return Summary(folder, store.path, len(runs), store.read_back, ran,
+    return Summary(folder, store.path, campaign.runs, store.read_back, ran,
                    statuses.count("completed"), statuses.count("fault"), statuses.count("failed"),
-                   wall_s, used, stopped, summary_path, note)
+                   wall_s, used, stopped, summary_path, note, store.retried)
+
+
+class ExitDeadline:
+    """A watchdog: once ``guard`` has received a terminating signal, the process ends within
+    ``grace_s``, whatever the main thread is stuck in (a worker pool that does not shut down,
+    a cluster that does not answer, an exit handler that joins a dead thread).
+
+    When the time is up, it waits for a flush under way (``results.WRITING``, for at most
+    ``FLUSH_GRACE_S``), kills the child processes left (workers, forkserver, Dask's
+    nannies), prints ``message`` and ends the process with the signal's exit code
+    (``os._exit``: no exit handler can hold it). A daemon thread: a command that ends in
+    time ends as usual, and the watchdog with it.
+    """
+
+    def __init__(self, guard: SignalGuard, grace_s: float, message: str) -> None:
+        self._guard, self._grace_s, self._message = guard, grace_s, message
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="flatvpc-exit-deadline",
+                                        daemon=True)
+
+    def __enter__(self) -> ExitDeadline:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._guard.first is None:  # after a signal, it watches the process's exit too
+            self._done.set()
+
+    def _watch(self) -> None:
+        while self._guard.first is None:
+            if self._done.wait(0.1):
+                return
+        first = self._guard.first
+        if self._done.wait(self._grace_s):
+            return
+        from flatvpc.report.campaign.results import WRITING
+
+        WRITING.acquire(timeout=FLUSH_GRACE_S)  # never tear a flush: held until os._exit
+        for child in multiprocessing.active_children():
+            with contextlib.suppress(Exception):
+                child.kill()
+        with contextlib.suppress(Exception):
+            sys.stderr.write(f"flatvpc: interrupted by {first.name}: {self._message}\n")
+            sys.stderr.flush()
+        os._exit(first.exit_code)
 
 
 def _count(name: str, value: int | None, low: int, high: int) -> int | None:
@@ -258,8 +351,11 @@ def campaign_command(args: argparse.Namespace, guard: SignalGuard) -> int:
     samples = _count("--samples", args.samples, 1, 1_000_000)
     campaign = load_campaign(args.campaign, samples=samples)
     out = Path(args.out) if args.out is not None else DEFAULT_ROOT / campaign.name
-    s = run_campaign(campaign, out, workers, args.dask, None, not args.quiet, guard,
-                     overwrite=args.overwrite)
+    late = (f"the workers did not stop within {EXIT_GRACE_S:g} s and were killed; the runs "
+            f"flushed are kept in {out}; the same command resumes")
+    with ExitDeadline(guard, EXIT_GRACE_S, late):
+        s = run_campaign(campaign, out, workers, args.dask, None, not args.quiet, guard,
+                         overwrite=args.overwrite)
     if s.interrupted is not None:
         done = s.skipped + s.ran
         kept = f"kept in {s.results}" if done else "none kept"
@@ -268,8 +364,8 @@ def campaign_command(args: argparse.Namespace, guard: SignalGuard) -> int:
         return s.interrupted.exit_code
     print(s.line(campaign.name))
     if s.failed:
-        print(f"flatvpc: warning: {s.failed} runs failed (their error is in the 'error' column)",
-              file=sys.stderr)
+        print(f"flatvpc: warning: {s.failed} runs failed (their error is in the 'error' column; "
+              "the same command runs them again)", file=sys.stderr)
     wrote = f"wrote {s.results}"
     if s.summary is not None:
         wrote += f", {s.summary} and {s.out / 'figures'}"

@@ -29,6 +29,41 @@ RunFn = Callable[[RunSpec], dict[str, Any]]
 AHEAD_PER_WORKER = 2
 #: Seconds given to the workers to end after an interruption, before they are killed.
 STOP_GRACE_S = 2.0
+#: Signals that a closed terminal (SIGHUP) or Ctrl-\ (SIGQUIT) sends to the whole process
+#: group: blocked in the helper processes (see ``group_signals_blocked``).
+GROUP_SIGNALS = (signal.SIGHUP, signal.SIGQUIT)
+
+
+@contextlib.contextmanager
+def group_signals_blocked() -> Iterator[None]:
+    """Processes and threads started inside inherit SIGHUP and SIGQUIT blocked.
+
+    A closed terminal signals the whole process group: multiprocessing's resource tracker
+    and forkserver (and Dask's nannies) would die of it at once, while the parent is still
+    stopping its workers, and print tracebacks on their way out. The parent alone decides
+    to stop (it still receives both signals), and ends its helpers and workers itself.
+    """
+    try:
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, GROUP_SIGNALS)
+    except (AttributeError, OSError, ValueError):  # no sigmask here (not POSIX)
+        old = None
+    try:
+        yield
+    finally:
+        if old is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def start_helpers(ctx: Any) -> None:
+    """Start multiprocessing's resource tracker, and the forkserver of ``ctx`` if it is
+    one, with the group's signals blocked (``group_signals_blocked``): started here, once,
+    rather than by whichever pool or queue needs them first."""
+    from multiprocessing import forkserver, resource_tracker
+
+    with group_signals_blocked():
+        resource_tracker.ensure_running()
+        if ctx.get_start_method() == "forkserver":
+            forkserver.ensure_running()
 
 
 class Executor(Protocol):
@@ -96,8 +131,9 @@ class PoolExecutor:
         fails there, a script without ``if __name__ == "__main__":``) is an error, never a
         campaign of failed runs."""
         if self._pool is None:
-            pool = ProcessPoolExecutor(self.workers, mp_context=_context(),
-                                       initializer=_worker_init)
+            ctx = _context()
+            start_helpers(ctx)
+            pool = ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_worker_init)
             try:
                 pool.submit(_ready).result()
             except BrokenProcessPool:
@@ -177,10 +213,11 @@ class PoolExecutor:
         if pool is None:
             return
         processes = list((getattr(pool, "_processes", None) or {}).values())
-        pool.shutdown(wait=False, cancel_futures=True)
-        for p in processes:
+        for p in processes:  # first: the pool's shutdown below then finds them gone
             with contextlib.suppress(Exception):
                 p.terminate()
+        with contextlib.suppress(Exception):
+            pool.shutdown(wait=False, cancel_futures=True)
         for p in processes:
             with contextlib.suppress(Exception):
                 p.join(STOP_GRACE_S)

@@ -12,19 +12,23 @@ depend on the order in which the runs finished. The schema's metadata holds the 
 Written atomically (a temporary file renamed over it), every ``flush_every`` runs or
 ``flush_s`` seconds: an interrupted campaign resumes from what was flushed. The folder
 follows ``report.atomic``'s rules: it is created whole with its marker, never mixed with
-another campaign's results, replaced only with ``--overwrite``.
+another campaign's results, replaced only with ``--overwrite``; and it is locked while a
+command writes it (``lock``). A full disk is one line naming the folder; the file is then
+as the last flush left it.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
 import pyarrow as pa  # type: ignore[import-untyped]
+import pyarrow.compute as pc  # type: ignore[import-untyped]
 import pyarrow.parquet as pq  # type: ignore[import-untyped]
 
 from flatvpc.realtime.signals import SignalGuard
@@ -37,7 +41,7 @@ from flatvpc.report.atomic import (
     dumps,
     write_file_atomic,
 )
-from flatvpc.report.campaign.runs import RunSpec
+from flatvpc.report.campaign.lock import FolderLock, parent_lock
 from flatvpc.report.campaign.spec import Campaign, CampaignError
 
 RESULTS_FILE = "results.parquet"
@@ -70,6 +74,8 @@ RESULTS_FORMAT = b"1"
 #: Defaults of the partial writes.
 FLUSH_EVERY = 200
 FLUSH_S = 5.0
+#: Held while ``results.parquet`` is written: the command's exit watchdog waits for it.
+WRITING = threading.Lock()
 
 _TYPES = {"int": pa.int64(), "float": pa.float64(), "bool": pa.bool_(), "str": pa.string()}
 
@@ -199,38 +205,105 @@ def _ours_and_empty(folder: Path) -> bool:
 
 
 def open_folder(out: str | Path, campaign: Campaign, overwrite: bool = False,
-                guard: SignalGuard | None = None, option: str = "--out") -> Path:
+                guard: SignalGuard | None = None, option: str = "--out",
+                lock: FolderLock | None = None) -> Path:
     """The campaign's folder, ready to write: the same campaign's folder is resumed as it
     is; a new one is created whole (marker and ``campaign.json``), and an earlier flatvpc
-    output replaced whole only with ``overwrite``. Anything else is an ``OutputError``."""
+    output replaced whole only with ``overwrite``. Anything else is an ``OutputError``.
+
+    ``lock``: taken on the folder (see ``lock``), and kept by the caller while it writes:
+    a folder another campaign command holds is refused, never resumed nor replaced."""
     p = check_out(out, True, option, campaign.inputs)  # refuses a folder flatvpc did not write
-    try:
-        nonempty = p.is_dir() and any(p.iterdir())
-    except OSError as exc:
-        raise OutputError(f"{option}: {p}: {exc.strerror or exc}") from None
-    if nonempty and not overwrite:
-        found = _folder_hash(p)
-        if found == campaign.spec_hash or (found is None and _ours_and_empty(p)):
-            write_file_atomic(p / CAMPAIGN_FILE, dumps(campaign.describe()))
-            return p.resolve()
-        what = ("the results of another campaign (or of this one, changed)" if found
-                else "another flatvpc output")
-        raise OutputError(f"{option}: {p} holds {what}: give --overwrite to replace it whole, "
-                          "or choose another folder")
-    with atomic_dir(p, overwrite, guard, campaign.inputs, option) as tmp:
-        (tmp / CAMPAIGN_FILE).write_text(dumps(campaign.describe()))
+    with parent_lock(p, option):
+        try:
+            nonempty = p.is_dir() and any(p.iterdir())
+        except OSError as exc:
+            raise OutputError(f"{option}: {p}: {exc.strerror or exc}") from None
+        if nonempty and not overwrite:
+            found = _folder_hash(p)
+            if found == campaign.spec_hash or (found is None and _ours_and_empty(p)):
+                if lock is not None:
+                    lock.acquire(p, option)
+                _write_or_name(p, option, lambda: write_file_atomic(p / CAMPAIGN_FILE,
+                                                                    dumps(campaign.describe())))
+                return p.resolve()
+            raise OutputError(f"{option}: {p} holds {_what(p, found, campaign)}: give --overwrite "
+                              "to replace it whole, or choose another folder")
+        old = FolderLock()
+        if nonempty and lock is not None and (p / MARKER).is_file():
+            old.acquire(p, option)  # never replace a folder another command is writing
+        try:
+            with atomic_dir(p, overwrite, guard, campaign.inputs, option) as tmp:
+                (tmp / CAMPAIGN_FILE).write_text(dumps(campaign.describe()))
+                if lock is not None:
+                    lock.adopt(tmp / MARKER, p, option)
+        except BaseException:
+            if lock is not None:
+                lock.release()
+            raise
+        finally:
+            old.release()
     return p.resolve()
+
+
+def _what(folder: Path, found: str | None, campaign: Campaign) -> str:
+    """What a folder of other results holds, naming the input file that changed when that
+    is why (``campaign.json`` records the digest of every file the campaign read)."""
+    if not found:
+        return "another flatvpc output"
+    changed = changed_inputs(folder, campaign)
+    if changed:
+        return (f"the results of this campaign before {changed[0]} changed (their runs would "
+                "be mixed with the new ones)")
+    return "the results of another campaign (or of this one, changed)"
+
+
+def changed_inputs(folder: Path, campaign: Campaign) -> list[str]:
+    """The files whose digest in ``folder/campaign.json`` differs from the campaign's now."""
+    import json
+
+    try:
+        recorded = json.loads((folder / CAMPAIGN_FILE).read_text()).get("input_digests")
+    except (OSError, ValueError, AttributeError):
+        return []
+    if not isinstance(recorded, dict):
+        return []
+    now = campaign.input_digests
+    return [name for name in now if name in recorded and recorded[name] != now[name]]
+
+
+def _write_or_name(folder: Path, option: str, write: Callable[[], object]) -> None:
+    """Run ``write``; a full or read-only disk is an ``OutputError`` naming the folder."""
+    try:
+        write()
+    except OSError as exc:
+        raise write_error(folder, exc, option) from None
+
+
+def write_error(folder: Path, exc: OSError, option: str = "--out") -> OutputError:
+    """An error writing into the campaign's folder as one line naming it (and the option)."""
+    reason = exc.strerror or " ".join(str(exc).split())[:200] or type(exc).__name__
+    return OutputError(f"{option}: {folder}: cannot write there ({reason}); the runs flushed "
+                       "before are kept, and the same command resumes from them")
 
 
 class ResultsStore:
     """The rows of a campaign's folder: those read back, and those added since, written to
-    ``results.parquet`` (atomically) by ``flush``."""
+    ``results.parquet`` (atomically) by ``flush``.
 
-    def __init__(self, folder: Path, campaign: Campaign, runs: list[RunSpec], *,
-                 flush_every: int = FLUSH_EVERY, flush_s: float = FLUSH_S) -> None:
+    ``finished``: the run ids that need not run again; a run read back as ``failed`` (it
+    could not run: a worker lost, a transient error) is not among them, so that a resume
+    runs it again (``retried`` counts those), and its new row replaces the old one. A
+    ``fault`` is a result (the run ended early) and is kept. ``retry_failed=False`` keeps
+    the failed rows as they are."""
+
+    def __init__(self, folder: Path, campaign: Campaign, *, flush_every: int = FLUSH_EVERY,
+                 flush_s: float = FLUSH_S,
+                 retry_failed: bool = True, option: str = "--out") -> None:
         self.folder = Path(folder)
         self.path = self.folder / RESULTS_FILE
         self.campaign = campaign
+        self.option = option
         self.flush_every = max(1, int(flush_every))
         self.flush_s = float(flush_s)
         self._pending: list[dict[str, Any]] = []
@@ -238,11 +311,17 @@ class ResultsStore:
         for stale in self.folder.glob(f".{RESULTS_FILE}.partial-*"):
             with contextlib.suppress(OSError):
                 stale.unlink()
-        self._table = self._read(runs)
-        self.finished: set[str] = set(self._table.column("run_id").to_pylist())
+        self._table = self._read()  # checked against the plan without making it (_check_ids)
+        ids = self._table.column("run_id").to_pylist()
+        statuses = self._table.column("status").to_pylist()
+        failed = {i for i, st in zip(ids, statuses, strict=True) if st == "failed"}
+        self._retry: set[str] = failed if retry_failed else set()
+        self.finished: set[str] = set(ids) - self._retry
         self.read_back = len(self.finished)
+        #: Failed runs read back that are to run again.
+        self.retried = len(self._retry)
 
-    def _read(self, runs: list[RunSpec]) -> Any:
+    def _read(self) -> Any:
         if not self.path.is_file():
             return to_table([], self.campaign)
         hint = "give --overwrite to start again"
@@ -255,24 +334,49 @@ class ResultsStore:
         if meta.get(META_HASH, b"").decode() != self.campaign.spec_hash:
             raise CampaignError(f"{self.path}: holds the results of another campaign (or of this one, "
                                 f"changed): {hint}")
-        missing = [c for c in (*IDENTITY_COLUMNS, *STATUS_COLUMNS) if c not in table.column_names]
-        if missing:
-            raise CampaignError(f"{self.path}: no column {missing[0]}: {hint}")
-        planned = {r.run_id: r for r in runs}
+        expected = schema(self.campaign)
+        for f in expected:  # a column missing or of another type: the file was not ours
+            if f.name not in table.column_names:
+                raise CampaignError(f"{self.path}: no column {f.name}: {hint}")
+            found = table.schema.field(f.name).type
+            if found != f.type and not pa.types.is_null(found):
+                raise CampaignError(f"{self.path}: column {f.name} holds {found}, not {f.type}: "
+                                    f"{hint}")
+        self._check_ids(table, hint)
+        try:
+            return _canonical(table, self.campaign)
+        except (pa.ArrowException, KeyError, ValueError) as exc:
+            raise CampaignError(f"{self.path}: cannot be resumed ({' '.join(str(exc).split())[:200]}): "
+                                f"{hint}") from None
+
+    def _check_ids(self, table: Any, hint: str) -> None:
+        """Every row read back is a run of this plan, with the plan's seed, once."""
+        from flatvpc.report.campaign.runs import parse_run_id, run_seed
+
+        c = self.campaign
+        n_ctrl = len(c.controllers)
         ids = table.column("run_id").to_pylist()
         seeds = table.column("seed").to_pylist()
+        beyond = 0
         for run_id, seed in zip(ids, seeds, strict=True):
-            run = planned.get(run_id)
-            if run is None:
-                raise CampaignError(f"{self.path}: holds {len(set(ids) - set(planned))} runs this plan "
-                                    f"has not (run {run_id}: was it run with more --samples?): give "
-                                    f"--samples {max(self._draws(ids))} or more, or --overwrite")
-            if run.seed != seed:
-                raise CampaignError(f"{self.path}: run {run_id} has seed {seed}, the plan {run.seed}: "
+            index = parse_run_id(run_id) if isinstance(run_id, str) else None
+            if index is None or run_id != f"{index:06d}-{c.controllers[index % n_ctrl]}":
+                raise CampaignError(f"{self.path}: run {run_id!r} is not a run of this campaign: "
                                     f"{hint}")
+            if index >= c.runs:
+                beyond += 1
+                continue
+            planned = run_seed(c.seed, index // n_ctrl)
+            if planned != seed:
+                raise CampaignError(f"{self.path}: run {run_id} has seed {seed}, the plan {planned}: "
+                                    f"{hint}")
+        if beyond:
+            first = next(i for i in ids if (parse_run_id(i) or 0) >= c.runs)
+            raise CampaignError(f"{self.path}: holds {beyond} runs this plan has not (run {first}: "
+                                f"was it run with more --samples?): give --samples "
+                                f"{max(self._draws(ids))} or more, or --overwrite")
         if len(set(ids)) != len(ids):
             raise CampaignError(f"{self.path}: a run appears twice: {hint}")
-        return _canonical(table, self.campaign)
 
     def _draws(self, ids: list[str]) -> list[int]:
         per_draw = self.campaign.runs // self.campaign.samples
@@ -297,7 +401,12 @@ class ResultsStore:
         if not self._pending:
             return self._table
         new = to_table(self._pending, self.campaign)
-        both = pa.concat_tables([self._table, new], promote_options="permissive")
+        old = self._table
+        again = {r["run_id"] for r in self._pending} & self._retry
+        if again:  # a failed run run again: its new row replaces the old one
+            keep = pc.invert(pc.is_in(old.column("run_id"), value_set=pa.array(sorted(again))))
+            old = old.filter(keep)
+        both = pa.concat_tables([old, new], promote_options="permissive")
         return _canonical(both, self.campaign)
 
     def flush(self) -> bool:
@@ -307,7 +416,11 @@ class ResultsStore:
         if not self._pending:
             return False
         table = self.table()
-        with atomic_file(self.path) as tmp:
-            pq.write_table(table, tmp)
+        try:
+            with WRITING, atomic_file(self.path) as tmp:
+                pq.write_table(table, tmp)
+        except OSError as exc:  # a full disk: the file is as it was, the folder named
+            raise write_error(self.folder, exc, self.option) from None
+        self._retry -= {r["run_id"] for r in self._pending}
         self._table, self._pending = table, []
         return True

@@ -13,9 +13,10 @@ scenario see the same noise (a paired comparison).
 from __future__ import annotations
 
 import copy
-import itertools
+import math
 import time
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -90,29 +91,71 @@ def _recorded(value: Any, width: int | None) -> Any:
     return value
 
 
-def plan(campaign: Campaign) -> list[RunSpec]:
-    """Every run of the campaign, in index order."""
+def _grid_point(campaign: Campaign, g: int) -> tuple[Any, ...]:
+    """The grid values of grid point ``g``, in ``itertools.product``'s order (the last key
+    varies fastest)."""
+    point: list[Any] = []
+    for spec in reversed(campaign.spec.grid):
+        g, k = divmod(g, len(spec.values))
+        point.append(spec.values[k])
+    return tuple(reversed(point))
+
+
+def _points(campaign: Campaign) -> int:
+    return math.prod(len(g.values) for g in campaign.spec.grid)
+
+
+def _runs_of(campaign: Campaign, draw: int, drawn: dict[str, Any], g: int,
+             controllers: range | list[int]) -> Iterator[RunSpec]:
+    """The runs of draw ``draw`` (its values ``drawn``) at grid point ``g``, for the
+    controllers of those positions."""
     grid = campaign.spec.grid
-    points = list(itertools.product(*(g.values for g in grid)))
+    point = _grid_point(campaign, g)
     widths = {e.key: e.width for e in campaign.entries}
-    controllers = campaign.controllers
-    runs = []
+    names = campaign.controllers
+    values = {**drawn, **{spec.key: v for spec, v in zip(grid, point, strict=True)}}
+    scenario_index = draw * _points(campaign) + g
+    seed = run_seed(campaign.seed, scenario_index)
+    recorded = {k: _recorded(v, widths[k]) for k, v in values.items()}
+    for c in controllers:
+        controller = names[c]
+        data = copy.deepcopy(campaign.templates[controller])
+        for key, value in values.items():
+            assign(data, key, copy.deepcopy(value))
+        data["seed"] = seed
+        index = scenario_index * len(names) + c
+        yield RunSpec(f"{index:06d}-{controller}", index, draw, controller, seed,
+                      copy.deepcopy(recorded), data, campaign.base_source)
+
+
+def iter_plan(campaign: Campaign) -> Iterator[RunSpec]:
+    """Every run of the campaign, in index order, made as they are consumed (a campaign of
+    10^6 runs is never held whole)."""
+    controllers = range(len(campaign.controllers))
     for draw in range(campaign.samples):
         drawn = draw_values(campaign, draw)
-        for g, point in enumerate(points):
-            values = {**drawn, **{spec.key: v for spec, v in zip(grid, point, strict=True)}}
-            scenario_index = draw * len(points) + g
-            seed = run_seed(campaign.seed, scenario_index)
-            recorded = {k: _recorded(v, widths[k]) for k, v in values.items()}
-            for c, controller in enumerate(controllers):
-                data = copy.deepcopy(campaign.templates[controller])
-                for key, value in values.items():
-                    assign(data, key, copy.deepcopy(value))
-                data["seed"] = seed
-                index = scenario_index * len(controllers) + c
-                runs.append(RunSpec(f"{index:06d}-{controller}", index, draw, controller, seed,
-                                    copy.deepcopy(recorded), data, campaign.base_source))
-    return runs
+        for g in range(_points(campaign)):
+            yield from _runs_of(campaign, draw, drawn, g, controllers)
+
+
+def plan(campaign: Campaign) -> list[RunSpec]:
+    """Every run of the campaign, in index order."""
+    return list(iter_plan(campaign))
+
+
+def run_at(campaign: Campaign, index: int) -> RunSpec:
+    """Run ``index`` of the plan alone (``plan(campaign)[index]``, without the others)."""
+    if not 0 <= index < campaign.runs:
+        raise IndexError(f"run {index} is not in a plan of {campaign.runs}")
+    scenario_index, c = divmod(index, len(campaign.controllers))
+    draw, g = divmod(scenario_index, _points(campaign))
+    return next(_runs_of(campaign, draw, draw_values(campaign, draw), g, [c]))
+
+
+def parse_run_id(run_id: str) -> int | None:
+    """The index of a run id ``f"{index:06d}-{controller}"`` (None: not one)."""
+    head, sep, _ = run_id.partition("-")
+    return int(head) if sep and head.isdigit() else None
 
 
 def _columns(values: dict[str, Any]) -> dict[str, Any]:

@@ -16,6 +16,7 @@ and a full-factorial grid (``[[grid]]``)::
     [[vary]]                       # one value per draw
     key = "model_error.intrinsics_rel"
     uniform = [-0.3, 0.3]          # per component of a list-valued key
+    description = "the calibration error"  # optional, any vary or grid entry
     [[vary]]
     key = "robot.theta0_deg"
     normal = [0.0, 30.0]           # mean, standard deviation
@@ -40,6 +41,20 @@ Every run the campaign plans is built with the scenario schema at load (``load_c
 so that a bad key or range is refused before anything runs, with one line
 ``file: key: message`` naming the campaign's key (``vary.0.key``, ``grid.1.values``,
 ``set.duration_s``).
+A vary or grid entry takes only its own keys (``key``, its law or ``values``, and an
+optional ``description``, free text for the reader that changes no run); any other key is
+refused with the list of those it takes.
+
+The spec hash (what a results folder is resumed against) covers the campaign, the base
+scenario's data and the content of every file the runs read (a reference CSV, named by the
+base, by ``[set]`` or by the values of ``reference.file``): a resume after one of them was
+edited is refused, naming the file, instead of mixing runs of both versions.
+
+A campaign of at most ``VALIDATE_ALL`` runs has every run built at load; a larger one has
+``VALIDATE_ALL`` of them built (the first ones, which cover every grid point and
+controller of the first draws, and others spread evenly over the plan), so that
+``--samples 1000000`` starts in seconds. A run of the others that cannot be built is never
+a crash: it is a ``failed`` row with its error, counted in the summary.
 """
 
 from __future__ import annotations
@@ -86,6 +101,8 @@ RESERVED = {"seed": "each run's seed derives from the campaign's seed and the ru
             "controller.model": "list the models in 'controllers'"}
 #: Bumped when the meaning of a planned run changes (part of the spec hash).
 PLAN_FORMAT = 1
+#: Campaigns of at most this many runs have every run built at load; larger ones, a sample.
+VALIDATE_ALL = 1000
 
 Key = Annotated[str, Field(pattern=KEY_PATTERN, max_length=256)]
 
@@ -146,11 +163,17 @@ def check_values(values: list[Any]) -> list[Any]:
     return values
 
 
+#: The free-text key of a vary or grid entry (for the reader; left out of the spec hash).
+DESCRIPTION_CHARS = 1000
+
+
 class VarySpec(_Strict):
     """One Monte-Carlo key: exactly one of ``uniform = [lo, hi]``, ``normal = [mean, sd]``
-    (per component, or one pair per component) and ``choice = [...]``."""
+    (per component, or one pair per component) and ``choice = [...]``; an optional
+    ``description``."""
 
     key: Key
+    description: str = Field("", max_length=DESCRIPTION_CHARS)
     uniform: list[Any] | None = Field(None, max_length=MAX_VALUES)
     normal: list[Any] | None = Field(None, max_length=MAX_VALUES)
     choice: list[Any] | None = Field(None, min_length=1, max_length=MAX_VALUES)
@@ -203,9 +226,11 @@ class VarySpec(_Strict):
 
 
 class GridSpec(_Strict):
-    """One grid key: every run is repeated for each of ``values``."""
+    """One grid key: every run is repeated for each of ``values``; an optional
+    ``description``."""
 
     key: Key
+    description: str = Field("", max_length=DESCRIPTION_CHARS)
     values: list[Any] = Field(min_length=1, max_length=MAX_VALUES)
 
     @field_validator("values")
@@ -313,8 +338,9 @@ class Campaign:
     ``templates``: per controller, the base scenario's data with ``[set]`` applied,
     ``controller.model`` set, and the base's model options that this model does not have
     left out. ``spec_hash``: what identifies the campaign's runs (everything but
-    ``samples`` and ``description``: a campaign run again with more samples keeps the runs it
-    has).
+    ``samples`` and the descriptions: a campaign run again with more samples keeps the runs
+    it has), the content of the files the runs read included; ``input_digests``: those
+    files -> their sha256.
     """
 
     spec: CampaignSpec
@@ -325,6 +351,7 @@ class Campaign:
     entries: tuple[Entry, ...]
     spec_hash: str
     inputs: tuple[Path, ...] = field(default=())
+    input_digests: dict[str, str] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -379,14 +406,14 @@ class Campaign:
         data["samples"] = samples
         spec = _validate(data, self.source)
         campaign = replace(self, spec=spec)
-        validate_runs(campaign)
+        validate_runs(campaign)  # a sample of them past VALIDATE_ALL
         return campaign
 
     def describe(self) -> dict[str, Any]:
         """The campaign as plain data (``campaign.json``): the spec, the base, the hash."""
         return {"name": self.name, "spec_hash": self.spec_hash, "source": self.source,
                 "base": self.base_source, "runs": self.runs, "controllers": list(self.controllers),
-                "value_columns": list(self.value_columns),
+                "value_columns": list(self.value_columns), "input_digests": self.input_digests,
                 "campaign": self.spec.model_dump(mode="json", by_alias=True)}
 
 
@@ -451,7 +478,23 @@ def _format(exc: ValidationError, source: str) -> str:
             loc, msg = named.group(1), named.group(2)
     elif kind == "string_pattern_mismatch" and loc != "name":
         msg = "must be a dotted scenario key (names and indices joined by '.')"
+    elif kind == "extra_forbidden":
+        msg = f"{msg} ({_takes(loc)})"
     return _one_line(f"{source}: {loc}: {msg}")
+
+
+def _takes(loc: str) -> str:
+    """The keys the table of ``loc`` takes (the hint of an unknown key)."""
+    parts = loc.split(".")
+    if len(parts) == 3 and parts[0] in ("vary", "grid"):
+        model: type[BaseModel] = VarySpec if parts[0] == "vary" else GridSpec
+        what = f"a {parts[0]} entry"
+    elif len(parts) == 1:
+        model, what = CampaignSpec, "a campaign"
+    else:
+        return "not a campaign key"
+    names = [f.alias or name for name, f in model.model_fields.items()]
+    return f"{what} takes: {', '.join(names)}"
 
 
 def _validate(data: Any, source: str) -> CampaignSpec:
@@ -605,14 +648,49 @@ def _entries(spec: CampaignSpec, source: str, dump: dict[str, Any]) -> tuple[Ent
     return tuple(out)
 
 
-def spec_hash(spec: CampaignSpec, base_data: dict[str, Any]) -> str:
-    """What identifies a campaign's runs: its spec less ``samples`` and ``description``, the
-    base scenario's data, and the plan's format (a sha256, hex)."""
+def spec_hash(spec: CampaignSpec, base_data: dict[str, Any],
+              input_digests: Mapping[str, str] | None = None) -> str:
+    """What identifies a campaign's runs: its spec less ``samples`` and the descriptions,
+    the base scenario's data, the digests of the files the runs read, and the plan's
+    format (a sha256, hex)."""
+    no_text = {"__all__": {"description"}}
     data = {"plan_format": PLAN_FORMAT, "flatvpc": __version__, "base": base_data,
             "campaign": spec.model_dump(mode="json", by_alias=True,
-                                        exclude={"samples", "description"})}
+                                        exclude={"samples": True, "description": True,
+                                                 "vary": no_text, "grid": no_text})}
+    if input_digests:  # absent for a campaign that reads no file: its hash is as it was
+        data["inputs"] = dict(input_digests)
     text = json.dumps(data, sort_keys=True, default=str, allow_nan=True)
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def reference_files(spec: CampaignSpec, templates: Mapping[str, dict[str, Any]]) -> list[Path]:
+    """Every reference CSV the campaign's runs may read: the templates' (the base's, or one
+    ``[set]`` names) and the values of a vary or grid ``reference.file``; relative paths as
+    the runs resolve them (from the current folder)."""
+    names: list[str] = []
+    for data in templates.values():
+        ref = data.get("reference")
+        if isinstance(ref, dict) and isinstance(ref.get("file"), str):
+            names.append(ref["file"])
+    entries: list[VarySpec | GridSpec] = [*spec.vary, *spec.grid]
+    for entry in entries:
+        if entry.key == "reference.file":
+            values = entry.choice if isinstance(entry, VarySpec) else entry.values
+            names += [v for v in values or [] if isinstance(v, str) and v != UNSET]
+    return list(dict.fromkeys(Path(n).absolute() for n in names))
+
+
+def file_digest(path: Path) -> str:
+    """The sha256 of a file the runs read (``"unreadable: ..."`` where it cannot be read:
+    the runs then fail on it, and a file that appears later changes the hash)."""
+    from flatvpc.sim.references import MAX_REFERENCE_BYTES
+
+    try:
+        return hashlib.sha256(read_bytes_bounded(path, MAX_REFERENCE_BYTES, "reference file")
+                              ).hexdigest()
+    except (ValueError, OSError) as exc:
+        return f"unreadable: {_one_line(exc)[:200]}"
 
 
 def from_data(data: Any, source: str, folder: Path | None = None, *,
@@ -642,19 +720,38 @@ def from_data(data: Any, source: str, folder: Path | None = None, *,
                          f"'{controller}')") from None
         if not dump:
             dump = S.ScenarioSpec.model_validate(template).model_dump()
+    files = reference_files(spec, templates)
+    digests = {str(f): file_digest(f) for f in files}
+    read = (*inputs, *base_inputs)
     campaign = Campaign(spec, source, base_source, base_data, templates,
-                        _entries(spec, source, dump), spec_hash(spec, base_data),
-                        (*inputs, *base_inputs))
+                        _entries(spec, source, dump), spec_hash(spec, base_data, digests),
+                        (*read, *(f for f in files if f not in read)), digests)
     validate_runs(campaign)
     return campaign
 
 
-def validate_runs(campaign: Campaign) -> None:
-    """Build every planned run's scenario once; the first bad one is a ``CampaignError``
-    naming the campaign key that set the offending value."""
-    from flatvpc.report.campaign.runs import plan
+def validation_sample(runs: int, limit: int | None = None) -> list[int]:
+    """The indices of the runs built at load: all of them up to ``limit`` (default
+    ``VALIDATE_ALL``); past it the first ``limit // 2`` and ``limit - limit // 2`` spread
+    evenly over the rest (the last run included), in order."""
+    limit = VALIDATE_ALL if limit is None else limit
+    if runs <= limit:
+        return list(range(runs))
+    head = limit // 2
+    spread = limit - head
+    step = (runs - 1 - head) / max(spread - 1, 1)
+    rest = {head + round(i * step) for i in range(spread)}
+    return sorted({*range(head), *rest})
 
-    for run in plan(campaign):
+
+def validate_runs(campaign: Campaign) -> None:
+    """Build the planned runs' scenarios once (a sample of ``VALIDATE_ALL`` of them past
+    that many runs: see the module's notes); the first bad one is a ``CampaignError``
+    naming the campaign key that set the offending value."""
+    from flatvpc.report.campaign.runs import run_at
+
+    for index in validation_sample(campaign.runs):
+        run = run_at(campaign, index)
         try:
             S.build(run.scenario, run.source)
         except S.ScenarioError as exc:

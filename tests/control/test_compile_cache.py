@@ -1,0 +1,193 @@
+"""numba's cache of the compiled step: an unreadable cache is found, said in one line and
+compiled again; ``flatvpc compile --force`` starts afresh; no writable cache falls back.
+
+The cache of the real step is never touched (other tests load it): the damaged caches here
+are those of a one-line function compiled into a temporary folder (under a second), and
+the real step's code paths are driven on it, or with numba's writes refused in a
+subprocess."""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+import subprocess
+import sys
+import textwrap
+import uuid
+from pathlib import Path
+
+import pytest
+
+numba = pytest.importorskip("numba")
+
+from flatvpc.control import compiled  # noqa: E402
+from flatvpc.control.compiled import numba_cache  # noqa: E402
+
+
+@pytest.fixture
+def tiny(tmp_path):
+    """A module of one cached numba function in ``tmp_path``, compiled once: its module,
+    and the folder numba keeps its cache in (removed afterwards when it is not under
+    ``tmp_path``, as under a ``NUMBA_CACHE_DIR``)."""
+    name = f"tiny_{uuid.uuid4().hex[:8]}"
+    (tmp_path / f"{name}.py").write_text(textwrap.dedent("""\
+        import numba
+
+        @numba.njit(cache=True)
+        def plus_one(x):
+            return x + 1.0
+        """))
+    spec = importlib.util.spec_from_file_location(name, tmp_path / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.plus_one(1.0) == 2.0  # compiled and cached
+    folder = numba_cache.cache_folder(module.plus_one)
+    assert folder is not None and len(list(folder.glob(f"{name}.*.nbi"))) == 1
+    yield module, folder
+    if not folder.is_relative_to(tmp_path):
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _fresh(module):
+    """A new dispatcher of the same function: it reads the cache files again."""
+    return numba.njit(cache=True)(module.plus_one.py_func)
+
+
+def _files(folder: Path, module) -> tuple[Path, Path]:
+    name = module.__name__
+    return next(folder.glob(f"{name}.*.nbi")), next(folder.glob(f"{name}.*.nbc"))
+
+
+@pytest.mark.parametrize("damage", ["truncated", "overwritten", "emptied"])
+def test_an_unreadable_index_is_found_and_removed_with_its_data(tiny, damage) -> None:
+    module, folder = tiny
+    index, data = _files(folder, module)
+    assert numba_cache.unreadable_files(folder) == []  # a healthy cache: nothing
+    raw = index.read_bytes()
+    index.write_bytes({"truncated": raw[:len(raw) // 2], "overwritten": b"\x00garbage" * 40,
+                       "emptied": b""}[damage])
+    assert numba_cache.unreadable_files(folder) == [index]
+    assert numba_cache.repair(folder) == [index]
+    assert not index.exists() and not data.exists()
+    assert _fresh(module)(2.0) == 3.0  # compiled again, and cached again
+    assert numba_cache.unreadable_files(folder) == [] and index.exists()
+
+
+def test_an_unreadable_data_file_is_found_and_an_other_numbas_index_ignored(tiny) -> None:
+    module, folder = tiny
+    _, data = _files(folder, module)
+    data.write_bytes(data.read_bytes()[:100])
+    assert numba_cache.unreadable_files(folder) == [data]
+    # an index of another numba version is never read further by numba: neither here
+    assert numba_cache.unreadable_files(folder, version="0.0.0") == []
+
+
+def test_kernels_that_fail_on_a_corrupt_cache_are_repaired_and_compiled_again(tiny) -> None:
+    """``call_repairing`` (what ``compile_now`` calls): the load fails on the damaged data
+    file, the folder is repaired, said once, and the kernel compiled again (with
+    ``rebuild``), or ``CacheRepairedError`` raised (a controller compiles in the background)."""
+    module, folder = tiny
+    _, data = _files(folder, module)
+    data.write_bytes(b"\x80\x05garbage")
+    with pytest.raises(Exception):  # noqa: B017  numba's own load fails: the symptom
+        _fresh(module)(1.0)
+    said: list[str] = []
+    with pytest.raises(numba_cache.CacheRepairedError):
+        numba_cache.call_repairing([(_fresh(module), (1.0,))], folder, False, said.append)
+    assert len(said) == 1 and "was corrupt" in said[0] and data.name in said[0]
+    assert not data.exists() and _fresh(module)(1.0) == 2.0  # cached again
+    data.write_bytes(b"\x80\x05garbage")  # damaged again, rebuilt this time
+    kernel = _fresh(module)
+    numba_cache.call_repairing([(kernel, (1.0,))], folder, True, said.append)
+    assert len(said) == 2 and kernel.signatures and numba_cache.unreadable_files(folder) == []
+
+
+def test_a_genuine_failure_is_raised_as_it_is(tiny) -> None:
+    _, folder = tiny
+
+    def broken(x: float) -> float:
+        raise ZeroDivisionError("not the cache")
+
+    said: list[str] = []
+    with pytest.raises(ZeroDivisionError):
+        numba_cache.call_repairing([(broken, (1.0,))], folder, True, said.append)
+    assert said == [] and len(list(folder.glob("*.nbi"))) == 1
+
+
+def test_is_cached_removes_a_corrupt_index_in_one_line_instead_of_failing(tiny, capfd) -> None:
+    """Before: ``_cached`` raised ``UnpicklingError`` (an internal error in ``run``) or, for
+    an emptied index, said 'not cached' and the background compilation failed on the same
+    file, leaving the fallback on every later run."""
+    module, folder = tiny
+    index, _ = _files(folder, module)
+    index.write_bytes(index.read_bytes()[:40])
+    compiled.notice.cache_clear()
+    capfd.readouterr()
+    assert compiled._cached(_fresh(module)) is False
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "was corrupt" in err[0] and index.name in err[0], err
+    assert not index.exists()
+
+
+def test_a_failed_compilation_on_a_corrupt_cache_is_retried(tiny, monkeypatch) -> None:
+    """The marker of a failed background compilation is honoured (no retry on every build),
+    unless the cache holds unreadable files: they are removed, with the marker, and the
+    compilation starts again."""
+    module, folder = tiny
+    started: list[list[str]] = []
+    monkeypatch.setattr(compiled.subprocess, "Popen", lambda args, **kw: started.append(args))
+    failed = folder / numba_cache.FAILED_MARKER
+    failed.write_text("numba could not compile the control step: UnpicklingError")
+    compiled._compile_in_background(module.plus_one)
+    assert started == [] and failed.exists()  # a cache that reads well: the marker holds
+    index, _ = _files(folder, module)
+    index.write_bytes(b"")
+    compiled._compile_in_background(module.plus_one)
+    assert len(started) == 1 and not failed.exists() and not index.exists()
+    (folder / "flatvpc-compile.lock").unlink()
+
+
+def test_compile_force_empties_the_cache_before_compiling(tmp_path, monkeypatch) -> None:
+    """``flatvpc compile --force``: every index and data file (and the failure marker)
+    removed before the kernels are called; without it nothing is removed."""
+    for name in ("a-1.py311.nbi", "a-1.py311.1.nbc", "b-2.py311.nbi", numba_cache.FAILED_MARKER):
+        (tmp_path / name).write_bytes(b"x")
+    (tmp_path / "step.cpython-311.pyc").write_bytes(b"x")  # not numba's: kept
+    seen: list[list[str]] = []
+    monkeypatch.setattr(numba_cache, "cache_folder", lambda kernel: tmp_path)
+    monkeypatch.setattr(numba_cache, "call_repairing", lambda calls, folder, rebuild, say:
+                        seen.append(sorted(p.name for p in folder.iterdir())))
+    compiled.compile_now()
+    assert "a-1.py311.nbi" in seen[0]
+    compiled.compile_now(force=True)
+    assert seen[1] == ["step.cpython-311.pyc"]
+
+
+DENY_CACHE = ("import errno, sys\n"
+              "import numba.core.caching as c\n"
+              "def refuse(self):\n"
+              "    raise OSError(errno.EROFS, 'Read-only file system')\n"
+              "c._CacheLocator.ensure_cache_path = refuse\n"
+              "from flatvpc.cli import main\n"
+              "sys.exit(main(sys.argv[1:]))\n")
+
+
+@pytest.mark.parametrize("command", ["run", "realtime"])
+def test_no_writable_cache_falls_back_in_one_line(tmp_path, command) -> None:
+    """No folder numba may write its cache in (the package read-only, no user cache):
+    before, ``run`` and ``realtime --sim`` ended with 'internal error: RuntimeError: cannot
+    cache function 'solve_qp': no locator available'."""
+    from tests.test_cli_safety import scenario_file
+
+    scenario = scenario_file(tmp_path)
+    args = (["run", str(scenario)] if command == "run" else
+            ["realtime", "--sim", str(scenario), "--duration", "0.5", "--speedup", "50",
+             "--quiet"])
+    res = subprocess.run([sys.executable, "-c", DENY_CACHE, *args, "--out",
+                          str(tmp_path / "out")], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("flatvpc:")]
+    assert len(lines) == 1 and "no writable folder for its cache" in lines[0], res.stderr
+    assert "pure-Python" in lines[0] and "Traceback" not in res.stderr
+    assert (tmp_path / "out" / "metrics.json").is_file()
