@@ -120,7 +120,7 @@ def measure(runs: int, workers: int, controller: str, profile: int) -> dict[str,
     d = table.to_pydict()
     statuses = d["status"]
     steps = np.array([s or 0 for s in d["steps"]], dtype=float)
-    mean_ms = np.array([math.nan if v is None else v for v in d["solve_ms.mean"]], dtype=float)
+    mean_ms = np.array([math.nan if v is None else v for v in d["solve_ms_mean"]], dtype=float)
     controller_s = float(np.nansum(mean_ms * steps) / 1e3)
     execute_s = float(np.sum(d["wall_s"]))
     core_s = wall_s * workers
@@ -167,7 +167,7 @@ def report(r: dict[str, Any]) -> str:
         + ("met" if r["extrapolated_1e4_s"] + r["extrapolated_1e4_load_s"] <= TARGET_S
            else f"missed by x{(r['extrapolated_1e4_s'] + r['extrapolated_1e4_load_s']) / TARGET_S:.2f}"),
         f"  workers' core-seconds ({r['workers']} x wall = {r['core_s']:.1f} s):",
-        f"    controller steps (solve_ms.mean x steps): {100 * r['share_controller']:5.1f} % "
+        f"    controller steps (solve_ms_mean x steps): {100 * r['share_controller']:5.1f} % "
         f"({r['step_ms_mean']:.2f} ms per step)",
         f"    rest of execute (scenario build, process, log, metrics): "
         f"{100 * r['share_execute_other']:5.1f} %",

@@ -2,12 +2,15 @@
 
 import json
 import math
+import platform
+import re
 import subprocess
 import sys
 import tomllib
 
 import pytest
 
+import flatvpc
 from flatvpc.sim import scenario as S
 from tests.sim.test_scenario import MALFORMED
 
@@ -135,12 +138,28 @@ def test_run_writes_metrics_log_and_figures(tmp_path):
 
 
 def test_run_with_nonlinear_controller_and_default_out(tmp_path):
+    # before: every run of a scenario went to flatvpc-runs/NAME, so a second run of it
+    # (another controller, or the same again) was refused
     path = short_exp1(tmp_path, 2.0)
-    res = cli("run", path, "--controller", "nonlinear", "--quiet", cwd=tmp_path)
-    assert res.returncode == 0, res.stderr
-    assert "exp1 (nonlinear)" in res.stdout
-    m = json.loads((tmp_path / "flatvpc-runs" / "exp1" / "metrics.json").read_text())
+    for controller in ("nonlinear", None, "nonlinear"):
+        res = cli("run", path, *(["--controller", controller] if controller else []), "--quiet",
+                  cwd=tmp_path)
+        assert res.returncode == 0, res.stderr
+    folders = sorted(p.name for p in (tmp_path / "flatvpc-runs").iterdir())
+    assert len(folders) == 3, folders
+    by = {re.sub(r"-\d{8}-\d{6}(-\d+)?$", "", f): f for f in folders}
+    assert set(by) == {"exp1-nonlinear", "exp1-flat"}
+    m = json.loads((tmp_path / "flatvpc-runs" / by["exp1-nonlinear"] / "metrics.json").read_text())
     assert m["controller"] == "nonlinear" and m["steps"] == 20
+    assert f"wrote flatvpc-runs/{folders[-1]}/metrics.json" in res.stdout
+    # where the numbers came from: the seed, the step whose times these are, the code
+    p = m["provenance"]
+    assert p["seed"] == 1 and p["step"] in ("compiled", "pure Python")
+    assert p["flatvpc"] == flatvpc.__version__ and p["python"] == platform.python_version()
+    assert set(p) >= {"git_commit", "numba", "daqp", "cpu", "platform"}
+    assert res.stdout.splitlines()[0].endswith(f" ms ({p['step']})")
+    # the scenario that ran is kept whole beside the results
+    assert (tmp_path / "flatvpc-runs" / folders[0] / "scenario.toml").read_text() == path.read_text()
 
 
 def test_run_rejects_an_unknown_controller(tmp_path):

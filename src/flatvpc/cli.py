@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import math
 import os
 import signal
@@ -26,10 +27,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
 from flatvpc import __version__
-from flatvpc.cli_common import UserError, scenario_inputs
+from flatvpc.cli_common import UserError, default_out, load_scenario, scenario_inputs
 from flatvpc.realtime.signals import TERMINATING, SignalGuard, interruption
+from flatvpc.report.terminal import print_table
 
 if TYPE_CHECKING:
+    from flatvpc.control.compiled import Readiness
     from flatvpc.sim.closed_loop import ClosedLoopLog
     from flatvpc.sim.scenario import Scenario
 
@@ -37,10 +40,15 @@ if TYPE_CHECKING:
     _Commands = argparse._SubParsersAction["_Parser"]
 
 #: Modules of the optional extras, and the extra that brings each.
-EXTRAS = {"cv2": "realtime", "serial": "realtime", "yaml": "realtime", "casadi": "bench",
-          "foxglove": "viewer", "mcap": "viewer"}
+EXTRAS = {"cv2": "realtime", "serial": "realtime", "yaml": "realtime", "av": "realtime",
+          "casadi": "bench", "foxglove": "viewer", "mcap": "viewer",
+          "rosbags": "viewer"}
 #: The most characters of an error's text printed on its one line.
 MESSAGE_CHARS = 400
+#: The default folders of ``run`` (``RUNS_ROOT/<scenario>-<controller>-<time>``) and of
+#: ``table1`` (``TABLE1_ROOT/<time>``): a second run never collides with the first.
+RUNS_ROOT = Path("flatvpc-runs")
+TABLE1_ROOT = Path("flatvpc-table1")
 
 
 def _print_model_demo() -> None:
@@ -87,12 +95,16 @@ def _f(x: Any, fmt: str = ".2f") -> str:
 
 
 def _summary(m: dict[str, Any]) -> str:
+    """The terminal line of a run; its solve time says which step it is of."""
+    from flatvpc.report.provenance import step_label
+
     v = m["violations"]
     return (f"{m['scenario']} ({m['controller']}): criterion {_f(m['criterion_px'], '.1f')} px, "
             f"after {m['transient_s']:g} s max {_f(m['max_px_after_transient'])} px "
             f"rms {_f(m['rms_px_after_transient'])} px; violations actuator {v['actuator']} "
             f"rate {v['rate']} image {v['image_bounds']} forbidden {v['forbidden']}; "
-            f"solve median {_f(m['solve_ms']['median'], '.3f')} ms")
+            f"solve median {_f(m['solve_ms']['median'], '.3f')} ms"
+            f"{step_label(m.get('provenance', {}).get('step'))}")
 
 
 def _warn_slow(m: dict[str, Any]) -> None:
@@ -122,20 +134,25 @@ def _check_seed(seed: int | None) -> None:
 def _run(args: argparse.Namespace, guard: SignalGuard) -> int:
     from flatvpc.report.atomic import atomic_dir, check_out
     from flatvpc.report.outputs import report, run_scenario
-    from flatvpc.sim.scenario import load
 
     _check_seed(args.seed)
     if args.video or args.gif:
         import cv2  # noqa: F401  the realtime extra (it draws the frames), before anything runs
+    if args.video:
+        import av  # noqa: F401  the realtime extra (it encodes the MP4), before anything runs
     if args.mcap or args.live:
         import foxglove  # noqa: F401  the viewer extra, before anything runs
+    if args.mcap and args.mcap_profile == "ros2":
+        import rosbags  # noqa: F401  the viewer extra too, before anything runs
     if not 0 <= args.live_port <= 65535:
         raise UserError(f"--live-port must be in [0, 65535], got {args.live_port}")
-    scenario = load(args.scenario, max_steps=args.max_steps)
+    scenario, text = load_scenario(args.scenario, args.max_steps)
     _check_video_sizes(args, scenario)
     inputs = scenario_inputs(args.scenario, scenario)
-    out = check_out(args.out if args.out is not None else Path("flatvpc-runs") / scenario.spec.name,
-                    args.overwrite, inputs=inputs)
+    controller = _controller(args.controller)
+    out = check_out(args.out if args.out is not None else default_out(
+        RUNS_ROOT, (scenario.spec.name, controller or scenario.config.model.name)),
+        args.overwrite, inputs=inputs)
     live = None
     if args.live:  # the port bound before anything is simulated: a busy one is said first
         from flatvpc.report.mcap_log import start_live
@@ -143,9 +160,8 @@ def _run(args: argparse.Namespace, guard: SignalGuard) -> int:
         live = start_live(args.live_port)
     try:
         with atomic_dir(out, args.overwrite, guard, inputs) as tmp:
-            sc, log = run_scenario(scenario, _controller(args.controller), args.seed,
-                                   progress=not args.quiet)
-            m = report(sc, log, tmp, pdf=args.pdf)
+            sc, log = run_scenario(scenario, controller, args.seed, progress=not args.quiet)
+            m = report(sc, log, tmp, pdf=args.pdf, seed=args.seed, scenario_text=text)
             videos, failures = _recordings(args, sc, log, tmp)
         print(_summary(m))
         _warn_slow(m)
@@ -154,7 +170,7 @@ def _run(args: argparse.Namespace, guard: SignalGuard) -> int:
             print(f"flatvpc: fault: {line}", file=sys.stderr)
         code = _fault(m) or (1 if failures else 0)
         if live is not None:
-            return _replay(log, sc.config.Te_s, live, out, guard) or code
+            return _replay(log, sc, live, out, guard, args.live_loop) or code
         return code
     finally:
         if live is not None:
@@ -176,16 +192,20 @@ def _check_video_sizes(args: argparse.Namespace, scenario: Scenario) -> None:
         video.check_gif_length(scenario.steps, size)
 
 
-def _replay(log: ClosedLoopLog, Te_s: float, live: tuple[Any, Any], out: Path,
-            guard: SignalGuard) -> int | None:
-    """``--live``: the written run replayed at real time; a signal there ends it (its exit
-    code) and says that the folder is whole."""
+def _replay(log: ClosedLoopLog, sc: Scenario, live: Any, out: Path, guard: SignalGuard,
+            loop: bool) -> int | None:
+    """``--live``: the written run replayed at real time once a viewer subscribes (in a loop
+    with ``--live-loop``); a signal there ends it (its exit code) and says that the folder
+    is whole."""
     from flatvpc.report.mcap_log import serve_run
 
+    again = ", in a loop until Ctrl-C" if loop else ""
     try:
         serve_run(log, live, lambda address: print(
             f"live view: {address} (the Foxglove app: open a connection, Foxglove WebSocket); "
-            f"replaying the run at real time, {log.t_s[-1] + Te_s:g} s", flush=True))
+            f"waiting for a viewer (Ctrl-C ends the wait), then replaying the run at real "
+            f"time, {log.t_s[-1] + sc.config.Te_s:g} s{again}", flush=True),
+            camera=sc.true_camera, loop=loop)
     except BaseException as exc:
         it = interruption(exc)
         if it is None:
@@ -220,7 +240,8 @@ def _recordings(args: argparse.Namespace, scenario: Scenario, log: ClosedLoopLog
     if args.mcap:
         from flatvpc.report.mcap_log import write_run_mcap
 
-        jobs.append(("--mcap", "run.mcap", lambda path: write_run_mcap(path, log)))
+        jobs.append(("--mcap", "run.mcap", lambda path: write_run_mcap(
+            path, log, camera=scenario.true_camera, profile=args.mcap_profile)))
     written, failures = [], []
     for option, name, job in jobs:
         failure = record(option, out / name, partial(job, out / name))
@@ -248,12 +269,13 @@ def _scenario_show(args: argparse.Namespace, guard: SignalGuard) -> int:
 
 def _table1(args: argparse.Namespace, guard: SignalGuard) -> int:
     from flatvpc.report.atomic import atomic_dir, check_out
-    from flatvpc.report.outputs import table1, table1_markdown
+    from flatvpc.report.outputs import table1, table1_markdown, table1_step
 
-    out = check_out(args.out, args.overwrite)
+    out = check_out(args.out if args.out is not None else default_out(TABLE1_ROOT, ()),
+                    args.overwrite)
     with atomic_dir(out, args.overwrite, guard) as tmp:
         rows = table1(tmp, progress=not args.quiet)
-    print(table1_markdown(rows))
+    print_table(table1_markdown(rows), "Table 1" + table1_step(rows))
     print(f"wrote {out}/table1.md, table1.json and table1.png")
     return 0
 
@@ -261,7 +283,7 @@ def _table1(args: argparse.Namespace, guard: SignalGuard) -> int:
 def _demo(args: argparse.Namespace, guard: SignalGuard) -> int:
     from flatvpc.report.atomic import atomic_dir, check_out
     from flatvpc.report.outputs import progress_bar, report, run_scenario
-    from flatvpc.sim.scenario import load
+    from flatvpc.sim.scenario import load, shipped_text
 
     out = check_out(args.out, args.overwrite)
     _print_model_demo()
@@ -272,7 +294,7 @@ def _demo(args: argparse.Namespace, guard: SignalGuard) -> int:
                          not args.quiet) as done:
         for i, name in enumerate(names):
             sc, log = run_scenario(load(name), progress=False)
-            m = report(sc, log, tmp / name, pdf=args.pdf)
+            m = report(sc, log, tmp / name, pdf=args.pdf, scenario_text=shipped_text(name))
             summaries.append((name, m))
             done(i)
     for name, m in summaries:
@@ -295,19 +317,21 @@ def _bench(args: argparse.Namespace, guard: SignalGuard) -> int:
         raise UserError(f"--repeats must be >= 1, got {args.repeats}")
     if args.steps * args.repeats > 10**6:
         raise UserError(f"--steps x --repeats must be <= 1000000, got {args.steps * args.repeats}")
-    _compile_step()  # a benchmark times the compiled step: never the fallback meanwhile
     if args.against == "casadi":
         return _bench_against_casadi(args)
     path = None if args.json is None else check_out_file(args.json, args.overwrite, "--json")
+    _compile_step()  # a benchmark times the compiled step: never the fallback meanwhile
     from flatvpc.report.outputs import progress_bar
 
     before = bench.cpu_times()
     runs = args.repeats * bench.row_count(not args.no_reference)
+    if not args.no_reference:  # expected, not a fault: a note (-v), not a warning every time
+        logging.getLogger("flatvpc.bench").info(bench.REFERENCE_NOTE)
     with progress_bar(runs, "bench", not args.quiet) as on_run:
         rows = bench.run_bench(steps=args.steps, reference_solver=not args.no_reference,
                                repeats=args.repeats, on_run=on_run)
     steal = bench.steal_share(before, bench.cpu_times())
-    print(bench.table(rows))
+    print_table(bench.table(rows), "bench: time per control step")
     print(f"machine: {bench.describe_run(steal)}")
     if path is not None:
         bench.write_json(rows, path, steal)
@@ -315,14 +339,14 @@ def _bench(args: argparse.Namespace, guard: SignalGuard) -> int:
     return 0
 
 
-def _compile_step(force: bool = False) -> float | None:
-    """Compile (a cold cache: once per machine) or load the compiled control step in the
-    foreground (``force``: afresh, the cache emptied first); None, after the fallback's one
-    line, when it cannot be used."""
-    from flatvpc.control.compiled import compile_now, notice
+def _compile_step(force: bool = False, done_line: bool = True) -> Readiness | None:
+    """Compile (a cold cache: once per machine, said before and timed) or load the compiled
+    control step in the foreground (``force``: afresh, the cache emptied first); None, after
+    the fallback's one line, when it cannot be used."""
+    from flatvpc.control.compiled import compile_foreground, notice
 
     try:
-        return compile_now(force=force)
+        return compile_foreground(force=force, done_line=done_line)
     except RuntimeError as exc:
         notice(f"{exc}; running the pure-Python step")
         return None
@@ -332,10 +356,11 @@ def _compile(args: argparse.Namespace, guard: SignalGuard) -> int:
     """Compile the control step into numba's cache now (else the first controller built
     on this machine starts it in the background); an unreadable cache is repaired, and
     ``--force`` compiles afresh."""
-    seconds = _compile_step(force=args.force)
-    if seconds is None:
+    ready = _compile_step(force=args.force, done_line=False)
+    if ready is None:
         return 2
-    print(f"the compiled control step is ready ({seconds:.1f} s)")
+    how = "compiled" if ready.compiled else "loaded from its cache"
+    print(f"the compiled control step is ready: {how} in {ready.seconds:.1f} s ({ready.folder})")
     return 0
 
 
@@ -349,10 +374,11 @@ def _bench_against_casadi(args: argparse.Namespace) -> int:
         raise UserError("--no-reference applies to the flatvpc rows only, not with --against casadi")
     casadi_module()  # missing: the one line naming the bench extra, before anything is done
     path = None if args.json is None else check_out_file(args.json, args.overwrite, "--json")
+    _compile_step()  # after every check: minutes of compiling never precede a refusal
     before = bench.cpu_times()
     rows = bench_casadi.run_against_casadi(steps=args.steps, repeats=args.repeats)
     steal = bench.steal_share(before, bench.cpu_times())
-    print(bench_casadi.table(rows))
+    print_table(bench_casadi.table(rows), "bench: flatvpc beside CasADi")
     print(f"machine: {bench_casadi.describe_machine()}"
           + ("" if steal is None else f"; CPU steal during the run {steal:.0%}"))
     if path is not None:
@@ -424,7 +450,29 @@ def _calibrate_camera(args: argparse.Namespace, guard: SignalGuard) -> int:
     return 0
 
 
+class _HelpFormatter(argparse.HelpFormatter):
+    """``--help`` that shows each option's default where it has one (not for a flag, nor
+    for an option whose default is "none given", nor twice where the text says it), and
+    the registered models where the text says ``{models}``: a package's own model is
+    listed too, and the registry is only imported when help is shown."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "{models}" in text:
+            from flatvpc.control.predictors import model_names
+
+            text = text.replace("{models}", ", ".join(model_names()))
+        default = action.default
+        shown = (default not in (None, False, argparse.SUPPRESS) and action.option_strings
+                 and "default" not in text and not isinstance(action, argparse._VersionAction))
+        return f"{text} (default: %(default)s)" if shown else text
+
+
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message: str) -> NoReturn:  # one line, exit code 2
         self.exit(2, f"{self.prog}: error: {message}\n")
 
@@ -450,7 +498,8 @@ def _overwrite(parser: argparse.ArgumentParser) -> None:
 
 def _sim_commands(sub: _Commands) -> None:
     demo = sub.add_parser("demo", help="run Experiments 1-3 and write their reports")
-    demo.add_argument("--out", default="flatvpc-demo", help="output folder (default ./flatvpc-demo)")
+    demo.add_argument("--out", default="flatvpc-demo",
+                      help="output folder (the same one every time: again with --overwrite)")
     demo.add_argument("--pdf", action="store_true", help="also write PDF figures")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
     _overwrite(demo)
@@ -459,10 +508,10 @@ def _sim_commands(sub: _Commands) -> None:
     run = sub.add_parser("run", help="simulate a scenario (shipped name or TOML file)")
     run.add_argument("scenario", metavar="SCENARIO_OR_FILE")
     run.add_argument("--controller", metavar="MODEL",
-                     help="override the model: any registered one (flat, nonlinear, ibvs, "
-                          "flat_feedback)")
+                     help="override the scenario's model: any registered one ({models})")
     run.add_argument("--seed", type=int, help="random seed >= 0 (default: the scenario's)")
-    run.add_argument("--out", help="output folder (default ./flatvpc-runs/NAME)")
+    run.add_argument("--out", help="output folder, exactly (default: a new "
+                     "./flatvpc-runs/SCENARIO-CONTROLLER-YYYYmmdd-HHMMSS)")
     run.add_argument("--pdf", action="store_true", help="also write PDF figures")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.add_argument("--video", action="store_true",
@@ -472,9 +521,15 @@ def _sim_commands(sub: _Commands) -> None:
                      help="also write OUT/video.gif of it (the realtime extra too)")
     run.add_argument("--mcap", action="store_true",
                      help="also write OUT/run.mcap, which opens in Foxglove (the viewer extra)")
+    run.add_argument("--mcap-profile", choices=("foxglove", "ros2"), default="foxglove",
+                     help="run.mcap's messages: Foxglove's (JSON, foxglove.*) or ROS 2's in "
+                          "CDR, which rosbags and ROS 2 read")
     run.add_argument("--live", action="store_true",
-                     help="then serve the run's channels to the Foxglove app on 127.0.0.1, "
-                          "replayed at real time (the viewer extra)")
+                     help="then serve the run's channels to the Foxglove app on 127.0.0.1 "
+                          "(subprotocol foxglove.sdk.v1), replayed at real time once a viewer "
+                          "subscribes (the viewer extra)")
+    run.add_argument("--live-loop", action="store_true",
+                     help="with --live: replay the run again and again until Ctrl-C")
     run.add_argument("--live-port", type=int, default=8765,
                      help="the live view's port (0: any free one)")
     _overwrite(run)
@@ -491,7 +546,8 @@ def _sim_commands(sub: _Commands) -> None:
     show_one.set_defaults(func=_scenario_show)
 
     t1 = sub.add_parser("table1", help="reproduce Table 1 (both controllers, three simulations)")
-    t1.add_argument("--out", default="flatvpc-table1", help="output folder")
+    t1.add_argument("--out", help="output folder, exactly (default: a new "
+                    "./flatvpc-table1/YYYYmmdd-HHMMSS)")
     t1.add_argument("--quiet", action="store_true", help="no progress bar")
     _overwrite(t1)
     t1.set_defaults(func=_table1)
@@ -505,7 +561,8 @@ def _realtime_command(sub: _Commands) -> None:
     rt.add_argument("--duration", type=float, help="seconds of loop time")
     rt.add_argument("--speedup", type=float, default=1.0, help="run K times faster than real time")
     rt.add_argument("--te", type=float, help="sample time (s, >= 0.001), default the scenario's / 0.1")
-    rt.add_argument("--out", default="flatvpc-realtime", help="output folder")
+    rt.add_argument("--out", help="output folder, exactly (default: a new "
+                    "./flatvpc-realtime/SCENARIO-CONTROLLER-YYYYmmdd-HHMMSS)")
     rt.add_argument("--max-lost-steps", type=int, default=5,
                     help="periods on the internal model after the marker is lost, then stop")
     rt.add_argument("--compensate-delay", action="store_true",
@@ -529,7 +586,7 @@ def _realtime_command(sub: _Commands) -> None:
                     help="(real bench) the controller and the reference of a scenario TOML, "
                          "as 'run' reads it ('flatvpc scenario show bench' is a template)")
     rt.add_argument("--controller", metavar="MODEL",
-                    help="the bench's model: any registered one (default flat)")
+                    help="the bench's model: any registered one ({models}; default flat)")
     rt.add_argument("--marker-size", type=float, default=0.05, help="marker side (m)")
     rt.add_argument("--marker-height", type=float, default=0.03, help="marker above the floor (m)")
     _marker_options(rt)
@@ -540,6 +597,9 @@ def _realtime_command(sub: _Commands) -> None:
     rt.add_argument("--mcap", action="store_true",
                     help="record OUT/run.mcap for Foxglove, camera frames included (the "
                          "viewer extra)")
+    rt.add_argument("--mcap-profile", choices=("foxglove", "ros2"), default="foxglove",
+                    help="run.mcap's messages: Foxglove's (JSON, foxglove.*) or ROS 2's in "
+                         "CDR, which rosbags and ROS 2 read")
     rt.add_argument("--live", action="store_true",
                     help="serve the same channels to the Foxglove app on 127.0.0.1 while "
                          "running (the viewer extra)")
@@ -616,11 +676,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="flatvpc",
                      description="Visual predictive control of a mobile robot seen by a fixed camera.")
     parser.add_argument("--version", action="version", version=f"flatvpc {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="tell more: notes and debug lines (-vv: every library's too)")
+    parser.add_argument("-q", "--quiet", dest="quiet_all", action="store_true",
+                        help="errors only, no progress bar")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     _sim_commands(sub)
     _realtime_command(sub)
     _tool_commands(sub)
     _campaign_command(sub)
+    for command in sub.choices.values():  # also after the command: flatvpc run exp1 -v
+        command.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                             help="tell more: notes and debug lines (-vv: every library's too)")
     return parser
 
 
@@ -659,6 +726,8 @@ def _failure(exc: BaseException) -> int:
 
 
 def _dispatch(argv: Sequence[str] | None, guard: SignalGuard) -> int:
+    from flatvpc.cli_logging import configured
+
     parser = build_parser()
     args = parser.parse_args(argv)
     if not hasattr(args, "func"):
@@ -666,7 +735,11 @@ def _dispatch(argv: Sequence[str] | None, guard: SignalGuard) -> int:
         return 0
     if getattr(args, "max_steps", 1) < 1:
         raise UserError(f"--max-steps must be >= 1, got {args.max_steps}")
-    code = int(args.func(args, guard))
+    quiet = args.quiet_all or bool(getattr(args, "quiet", False))
+    if hasattr(args, "quiet"):
+        args.quiet = quiet  # flatvpc -q run ...: no progress bar either
+    with configured(args.verbose, quiet):
+        code = int(args.func(args, guard))
     first = guard.first
     if first is not None and code == 0:  # a signal during the shutdown
         print(f"flatvpc: interrupted by {first.name} after the outputs were complete",

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from flatvpc.cli_common import UserError, scenario_inputs
+from flatvpc.cli_common import UserError, default_out, load_scenario, scenario_inputs
 from flatvpc.realtime.signals import Interrupted, SignalGuard
 
 if TYPE_CHECKING:  # imported where used: the extras are checked first, start-up stays quick
@@ -39,6 +39,8 @@ FIRST_MARKER_FRAMES = 50
 FIRST_FRAME_TIMEOUT_S = 5.0
 #: The longest fault window (s) of --hide-marker and --drop-link.
 MAX_WINDOW_S = 1e6
+#: The default folder: ``ROOT/<scenario>-<controller>-<time>``, new for every run.
+ROOT = Path("flatvpc-realtime")
 
 
 def _positive(name: str, value: float | None, minimum: float = 0.0, strict: bool = True) -> None:
@@ -139,14 +141,14 @@ class RunInfo:
     Te_s: float
     speedup: float
     transient_s: float
+    seed: int | None = None  # the rig's noise (None on a bench: nothing is drawn)
+    scenario_text: str | None = None  # the TOML that ran, copied as scenario.toml
 
 
 def _sil(args: argparse.Namespace) -> tuple[Scenario, RunInfo, float]:
-    from flatvpc.sim.scenario import load
-
     # the scenario's own duration does not matter when --duration is given: the number of
     # periods is checked below on the duration that will run
-    scenario = load(args.sim, max_steps=sys.maxsize)
+    scenario, text = load_scenario(args.sim, sys.maxsize)
     m = scenario.spec.measurement
     if m.outlier_prob > 0 or m.dropout_prob > 0 or m.delay_steps > 0:
         print(f"flatvpc: warning: {args.sim}: measurement: outliers, dropouts and delay are not "
@@ -155,7 +157,7 @@ def _sil(args: argparse.Namespace) -> tuple[Scenario, RunInfo, float]:
     Te_s = args.te or scenario.config.Te_s
     duration = args.duration if args.duration is not None else scenario.spec.duration_s
     info = RunInfo(scenario.spec.name, scenario.config.model.name, Te_s, args.speedup,
-                   scenario.spec.transient_s)
+                   scenario.spec.transient_s, scenario.spec.seed, text)
     return scenario, info, duration
 
 
@@ -224,9 +226,9 @@ def _bench_scenario(args: argparse.Namespace, camera: Camera, K: FloatArray,
 
     from flatvpc.control.options import ImageBounds
     from flatvpc.sim.references import check_reference_in_image
-    from flatvpc.sim.scenario import build_reference, load
+    from flatvpc.sim.scenario import build_reference
 
-    sc = load(args.scenario, max_steps=sys.maxsize)
+    sc, text = load_scenario(args.scenario, sys.maxsize)
     # the reference of any kind, a floor path too, as the bench's camera sees it (a CSV
     # path is relative to the scenario file, as for 'run')
     path = Path(args.scenario)
@@ -242,7 +244,8 @@ def _bench_scenario(args: argparse.Namespace, camera: Camera, K: FloatArray,
     duration = args.duration if args.duration is not None else sc.spec.duration_s
     check_reference_in_image(reference, camera, duration + config.horizon.Np * Te_s,
                              str(args.scenario))
-    info = RunInfo(sc.spec.name, sc.config.model.name, Te_s, 1.0, sc.spec.transient_s)
+    info = RunInfo(sc.spec.name, sc.config.model.name, Te_s, 1.0, sc.spec.transient_s,
+                   scenario_text=text)
     return BenchFiles(camera, K, dist, reference, config), info, duration
 
 
@@ -387,7 +390,9 @@ def summary(m: dict[str, Any]) -> str:
     stop = "stop acknowledged" if m["stop_acknowledged"] else "STOP NOT ACKNOWLEDGED"
     ending = m["ending"] + (f", DEGRADED ({'; '.join(m['degraded'])})" if m.get("degraded")
                             else "")
-    return (f"{ending}: {m['steps']} periods, latency median {_ms(lat['median'])} ms "
+    step = (m.get("provenance") or {}).get("step")
+    return (f"{ending}: {m['steps']} periods, latency{f' ({step} step)' if step else ''} "
+            f"median {_ms(lat['median'])} ms "
             f"p99 {_ms(lat['p99'])} ms max {_ms(lat['max'])} ms, jitter p99 "
             f"{_ms(m['jitter_ms']['p99'])} ms, {over}, lost frames {m['lost_frames']}, "
             f"safe stops {m['safe_stops']}, {stop}{track}")
@@ -425,28 +430,33 @@ def _check_video_size(args: argparse.Namespace, camera: Camera) -> None:
         check_frame_size((i.width_px, i.height_px), "--video", "the camera's frame")
 
 
-def _recorder(args: argparse.Namespace, out: Path, Te_s: float) -> RealtimeRecorder | None:
-    """The recording the options ask for (``--video``, ``--mcap``, ``--live``), or None."""
+def _recorder(args: argparse.Namespace, out: Path, Te_s: float,
+              camera: Camera) -> RealtimeRecorder | None:
+    """The recording the options ask for (``--video``, ``--mcap``, ``--live``), or None;
+    ``camera``'s model and pose are recorded with it."""
     if not (args.video or args.mcap or args.live):
         return None
     from flatvpc.report.recording import RealtimeRecorder
 
-    recorder = RealtimeRecorder(out, Te_s, args.video, args.mcap, args.live, args.live_port)
+    recorder = RealtimeRecorder(out, Te_s, args.video, args.mcap, args.live, args.live_port,
+                                camera=camera, mcap_profile=args.mcap_profile)
     if recorder.live_address is not None:
         print(f"live view: {recorder.live_address} (the Foxglove app: open a connection, "
               "Foxglove WebSocket)", flush=True)
     return recorder
 
 
-def _figure(log: Path, info: RunInfo, out: Path) -> None:
-    """``realtime.png``: latency, jitter, error and mode of the periods logged."""
+def _figure(log: Path, info: RunInfo, out: Path, step: str | None) -> None:
+    """``realtime.png``: latency, jitter, error and mode of the periods logged; the title
+    names the step whose latency it is."""
     from flatvpc.realtime.loop import read_log
     from flatvpc.report.figures import realtime_figure
 
     rows = read_log(log) if log.exists() else []
     if rows:
         fig = realtime_figure(rows, info.Te_s, info.speedup,
-                              f"{info.scenario} ({info.controller}): realtime")
+                              f"{info.scenario} ({info.controller}"
+                              f"{f', {step} step' if step else ''}): realtime")
         fig.savefig(out / "realtime.png", dpi=120, bbox_inches="tight", pad_inches=0.1)
 
 
@@ -454,11 +464,17 @@ def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
     import flatvpc.realtime.rig  # noqa: F401  the extras, checked before anything is created
     from flatvpc.realtime.loop import loop_metrics
     from flatvpc.report.atomic import atomic_dir, check_out, write_json
+    from flatvpc.report.provenance import provenance
 
     check_options(args)
     if args.mcap or args.live:
         import foxglove  # noqa: F401  the viewer extra, before anything is created
-    check_out(args.out, args.overwrite)
+    if args.mcap and args.mcap_profile == "ros2":
+        import rosbags  # noqa: F401  the viewer extra too, before anything is created
+    if args.video:
+        import av  # noqa: F401  the realtime extra (it encodes the MP4), before anything is created
+    if args.out is not None:
+        check_out(args.out, args.overwrite)
     if args.sim:
         scenario, info, duration = _sil(args)
         inputs = scenario_inputs(args.sim, scenario)
@@ -469,11 +485,14 @@ def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
                        if p is not None and Path(p).is_file())
     check_periods(duration, info.Te_s, args.max_steps)
     _check_video_size(args, scenario.true_camera if args.sim else files.camera)
-    out = check_out(args.out, args.overwrite, inputs=inputs)
+    out = check_out(args.out if args.out is not None
+                    else default_out(ROOT, (info.scenario, info.controller)),
+                    args.overwrite, inputs=inputs)
     with atomic_dir(out, args.overwrite, guard, inputs) as tmp:
         log = tmp / "log.csv"
         status = LiveStatus(round(duration / info.Te_s), not args.quiet)
-        recorder = _recorder(args, tmp, info.Te_s)
+        recorder = _recorder(args, tmp, info.Te_s,
+                             scenario.true_camera if args.sim else files.camera)
 
         def on_period(record: PeriodRecord) -> None:
             status(record)
@@ -493,14 +512,17 @@ def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
         failures = recorder.failures if recorder is not None else []
         m = {"scenario": info.scenario, "controller": info.controller, "Te_s": info.Te_s,
              "speedup": info.speedup, **loop_metrics(result, info.transient_s),
-             "recording_errors": failures}
+             "recording_errors": failures, "provenance": provenance(info.seed, result.step)}
         write_json(tmp / "metrics.json", m)
-        _figure(log, info, tmp)
+        if info.scenario_text is not None:
+            (tmp / "scenario.toml").write_text(info.scenario_text)
+        _figure(log, info, tmp, result.step)
     print(summary(m))
     if result.error:
         print(f"flatvpc: {result.ending.value}: {result.error}", file=sys.stderr)
-    print(f"wrote {out}/log.csv, metrics.json" + (" and realtime.png"
-                                                    if (out / "realtime.png").exists() else ""))
+    print(f"wrote {out}/log.csv, metrics.json" + "".join(
+        f", {name}" for name in ("scenario.toml", "realtime.png", "video.mp4", "run.mcap")
+        if (out / name).exists()))
     for line in failures:  # the log and the metrics are whole: a fault, exit 1
         print(f"flatvpc: fault: {line}", file=sys.stderr)
     return int(result.exit_code) or (1 if failures else 0)

@@ -9,10 +9,12 @@ subprocess."""
 from __future__ import annotations
 
 import importlib.util
+import os
 import shutil
 import subprocess
 import sys
 import textwrap
+import time
 import uuid
 from pathlib import Path
 
@@ -191,3 +193,184 @@ def test_no_writable_cache_falls_back_in_one_line(tmp_path, command) -> None:
     assert len(lines) == 1 and "no writable folder for its cache" in lines[0], res.stderr
     assert "pure-Python" in lines[0] and "Traceback" not in res.stderr
     assert (tmp_path / "out" / "metrics.json").is_file()
+
+
+# --------------------------------------------------------------------------- one cache per machine
+KERNEL = textwrap.dedent("""\
+    from pathlib import Path
+
+    import numba
+
+    from flatvpc.control.compiled.shared_cache import register
+
+    register(Path(__file__).parent, "9.9.9")
+
+    @numba.njit(cache=True)
+    def plus_one(x):
+        return x + 1.0
+    """)
+#: In a fresh process (another venv's first run): the folder numba caches in, and whether
+#: the call loaded the machine code from it (a cache hit) rather than compiling it.
+PROBE = ("import sys; sys.path.insert(0, sys.argv[1]); import kern; kern.plus_one(1.0); "
+         "print(kern.plus_one.stats.cache_path, sum(kern.plus_one.stats.cache_hits.values()))")
+
+
+def test_a_copy_of_the_sources_elsewhere_loads_the_cache_without_compiling(tmp_path) -> None:
+    """Two installs of the same sources (two venvs: other paths, other mtimes) share one
+    cache: the second loads what the first compiled. Before, numba's folder (and so its
+    cache) was the sources' own ``__pycache__``, and every venv compiled again. An edit of
+    a kernel module is another folder; one of a module that holds no kernel is not."""
+    first, second = tmp_path / "venv1" / "compiled", tmp_path / "venv2" / "compiled"
+    first.mkdir(parents=True)
+    (first / "kern.py").write_text(KERNEL)
+    (first / "__init__.py").write_text("")
+    shutil.copytree(first, second)
+    os.utime(second / "kern.py", (1e9, 1e9))
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    env.pop("NUMBA_CACHE_DIR", None)
+
+    def probe(folder: Path) -> tuple[Path, int]:
+        out = subprocess.run([sys.executable, "-c", PROBE, str(folder)], env=env, text=True,
+                             capture_output=True, check=True, timeout=120).stdout.split()
+        return Path(out[0]), int(out[1])
+
+    cache, hits = probe(first)
+    assert hits == 0 and cache.parent == tmp_path / "cache" / "flatvpc" / "numba"
+    assert cache.name.startswith(f"9.9.9-numba{numba.__version__}-{sys.implementation.cache_tag}-")
+    assert probe(second) == (cache, 1)  # found, not compiled
+    from flatvpc.control.compiled.shared_cache import sources_hash
+
+    before = sources_hash(first)
+    (first / "__init__.py").write_text("# edited: holds no kernel\n")
+    assert sources_hash(first) == before
+    (second / "kern.py").write_text(KERNEL.replace("x + 1.0", "x + 2.0"))
+    edited, hits = probe(second)
+    assert edited != cache and hits == 0
+
+
+def test_the_steps_kernels_use_the_shared_folder_and_numba_cache_dir_wins(tmp_path) -> None:
+    from flatvpc import __version__
+    from flatvpc.control.compiled import shared_cache, step
+
+    folder = numba_cache.cache_folder(step.imc_step)
+    digest = shared_cache.sources_hash(Path(step.__file__).parent)
+    assert folder == shared_cache.user_cache_root() / shared_cache.folder_name(__version__, digest)
+    code = ("from flatvpc.control.compiled import step; "
+            "print(step.imc_step.stats.cache_path)")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "nc")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, text=True, capture_output=True,
+                         check=True, timeout=120).stdout.strip()
+    assert Path(out).parent == tmp_path / "nc"
+
+
+# --------------------------------------------------------------------------- foreground compiles
+@pytest.fixture
+def cold(tmp_path, monkeypatch):
+    """A cold cache for ``compile_foreground`` whose child compiles nothing: it removes its
+    lock (``tmp_path``) and exits; the load after it is a no-op."""
+    lock = tmp_path / "flatvpc-compile.lock"
+    cached = iter([False, True])
+    monkeypatch.setattr(compiled, "_all_cached", lambda: next(cached))
+    monkeypatch.setattr(compiled, "_lock_path", lambda kernel: lock)
+    monkeypatch.setattr(compiled, "_child_command", lambda lock: [
+        sys.executable, "-c", "import os, sys; os.unlink(sys.argv[2])", "--lock", str(lock)])
+    monkeypatch.setattr(compiled, "compile_now", lambda **kw: 0.0)
+    return lock
+
+
+def test_a_foreground_compile_says_so_before_and_its_elapsed_time_after(cold) -> None:
+    said: list[str] = []
+    ready = compiled.compile_foreground(said.append, live=False)
+    assert ready.compiled and not cold.exists()
+    assert len(said) == 2 and said[0].startswith("compiling the fast control step"), said
+    assert said[1] == f"compiled the fast control step in {ready.seconds:.1f} s"
+
+
+def test_a_warm_cache_is_loaded_without_a_line(monkeypatch) -> None:
+    monkeypatch.setattr(compiled, "_child_command", lambda lock: pytest.fail("compiled"))
+    said: list[str] = []
+    ready = compiled.compile_foreground(said.append, live=False)
+    assert not ready.compiled and said == []
+
+
+INTERRUPTED = textwrap.dedent("""\
+    import sys
+    from flatvpc.control import compiled
+
+    STUB = ("import os, sys, time; from pathlib import Path; "
+            "import flatvpc.control.compiled.__main__ as m; "
+            "m.compile_now = lambda: (Path(sys.argv[-1]).with_suffix('.started')"
+            ".write_text(str(os.getpid())), time.sleep(600)); sys.exit(m.main())")
+    compiled._all_cached = lambda: False
+    compiled._child_command = lambda lock: [sys.executable, "-c", STUB, "--lock", str(lock)]
+    from flatvpc.cli import main
+    sys.exit(main(sys.argv[1:]))
+    """)
+
+
+def test_a_signal_during_a_compile_ends_it_in_one_line_and_records_no_failure(tmp_path) -> None:
+    """Before: SIGTERM reached numba's code in ``bench``, printed "Exception ignored ...
+    Interrupted: SIGTERM", then "numba could not compile"; a background compilation so
+    interrupted left the marker of a failure. Now the compile runs in a child that ends with
+    the signal (its lock removed, no marker) and the command exits 143 in one line."""
+    import signal
+
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    env.pop("NUMBA_CACHE_DIR", None)
+    proc = subprocess.Popen([sys.executable, "-c", INTERRUPTED, "compile"], env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while not (started := list((tmp_path / "cache").rglob("*.started"))):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.05)
+    child = int(started[0].read_text() or 0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 2 and lines[0].startswith("flatvpc: compiling the fast control step")
+    assert lines[1].startswith("flatvpc: interrupted by SIGTERM"), err
+    folder = started[0].parent
+    assert not (folder / "flatvpc-compile.lock").exists()
+    assert not (folder / numba_cache.FAILED_MARKER).exists()
+    with pytest.raises(ProcessLookupError):
+        os.kill(child, 0)
+
+
+def test_bench_against_casadi_without_its_extra_says_so_before_compiling(monkeypatch,
+                                                                          capsys) -> None:
+    from flatvpc.cli import main
+
+    calls: list[str] = []
+    monkeypatch.setattr(compiled, "compile_now", lambda **kw: calls.append("compile_now"))
+    monkeypatch.setattr(compiled, "compile_foreground", lambda *a, **kw: calls.append("fg"))
+    monkeypatch.setitem(sys.modules, "casadi", None)
+    assert main(["bench", "--against", "casadi"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert calls == [] and len(err) == 1 and 'pip install "flatvpc[bench]"' in err[0], err
+
+
+def test_a_campaign_compiles_before_its_runs_and_after_its_checks(tmp_path, monkeypatch,
+                                                                  capsys) -> None:
+    """Before, a first campaign ran every run on the pure-Python step (1.2 runs/s against
+    5.5) while a background compilation went on, each worker saying so."""
+    from flatvpc.cli import main
+    from flatvpc.cli_common import UserError
+    from flatvpc.report.campaign import command
+    from tests.report.test_campaign import TINY
+
+    order: list[str] = []
+
+    def runs(*args: object, **kw: object) -> None:
+        order.append("runs")
+        raise UserError("stopped here")
+
+    monkeypatch.setattr(compiled, "compile_foreground", lambda *a, **kw: order.append("compile"))
+    monkeypatch.setattr(command, "run_campaign", runs)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "c.toml").write_text(TINY)
+    (tmp_path / "file.txt").write_text("x")
+    assert main(["campaign", "c.toml", "--out", "file.txt", "--quiet"]) == 2
+    assert order == [] and "--out" in capsys.readouterr().err  # refused before compiling
+    assert main(["campaign", "c.toml", "--out", "out", "--quiet"]) == 2
+    assert order == ["compile", "runs"]

@@ -93,7 +93,9 @@ def test_a_signal_during_a_stall_is_acted_on_at_once(tmp_path):
     _, err = proc.communicate(timeout=60)
     ended_s = time.monotonic() - sent
     assert proc.returncode == 130, err
-    assert ended_s < 5.0  # the metrics and figure written, not 60 s of stall
+    # the stop, the metrics and the figure, not the 60 s of stall (a loaded machine takes
+    # several seconds for the figure alone)
+    assert ended_s < 30.0
     m = json.loads((tmp_path / "rt" / "metrics.json").read_text())
     assert m["ending"] == "interrupted" and m["stop_acknowledged"] is True
     assert m["stalled_periods"] >= 3

@@ -1,13 +1,12 @@
 """A disk that fills up, injected where a recording meets the file system: the MCAP
-writer's file, the GIF's file and OpenCV's video writer (which writes from C, so its file
-is cut short when it is closed, as a full disk leaves it: the index never written)."""
+writer's file, the GIF's file and the MP4's file; or an MP4 cut short once closed (as a
+full disk leaves it: frames lost)."""
 
 from __future__ import annotations
 
 import errno
 import io
 import os
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -62,26 +61,23 @@ def full_gif(monkeypatch: pytest.MonkeyPatch, limit: int = 4096) -> None:
 
 
 def truncated_video(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Every MP4 OpenCV writes is cut to half its size when released."""
-    import cv2
+    """Every MP4 the H.264 writer finishes is cut to half its size once closed."""
+    from flatvpc.report.video import H264Writer
 
-    real = cv2.VideoWriter
+    real = H264Writer.close
 
-    class Truncated:
-        fourcc = staticmethod(real.fourcc)
+    def close(self: H264Writer) -> None:
+        real(self)
+        if self.path.exists():
+            os.truncate(self.path, self.path.stat().st_size // 2)
 
-        def __init__(self, path: str, *args: Any) -> None:
-            self._path, self._w = Path(path), real(path, *args)
+    monkeypatch.setattr(H264Writer, "close", close)
 
-        def isOpened(self) -> bool:
-            return bool(self._w.isOpened())
 
-        def write(self, frame: Any) -> None:
-            self._w.write(frame)
+def full_video(monkeypatch: pytest.MonkeyPatch, limit: int = 4096) -> None:
+    """Every MP4 fills the disk after ``limit`` bytes: the file the H.264 writer opens
+    (``open_recording``, as ``video`` imports it) is where the disk is met."""
+    from flatvpc.report import video
 
-        def release(self) -> None:
-            self._w.release()
-            if self._path.exists():
-                os.truncate(self._path, self._path.stat().st_size // 2)
-
-    monkeypatch.setattr(cv2, "VideoWriter", Truncated)
+    real = video.open_recording
+    monkeypatch.setattr(video, "open_recording", lambda path: FullAfter(real(path), limit))

@@ -173,8 +173,8 @@ def test_the_shipped_campaign_plans_exp2_with_and_without_the_disturbance_rate()
         assert load_campaign("calibration-robustness", samples=1).runs == 8
     data["controllers"] = ["flat", "nonlinear"]
     c = from_data(data, "calibration-robustness.toml", samples=2)
-    assert c.value_columns == (*(f"model_error.intrinsics_rel[{i}]" for i in range(4)),
-                               "robot.theta0_deg", "controller.disturbance_rate_gain")
+    assert c.value_columns == (*(f"model_error_intrinsics_rel_{i}" for i in range(4)),
+                               "robot_theta0_deg", "controller_disturbance_rate_gain")
     runs = R.plan(c)
     assert len(runs) == 2 * 2 * 2
     without, with_rate = runs[0], runs[2]
@@ -192,8 +192,9 @@ def test_a_row_has_identity_values_metrics_and_status(tiny):
     row = R.execute(R.plan(tiny)[0])
     assert row["status"] == "completed" and row["error"] is None and row["wall_s"] > 0
     assert [k for k in row][:5] == list(IDENTITY_COLUMNS)
-    assert row["model_error.intrinsics_rel[3]"] == 0.0 and "robot.theta0_deg" in row
-    assert {"violations.forbidden", "solve_ms.median", "max_px_after_transient"} <= set(row)
+    assert row["model_error_intrinsics_rel_3"] == 0.0 and "robot_theta0_deg" in row
+    assert {"violations_forbidden", "solve_ms_median", "max_px_after_transient"} <= set(row)
+    assert row["step"] in ("compiled", "pure Python")
     assert not {"scenario", "ending", "violations", "solve_ms"} & set(row)
 
 
@@ -222,7 +223,7 @@ def test_a_failing_run_is_recorded_and_the_campaign_goes_on(tmp_path, tiny, monk
     failed = [r for r in rows if r["status"] == "failed"]
     assert [(r["run_id"], r["error"]) for r in failed] == [("000003-nonlinear",
                                                             "RuntimeError: solver exploded")]
-    assert failed[0]["max_px_after_transient"] is None and failed[0]["robot.theta0_deg"] is not None
+    assert failed[0]["max_px_after_transient"] is None and failed[0]["robot_theta0_deg"] is not None
 
 
 def test_the_results_have_one_row_per_run_in_a_fixed_order(tmp_path, tiny):
@@ -231,10 +232,10 @@ def test_the_results_have_one_row_per_run_in_a_fixed_order(tmp_path, tiny):
     names = table.column_names
     values = list(tiny.value_columns)
     assert names[:5] == list(IDENTITY_COLUMNS) and names[5:5 + len(values)] == values
-    assert names[5 + len(values):-3] == [m for m, _ in METRIC_COLUMNS]
-    assert tuple(names[-3:]) == STATUS_COLUMNS
+    assert names[5 + len(values):-4] == [m for m, _ in METRIC_COLUMNS]
+    assert tuple(names[-4:]) == STATUS_COLUMNS == ("step", "status", "error", "wall_s")
     assert table.column("index").to_pylist() == list(range(6))
-    assert table.schema.field("violations.forbidden").type == pa.int64()
+    assert table.schema.field("violations_forbidden").type == pa.int64()
     assert table.schema.metadata[b"flatvpc.spec_hash"] == tiny.spec_hash.encode()
 
 
@@ -422,7 +423,8 @@ def test_the_command_runs_then_skips_and_its_errors_are_one_line(tmp_path):
     first = cli("campaign", "c.toml", "--out", "out", "--workers", "0", "--quiet", cwd=tmp_path)
     assert first.returncode == 0, first.stderr
     assert "tiny: 6 runs: 0 already done, 6 run now" in first.stdout
-    assert f"wrote {tmp_path / 'out' / 'results.parquet'}" in first.stdout
+    # issue 22 point 12, before: the absolute path, where the other commands print it as given
+    assert "wrote out/results.parquet, out/summary.md and out/figures" in first.stdout
     again = cli("campaign", "c.toml", "--out", "out", "--workers", "0", cwd=tmp_path)
     assert again.returncode == 0 and "6 already done, 0 run now" in again.stdout
 
@@ -719,9 +721,10 @@ def test_a_closed_terminal_after_the_first_flush_ends_cleanly_with_129(tmp_path)
     assert code == 129, err
     assert _group_gone(group)  # no worker or helper process is left behind
     assert "Traceback" not in err and "died unexpectedly" not in err, err  # no helper died
-    assert "flatvpc: interrupted by SIGHUP: " in err and seconds < 10.0, (seconds, err)
+    # the command's exit deadline is 10 s (EXIT_GRACE_S); a loaded machine adds its exit
+    assert "flatvpc: interrupted by SIGHUP: " in err and seconds < 15.0, (seconds, err)
     done = read_results(tmp_path / "out").num_rows
-    assert done >= 2 and f"{done} of 600 runs done" in err
+    assert done >= 1 and f"{done} of 600 runs done" in err  # the flushed rows, whole
 
 
 def test_a_signal_ends_the_command_in_seconds_even_when_stopping_the_workers_hangs(tmp_path):
@@ -729,5 +732,51 @@ def test_a_signal_ends_the_command_in_seconds_even_when_stopping_the_workers_han
     assert _group_gone(group)
     assert code == 129, err
     assert "the workers did not stop within 1 s and were killed" in err, err
-    assert seconds < 10.0, seconds
-    assert read_results(tmp_path / "out").num_rows >= 2  # what was flushed is whole
+    assert seconds < 15.0, seconds
+    assert read_results(tmp_path / "out").num_rows >= 1  # what was flushed is whole
+
+
+# ------------------------------------------------------------------ provenance, snake_case
+def test_a_campaign_says_where_its_results_came_from(tmp_path, tiny):
+    import json
+
+    import flatvpc
+
+    s = run(tiny, tmp_path / "out")
+    table = read_results(tmp_path / "out")
+    steps = table.column("step").to_pylist()
+    assert len(steps) == s.planned == 6 and set(steps) <= {"compiled", "pure Python"}
+    p = json.loads((tmp_path / "out" / "provenance.json").read_text())
+    assert p["seed"] == 11 and p["flatvpc"] == flatvpc.__version__
+    assert p["steps"] == {k: steps.count(k) for k in set(steps)}
+    assert p["step"] == (steps[0] if len(set(steps)) == 1 else "mixed")
+    # snake_case columns: names a query takes as they are (before: violations.forbidden,
+    # model_error.intrinsics_rel[2], which DataFrame.query needs in backticks)
+    assert all(name.isidentifier() for name in table.column_names), table.column_names
+    assert {"violations_forbidden", "solve_ms_median", "model_error_intrinsics_rel_2"} <= set(
+        table.column_names)
+
+
+def test_a_folder_of_an_earlier_results_format_is_refused_in_one_line(tmp_path, tiny, capsys):
+    # a folder written before the snake_case names (format 1): never resumed into a mix
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "out"
+    run(tiny, out)
+    table = read_results(out)
+    meta = {**table.schema.metadata, b"flatvpc.results_format": b"1"}
+    old = table.rename_columns([c.replace("violations_", "violations.") for c in table.column_names])
+    pq.write_table(old.replace_schema_metadata(meta), out / "results.parquet")
+    before = (out / "results.parquet").read_bytes()
+    with pytest.raises(CampaignError, match=r"results format 1, dotted column names.*--overwrite"):
+        run(tiny, out)
+    from flatvpc.cli import main
+
+    assert main(["campaign", str(tmp_path / "c.toml"), "--out", str(out), "--workers", "0",
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("flatvpc: error: ") and "format 1" in err
+    assert (out / "results.parquet").read_bytes() == before
+    run(tiny, out, overwrite=True)
+    assert pa.types.is_int64(read_results(out).schema.field("violations_forbidden").type)

@@ -71,9 +71,9 @@ def _synthetic_table(tmp_path: Path, samples: int = 20, grid: str = GRID_NC):
             rows.append(failed_row(run, "ValueError: boom"))
             continue
         row.update({"max_px_after_transient": err, "rms_px_after_transient": err / 3,
-                    "violations.forbidden": int(run.controller == "nonlinear" and run.draw % 4 == 0),
-                    "violations.actuator": 0, "not_converged_steps": run.index % 3,
-                    "solve_ms.median": 1.5})
+                    "violations_forbidden": int(run.controller == "nonlinear" and run.draw % 4 == 0),
+                    "violations_actuator": 0, "not_converged_steps": run.index % 3,
+                    "solve_ms_median": 1.5})
         rows.append(row)
     return to_table(rows, campaign), campaign
 
@@ -115,7 +115,7 @@ def test_summary_has_one_row_per_controller_with_its_success_rate(tmp_path):
         assert float(r["median px"]) == pytest.approx(float(np.median(errs)), abs=0.006)
         assert float(r["p90 px"]) == pytest.approx(float(np.percentile(errs, 90)), abs=0.006)
         assert float(r["max px"]) == pytest.approx(max(errs), abs=0.006)
-        forb = sum(d["violations.forbidden"][i] or 0 for i in mine)
+        forb = sum(d["violations_forbidden"][i] or 0 for i in mine)
         assert r["violations: forbidden"] == str(forb)
         assert forb > 0 if name == "nonlinear" else forb == 0
         assert r["not converged steps"] == str(sum(d["not_converged_steps"][i] or 0 for i in mine))
@@ -135,7 +135,7 @@ def test_an_unset_grid_value_is_one_level_of_its_own(tmp_path):
     """``"unset"`` leaves null in its column: all those runs are one level, named unset."""
     grid = '[[grid]]\nkey = "controller.disturbance_rate_gain"\nvalues = [0.2, "unset", 0.5]\n'
     table, campaign = _synthetic_table(tmp_path, samples=4, grid=grid)
-    assert table.column("controller.disturbance_rate_gain").null_count == table.num_rows // 3
+    assert table.column("controller_disturbance_rate_gain").null_count == table.num_rows // 3
     text = write_summary(table, campaign, tmp_path).read_text()
     rows = _table_rows(text, "## Per controller and `controller.disturbance_rate_gain`")
     assert [(r["`controller.disturbance_rate_gain`"], r["controller"], r["runs"]) for r in rows] == [
@@ -257,10 +257,10 @@ def test_a_campaign_on_a_local_dask_cluster_gives_the_pools_rows(small, tmp_path
     assert [r["status"] for r in on_pool] == ["completed"] * 6, on_pool
     assert all(math.isfinite(r["max_px_after_transient"]) for r in on_pool)
     # the drawn values differ from run to run: the rows compared are not all alike
-    assert len({r["robot.theta0_deg"] for r in on_pool}) == 3
+    assert len({r["robot_theta0_deg"] for r in on_pool}) == 3
     assert len({r["max_px_after_transient"] for r in on_pool}) == 6
     timing = {c for c in on_pool[0] if is_timing(c)}
-    assert timing == {"wall_s", "solve_ms.mean", "solve_ms.median", "solve_ms.p95", "solve_ms.max"}
+    assert timing == {"wall_s", "solve_ms_mean", "solve_ms_median", "solve_ms_p95", "solve_ms_max"}
     _assert_same_rows(on_dask, on_pool)
 
 

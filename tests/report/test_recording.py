@@ -12,17 +12,20 @@ from mcap.reader import make_reader  # noqa: E402
 
 from flatvpc import cli  # noqa: E402
 from flatvpc.realtime.loop import PeriodRecord  # noqa: E402
+from tests.report.test_video import read_mp4  # noqa: E402
 
 
 def test_realtime_records_the_annotated_frames_and_an_mcap_with_the_camera(tmp_path, capsys):
     out = tmp_path / "o"
     assert cli.main(["realtime", "--sim", "exp1", "--duration", "2", "--speedup", "4",
                      "--video", "--mcap", "--out", str(out)]) == 0
-    capsys.readouterr()
-    cap = cv2.VideoCapture(str(out / "video.mp4"))
-    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 20
-    ok, frame = cap.read()
-    assert ok and frame.shape == (480, 640, 3)
+    wrote = capsys.readouterr().out.strip().splitlines()[-1]  # before: log.csv and metrics only
+    assert wrote.startswith(f"wrote {out}/log.csv, metrics.json, ") and \
+        wrote.endswith(", realtime.png, video.mp4, run.mcap"), wrote
+    info, boxes, frames = read_mp4(out / "video.mp4")  # issue 22 point 7: h264, not mpeg4
+    assert info == {"codec": "h264", "pix_fmt": "yuv420p", "fps": 10.0}
+    assert boxes.index("moov") < boxes.index("mdat")
+    assert len(frames) == 20 and frames[0].shape == (480, 640, 3)
     with open(out / "run.mcap", "rb") as f:
         reader = make_reader(f)
         s = reader.get_summary()
@@ -34,7 +37,9 @@ def test_realtime_records_the_annotated_frames_and_an_mcap_with_the_camera(tmp_p
                       "/image/reference": ("foxglove.Point2", 20),
                       "/image/annotations": ("foxglove.ImageAnnotations", 20),
                       "/loop/period": ("flatvpc.Period", 20),
-                      "/controller/command": ("flatvpc.Command", 20)}
+                      "/controller/command": ("flatvpc.Command", 20),
+                      "/camera/calibration": ("foxglove.CameraCalibration", 20),
+                      "/tf": ("foxglove.FrameTransforms", 20)}
     assert b"\xff\xd8" in jpeg.data  # a JPEG inside the CompressedImage message
     # the log holds each period's predicted horizon: Np = 10 "u v" pairs, finite pixels
     import csv

@@ -10,6 +10,7 @@ import os
 import socket
 import struct
 import time
+from collections.abc import Iterator
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 
@@ -54,12 +55,13 @@ class _Reader:
         return b0 & 0x0F, self._need(n)
 
 
-def stalled_viewer(port: int, topics: int, timeout_s: float = 30.0) -> socket.socket:
-    """Connect to 127.0.0.1:``port``, wait until ``topics`` channels are advertised,
-    subscribe to all of them, and return the socket, never to be read again (the caller
-    closes it)."""
+def handshake(port: int, subprotocols: str = SUBPROTOCOL, rcvbuf: int | None = None,
+              timeout_s: float = 30.0) -> tuple[socket.socket, str, bytes]:
+    """Connect to 127.0.0.1:``port`` offering ``subprotocols`` (comma-separated); the
+    socket, the response's head (status line and headers) and the bytes read after it."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    if rcvbuf is not None:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
     sock.settimeout(timeout_s)
     deadline = time.monotonic() + timeout_s
     while True:
@@ -73,17 +75,21 @@ def stalled_viewer(port: int, topics: int, timeout_s: float = 30.0) -> socket.so
     key = base64.b64encode(os.urandom(16)).decode()
     sock.sendall((f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
                   f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
-                  f"Sec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: {SUBPROTOCOL}\r\n\r\n"
+                  f"Sec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: {subprotocols}\r\n\r\n"
                   ).encode())
     head = b""
     while b"\r\n\r\n" not in head:
         chunk = sock.recv(4096)
         if not chunk:
-            raise ConnectionError("the server closed the connection during the handshake")
+            break
         head += chunk
-    status, rest = head.split(b"\r\n\r\n", 1)
-    if b" 101 " not in status.split(b"\r\n")[0]:
-        raise ConnectionError(status.decode(errors="replace"))
+    status, _, rest = head.partition(b"\r\n\r\n")
+    return sock, status.decode(errors="replace"), rest
+
+
+def subscribe_all(sock: socket.socket, rest: bytes, topics: int) -> tuple[_Reader, dict[int, str]]:
+    """Wait until ``topics`` channels are advertised and subscribe to all of them; the
+    reader and the topic of each subscription id."""
     reader = _Reader(sock, rest)
     channels: dict[int, str] = {}
     while len(channels) < topics:
@@ -92,6 +98,27 @@ def stalled_viewer(port: int, topics: int, timeout_s: float = 30.0) -> socket.so
             msg = json.loads(data)
             if msg.get("op") == "advertise":
                 channels.update({c["id"]: c["topic"] for c in msg["channels"]})
-    subs = [{"id": i, "channelId": cid} for i, cid in enumerate(sorted(channels))]
+    ids = sorted(channels)
+    subs = [{"id": i, "channelId": cid} for i, cid in enumerate(ids)]
     sock.sendall(_frame(json.dumps({"op": "subscribe", "subscriptions": subs})))
+    return reader, {i: channels[cid] for i, cid in enumerate(ids)}
+
+
+def messages(reader: _Reader, topics: dict[int, str]) -> Iterator[tuple[str, int, bytes]]:
+    """The server's Message Data frames, in order: (topic, log time ns, payload)."""
+    while True:
+        opcode, data = reader.frame()
+        if opcode == 2 and data[:1] == b"\x01":
+            sub, log_ns = struct.unpack_from("<IQ", data, 1)
+            yield topics[sub], log_ns, data[13:]
+
+
+def stalled_viewer(port: int, topics: int, timeout_s: float = 30.0) -> socket.socket:
+    """Connect to 127.0.0.1:``port``, wait until ``topics`` channels are advertised,
+    subscribe to all of them, and return the socket, never to be read again (the caller
+    closes it)."""
+    sock, status, rest = handshake(port, rcvbuf=4096, timeout_s=timeout_s)
+    if " 101 " not in status.split("\r\n")[0]:
+        raise ConnectionError(status)
+    subscribe_all(sock, rest, topics)
     return sock

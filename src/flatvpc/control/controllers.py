@@ -74,9 +74,27 @@ def make_controller(config: VPCConfig, camera: Camera, x0_m_rad: ArrayLike,
     """The controller that ``config.model`` selects (see the module docstring), with its
     internal model at the posture ``x0_m_rad`` and ``u_prev`` the command running now."""
     check_instance("config", config, VPCConfig)
+    inner: Controller
     if isinstance(config.model, ControllerSpec):
-        return config.model.build_controller(config, camera, x0_m_rad, u_prev)
-    return VisualPredictiveController(config, camera, x0_m_rad, u_prev)
+        inner = config.model.build_controller(config, camera, x0_m_rad, u_prev)
+    else:
+        inner = VisualPredictiveController(config, camera, x0_m_rad, u_prev)
+    from flatvpc.control.estimators import EstimatingController, build_estimator
+
+    estimator = build_estimator(config.imc, camera, inner.model_state)
+    return inner if estimator is None else EstimatingController(inner, estimator)
 
 
 __all__ = ["Controller", "ControllerSpec", "make_controller"]
+
+
+#: The kinds of control step a run's solve times are of (``step_kind``).
+STEP_COMPILED = "compiled"
+STEP_PYTHON = "pure Python"
+
+
+def step_kind(controller: Controller) -> str:
+    """Which step a controller runs: ``"compiled"`` when it holds the compiled step, else
+    ``"pure Python"`` (the reference step, the fallback while numba compiles, a baseline).
+    Solve times differ 8-28x between the two, so every report of them says which."""
+    return STEP_COMPILED if getattr(controller, "compiled", None) is not None else STEP_PYTHON

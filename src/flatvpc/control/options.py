@@ -307,15 +307,50 @@ class SolverOptions:
             _set(self, name, check_real(name, getattr(self, name), 0.0, strict_min=True))
 
 
+class EstimatorKind(Enum):
+    """What corrects the internal model from the measurement (``control/estimators``)."""
+
+    NONE = "none"  # the paper's IMC: the internal model driven by the commands alone
+    EKF = "ekf"  # an extended Kalman filter on the posture, the scales of v, w and w's bias
+
+
+@dataclass(frozen=True)
+class EstimatorNoise:
+    """The estimator's noise model: the measurement's standard deviation (px, per axis),
+    random walks per square-root second of the position (m), the heading (rad), the
+    scales (1) and the bias (rad/s), and the prior's standard deviations."""
+
+    meas_px: float = 0.5
+    walk_xy_m: float = 2e-3
+    walk_theta_rad: float = 5e-3
+    walk_scale: float = 2e-3
+    walk_bias_radps: float = 2e-3
+    prior_xy_m: float = 0.01
+    prior_theta_rad: float = math.radians(10.0)
+    prior_scale: float = 0.05
+    prior_bias_radps: float = 0.05
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            _set(self, f.name, check_real(f.name, getattr(self, f.name), 0.0, strict_min=True))
+
+
 @dataclass(frozen=True)
 class IMCOptions:
     """The IMC disturbance over the horizon: ``d_k`` held constant (the paper, ``None``),
     or with ``disturbance_rate_gain = a`` extrapolated as ``d_k + j r_k`` with the rate
     ``r_k = (1 - a) r_{k-1} + a (d_k - d_{k-1})`` (exponential smoothing): this removes the
-    tracking lag that a constant d leaves when the model's gain is wrong."""
+    tracking lag that a constant d leaves when the model's gain is wrong.
+
+    ``estimator``: what corrects the internal model from the measurement every period
+    (``EstimatorKind.NONE``: the paper's IMC), with its ``noise`` model."""
 
     disturbance_rate_gain: float | None = None
+    estimator: EstimatorKind = EstimatorKind.NONE
+    noise: EstimatorNoise = field(default_factory=EstimatorNoise)
 
     def __post_init__(self) -> None:
         _set(self, "disturbance_rate_gain", check_optional_real(
             "disturbance_rate_gain", self.disturbance_rate_gain, 0.0, 1.0, strict_min=True))
+        check_instance("estimator", self.estimator, EstimatorKind)
+        check_instance("noise", self.noise, EstimatorNoise)

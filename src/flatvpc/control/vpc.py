@@ -251,6 +251,23 @@ class IMCLoop:
         self._lead_prev = 0.0
         self._reset_memory()
 
+    def correct(self, x_m_rad: ArrayLike, u_prev: ArrayLike) -> None:
+        """Set the internal model at the posture ``x_m_rad`` (an estimator's correction,
+        ``control/estimators``), with ``u_prev`` the command running now. Unlike ``reset``
+        the warm start, the predictor's memory and the disturbance are kept; the next step
+        must then be given no applied command (the posture already accounts for it)."""
+        x0 = _checked_posture(x_m_rad)
+        u = _checked_pair("u_prev", u_prev)
+        if u is None:
+            raise TypeError("u_prev must be 2 numbers, got None")
+        u = self.config.limits.clip(u, None)
+        x = self._model.initial_state(x0, u)
+        self._output(x)
+        # in place: with the compiled step, _x and _u_prev are views of its state buffer
+        self._x[...] = x
+        self._u_prev[...] = u
+        self._x_prev = None
+
     def _reset_memory(self) -> None:
         """Clear what the controller itself remembers between samples."""
 

@@ -54,7 +54,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple, NotRequired, Protocol, TextIO
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from flatvpc.control.controllers import Controller
+from flatvpc.control.controllers import Controller, step_kind
 from flatvpc.control.vpc import ModelLeftImageError, StepResult
 from flatvpc.models.checks import check_int, check_real
 from flatvpc.realtime.grabber import FrameGrabber, Stalled
@@ -255,6 +255,7 @@ class LoopResult:
     stalled_periods: int = 0  # periods whose frame did not come in time (a stop sent)
     suspensions: int = 0  # Ctrl-Z: times the robot was stopped and the process suspended
     read_outstanding: bool = False  # a frame read never returned (the source must not be closed)
+    step: str | None = None  # the controller's step, "compiled" or "pure Python" (None: none ran)
 
     @property
     def exit_code(self) -> int:
@@ -730,7 +731,8 @@ class RealtimeLoop:
 
     def _run_guarded(self, guard: SignalGuard) -> LoopResult:
         cfg = self.config
-        result = LoopResult(Ending.COMPLETED, None, self.log_path)
+        result = LoopResult(Ending.COMPLETED, None, self.log_path,
+                            step=step_kind(self.controller))
         state = _LoopState(link_good=cfg.resume_after_steps)
         fh = None
         try:

@@ -42,6 +42,9 @@ HORIZONS = ((10, 1), (10, 10), (20, 5))
 #: The general NLP reference (the analogue of the paper's fmincon), at the paper's settings.
 REFERENCE_ROWS: tuple[tuple[str, ModelSpec], ...] = (
     ("flat-slsqp", FlatModel()), ("nonlinear-slsqp", NonlinearModel()))
+#: Said with ``-v``: the compiled step covers the SQP solver, not this reference.
+REFERENCE_NOTE = (f"the SLSQP reference rows ({', '.join(label for label, _ in REFERENCE_ROWS)}) "
+                  "run the pure-Python step, as intended: the compiled step covers SQP only")
 #: Smoothing for Nc > 1 of the models without their own. Without it, heading wiggles that
 #: leave the sampled image points unchanged are free, and the moves zigzag. NL-MPC: weight
 #: on du (px^2 per (m/s)^2 and per (rad/s)^2); Flat-MPC smooths V itself (``FlatModel.RV``).
@@ -73,8 +76,8 @@ def _plan(horizons: tuple[tuple[int, int], ...], reference_solver: bool
     """The rows ``run_bench`` times: (Np, Nc, label, model, smooths, solver options)."""
     plan = [(Np, Nc, label, model, smooths, {"method": SolverKind.SQP, **opts})
             for Np, Nc in horizons for label, model, smooths, opts in CONTROLLERS]
-    if reference_solver:
-        plan += [(10, 1, label, model, True, {"method": SolverKind.SLSQP})
+    if reference_solver:  # the pure-Python step by design: no fallback notice for them
+        plan += [(10, 1, label, model, True, {"method": SolverKind.SLSQP, "compiled": False})
                  for label, model in REFERENCE_ROWS]
     return plan
 

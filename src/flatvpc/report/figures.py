@@ -3,8 +3,9 @@ time.
 
 Drawn on ``matplotlib.figure.Figure`` objects with the Agg canvas, never through pyplot:
 importing this module (or writing figures) leaves matplotlib's backend and a notebook's
-figures alone. The reference is drawn dashed, on top of the curves that follow it; the
-legends sit outside the data.
+figures alone. The reference is drawn dashed, on top of the curves that follow it, except
+in the image plane, where it lies beneath the robot's path (so that the path's excursions
+into a forbidden area, marked, stay in sight); the legends sit outside the data.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon as PolygonPatch
 from matplotlib.patches import Rectangle
+from numpy.typing import NDArray
 
 from flatvpc.control.config import VPCConfig
 from flatvpc.control.forbidden import ForbiddenArea
@@ -26,6 +28,10 @@ from flatvpc.sim.closed_loop import ClosedLoopLog
 RED, BLUE, GREEN, GREY = "#d62728", "#1f77b4", "#2ca02c", "0.45"
 #: the reference over what follows it: dashed, drawn last
 REFERENCE = {"color": RED, "lw": 1.6, "ls": (0, (5, 3)), "zorder": 5}
+#: the image plane's reference: beneath the paths, thinner and faint, still seen
+REFERENCE_BENEATH = {"color": RED, "lw": 1.0, "ls": (0, (4, 3)), "alpha": 0.7, "zorder": 2}
+#: the robot's steps inside a forbidden area
+VIOLATION = {"marker": "x", "color": "#7b2cbf", "s": 22, "lw": 1.2, "zorder": 6}
 LEGEND_OUTSIDE = {"loc": "upper left", "bbox_to_anchor": (1.02, 1.0), "fontsize": 8,
                   "borderaxespad": 0.0}
 
@@ -52,10 +58,22 @@ def _save(fig: Figure, out: Path, name: str, pdf: bool) -> list[Path]:
     return paths
 
 
+def forbidden_steps(process_px: NDArray[np.float64], forbidden: tuple[ForbiddenArea, ...],
+                    tol_px: float) -> NDArray[np.bool_]:
+    """The steps whose true image point is deeper than ``tol_px`` inside an area: the
+    rule ``metrics.violations`` counts by, so that the marks match ``violations.forbidden``."""
+    inside = np.zeros(len(process_px), bool)
+    for area in forbidden:
+        inside |= area.clearance(process_px)[0] < -tol_px
+    return inside
+
+
 def image_plane(log: ClosedLoopLog, camera: Camera, forbidden: tuple[ForbiddenArea, ...],
-                title: str, model_label: str = "internal model") -> Figure:
-    """The image: borders, forbidden areas, the robot, the internal model (``model_label``
-    says why it is off, e.g. a calibration error) and the reference on top."""
+                title: str, model_label: str = "internal model",
+                tol_forbidden_px: float = 1e-6) -> Figure:
+    """The image: borders, forbidden areas, the reference beneath, the internal model
+    (``model_label`` says why it is off, e.g. a calibration error), the robot on top and
+    its steps inside a forbidden area marked (deeper than ``tol_forbidden_px``)."""
     w, h = camera.intrinsics.width_px, camera.intrinsics.height_px
     fig, ax = _figure(9.0, 5.6)
     ax.add_patch(Rectangle((0, 0), w, h, fill=False, edgecolor="k", lw=1.5, label="image borders"))
@@ -64,9 +82,13 @@ def image_plane(log: ClosedLoopLog, camera: Camera, forbidden: tuple[ForbiddenAr
         if i == 0:
             patch.set_label("forbidden area")
         ax.add_patch(patch)
-    ax.plot(*log.process_px.T, color=BLUE, lw=1.2, label="process (robot)")
-    ax.plot(*log.model_px.T, color=GREEN, lw=1.0, label=model_label)
-    ax.plot(*log.reference_px.T, label="reference", **REFERENCE)
+    ax.plot(*log.reference_px.T, label="reference", **REFERENCE_BENEATH)
+    ax.plot(*log.model_px.T, color=GREEN, lw=1.0, zorder=3, label=model_label)
+    ax.plot(*log.process_px.T, color=BLUE, lw=1.4, zorder=4, label="process (robot)")
+    inside = forbidden_steps(log.process_px, forbidden, tol_forbidden_px)
+    if inside.any():
+        ax.scatter(*log.process_px[inside].T, label=f"in a forbidden area ({int(inside.sum())} "
+                   "steps)", **VIOLATION)
     x0 = log.state_m_rad[0]
     p0 = camera.project(x0[:2])
     p1 = camera.project(x0[:2] + 0.05 * np.array([np.cos(x0[2]), np.sin(x0[2])]))
@@ -161,10 +183,11 @@ def solve_time(log: ClosedLoopLog, Te_s: float, title: str) -> Figure:
     """Each step's controller time against the period's budget ``Te_s`` (log scale)."""
     fig, ax = _figure(9.0, 3.6)
     ms = np.asarray(log.solve_ms)
-    ax.semilogy(log.t_s[:ms.size], ms, color=BLUE, lw=0.8, label="controller step")
+    step = f" ({log.step})" if log.step else ""  # compiled or pure Python: 8-28x apart
+    ax.semilogy(log.t_s[:ms.size], ms, color=BLUE, lw=0.8, label=f"controller step{step}")
     ax.axhline(1e3 * Te_s, color=RED, ls="--", lw=1.2, label=f"period Te = {1e3 * Te_s:g} ms")
     ax.axhline(float(np.median(ms)), color=GREY, ls=":", lw=1.2,
-               label=f"median {np.median(ms):.3f} ms")
+               label=f"median {np.median(ms):.3f} ms{step}")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("time per step (ms)")
     ax.set_title(title)
@@ -233,10 +256,13 @@ def realtime_figure(rows: list[dict[str, Any]], Te_s: float, speedup: float,
 def write_figures(log: ClosedLoopLog, config: VPCConfig, camera: Camera,
                   forbidden: tuple[ForbiddenArea, ...], transient_s: float, out: Path,
                   title: str, pdf: bool = False,
-                  model_label: str = "internal model") -> list[Path]:
-    """Write the six figures into ``out``; returns the files written."""
+                  model_label: str = "internal model",
+                  tol_forbidden_px: float = 1e-6) -> list[Path]:
+    """Write the six figures into ``out``; returns the files written. ``tol_forbidden_px``:
+    ``metrics.json``'s ``forbidden_tolerance_px``."""
     figures = {
-        "image_plane": image_plane(log, camera, forbidden, f"{title}: image plane", model_label),
+        "image_plane": image_plane(log, camera, forbidden, f"{title}: image plane", model_label,
+                                   tol_forbidden_px),
         "pixel_error": pixel_error(log, transient_s, f"{title}: pixel error"),
         "commands": commands(log, config, f"{title}: commands"),
         "cost": cost(log, f"{title}: cost"),

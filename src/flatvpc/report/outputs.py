@@ -16,9 +16,10 @@ from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeRemaining
 from flatvpc.report.atomic import write_json
 from flatvpc.report.figures import table1_figure, write_figures
 from flatvpc.report.metrics import metrics, write_log, write_metrics, write_timing
+from flatvpc.report.provenance import provenance
 from flatvpc.sim.closed_loop import ClosedLoopLog
 from flatvpc.sim.runner import simulate
-from flatvpc.sim.scenario import Scenario, load
+from flatvpc.sim.scenario import Scenario, load, shipped_text
 
 #: Steps timed at the start of a run to tell early whether it can run in real time.
 EARLY_STEPS = 5
@@ -35,6 +36,7 @@ class Table1Row(TypedDict):
     p95_ms: float
     max_ms: float
     not_converged_steps: int
+    step: str | None  # the step whose times these are: "compiled" or "pure Python"
 
 
 @dataclass
@@ -102,20 +104,26 @@ def run_scenario(scenario: Scenario, controller: str | None = None,
 
 
 def report(scenario: Scenario, log: ClosedLoopLog, out: Path, pdf: bool = False,
-           figures: bool = True) -> dict[str, Any]:
-    """Write metrics.json, log.csv and the figures of a run into ``out``."""
+           figures: bool = True, seed: int | None = None,
+           scenario_text: str | None = None) -> dict[str, Any]:
+    """Write metrics.json (its ``provenance``: ``seed``, default the scenario's, and the
+    step that ran), log.csv, the figures of a run and, given its ``scenario_text``,
+    ``scenario.toml`` into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     # the log first: metrics and figures are derived from it
     write_log(log, out / "log.csv")
     write_timing(log, out / "timing.csv")
+    if scenario_text is not None:
+        (out / "scenario.toml").write_text(scenario_text)
     m = metrics(log, scenario.config, scenario.spec.name, scenario.config.model.name,
                 scenario.spec.transient_s, scenario.spec.measurement.noise_px, scenario.forbidden)
+    m["provenance"] = provenance(scenario.spec.seed if seed is None else seed, log.step)
     write_metrics(m, out / "metrics.json")
     if figures:
         write_figures(log, scenario.config, scenario.true_camera, scenario.forbidden,
                       scenario.spec.transient_s, out,
                       f"{scenario.spec.name} ({scenario.config.model.name})", pdf,
-                      model_label(scenario))
+                      model_label(scenario), m["forbidden_tolerance_px"])
     return m
 
 
@@ -163,21 +171,31 @@ def table1(out: Path, progress: bool = True) -> list[Table1Row]:
 def _table1_row(name: str, model: str, sc: Scenario, out: Path, progress: bool) -> Table1Row:
     """One simulation of Table 1 by one controller, its report written."""
     s2, log = run_scenario(sc, model, progress=progress)
-    m = report(s2, log, out / name / model, figures=False)
+    m = report(s2, log, out / name / model, figures=False, scenario_text=shipped_text(name))
     return {"simulation": name, "controller": model, "criterion_px": m["criterion_px"],
             "mean_ms": m["solve_ms"]["mean"], "median_ms": m["solve_ms"]["median"],
             "p95_ms": m["solve_ms"]["p95"], "max_ms": m["solve_ms"]["max"],
-            "not_converged_steps": m["not_converged_steps"]}
+            "not_converged_steps": m["not_converged_steps"], "step": log.step}
+
+
+def table1_step(rows: list[Table1Row]) -> str:
+    """The step the times of Table 1 are of, for its title: ``" (times: compiled step)"``,
+    ``" (times: pure Python step)"``, or each where the runs differ."""
+    steps = sorted({r["step"] for r in rows if r["step"]})
+    return f" (times: {' and '.join(steps)} step{'s' if len(steps) > 1 else ''})" if steps else ""
 
 
 def table1_markdown(rows: list[Table1Row]) -> str:
+    """Table 1: criterion and median time per step, the statistic ``table1.png`` draws
+    (a median: one slow step, a first call or a preempted one, does not move it)."""
     by = {(r["simulation"], r["controller"]): r for r in rows}
-    lines = ["| Comparison | NL-MPC | Flat-MPC | Flat/NL criterion | NL/Flat time |",
+    lines = ["| Comparison | NL-MPC: criterion / median time per step | Flat-MPC: criterion / "
+             "median time per step | Flat/NL criterion | NL/Flat median time |",
              "|---|---|---|---|---|"]
     for name in dict.fromkeys(r["simulation"] for r in rows):
         nl, fl = by[(name, "nonlinear")], by[(name, "flat")]
-        lines.append(f"| {name} | {nl['criterion_px']:.1f} px / {nl['mean_ms']:.2f} ms | "
-                     f"{fl['criterion_px']:.1f} px / {fl['mean_ms']:.2f} ms | "
+        lines.append(f"| {name} | {nl['criterion_px']:.1f} px / {nl['median_ms']:.2f} ms | "
+                     f"{fl['criterion_px']:.1f} px / {fl['median_ms']:.2f} ms | "
                      f"{fl['criterion_px'] / nl['criterion_px']:.2f} | "
-                     f"{nl['mean_ms'] / fl['mean_ms']:.2f} |")
+                     f"{nl['median_ms'] / fl['median_ms']:.2f} |")
     return "\n".join(lines)

@@ -1,8 +1,8 @@
 """Recordings (``--video``, ``--gif``, ``--mcap``) read back before the output folder is
 renamed into place.
 
-The writers cannot be trusted to say that a file is whole: OpenCV's ``VideoWriter`` drops
-write errors in silence (a full disk leaves an MP4 without its index, unplayable), and the
+The writers cannot be trusted to say that a file is whole: an MP4 cut short by a full disk
+can lose its frames or its index (unplayable), and the
 Foxglove SDK reports an MCAP write failure as a log line per message. So each recording is
 written, then opened with an independent reader and its frames or messages counted; one
 that falls short is a ``RecordingError``: one line naming the option and the file. The
@@ -12,6 +12,7 @@ space is given back to the log) and keeps the run's own outputs.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import logging
 from collections.abc import Callable, Iterator
@@ -108,27 +109,61 @@ def quiet_sdk() -> Iterator[None]:
 
 
 def check_mp4(path: Path, frames: int, size_px: tuple[int, int], option: str = "--video") -> None:
-    """``path`` opens as a video of ``frames`` frames of ``size_px`` (w, h), its first and
-    last frames decoded; else a ``RecordingError``."""
-    import cv2
+    """``path`` opens (PyAV) as an H.264 video of ``frames`` frames of ``size_px`` (w, h),
+    its first and last frames decoded; else a ``RecordingError``. The packets are counted
+    without decoding them, and only the last one's group is decoded: a long run's check
+    stays short."""
+    import av
 
-    cap = cv2.VideoCapture(str(path)) if path.is_file() else None
     try:
-        if cap is None or not cap.isOpened():
-            raise RecordingError(f"{option}: {path.name} cannot be read back (truncated: a "
-                                 "full disk?)")
-        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-        if count != frames:
-            raise RecordingError(f"{option}: {path.name} holds {count} of the {frames} frames "
-                                 "written")
-        for index in sorted({0, frames - 1}):
-            cap.set(cv2.CAP_PROP_POS_FRAMES, index)
-            ok, image = cap.read()
-            if not ok or (image.shape[1], image.shape[0]) != size_px:
-                raise RecordingError(f"{option}: {path.name}: frame {index} cannot be decoded")
-    finally:
-        if cap is not None:
-            cap.release()
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            _check_h264(stream, option, path)
+            first = next(container.decode(stream), None)
+            container.seek(0, stream=stream)
+            count, last_pts = _count_packets(container, stream)
+            if count != frames:
+                raise RecordingError(f"{option}: {path.name} holds {count} of the {frames} "
+                                     "frames written")
+            _check_frame(first, 0, size_px, option, path)
+            _check_frame(_last_frame(container, stream, last_pts), frames - 1, size_px,
+                         option, path)
+    except (av.FFmpegError, OSError, IndexError, ValueError) as exc:
+        why = getattr(exc, "strerror", None) or reason(exc)  # ffmpeg's words, not the path
+        raise RecordingError(f"{option}: {path.name} cannot be read back ({why}: truncated, "
+                             "a full disk?)") from None
+
+
+def _check_h264(stream: Any, option: str, path: Path) -> None:
+    """The browsers' codec, and the one chroma format they all decode."""
+    name, pix_fmt = stream.codec_context.name, stream.codec_context.pix_fmt
+    if name != "h264" or pix_fmt != "yuv420p":
+        raise RecordingError(f"{option}: {path.name} is {name} {pix_fmt}, not h264 yuv420p")
+
+
+def _count_packets(container: Any, stream: Any) -> tuple[int, int | None]:
+    """The video's packets (demuxed, not decoded) and the last one's time stamp."""
+    count, last = 0, None
+    for packet in container.demux(stream):
+        if packet.size:  # the empty packet that ends the demux is none of the frames
+            count += 1
+            last = packet.pts if last is None or packet.pts is None else max(last, packet.pts)
+    return count, last
+
+
+def _last_frame(container: Any, stream: Any, last_pts: int | None) -> Any:
+    """The video's last frame: decoded from the key frame before it."""
+    if last_pts is None:
+        return None
+    container.seek(last_pts, stream=stream, backward=True)
+    last = collections.deque(container.decode(stream), maxlen=1)
+    return last[0] if last else None
+
+
+def _check_frame(frame: Any, index: int, size_px: tuple[int, int], option: str,
+                 path: Path) -> None:
+    if frame is None or (frame.width, frame.height) != size_px:
+        raise RecordingError(f"{option}: {path.name}: frame {index} cannot be decoded")
 
 
 def check_gif(path: Path, frames: int, option: str = "--gif") -> None:

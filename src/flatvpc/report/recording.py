@@ -21,28 +21,39 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from flatvpc.realtime.loop import PeriodRecord
+from flatvpc.models.camera import Camera
+from flatvpc.realtime.loop import LogRow, PeriodRecord
 from flatvpc.report.mcap_log import (
+    CALIBRATION_TOPIC,
     LIVE_HOST,
+    TF_TOPIC,
+    camera_messages,
     json_channel,
     start_live_server,
     stop_live_server,
     strict_number,
 )
+from flatvpc.report.mcap_schemas import MODELS
 from flatvpc.report.readback import (
     CheckedFile,
-    RecordingError,
     check_mcap,
     check_mp4,
     checked_mcap,
     failed,
     quiet_sdk,
 )
-from flatvpc.report.video import BGR_BLUE, BGR_GREEN, BGR_ORANGE, BGR_RED, check_frame_size
+from flatvpc.report.video import (
+    BGR_BLUE,
+    BGR_GREEN,
+    BGR_ORANGE,
+    BGR_RED,
+    REALTIME_X264,
+    H264Writer,
+    check_frame_size,
+)
 
 LIVE_PORT = 8765
-#: JSON topics of a realtime MCAP and their fields
-PERIOD_FIELDS = ("k", "latency_ms", "lateness_ms", "overrun", "error_px", "link_ok")
+#: the fields of a realtime MCAP's commands (``mcap_schemas.Command``)
 COMMAND_FIELDS = ("v_mps", "w_radps", "v_exec_mps", "w_exec_radps")
 
 
@@ -84,10 +95,12 @@ class RealtimeRecorder:
     folder is renamed. The loop, the stop and the log go on as without it."""
 
     def __init__(self, out: Path, Te_s: float, video: bool, mcap: bool, live: bool,
-                 live_port: int = LIVE_PORT) -> None:
+                 live_port: int = LIVE_PORT, camera: Camera | None = None,
+                 mcap_profile: str = "foxglove") -> None:
         self.out, self.fps, self.video, self.live_port = out, 1.0 / Te_s, video, live_port
-        self._video: Any = None
-        self._video_size = (0, 0)
+        self.camera = camera  # its calibration and pose are logged each period
+        self._ros2: Any = None  # --mcap-profile ros2: the ROS 2 writer (mcap_ros2)
+        self._video: H264Writer | None = None
         self.frames = 0
         self._server: Any = None
         self._mcap: Any = None
@@ -97,8 +110,18 @@ class RealtimeRecorder:
         self._channels: dict[str, Any] = {}
         self.failures: list[str] = []
         self.live_address: str | None = None
+        if mcap and mcap_profile == "ros2":
+            self._open_ros2()
+            mcap = False
         if mcap or live:
             self._open_foxglove(mcap, live)
+
+    def _open_ros2(self) -> None:
+        """``run.mcap`` in the ROS 2 profile: its own writer, beside a live view's context."""
+        from flatvpc.report.mcap_ros2 import Ros2Mcap
+
+        self._mcap_file, self._close_mcap = checked_mcap(self.out / "run.mcap")
+        self._ros2 = Ros2Mcap(self._mcap_file)
 
     def _open_foxglove(self, mcap: bool, live: bool) -> None:
         import foxglove
@@ -117,9 +140,13 @@ class RealtimeRecorder:
             "/image/reference": channels.Point2Channel("/image/reference", context=ctx),
             "/image/annotations": channels.ImageAnnotationsChannel("/image/annotations",
                                                                    context=ctx),
-            "/loop/period": json_channel(ctx, "/loop/period", PERIOD_FIELDS),
-            "/controller/command": json_channel(ctx, "/controller/command", COMMAND_FIELDS),
+            "/loop/period": json_channel(ctx, "/loop/period"),
+            "/controller/command": json_channel(ctx, "/controller/command"),
         }
+        if self.camera is not None:
+            self._channels[CALIBRATION_TOPIC] = channels.CameraCalibrationChannel(
+                CALIBRATION_TOPIC, context=ctx)
+            self._channels[TF_TOPIC] = channels.FrameTransformsChannel(TF_TOPIC, context=ctx)
         self._counts = dict.fromkeys(self._channels, 0)
 
     def __call__(self, record: PeriodRecord) -> None:
@@ -128,23 +155,56 @@ class RealtimeRecorder:
                 self._write_video(annotate(record.image, record))
             except Exception as exc:  # the recording, not the run
                 self._drop_video(exc)
+        t_ns = time.time_ns()
         if self._channels:
             with quiet_sdk():
-                self._log(record, time.time_ns())
-            if self._mcap_file is not None and self._mcap_file.error is not None:
-                self._drop_mcap(self._mcap_file.error)
+                self._log(record, t_ns)
+        if self._ros2 is not None:
+            try:
+                self._log_ros2(record, t_ns)
+            except Exception as exc:  # the recording, not the run
+                self._drop_mcap(exc)
+        if self._mcap_file is not None and self._mcap_file.error is not None:
+            self._drop_mcap(self._mcap_file.error)
 
-    def _write_video(self, frame: NDArray[np.uint8]) -> None:
+    def _log_ros2(self, record: PeriodRecord, t_ns: int) -> None:
+        """The period as ROS 2 messages (``mcap_ros2``' table)."""
         import cv2
 
+        from flatvpc.report import mcap_ros2 as R
+
+        out, row = self._ros2, record.row
+        if record.image is not None:
+            ok, jpeg = cv2.imencode(".jpg", record.image, [cv2.IMWRITE_JPEG_QUALITY, 80])
+            if ok:
+                out.write("/camera/image/compressed", R.JPEG, out.jpeg(t_ns, jpeg.tobytes()), t_ns)
+        for topic, (u, v) in (("/image/measured", (row["meas_u_px"], row["meas_v_px"])),
+                              ("/image/reference", (row["ref_u_px"], row["ref_v_px"]))):
+            if math.isfinite(u) and math.isfinite(v):
+                out.write(topic, R.POINT, out.point(t_ns, u, v), t_ns)
+        out.write("/controller/command", R.TWIST,
+                  out.twist(t_ns, row["v_cmd_mps"], row["w_cmd_radps"]), t_ns)
+        out.write("/controller/command_executed", R.TWIST,
+                  out.twist(t_ns, row["v_exec_mps"], row["w_exec_radps"]), t_ns)
+        out.write("/loop/period", R.DIAGNOSTICS, out.diagnostics(
+            t_ns, "flatvpc/period", str(row["mode"]), self._period(row)), t_ns)
+        out.camera(t_ns, self.camera)
+
+    @staticmethod
+    def _period(row: LogRow) -> dict[str, Any]:
+        """The period's ``/loop/period`` message, checked against its model."""
+        err = math.hypot(row["ref_u_px"] - row["meas_u_px"], row["ref_v_px"] - row["meas_v_px"])
+        return MODELS["/loop/period"].model_validate({
+            "k": row["k"], "latency_ms": strict_number(row["latency_ms"]),
+            "lateness_ms": strict_number(row["lateness_ms"]), "overrun": row["overrun"],
+            "error_px": strict_number(err),
+            "link_ok": int(math.isfinite(row["v_exec_mps"]))}).model_dump()
+
+    def _write_video(self, frame: NDArray[np.uint8]) -> None:
         if self._video is None:
             h, w = frame.shape[:2]
             check_frame_size((w, h), "--video", "the camera's frame")
-            self._video_size = (w, h)
-            self._video = cv2.VideoWriter(str(self.out / "video.mp4"),
-                                          cv2.VideoWriter.fourcc(*"mp4v"), self.fps, (w, h))
-            if not self._video.isOpened():
-                raise RecordingError("--video: video.mp4: OpenCV cannot write an MP4 here")
+            self._video = H264Writer(self.out / "video.mp4", self.fps, REALTIME_X264)
         self._video.write(frame)
         self.frames += 1
 
@@ -152,7 +212,7 @@ class RealtimeRecorder:
         """The video stops here, its file removed, the failure kept."""
         self.video = False
         if self._video is not None:
-            self._video.release()
+            self._video.abort()
             self._video = None
         with contextlib.suppress(OSError):
             (self.out / "video.mp4").unlink()
@@ -160,14 +220,31 @@ class RealtimeRecorder:
 
     def _drop_mcap(self, exc: BaseException) -> None:
         """The MCAP stops here (the live view goes on), its file removed, the failure kept."""
-        writer, close = self._mcap, self._close_mcap
-        self._mcap = self._mcap_file = self._close_mcap = None
+        writer, close, fh = self._mcap, self._close_mcap, self._mcap_file
+        self._mcap = self._mcap_file = self._close_mcap = self._ros2 = None
         if writer is not None and close is not None:
             with contextlib.suppress(Exception):
                 close(writer)
+        if fh is not None:  # the ROS 2 writer's file (the SDK's closes with its writer)
+            fh.close()
         with contextlib.suppress(OSError):
             (self.out / "run.mcap").unlink()
         self.failures.append(str(failed("--mcap", self.out / "run.mcap", exc)))
+
+    def _close_ros2(self) -> None:
+        """Finish the ROS 2 MCAP and read it back (a failure dropped as during the run)."""
+        writer, fh, self._ros2 = self._ros2, self._mcap_file, None
+        if fh is None:
+            return
+        try:
+            writer.close()
+            fh.close()
+            if fh.error is not None:
+                raise fh.error
+            self._mcap_file = self._close_mcap = None
+            check_mcap(self.out / "run.mcap", writer.counts)
+        except Exception as exc:  # a full disk at the last chunk, a file cut short
+            self._drop_mcap(exc)
 
     def _log(self, record: PeriodRecord, t_ns: int) -> None:
         import cv2
@@ -193,17 +270,19 @@ class RealtimeRecorder:
             timestamp=stamp, type=messages.PointsAnnotationType.LineStrip, points=pts,
             thickness=2, outline_color=messages.Color(r=1.0, g=0.5, b=0.05, a=1.0))]),
             log_time=t_ns)
-        err = math.hypot(row["ref_u_px"] - row["meas_u_px"], row["ref_v_px"] - row["meas_v_px"])
-        ch["/loop/period"].log({"k": row["k"], "latency_ms": strict_number(row["latency_ms"]),
-                                "lateness_ms": strict_number(row["lateness_ms"]),
-                                "overrun": row["overrun"], "error_px": strict_number(err),
-                                "link_ok": int(math.isfinite(row["v_exec_mps"]))},
-                               log_time=t_ns)
-        ch["/controller/command"].log(dict(zip(COMMAND_FIELDS, map(strict_number, (
-            row["v_cmd_mps"], row["w_cmd_radps"], row["v_exec_mps"], row["w_exec_radps"])),
-            strict=True)), log_time=t_ns)
+        ch["/loop/period"].log(self._period(row), log_time=t_ns)
+        ch["/controller/command"].log(MODELS["/controller/command"].model_validate(dict(zip(
+            COMMAND_FIELDS, map(strict_number, (row["v_cmd_mps"], row["w_cmd_radps"],
+                                                row["v_exec_mps"], row["w_exec_radps"])),
+            strict=True))).model_dump(), log_time=t_ns)
         for topic in ("/image/annotations", "/loop/period", "/controller/command"):
             self._counts[topic] += 1
+        if self.camera is not None:
+            calibration, tf = camera_messages(self.camera, stamp)
+            ch[CALIBRATION_TOPIC].log(calibration, log_time=t_ns)
+            ch[TF_TOPIC].log(tf, log_time=t_ns)
+            self._counts[CALIBRATION_TOPIC] += 1
+            self._counts[TF_TOPIC] += 1
 
     def close(self, interrupted: Callable[[], bool] = lambda: False) -> None:
         """Finish the video and the MCAP and read them back (a failure is dropped like one
@@ -211,12 +290,14 @@ class RealtimeRecorder:
         not at all once ``interrupted()`` (a viewer that stopped reading never holds the
         command, nor its signals)."""
         if self._video is not None:
-            self._video.release()
-            self._video = None
             try:
-                check_mp4(self.out / "video.mp4", self.frames, self._video_size)
-            except RecordingError as exc:
+                self._video.close()
+                check_mp4(self.out / "video.mp4", self.frames, self._video.size)
+                self._video = None
+            except Exception as exc:  # a full disk at the index, a file cut short
                 self._drop_video(exc)
+        if self._ros2 is not None and self._mcap_file is not None:
+            self._close_ros2()
         if self._mcap is not None and self._close_mcap is not None:
             try:
                 self._close_mcap(self._mcap)

@@ -1,29 +1,33 @@
 """A video of a closed-loop run's image plane: at each step the image bounds, the
 forbidden areas, the reference (the whole path faint, the horizon ahead dashed), the
 robot's past path, the predicted horizon and the robot, with the time, the error and the
-command overlaid. MP4 through ``cv2.VideoWriter`` (the realtime extra), GIF through
-Pillow (matplotlib's own dependency): no encoder of ours. Each file is read back once
+command overlaid. The frames are drawn with OpenCV; the MP4 is H.264 through PyAV (both
+the realtime extra: PyAV's wheels ship ffmpeg), the GIF goes through Pillow
+(matplotlib's own dependency): no encoder of ours. Each file is read back once
 written (``readback``), and the sizes are checked before the run: a frame too big to
 encode, or a GIF too long to hold, is refused up front in one line naming the option.
 """
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterator
+from fractions import Fraction
 from pathlib import Path
+from typing import IO, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from flatvpc.control.forbidden import ForbiddenArea
 from flatvpc.models.camera import Camera
-from flatvpc.report.readback import RecordingError, check_gif, check_mp4, open_recording
+from flatvpc.report.readback import check_gif, check_mp4, open_recording
 from flatvpc.sim.closed_loop import ClosedLoopLog
 
 Frame = NDArray[np.uint8]  # (H, W, 3) BGR
 MARGIN_PX = 40  # around the image, so that points just outside it are seen
-#: The longest side (px) of a video frame: MPEG-4's own limit is under 8192, and a frame
-#: that big already takes 200 MB to draw; a 4K camera with its margin fits.
+#: The longest side (px) of a video frame: H.264's highest levels stop at 8192, and a
+#: frame that big already takes 200 MB to draw; a 4K camera with its margin fits.
 MAX_FRAME_SIDE_PX = 4096
 #: A GIF's frames are at most this wide (for a README or a slide).
 GIF_WIDTH_PX = 480
@@ -130,30 +134,107 @@ def frames(log: ClosedLoopLog, camera: Camera, forbidden: tuple[ForbiddenArea, .
         yield frame
 
 
-def write_mp4(path: Path, stream: Iterator[Frame], fps: float, option: str = "--video") -> int:
-    """The frames as an MP4 (``mp4v``), read back (``readback.check_mp4``: OpenCV never
-    reports a failed write); how many were written."""
-    import cv2
+#: x264's speed for ``run --video`` (offline: the smaller file) and for the realtime
+#: recorder (each frame encoded in the period's tail, on one thread, none held back).
+OFFLINE_X264 = {"preset": "veryfast", "crf": "23"}
+REALTIME_X264 = {"preset": "ultrafast", "tune": "zerolatency", "threads": "1", "crf": "23"}
 
-    writer = None
-    n = 0
-    size = (0, 0)
+
+def even(frame: Frame) -> Frame:
+    """``frame`` with its last row and column repeated where its height or width is odd:
+    yuv420p, the only chroma format every browser decodes, halves both."""
+    h, w = frame.shape[:2]
+    if h % 2 == 0 and w % 2 == 0:
+        return frame
+    return np.pad(frame, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+
+
+class H264Writer:
+    """An MP4 of H.264 (yuv420p, the index first: ``+faststart``) through PyAV, which
+    plays in a browser, on GitHub and in chat previews (OpenCV's MPEG-4 Part 2 did not).
+    Frames (BGR) are written one at a time; the file is opened at the first, through
+    ``open_recording`` (so that a write error is ours to see). ``close`` finishes it,
+    ``abort`` gives it up without a word (the caller removes it)."""
+
+    def __init__(self, path: Path, fps: float, x264: dict[str, str] = OFFLINE_X264) -> None:
+        self.path, self.x264 = path, x264
+        self.rate = Fraction(fps).limit_denominator(1001)
+        self.frames = 0
+        self.size = (0, 0)  # (w, h) as written: even
+        self._fh: IO[bytes] | None = None
+        self._container: Any = None
+        self._stream: Any = None
+
+    def _open(self, frame: Frame) -> None:
+        import av
+
+        self.size = (frame.shape[1], frame.shape[0])
+        self._fh = open_recording(self.path)
+        self._container = av.open(self._fh, "w", format="mp4",
+                                  container_options={"movflags": "+faststart"})
+        self._stream = self._container.add_stream("libx264", rate=self.rate)
+        self._stream.width, self._stream.height = self.size
+        self._stream.pix_fmt = "yuv420p"
+        self._stream.options = dict(self.x264)
+
+    def write(self, frame: Frame) -> None:
+        import av
+
+        frame = even(frame)
+        if self._container is None:
+            self._open(frame)
+        image = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="bgr24")
+        image.pts = self.frames
+        for packet in self._stream.encode(image):
+            self._container.mux(packet)
+        self.frames += 1
+
+    def close(self) -> None:
+        """The frames the encoder still holds, the index, the file closed (its errors
+        raised)."""
+        if self._container is None:
+            return
+        container, fh, self._container = self._container, self._fh, None
+        try:
+            for packet in self._stream.encode():
+                container.mux(packet)
+            container.close()
+        except BaseException:
+            _quietly_close(container, fh)
+            raise
+        assert fh is not None
+        fh.close()
+
+    def abort(self) -> None:
+        """The file closed as it is, any error of the encoder or the disk dropped."""
+        container, self._container = self._container, None
+        if container is not None:
+            _quietly_close(container, self._fh)
+
+
+def _quietly_close(container: Any, fh: IO[bytes] | None) -> None:
+    """A container whose file failed: closed without raising a second error."""
+    with contextlib.suppress(Exception):
+        container.close()
+    if fh is not None:
+        with contextlib.suppress(OSError):
+            fh.close()
+
+
+def write_mp4(path: Path, stream: Iterator[Frame], fps: float, option: str = "--video") -> int:
+    """The frames as an H.264 MP4 (``H264Writer``), read back (``readback.check_mp4``:
+    the codec, the frame count, the first and last frames); how many were written."""
+    writer = H264Writer(path, fps)
     try:
         for frame in stream:
-            if writer is None:
-                size = (frame.shape[1], frame.shape[0])
-                writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), fps, size)
-                if not writer.isOpened():
-                    raise RecordingError(f"{option}: {path.name}: OpenCV cannot write an MP4 "
-                                         "video here")
             writer.write(frame)
-            n += 1
-    finally:
-        if writer is not None:
-            writer.release()
-    if n:
-        check_mp4(path, n, size, option)
-    return n
+        writer.close()
+    except BaseException:
+        writer.abort()
+        raise
+    if writer.frames:
+        check_mp4(path, writer.frames, writer.size, option)
+    return writer.frames
 
 
 def write_gif(path: Path, stream: Iterator[Frame], fps: float,

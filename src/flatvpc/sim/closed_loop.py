@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from flatvpc.control.controllers import Controller
+from flatvpc.control.controllers import Controller, step_kind
 from flatvpc.control.vpc import StepResult
 from flatvpc.models.camera import MIN_DEPTH_M, Camera
 from flatvpc.models.checks import check_instance, check_int
@@ -32,6 +32,7 @@ class ClosedLoopLog:
     u_executed: FloatArray  # (N, 2) what the robot executed (actuator, delay)
     results: tuple[StepResult, ...]
     ended_early: str | None = None  # why the run stopped before its last step, if it did
+    step: str | None = None  # the controller's step, "compiled" or "pure Python" (step_kind)
 
     @property
     def completed(self) -> bool:
@@ -97,7 +98,7 @@ def run_closed_loop(controller: Controller, process: Process | Camera,
         if not depth > MIN_DEPTH_M:  # nothing can be measured or drawn from behind the camera
             ended = _behind_the_camera(process, k * Te, k)
             break
-        y = process.measurement.measure(y_true, rng)
+        y = process.measurement.measure(process.marker_image_px(y_true), rng)
         res = controller.step(y, ref[1:], executed)
         cols["x"][k] = process.x
         ue = process.advance(res.u)
@@ -112,7 +113,7 @@ def run_closed_loop(controller: Controller, process: Process | Camera,
     logged = {key: col[:n] if n == steps else col[:n].copy() for key, col in cols.items()}
     return ClosedLoopLog(np.arange(n, dtype=np.float64) * Te, logged["ref"], logged["proc"],
                          logged["meas"], logged["model"], logged["x"], logged["u"],
-                         logged["ue"], tuple(results), ended)
+                         logged["ue"], tuple(results), ended, step_kind(controller))
 
 
 def reference_rows(reference: Callable[[ArrayLike], FloatArray], Te_s: float, Np: int,

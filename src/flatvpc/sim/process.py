@@ -16,6 +16,8 @@ from flatvpc.models import unicycle
 from flatvpc.models.camera import Camera
 from flatvpc.models.checks import check_array, check_instance, check_int, check_real
 from flatvpc.models.khepera import KheperaActuator
+from flatvpc.sim import plant as plant_model
+from flatvpc.sim.plant import PlantModel
 
 FloatArray = NDArray[np.float64]
 
@@ -69,11 +71,13 @@ def _two_floats(name: str, value: ArrayLike, shape: tuple[int, ...] | None = Non
 
 
 class Process:
-    """The true robot and camera; ``advance`` integrates eq. (1) exactly over Te."""
+    """The true robot and camera; ``advance`` integrates eq. (1) exactly over Te, or, with a
+    ``plant`` off the unicycle (slip, lag, delay, ...), through ``sim/plant.py``."""
 
     def __init__(self, camera: Camera, x0_m_rad: ArrayLike, Te_s: float,
                  actuator: KheperaActuator | None = None,
-                 measurement: MeasurementModel | None = None, delay_steps: int = 0) -> None:
+                 measurement: MeasurementModel | None = None, delay_steps: int = 0,
+                 plant: PlantModel | None = None) -> None:
         self.camera: Camera = check_instance("camera", camera, Camera)
         self.x = check_array("x0_m_rad", x0_m_rad, size=3)
         try:
@@ -86,6 +90,13 @@ class Process:
                                           allow_none=True) or MeasurementModel()
         self.delay_steps = check_int("delay_steps", delay_steps, 0, 1)
         self._pending = (0.0, 0.0)  # command (v, w) waiting one sample (delay)
+        self.plant = check_instance("plant", plant, PlantModel, allow_none=True)
+        self._plant_state = plant.initial_state() if plant is not None else None
+        self.ground_command = np.zeros(2)  # the plant's mean (v, w) on the floor last period
+        # the camera as it sees the marker (its height: parallax); the error is judged on
+        # the axle's floor point, the measurement is of the marker
+        self.marker_camera = (plant_model.marker_camera(camera, plant.marker_height_m)
+                              if plant is not None else camera)
 
     @property
     def image_px(self) -> FloatArray:
@@ -93,8 +104,16 @@ class Process:
         return self.camera.project(self.x[:2])
 
     def measure(self, rng: np.random.Generator) -> FloatArray:
-        """The measured image point (noise, outliers, dropouts drawn from ``rng``)."""
-        return self.measurement.measure(self.image_px, rng)
+        """The measured image point (noise, outliers, dropouts drawn from ``rng``) of the
+        marker (the axle's floor point when it is on the floor)."""
+        return self.measurement.measure(self.marker_image_px(self.image_px), rng)
+
+    def marker_image_px(self, floor_image_px: FloatArray) -> FloatArray:
+        """The marker's true image point, given the axle floor point's (the same when the
+        marker is on the floor)."""
+        if self.marker_camera is self.camera:
+            return floor_image_px
+        return self.marker_camera.project(self.x[:2])
 
     def advance(self, u_sent: ArrayLike) -> FloatArray:
         """Apply the command sent at k over [k, k+1); returns what the robot executed."""
@@ -104,5 +123,11 @@ class Process:
         if self.actuator is not None:
             v, w = self.actuator.executed_of(v, w)
         executed = np.array([v, w])
+        if self.plant is not None and self._plant_state is not None:
+            # what the robot acknowledges is the command; what it does on the floor (slip,
+            # lag, delay) is the plant's, unknown to the controller (kept for the logs)
+            self.x, self._plant_state, self.ground_command = plant_model.advance(
+                self.plant, self._plant_state, self.x, executed, self.Te_s)
+            return executed
         self.x = unicycle.step_exact(self.x, executed, self.Te_s, check=False)
         return executed

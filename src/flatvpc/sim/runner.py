@@ -18,6 +18,7 @@ def simulate(scenario: Scenario, seed: int | None = None,
     rng = np.random.default_rng(scenario.spec.seed if seed is None else seed)
     controller = make_controller(scenario.config, scenario.model_camera, scenario.model_x0_m_rad)
     process = Process(scenario.true_camera, scenario.x0_m_rad, scenario.config.Te_s,
-                      scenario.actuator, scenario.measurement, scenario.delay_steps)
+                      scenario.actuator, scenario.measurement, scenario.delay_steps,
+                      scenario.plant)
     return run_closed_loop(controller, process, None,
                            scenario.reference, scenario.steps, rng, on_step)

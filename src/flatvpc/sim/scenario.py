@@ -34,6 +34,8 @@ from flatvpc.control.options import (
     MAX_NP,
     MIN_TE_S,
     CostWeights,
+    EstimatorKind,
+    EstimatorNoise,
     Globalization,
     HessianApprox,
     Horizon,
@@ -51,6 +53,7 @@ from flatvpc.models.camera import Camera, Intrinsics
 from flatvpc.models.checks import check_int
 from flatvpc.models.khepera import KheperaActuator
 from flatvpc.sim import references as refs
+from flatvpc.sim.plant import PlantModel
 from flatvpc.sim.process import MeasurementModel
 
 T = TypeVar("T")
@@ -207,6 +210,21 @@ class MeasurementSpec(_Strict):
     delay_steps: int = Field(0, ge=0, le=1)
 
 
+class PlantSpec(_Strict):
+    """How the true robot is off the unicycle (``sim/plant.py``): per-wheel slip 0..0.5, a
+    wheel-radius scale 0.5..1.5, a bias on w (|.| <= 1 rad/s), a first-order motor lag
+    0..1 s, a transport delay of 0..5 periods, the marker's height above the floor
+    0..0.5 m (seen with parallax)."""
+
+    slip_left: float = Field(0.0, ge=0, le=0.5)
+    slip_right: float = Field(0.0, ge=0, le=0.5)
+    radius_scale: float = Field(1.0, ge=0.5, le=1.5)
+    w_bias_radps: float = Field(0.0, ge=-1.0, le=1.0)
+    motor_lag_s: float = Field(0.0, ge=0, le=1.0)
+    delay_steps: int = Field(0, ge=0, le=5)
+    marker_height_m: float = Field(0.0, ge=0, le=0.5)
+
+
 class ReferenceSpec(_Strict):
     """The reference: image points |.| <= MAX_ABS_PX px, radii, semi-axes and sizes
     MIN_SIZE_PX..MAX_ABS_PX px, speeds MIN_SPEED_PXPS..MAX_SPEED_PXPS px/s or
@@ -358,6 +376,11 @@ class ControllerSpec(_Strict):
     compiled: bool = default_of(SolverOptions, "compiled")
     disturbance_rate_gain: float | None = Field(default_of(IMCOptions, "disturbance_rate_gain"),
                                                 gt=0, le=1)
+    #: what corrects the internal model from the measurement ("none": the paper's IMC)
+    estimator: Literal["none", "ekf"] = default_of(IMCOptions, "estimator").value
+    #: the estimator's measurement noise (px, per axis; the EKF's R)
+    estimator_noise_px: float = Field(default_of(EstimatorNoise, "meas_px"), gt=0,
+                                      le=MAX_NOISE_PX)
 
     @field_validator("model")
     @classmethod
@@ -394,6 +417,7 @@ class ScenarioSpec(_Strict):
     robot: RobotSpec = RobotSpec()
     actuator: ActuatorSpec = ActuatorSpec()
     measurement: MeasurementSpec = MeasurementSpec()
+    plant: PlantSpec = PlantSpec()
     reference: ReferenceSpec
     controller: ControllerSpec = ControllerSpec()
     forbidden: Annotated[list[ForbiddenSpec], Field(max_length=MAX_FORBIDDEN)] = []
@@ -415,6 +439,7 @@ class Scenario:
     measurement: MeasurementModel
     delay_steps: int
     forbidden: tuple[ForbiddenArea, ...]  # the true areas (the controller may plan with margins)
+    plant: PlantModel | None = None  # the robot off its unicycle (None: it executes exactly)
 
     @property
     def steps(self) -> int:
@@ -515,7 +540,8 @@ def _config(c: ControllerSpec, camera: Camera, forbidden: tuple[ForbiddenArea, .
                              globalization=Globalization(c.globalization),
                              hessian_approx=HessianApprox(c.hessian_approx),
                              compiled=c.compiled),
-        imc=IMCOptions(c.disturbance_rate_gain))
+        imc=IMCOptions(c.disturbance_rate_gain, EstimatorKind(c.estimator),
+                       EstimatorNoise(meas_px=c.estimator_noise_px)))
 
 
 def validation_message(exc: ValidationError) -> tuple[str, str, str]:
@@ -668,7 +694,14 @@ def build(data: dict, source: str, base: Path | None = None, *,
     m = spec.measurement
     meas = MeasurementModel(m.noise_px, m.outlier_prob, m.outlier_px, m.dropout_prob)
     return Scenario(spec, source, true_cam, model_cam, x0, mx0, reference, config, actuator, meas,
-                    m.delay_steps, tuple(forbidden))
+                    m.delay_steps, tuple(forbidden), _plant(spec))
+
+
+def _plant(spec: ScenarioSpec) -> PlantModel | None:
+    """The ``[plant]`` section as a ``PlantModel`` on the actuator's wheel base (None when
+    the robot executes its commands exactly)."""
+    plant = PlantModel(**spec.plant.model_dump(), wheel_base_m=spec.actuator.wheel_base_m)
+    return None if plant.is_exact else plant
 
 
 def _read_text(path: Path) -> str:

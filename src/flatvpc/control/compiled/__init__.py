@@ -8,24 +8,28 @@ cover (a caller's own term, a registered model, the SLSQP reference, another QP 
 The controller then runs the pure-Python step, which stays the reference: both give the
 same solution (``tests/control/test_compiled.py``).
 
-numba compiles the kernel once per machine and caches it (loading it takes about a
-second). Until the cache exists, a controller does not wait for the compiler: the first
-build starts it in a background process (``python -m flatvpc.control.compiled``, one at a
-time) and runs the pure-Python step, saying so once; controllers built after it finished
-load the cache. ``flatvpc compile`` (or ``compile_now``) compiles in the foreground.
+numba compiles the kernel once per machine and caches it in a per-user folder that every
+venv finds (``shared_cache``; loading it takes about a second). Until the cache exists, a
+controller does not wait for the compiler: the first build starts it in a background
+process (``python -m flatvpc.control.compiled``, one at a time per machine) and runs the
+pure-Python step, saying so once; controllers built after it finished load the cache.
+``compile_foreground`` (``flatvpc compile``, ``bench``, ``campaign``, the test suite)
+compiles while the caller waits: one line before, the elapsed time after, in a child
+process so that a signal ends the wait at once (``compile_now`` compiles in this process).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from functools import cache
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -73,8 +77,8 @@ def cache_problem() -> str | None:
     try:
         numba.njit(cache=True)(_probe)
     except RuntimeError:  # "cannot cache function ...: no locator available for file ..."
-        return ("numba has no writable folder for its cache (the package's __pycache__ and "
-                "the user cache are read-only; NUMBA_CACHE_DIR can name a writable one)")
+        return ("numba has no writable folder for its cache (the user cache and the "
+                "package's __pycache__ are read-only; NUMBA_CACHE_DIR can name a writable one)")
     return None
 
 
@@ -114,6 +118,20 @@ def _lock_path(kernel: object) -> Path:
 _STALE_LOCK_S = 1800.0  # a compilation that has not finished by then died
 
 
+def _take_lock(lock: Path) -> None:
+    """Create ``lock`` (the right to compile; a stale one is taken over): FileExistsError
+    while another process compiles, OSError when it cannot be written."""
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    if lock.exists() and time.time() - lock.stat().st_mtime > _STALE_LOCK_S:
+        lock.unlink(missing_ok=True)
+    os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+
+
+def _child_command(lock: Path) -> list[str]:
+    """The process that compiles into the cache and removes ``lock`` when done."""
+    return [sys.executable, "-m", "flatvpc.control.compiled", "--lock", str(lock)]
+
+
 def _compile_in_background(kernel: object) -> None:
     """Start ``python -m flatvpc.control.compiled`` unless one is running already."""
     from flatvpc.control.compiled import numba_cache
@@ -127,10 +145,7 @@ def _compile_in_background(kernel: object) -> None:
         _fallback(f"its compilation failed: {failed.read_text(errors='replace').strip()}")
         return
     try:
-        lock.parent.mkdir(parents=True, exist_ok=True)
-        if lock.exists() and time.time() - lock.stat().st_mtime > _STALE_LOCK_S:
-            lock.unlink(missing_ok=True)
-        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        _take_lock(lock)
     except FileExistsError:  # another process compiles it
         notice("the fast control step is being compiled in the background (once per "
                "machine); until it is ready, controllers run the pure-Python step")
@@ -138,9 +153,7 @@ def _compile_in_background(kernel: object) -> None:
     except OSError as exc:
         notice(f"cannot compile the control step in the background ({exc})")
         return
-    os.close(fd)
-    subprocess.Popen([sys.executable, "-m", "flatvpc.control.compiled", "--lock", str(lock)],
-                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+    subprocess.Popen(_child_command(lock), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                      stderr=subprocess.DEVNULL, start_new_session=True)
     notice("compiling the fast control step in the background (once per machine, a few "
            "minutes); until it is ready, controllers run the pure-Python step")
@@ -198,6 +211,10 @@ def compile_now(force: bool = False, rebuild: bool = True) -> float:
     except numba_cache.CacheRepairedError:
         raise
     except Exception as exc:  # numba's own errors (typing, lowering, LLVM)
+        from flatvpc.realtime.signals import interruption
+
+        if interruption(exc) is not None:  # a signal numba wrapped: no failure to report
+            raise
         raise RuntimeError(f"numba could not compile the control step: "
                            f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}") from exc
     for kernel in kernels:
@@ -205,6 +222,140 @@ def compile_now(force: bool = False, rebuild: bool = True) -> float:
     if folder is not None:  # a marker of an earlier failure is obsolete now
         (folder / numba_cache.FAILED_MARKER).unlink(missing_ok=True)
     return time.perf_counter() - t0
+
+
+class Readiness(NamedTuple):
+    """What ``compile_foreground`` did: its seconds, whether it compiled (else it loaded
+    the cache) and the cache's folder."""
+
+    seconds: float
+    compiled: bool
+    folder: Path | None
+
+
+def _all_cached() -> bool:
+    """Whether the cache holds both kernels for these sources (reads their indexes)."""
+    from flatvpc.control.compiled import step
+
+    return _cached(step.imc_step) and _cached(step.solve_step)
+
+
+def compile_foreground(say: Callable[[str], None] = notice, *, force: bool = False,
+                       live: bool | None = None, done_line: bool = True) -> Readiness:
+    """Load the kernels, compiling them first when the cache is cold (``force``: afresh,
+    the cache emptied), for a caller that must not run the pure-Python step meanwhile.
+
+    A compilation is said with ``say`` before it starts, and its elapsed time after it
+    (``done_line``); ``live`` (default: stderr is a terminal) also shows a spinner with
+    the elapsed time. It runs in a child process (``_child_command``): a signal ends the
+    wait at once, the child with it, and is raised here (numba interrupted in this
+    process could swallow the exception, "Exception ignored", and report a failure).
+    Raises ``RuntimeError`` when the step cannot be compiled (its reason)."""
+    unavailable = cache_problem()
+    if unavailable is not None:
+        raise RuntimeError(f"the compiled control step is unavailable: {unavailable}")
+    from flatvpc.control.compiled import numba_cache, step
+
+    folder = numba_cache.cache_folder(step.imc_step)
+    t0 = time.perf_counter()
+    afresh = ""
+    if force and folder is not None and folder.is_dir():
+        afresh = f" afresh (removed {numba_cache.clear(folder)} files of its cache)"
+    elif _all_cached():
+        with contextlib.suppress(numba_cache.CacheRepairedError):  # repaired: compiled below
+            return Readiness(compile_now(rebuild=False), False, folder)
+    say(f"compiling the fast control step{afresh} (once per machine: 2-5 minutes on 2 "
+        f"cores) into {folder}")
+    _compile_in_child(_lock_path(step.imc_step), sys.stderr.isatty() if live is None else live)
+    if not _all_cached():
+        raise RuntimeError(f"the compiled control step is not in its cache {folder} after "
+                           "its compilation")
+    try:
+        compile_now(rebuild=False)  # loads what the child wrote
+    except numba_cache.CacheRepairedError as exc:
+        raise RuntimeError(str(exc)) from None
+    seconds = time.perf_counter() - t0
+    if done_line:
+        say(f"compiled the fast control step in {seconds:.1f} s")
+    return Readiness(seconds, True, folder)
+
+
+def _compile_in_child(lock: Path, live: bool) -> None:
+    """Compile in ``_child_command`` and wait for it (or, when another process holds
+    ``lock``, for that one); a failure raises ``RuntimeError`` with the child's reason, an
+    interruption of the wait stops the child and is raised."""
+    try:
+        _take_lock(lock)
+    except FileExistsError:
+        _wait(lambda timeout: _gone(lock, timeout),
+              "waiting for the compilation under way in another process", live)
+        return
+    except OSError as exc:
+        raise RuntimeError(f"cannot compile the control step ({exc})") from None
+    with tempfile.TemporaryFile() as err:
+        try:
+            child = subprocess.Popen(_child_command(lock), stdin=subprocess.DEVNULL,
+                                     stdout=subprocess.DEVNULL, stderr=err)
+        except BaseException:
+            lock.unlink(missing_ok=True)
+            raise
+        try:
+            _wait(lambda timeout: _exited(child, timeout), "compiling the fast control step",
+                  live)
+        except BaseException:  # a signal: the child ends with it, no failure is recorded
+            _stop(child)
+            lock.unlink(missing_ok=True)
+            raise
+        if child.returncode != 0:
+            err.seek(0)
+            lines = err.read().decode(errors="replace").strip().splitlines()
+            raise RuntimeError(lines[-1] if lines else "the compilation of the control step "
+                               f"ended with exit code {child.returncode}")
+
+
+def _exited(child: subprocess.Popen[bytes], timeout: float) -> bool:
+    try:
+        child.wait(timeout)
+    except subprocess.TimeoutExpired:
+        return False
+    return True
+
+
+def _gone(lock: Path, timeout: float) -> bool:
+    """Whether ``lock`` is gone, looked at again after ``timeout`` (another process's)."""
+    if lock.exists():
+        time.sleep(timeout)
+    return not lock.exists()
+
+
+def _stop(child: subprocess.Popen[bytes]) -> None:
+    """End ``child`` (SIGTERM: it removes its lock and exits), killed if it lingers."""
+    with contextlib.suppress(OSError):
+        child.terminate()
+    if not _exited(child, 5.0):
+        with contextlib.suppress(OSError):
+            child.kill()
+        child.wait()
+
+
+def _wait(done: Callable[[float], bool], label: str, live: bool) -> None:
+    """Call ``done(1 s)`` until it is true; on a terminal, a spinner shows ``label`` and
+    the elapsed time meanwhile (rich, on stderr, erased at the end)."""
+    t0 = time.monotonic()
+    with _spinner(label, live) as update:
+        while not done(1.0):
+            update(f"{label}: {time.monotonic() - t0:.0f} s")
+
+
+@contextlib.contextmanager
+def _spinner(label: str, live: bool) -> Iterator[Callable[[str], None]]:
+    if not live:
+        yield lambda text: None
+        return
+    from rich.console import Console
+
+    with Console(stderr=True).status(label) as status:
+        yield lambda text: status.update(text)
 
 
 class CompiledStep:

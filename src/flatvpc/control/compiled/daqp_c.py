@@ -21,7 +21,7 @@ from flatvpc.types import FloatArray, Int32Array
 #: numba keys a cached function on its own file only: this line changes whenever the
 #: compiler's options (``jit.py``) change (``tests/control/test_compiled.py`` checks it),
 #: so that the machine code of every kernel module is compiled again
-DEPENDS_ON = "jit.py 1917403e2ed54bac"
+DEPENDS_ON = "jit.py e66c3dd32b8f575c"
 
 DAQP_INF = 1e30
 _lib = ctypes.CDLL(daqp.__file__)

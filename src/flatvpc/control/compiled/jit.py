@@ -1,7 +1,8 @@
 """numba, when it can be used: the compiler of the compiled control step.
 
-``njit`` compiles with ``cache=True`` (the machine code is kept next to the sources, or
-in ``NUMBA_CACHE_DIR``) so that only the first run on a machine pays the compilation.
+``njit`` compiles with ``cache=True`` into one per-user folder of the machine
+(``shared_cache``: every venv finds it; ``NUMBA_CACHE_DIR`` when set) so that only the
+first run on a machine pays the compilation.
 ``UNAVAILABLE`` says why numba cannot be used (None when it can): the package then runs
 the pure-Python step. ``FLATVPC_COMPILED=0`` disables the compiled step on purpose.
 """
@@ -25,6 +26,13 @@ else:
         UNAVAILABLE = f"numba cannot be imported ({exc})"
 
 if UNAVAILABLE is None:
+    from pathlib import Path
+
+    from flatvpc import __version__
+    from flatvpc.control.compiled.shared_cache import register
+
+    register(Path(__file__).parent, __version__)  # before any kernel is decorated
+
     def njit(fn: F) -> F:
         """A compiled helper (cached); typed as the function itself. Division by zero
         gives inf or NaN, as in numpy (the reference step's arithmetic), not an error."""

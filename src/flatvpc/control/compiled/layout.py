@@ -23,7 +23,7 @@ from flatvpc.types import FloatArray, IntArray
 #: numba keys a cached function on its own file only: this line changes whenever a module
 #: these functions call changes (``tests/control/test_compiled.py`` checks it), so that
 #: their machine code is compiled again
-DEPENDS_ON = "predict.py 216bbac6f2a34485 sqp.py 13fe867a1daa1f49 terms.py e0ace7b6c2e97748"
+DEPENDS_ON = "predict.py ddbcd460a4d75360 sqp.py 1927c1cde1d3366c terms.py 22cc5364585ea9e5"
 
 # float fields: the model (M: the homography the prediction uses, H: floor to image for
 # the internal model's output), the terms (``pack.TermArrays``), the options, the IMC loop

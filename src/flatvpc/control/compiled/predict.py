@@ -20,7 +20,7 @@ from flatvpc.types import FloatArray
 #: numba keys a cached function on its own file only: this line changes whenever the
 #: compiler's options (``jit.py``) change (``tests/control/test_compiled.py`` checks it),
 #: so that the machine code of every kernel module is compiled again
-DEPENDS_ON = "jit.py 1917403e2ed54bac"
+DEPENDS_ON = "jit.py e66c3dd32b8f575c"
 
 _TINY = 1e-12
 _MIN_DEPTH_M = 1e-9  # models.camera.MIN_DEPTH_M

@@ -30,7 +30,7 @@ from flatvpc.types import FloatArray, Int32Array
 #: numba keys a cached function on its own file only: this line changes whenever a module
 #: these functions call changes (``tests/control/test_compiled.py`` checks it), so that
 #: their machine code is compiled again
-DEPENDS_ON = "daqp_c.py e51b4b1f29ff0ce0 terms.py e0ace7b6c2e97748"
+DEPENDS_ON = "daqp_c.py 9c41fa90432578f1 terms.py 22cc5364585ea9e5"
 
 # statuses, in the order of ``solver.SolveStatus``; START_FAILED: no prediction at the
 # initial guess nor at zero (the reference raises ValueError)

@@ -49,7 +49,7 @@ from flatvpc.types import FloatArray, IntArray
 #: numba keys a cached function on its own file only: this line changes whenever a module
 #: these functions call changes (``tests/control/test_compiled.py`` checks it), so that
 #: their machine code is compiled again
-DEPENDS_ON = "layout.py f8c4c7c1a41a5fd6 sqp.py 13fe867a1daa1f49"
+DEPENDS_ON = "layout.py cd7939dcd4d5237f sqp.py 1927c1cde1d3366c"
 
 _MIN_DEPTH_M = 1e-9  # models.camera.MIN_DEPTH_M
 # the state buffer: x (3), u_prev (2), x_prev (3), has x_prev, lead_prev, d (2), rate (2),

@@ -18,7 +18,7 @@ from flatvpc.types import FloatArray, IntArray
 #: numba keys a cached function on its own file only: this line changes whenever a module
 #: these functions call changes (``tests/control/test_compiled.py`` checks it), so that
 #: their machine code is compiled again
-DEPENDS_ON = "predict.py 216bbac6f2a34485"
+DEPENDS_ON = "predict.py ddbcd460a4d75360"
 
 CIRCLE, ELLIPSE, POLYGON = 0, 1, 2  # the kinds of ``TermData.forbidden``
 PENALTY_NONE, PENALTY_U, PENALTY_DELTA_U = 0, 1, 2

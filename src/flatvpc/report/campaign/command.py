@@ -276,6 +276,7 @@ def _run_locked(campaign: Campaign, out: str | Path, workers: int | None, dask: 
                     run_on.close()
     wall_s = time.monotonic() - t0
     table = store.table()
+    R.write_provenance(folder, campaign, table)
     statuses = table.column("status").to_pylist()
     summary_path, note = None, None
     if stopped is None:
@@ -344,6 +345,35 @@ def _count(name: str, value: int | None, low: int, high: int) -> int | None:
     return value
 
 
+def _compile_first(dask: str | None, out: Path, campaign: Campaign) -> None:
+    """Compile the control step now when the cache is cold (one line before, its elapsed
+    time after), so that the workers load it: else every run of a first campaign ran the
+    pure-Python step while a background compilation went on (1.2 runs/s against 5.5), and
+    each worker said so. The extra and ``--out`` are checked first: minutes of compiling
+    never precede a refusal. A remote cluster's workers have caches of their own; when the
+    step cannot be compiled, each run falls back with its line."""
+    if dask is not None:
+        extra("distributed", "cluster")
+        if dask != "local":
+            return
+    from flatvpc.control.compiled import compile_foreground
+    from flatvpc.report.atomic import check_out
+
+    check_out(out, True, "--out", campaign.inputs)
+    with contextlib.suppress(RuntimeError):
+        compile_foreground()
+
+
+def _as_given(path: Path, s: Summary, out: Path) -> Path:
+    """A file of the campaign's folder spelled from ``out`` as the user gave it (relative
+    stays relative, as the other commands print): the folder itself is resolved, to be
+    locked."""
+    try:
+        return out / path.relative_to(s.out)
+    except ValueError:
+        return path
+
+
 def campaign_command(args: argparse.Namespace, guard: SignalGuard) -> int:
     """The CLI's ``campaign`` command."""
     extra("pyarrow", "campaign")
@@ -353,12 +383,13 @@ def campaign_command(args: argparse.Namespace, guard: SignalGuard) -> int:
     out = Path(args.out) if args.out is not None else DEFAULT_ROOT / campaign.name
     late = (f"the workers did not stop within {EXIT_GRACE_S:g} s and were killed; the runs "
             f"flushed are kept in {out}; the same command resumes")
+    _compile_first(args.dask, out, campaign)
     with ExitDeadline(guard, EXIT_GRACE_S, late):
         s = run_campaign(campaign, out, workers, args.dask, None, not args.quiet, guard,
                          overwrite=args.overwrite)
     if s.interrupted is not None:
         done = s.skipped + s.ran
-        kept = f"kept in {s.results}" if done else "none kept"
+        kept = f"kept in {_as_given(s.results, s, out)}" if done else "none kept"
         print(f"flatvpc: interrupted by {s.interrupted.name}: {done} of {s.planned} runs done, "
               f"{kept}; the same command resumes", file=sys.stderr)
         return s.interrupted.exit_code
@@ -366,9 +397,9 @@ def campaign_command(args: argparse.Namespace, guard: SignalGuard) -> int:
     if s.failed:
         print(f"flatvpc: warning: {s.failed} runs failed (their error is in the 'error' column; "
               "the same command runs them again)", file=sys.stderr)
-    wrote = f"wrote {s.results}"
+    wrote = f"wrote {_as_given(s.results, s, out)}"
     if s.summary is not None:
-        wrote += f", {s.summary} and {s.out / 'figures'}"
+        wrote += f", {_as_given(s.summary, s, out)} and {out / 'figures'}"
     print(wrote)
     if s.note:
         print(f"flatvpc: note: {s.note}", file=sys.stderr)

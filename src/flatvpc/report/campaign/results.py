@@ -2,11 +2,14 @@
 
 The columns come in a fixed order: the identity columns (``run_id``, ``index``, ``draw``,
 ``controller``, ``seed``), the varied values (``Campaign.value_columns``: the vary keys,
-then the grid keys, list-valued ones split into ``key[0]``, ``key[1]``...), every metric
-of ``metrics.json`` flattened with dots (``METRIC_COLUMNS``, always present, null where a
-run has none; a metric unknown here follows, by name), then ``status``, ``error`` and
-``wall_s``. The rows are sorted by ``index`` (then ``controller``), so the file does not
-depend on the order in which the runs finished. The schema's metadata holds the campaign's
+then the grid keys, list-valued ones split into ``key_0``, ``key_1``...), every metric
+of ``metrics.json`` flattened with ``_`` (``METRIC_COLUMNS``, always present, null where a
+run has none; a metric unknown here follows, by name), then ``step`` (the control step
+that ran: ``compiled`` or ``pure Python``), ``status``, ``error`` and ``wall_s``. Every
+name is snake_case (``spec.column_name``): ``df.query("violations_forbidden > 0")`` needs
+no backticks. A folder written before (format 1, dotted names) is refused in one line.
+The rows are sorted by ``index`` (then ``controller``), so the file does not depend on the
+order in which the runs finished. The schema's metadata holds the campaign's
 ``spec_hash``: a folder resumes only the campaign that wrote it.
 
 Written atomically (a temporary file renamed over it), every ``flush_every`` runs or
@@ -47,30 +50,35 @@ from flatvpc.report.campaign.spec import Campaign, CampaignError
 RESULTS_FILE = "results.parquet"
 #: The campaign as plain data (``Campaign.describe()``), beside the results.
 CAMPAIGN_FILE = "campaign.json"
+#: Where the results came from (``write_provenance``), beside them.
+PROVENANCE_FILE = "provenance.json"
 IDENTITY_COLUMNS = ("run_id", "index", "draw", "controller", "seed")
-STATUS_COLUMNS = ("status", "error", "wall_s")
+STATUS_COLUMNS = ("step", "status", "error", "wall_s")
 #: The metrics of ``metrics.json`` as columns, in its order, with their types.
 METRIC_COLUMNS: tuple[tuple[str, str], ...] = (
     ("steps", "int"), ("Te_s", "float"), ("Np", "int"), ("Nc", "int"), ("rms_px", "float"),
     ("max_px", "float"), ("criterion_px", "float"), ("transient_s", "float"),
     ("rms_px_after_transient", "float"), ("max_px_after_transient", "float"),
     ("model_rms_px_after_transient", "float"), ("model_max_px_after_transient", "float"),
-    ("violations.actuator", "int"), ("violations.rate", "int"),
-    ("violations.image_bounds", "int"), ("violations.forbidden", "int"),
+    ("violations_actuator", "int"), ("violations_rate", "int"),
+    ("violations_image_bounds", "int"), ("violations_forbidden", "int"),
     ("forbidden_tolerance_px", "float"), ("infeasible_steps", "int"),
-    ("not_converged_steps", "int"), ("invalid_measurements", "int"), ("solve_ms.mean", "float"),
-    ("solve_ms.median", "float"), ("solve_ms.p95", "float"), ("solve_ms.max", "float"),
+    ("not_converged_steps", "int"), ("invalid_measurements", "int"), ("solve_ms_mean", "float"),
+    ("solve_ms_median", "float"), ("solve_ms_p95", "float"), ("solve_ms_max", "float"),
     ("mean_iterations", "float"), ("obstacle_margin_px", "float"),
     ("max_px_away_from_obstacles", "float"), ("rms_px_away_from_obstacles", "float"),
     ("min_clearance_px", "float"),
 )
 #: Columns measured on the wall clock: never the same twice (left out of comparisons).
-TIMING_PREFIXES = ("wall_s", "solve_ms.")
+TIMING_PREFIXES = ("wall_s", "solve_ms_")
+#: Columns of the machine a run ran on, not of the campaign (left out of comparisons): the
+#: step is pure Python on a machine where the compiled one is not ready yet.
+MACHINE_COLUMNS = ("step",)
 #: The schema metadata keys.
 META_HASH = b"flatvpc.spec_hash"
 META_CAMPAIGN = b"flatvpc.campaign"
 META_FORMAT = b"flatvpc.results_format"
-RESULTS_FORMAT = b"1"
+RESULTS_FORMAT = b"2"  # 2: snake_case columns and ``step``; 1: dotted names
 #: Defaults of the partial writes.
 FLUSH_EVERY = 200
 FLUSH_S = 5.0
@@ -111,8 +119,13 @@ def schema(campaign: Campaign) -> Any:
         t = _value_type(campaign, i)
         fields += [pa.field(c, t) for c in entry.columns]
     fields += [pa.field(name, _TYPES[kind]) for name, kind in METRIC_COLUMNS]
-    fields += [pa.field("status", pa.string()), pa.field("error", pa.string()),
-               pa.field("wall_s", pa.float64())]
+    fields += [pa.field("step", pa.string()), pa.field("status", pa.string()),
+               pa.field("error", pa.string()), pa.field("wall_s", pa.float64())]
+    names = [f.name for f in fields]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:  # two keys of one snake_case name (a.b_c and a_b.c): one line, never a mix
+        raise CampaignError(f"{campaign.name}: results column {twice[0]} would hold two "
+                            "keys (dots become _): vary one of them only")
     return pa.schema(fields, metadata=_metadata(campaign))
 
 
@@ -169,9 +182,9 @@ def to_table(rows: Iterable[dict[str, Any]], campaign: Campaign) -> Any:
 
 
 def comparable(table: Any) -> list[dict[str, Any]]:
-    """The rows without the wall-clock columns, NaN as the text ``"nan"``: what two runs of
-    one campaign must have equal, on any executor."""
-    keep = [c for c in table.column_names if not is_timing(c)]
+    """The rows without the wall-clock columns and the machine's (``step``), NaN as the
+    text ``"nan"``: what two runs of one campaign must have equal, on any executor."""
+    keep = [c for c in table.column_names if not is_timing(c) and c not in MACHINE_COLUMNS]
     return [{k: ("nan" if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()}
             for r in table.select(keep).to_pylist()]
 
@@ -272,6 +285,25 @@ def changed_inputs(folder: Path, campaign: Campaign) -> list[str]:
     return [name for name in now if name in recorded and recorded[name] != now[name]]
 
 
+def campaign_provenance(campaign: Campaign, table: Any) -> dict[str, Any]:
+    """``provenance.json``: the ``provenance`` object of ``metrics.json`` for the machine
+    of the command (on a Dask cluster the workers' may differ), the campaign's ``seed``
+    (each run's is in its row), and the step of the rows: ``steps`` counts them by kind,
+    ``step`` is their one kind, ``"mixed"``, or None before any run."""
+    from flatvpc.report.provenance import provenance
+
+    steps = [s for s in table.column("step").to_pylist() if s]
+    counts = {kind: steps.count(kind) for kind in sorted(set(steps))}
+    step = next(iter(counts)) if len(counts) == 1 else ("mixed" if counts else None)
+    return {**provenance(campaign.seed, step), "steps": counts}
+
+
+def write_provenance(folder: Path, campaign: Campaign, table: Any, option: str = "--out") -> None:
+    """Write ``campaign_provenance`` into the folder (atomically; a full disk is one line)."""
+    text = dumps(campaign_provenance(campaign, table))
+    _write_or_name(folder, option, lambda: write_file_atomic(folder / PROVENANCE_FILE, text))
+
+
 def _write_or_name(folder: Path, option: str, write: Callable[[], object]) -> None:
     """Run ``write``; a full or read-only disk is an ``OutputError`` naming the folder."""
     try:
@@ -331,6 +363,12 @@ class ResultsStore:
             raise CampaignError(f"{self.path}: cannot be read ({' '.join(str(exc).split())[:200]}): "
                                 f"{hint}") from None
         meta = table.schema.metadata or {}
+        found = meta.get(META_FORMAT, b"1")
+        if found != RESULTS_FORMAT:
+            raise CampaignError(f"{self.path}: written by an earlier flatvpc (results format "
+                                f"{found.decode(errors='replace')}, dotted column names; this "
+                                f"one writes {RESULTS_FORMAT.decode()}): give --overwrite to "
+                                "start again, or another --out")
         if meta.get(META_HASH, b"").decode() != self.campaign.spec_hash:
             raise CampaignError(f"{self.path}: holds the results of another campaign (or of this one, "
                                 f"changed): {hint}")

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from flatvpc.report.campaign.spec import UNSET, Campaign, assign
+from flatvpc.report.campaign.spec import UNSET, Campaign, assign, column_name
 from flatvpc.report.metrics import metrics
 from flatvpc.sim import scenario as S
 from flatvpc.sim.runner import simulate
@@ -159,21 +159,23 @@ def parse_run_id(run_id: str) -> int | None:
 
 
 def _columns(values: dict[str, Any]) -> dict[str, Any]:
-    """Varied values as columns: a list-valued key split into ``key[0]``, ``key[1]``..."""
+    """Varied values as columns (``column_name``): a list-valued key split into
+    ``key_0``, ``key_1``..."""
     out: dict[str, Any] = {}
     for key, value in values.items():
         if isinstance(value, list):
-            out.update({f"{key}[{i}]": v for i, v in enumerate(value)})
+            out.update({column_name(key, i): v for i, v in enumerate(value)})
         else:
-            out[key] = value
+            out[column_name(key)] = value
     return out
 
 
 def _flat(m: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``metrics.json`` as columns, nested keys joined with ``_`` (``solve_ms_median``)."""
     out: dict[str, Any] = {}
     for k, v in m.items():
         if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
+            out.update(_flat(v, f"{prefix}{k}_"))
         else:
             out[f"{prefix}{k}"] = v.item() if isinstance(v, np.generic) else v
     return out
@@ -199,8 +201,9 @@ def failed_row(run: RunSpec, error: object, wall_s: float = 0.0) -> dict[str, An
 
 def execute(run: RunSpec) -> dict[str, Any]:
     """Build the run's scenario here, simulate it with the run's seed and return its row:
-    identity, varied values, every metric of ``metrics.json`` flattened with dots
-    (``violations.forbidden``, ``solve_ms.median``), ``status`` (``completed``, ``fault``:
+    identity, varied values, every metric of ``metrics.json`` flattened with ``_``
+    (``violations_forbidden``, ``solve_ms_median``), the ``step`` that ran (``compiled`` or
+    ``pure Python``), ``status`` (``completed``, ``fault``:
     the run ended early, or ``failed``: it could not run), ``error`` (None or one line) and
     ``wall_s``. Never raises for a bad run (interruptions still propagate)."""
     t0 = time.perf_counter()
@@ -218,7 +221,8 @@ def execute(run: RunSpec) -> dict[str, Any]:
     flat = {k: v for k, v in _flat(m).items() if k not in NOT_METRICS}
     completed = m.get("ending") == "completed"
     error = m.get("error")
-    return {**identity(run), **flat, "status": "completed" if completed else "fault",
+    return {**identity(run), **flat, "step": log.step,
+            "status": "completed" if completed else "fault",
             "error": None if completed else _one_line(error or "ended early"),
             "wall_s": time.perf_counter() - t0}
 

@@ -325,10 +325,21 @@ class Entry:
 
     @property
     def columns(self) -> tuple[str, ...]:
-        """The results columns of this key: ``key``, or ``key[0]``, ``key[1]``, ..."""
+        """The results columns of this key (``column_name``): ``model_error_intrinsics_rel_0``,
+        ``..._1``... for a list-valued key."""
         if self.width is None:
-            return (self.key,)
-        return tuple(f"{self.key}[{i}]" for i in range(self.width))
+            return (column_name(self.key),)
+        return tuple(column_name(self.key, i) for i in range(self.width))
+
+
+def column_name(key: str, component: int | None = None) -> str:
+    """The results column of a dotted key (and of a component of a list-valued one), in
+    snake_case: ``violations.forbidden`` -> ``violations_forbidden``,
+    ``model_error.intrinsics_rel`` component 0 -> ``model_error_intrinsics_rel_0``. Dots
+    and brackets in a column name need backticks in ``DataFrame.query`` and quotes in SQL;
+    these need none (``docs/campaigns.md``, "The results")."""
+    name = key.replace(".", "_")
+    return name if component is None else f"{name}_{component}"
 
 
 @dataclass(frozen=True, eq=False)

@@ -31,7 +31,7 @@ SUCCESS_PX = 5.0
 #: The metrics drawn against every varied key.
 FIGURE_METRICS = ("max_px_after_transient", "rms_px_after_transient")
 #: Counts also drawn when some run has a non-zero one (baselines ignore the forbidden areas).
-FIGURE_COUNTS = ("violations.forbidden",)
+FIGURE_COUNTS = ("violations_forbidden",)
 #: Band of the figures: these percentiles of the runs in each bin.
 BAND_PERCENTILES = (10.0, 90.0)
 #: Bins of a continuous key: about sqrt(runs per controller), within these bounds.
@@ -139,15 +139,16 @@ def axis_of(cols: _Columns, entry: Entry, n: int) -> Axis | None:
         labels = tuple(", ".join(_level_text(v) for v in level) for level in levels)
         if len(names) > 1:
             labels = tuple(f"[{t}]" for t in labels)
-        return Axis(entry.key, entry.key, np.array([code[r] for r in rows], dtype=float), labels)
+        return Axis(entry.key, key_label(entry.key),
+                    np.array([code[r] for r in rows], dtype=float), labels)
     numeric = [a for a in arrays if a.dtype != object]
     if not numeric:
         return None
     if entry.width is None:
-        return Axis(entry.key, entry.key, numeric[0])
+        return Axis(entry.key, key_label(entry.key), numeric[0])
     with np.errstate(invalid="ignore"):
         magnitude = np.max(np.abs(np.column_stack(numeric)), axis=1)
-    return Axis(entry.key, f"max |component| of {entry.key}", magnitude)
+    return Axis(entry.key, key_label(entry.key, magnitude=True), magnitude)
 
 
 # ----------------------------------------------------------------------------------------
@@ -189,8 +190,9 @@ def _stat(x: np.ndarray, q: float | None) -> float:
 
 
 def violation_kinds(cols: _Columns) -> list[str]:
-    """The kinds of ``violations.KIND`` columns, in table order."""
-    return [name.split(".", 1)[1] for name in cols.names if name.startswith("violations.")]
+    """The kinds of ``violations_KIND`` columns, in table order."""
+    return [name.removeprefix("violations_") for name in cols.names
+            if name.startswith("violations_")]
 
 
 def controller_stats(cols: _Columns, n: int, controller: str, mask: np.ndarray) -> ControllerStats:
@@ -201,7 +203,7 @@ def controller_stats(cols: _Columns, n: int, controller: str, mask: np.ndarray) 
     err_done = err[done]
     with np.errstate(invalid="ignore"):
         successes = int(np.sum(err_done < SUCCESS_PX))
-    viol = {kind: float(np.nansum(cols.number(f"violations.{kind}", n)[mask]))
+    viol = {kind: float(np.nansum(cols.number(f"violations_{kind}", n)[mask]))
             for kind in violation_kinds(cols)}
     return ControllerStats(
         controller=controller, runs=int(mask.sum()), completed=int(done.sum()),
@@ -361,9 +363,59 @@ def _edges(x: np.ndarray, runs_per_line: int) -> np.ndarray:
     return np.linspace(lo, hi, nbins + 1)
 
 
-def _draw(ax: Axes, cols: _Columns, n: int, controllers: Sequence[str], axis: Axis,
-          metric: str, log_y: bool) -> None:
+#: Axis labels of the metrics drawn, with their units.
+METRIC_LABELS = {"max_px_after_transient": "largest image error after the transient (px)",
+                 "rms_px_after_transient": "RMS image error after the transient (px)",
+                 "violations_forbidden": "steps inside a forbidden area"}
+#: Units of a key, from its name's suffix (the scenario's own convention).
+KEY_UNITS = {"_deg": "°", "_px": "px", "_m": "m", "_s": "s", "_mps": "m/s", "_radps": "rad/s",
+             "_rel": "relative"}
+
+
+def metric_label(metric: str) -> str:
+    """A metric's axis label with its unit (not its column name)."""
+    return METRIC_LABELS.get(metric, metric.replace("_", " "))
+
+
+def key_label(key: str, magnitude: bool = False) -> str:
+    """A dotted key as words with its unit: ``robot.theta0_deg`` -> ``robot: theta0 (°)``;
+    ``magnitude``: a list-valued key drawn as its largest absolute component."""
+    section, _, name = key.rpartition(".")
+    unit = next((u for suffix, u in KEY_UNITS.items() if name.endswith(suffix)), None)
+    if unit is not None:
+        name = name[:name.rindex("_")]
+    words = name.replace("_", " ")
+    text = f"{section.replace('_', ' ')}: {words}" if section else words
+    if magnitude:
+        text = f"{text}, largest |component|"
+    return f"{text} ({unit})" if unit else text
+
+
+#: One line of a figure: its legend's label and its rows.
+Series = tuple[str, np.ndarray]
+
+
+def _panels(cols: _Columns, n: int, controllers: Sequence[str], campaign: Campaign,
+            axis: Axis) -> list[tuple[str | None, list[Series]]]:
+    """The panels of a figure and their lines. Without another grid key, one panel, a
+    line per controller; with one, a panel per controller and a line per grid value (the
+    grid's values never share a band: each is a run of its own with the same draws)."""
     ctrl = cols.text("controller", n)
+    grids = [a for e in campaign.entries if e.law == "grid" and e.key != axis.key
+             and (a := axis_of(cols, e, n)) is not None and a.labels is not None]
+    if not grids:
+        return [(None, [(c, ctrl == c) for c in controllers])]
+    levels: list[Series] = [("", np.ones(n, bool))]
+    for g in grids:
+        assert g.labels is not None
+        levels = [(f"{text}{', ' if text else ''}{g.key} = {label}", mask & (g.x == code))
+                  for text, mask in levels for code, label in enumerate(g.labels)]
+    return [(c, [(text, (ctrl == c) & mask) for text, mask in levels if mask.any()])
+            for c in controllers]
+
+
+def _draw(ax: Axes, cols: _Columns, n: int, series: Sequence[Series], axis: Axis,
+          metric: str, log_y: bool) -> None:
     status = cols.text("status", n)
     y = cols.number(metric, n)
     done = status == COMPLETED
@@ -373,12 +425,11 @@ def _draw(ax: Axes, cols: _Columns, n: int, controllers: Sequence[str], axis: Ax
                       rotation=30 if sum(map(len, axis.labels)) > 60 else 0)
         ax.set_xlim(-0.5, len(axis.labels) - 0.5)
     else:
-        per_line = max((int(np.sum((ctrl == c) & done)) for c in controllers), default=0)
+        per_line = max((int(np.sum(mine & done)) for _, mine in series), default=0)
         edges = _edges(axis.x[done], per_line)
-    for i, c in enumerate(controllers):
+    for i, (c, mine) in enumerate(series):
         color = _COLORS[i % len(_COLORS)]
-        shift = 0.08 * (i - (len(controllers) - 1) / 2) if axis.discrete else 0.0
-        mine = ctrl == c
+        shift = 0.08 * (i - (len(series) - 1) / 2) if axis.discrete else 0.0
         x = axis.x + shift
         sel = mine & done & np.isfinite(x) & np.isfinite(y)
         if log_y:
@@ -400,36 +451,45 @@ def _draw(ax: Axes, cols: _Columns, n: int, controllers: Sequence[str], axis: Ax
                     label=f"{c} ({int(sel.sum())} runs)")
 
 
-def _figure(cols: _Columns, n: int, controllers: Sequence[str], axis: Axis, metric: str,
-            path: Path) -> None:
+def _figure(cols: _Columns, n: int, panels: Sequence[tuple[str | None, Sequence[Series]]],
+            axis: Axis, metric: str, path: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(7.0, 4.5))
+    fig = Figure(figsize=(7.0 if len(panels) == 1 else 4.2 * len(panels) + 0.6, 4.5))
     FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
+    axes = fig.subplots(1, len(panels), sharey=True, squeeze=False)[0]
     y = cols.number(metric, n)
     positive = _finite(y)
     positive = positive[positive > 0]
-    is_count = metric.startswith("violations.") or metric.endswith("_steps")
+    is_count = metric.startswith("violations_") or metric.endswith("_steps")
     log_y = (not is_count and positive.size > 1
              and float(positive.max()) / float(positive.min()) > 100.0)
-    _draw(ax, cols, n, controllers, axis, metric, log_y)
+    for ax, (name, series) in zip(axes, panels, strict=True):
+        _panel(ax, cols, n, series, axis, metric, log_y, name)
+    axes[0].set_ylabel(metric_label(metric))
+    lo, hi = BAND_PERCENTILES
+    where = "per value" if axis.discrete else "per bin"
+    fig.suptitle(f"{metric_label(metric)} against {axis.label}\nmedian {where}, {lo:g}-{hi:g} "
+                 "% of the completed runs", fontsize=10)
+    fig.tight_layout()
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+
+
+def _panel(ax: Axes, cols: _Columns, n: int, series: Sequence[Series], axis: Axis,
+           metric: str, log_y: bool, name: str | None) -> None:
+    """One panel: its lines, the success threshold, the key's label, the legend."""
+    _draw(ax, cols, n, series, axis, metric, log_y)
     if log_y:
         ax.set_yscale("log")
     if metric == "max_px_after_transient":
         ax.axhline(SUCCESS_PX, color="0.3", ls="--", lw=1, label=f"{SUCCESS_PX:g} px (success)")
     ax.set_xlabel(axis.label)
-    ax.set_ylabel(metric + ("" if is_count else " (px)"))
-    lo, hi = BAND_PERCENTILES
-    where = "per value" if axis.discrete else "per bin"
-    ax.set_title(f"{metric} against {axis.label}\nmedian {where}, {lo:g}-{hi:g} % of the "
-                 "completed runs", fontsize=10)
+    if name is not None:
+        ax.set_title(name, fontsize=10)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    with atomic_file(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
 
 
 def write_figures(cols: _Columns, n: int, campaign: Campaign, folder: Path) -> list[Path]:
@@ -446,7 +506,8 @@ def write_figures(cols: _Columns, n: int, campaign: Campaign, folder: Path) -> l
         for metric in metrics:
             path = folder / f"{_slug(metric)}_vs_{_slug(entry.key)}.png"
             folder.mkdir(parents=True, exist_ok=True)
-            _figure(cols, n, controllers, axis, metric, path)
+            _figure(cols, n, _panels(cols, n, controllers, campaign, axis), axis, metric,
+                    path)
             written.append(path)
     return written
 
