@@ -27,7 +27,7 @@ from flatvpc.realtime import loop as loop_module
 from flatvpc.realtime import signals as signals_module
 from flatvpc.realtime.drivers import KheperaDriver
 from flatvpc.realtime.emulator import KheperaEmulator
-from flatvpc.realtime.signals import TERMINATING
+from flatvpc.realtime.signals import STOPPING, TERMINATING, USER_TERMINATING
 
 PHASES = ("start-up", "loop", "stalled", "shutdown")
 #: A stalled read blocks until this is set (at the end of each case).
@@ -109,7 +109,7 @@ def run_case(tmp: Path, phase: str, sig: int, patch: Callable[[Any, str, Any], N
 
 
 @pytest.mark.parametrize("phase", PHASES)
-@pytest.mark.parametrize("sig", TERMINATING, ids=lambda s: s.name)
+@pytest.mark.parametrize("sig", USER_TERMINATING, ids=lambda s: s.name)
 def test_signal_in_each_phase_stops_the_robot_and_writes_the_metrics(tmp_path, monkeypatch,
                                                                      phase, sig):
     case = run_case(tmp_path, phase, sig, monkeypatch.setattr)
@@ -125,10 +125,24 @@ def test_signal_in_each_phase_stops_the_robot_and_writes_the_metrics(tmp_path, m
         assert case["steps"] >= 5 and case["stalled_periods"] == case["steps"] - 4
 
 
-@pytest.mark.parametrize("phase", PHASES)
-def test_ctrl_z_in_each_phase_stops_the_robot_before_suspending(tmp_path, monkeypatch, phase):
+@pytest.mark.parametrize("sig", [s for s in TERMINATING if s not in USER_TERMINATING],
+                         ids=lambda s: s.name)
+def test_every_other_terminating_signal_stops_the_robot_too(tmp_path, monkeypatch, sig):
+    """The audit, before: SIGUSR1 or SIGALRM killed a bench with the robot on its last
+    command (D,4,1), no stop, no metrics, a partial folder left."""
+    case = run_case(tmp_path, "loop", sig, monkeypatch.setattr)
+    assert case["exit_code"] == 128 + sig and case["ending"] == "interrupted"
+    assert case["stop_acknowledged"] is True and case["metrics_written"]
+    assert case["wheels"] == (0, 0) and case["last_command"] == b"D,0,0\r"
+
+
+@pytest.mark.parametrize(("phase", "sig"), [(p, signal.SIGTSTP) for p in PHASES]
+                         + [("loop", s) for s in STOPPING if s != signal.SIGTSTP],
+                         ids=lambda v: v if isinstance(v, str) else v.name)
+def test_ctrl_z_in_each_phase_stops_the_robot_before_suspending(tmp_path, monkeypatch, phase,
+                                                                sig):
     """Before (05ff40c) SIGTSTP was not handled: the process suspended with the robot on its
-    last command."""
+    last command; SIGTTIN and SIGTTOU (a background job using its terminal) the same."""
     at_suspension: list[tuple[float, ...]] = []
     robots: list[KheperaEmulator] = []
 
@@ -137,7 +151,7 @@ def test_ctrl_z_in_each_phase_stops_the_robot_before_suspending(tmp_path, monkey
 
     monkeypatch.setattr(loop_module, "suspend_now", suspended)
     monkeypatch.setattr(signals_module, "suspend_now", suspended)
-    case = run_case(tmp_path, phase, signal.SIGTSTP, monkeypatch.setattr, robots)
+    case = run_case(tmp_path, phase, sig, monkeypatch.setattr, robots)
     assert case["exit_code"] == 0 and case["ending"] == "completed"
     assert case["stop_acknowledged"] is True and case["wheels"] == (0, 0)
     assert at_suspension and all(c == (0.0, 0.0) for c in at_suspension)
@@ -159,7 +173,7 @@ def main() -> None:  # pragma: no cover - prints the matrix for the docs
     print("| signal | phase | exit code | stop acknowledged | wheels after | metrics written |")
     print("|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
-        for sig in TERMINATING:
+        for sig in USER_TERMINATING:
             for phase in PHASES:
                 case = run_case(Path(tmp), phase, sig, patch)
                 for obj, name, value in reversed(patches):

@@ -201,3 +201,32 @@ def test_a_broken_detector_is_named_and_the_robot_stopped(tmp_path, uv):
     assert result.ending is Ending.FAULT and "_BrokenDetector.detect(...).uv_px" in result.error
     assert "y_measured_px" not in result.error
     assert world.sent == [] and world.stops == 1
+
+
+class _EndingWorld(World):
+    """A camera whose reads return nothing from period ``end_at`` on (a stream that ended,
+    a device unplugged): ``grab`` gives None at once."""
+
+    def __init__(self, end_at: int) -> None:
+        super().__init__()
+        self.end_at = end_at
+
+    def grab(self):
+        return None if self.k >= self.end_at else super().grab()
+
+
+def test_a_camera_that_ends_stops_the_robot_at_once_and_is_a_fault(tmp_path):
+    # the audit, before: the loop took the missing frames for a lost marker and drove on
+    # its model, blind, for 5 periods, then sat stopped and ended "completed", exit 0
+    world = _EndingWorld(end_at=10)
+    clock_loop = _loop(tmp_path, world, steps=200, size_px=None, stall_limit_s=0.3)
+    clock_loop.sleep = time.sleep  # real periods: the stall limit is wall time
+    clock_loop.clock = time.monotonic
+    result = clock_loop.run()
+    assert result.ending is Ending.FAULT and result.exit_code == 1
+    assert "stream ended or the device is gone" in result.error
+    sent = dict(world.sent)
+    assert all(not np.any(sent[k]) for k in sent if k >= 10)  # a stop from the first one
+    assert 10 in sent and result.stop_acknowledged
+    rows = result.rows
+    assert rows[10]["mode"] == Mode.STALLED.value and "frame_stall" in rows[10]["events"]

@@ -208,3 +208,59 @@ def test_a_viewer_that_stops_reading_never_holds_up_the_run_or_its_end(tmp_path)
         thread.join(5)
         if "sock" in viewer:
             viewer["sock"].close()
+
+
+def test_a_stall_while_the_link_is_down_is_counted(tmp_path):
+    # the audit, before: frame_stall events in the log but "stalled_periods": 0 (the
+    # periods were in the link's mode)
+    res = _sil(tmp_path, "--duration", "2.5", "--stall-camera", "1", "0.5", "--drop-link", "0.9",
+               "0.8")
+    assert res.returncode == 0, res.stderr
+    rows = _rows(tmp_path / "rt" / "log.csv")
+    stalls = sum("frame_stall" in r["events"] for r in rows)
+    m = json.loads((tmp_path / "rt" / "metrics.json").read_text())
+    assert stalls >= 3 and m["stalled_periods"] == stalls
+    assert "camera stall" in res.stdout
+
+
+def test_sigstop_then_sigcont_resumes_on_a_fresh_clock(tmp_path):
+    # the audit, before: after SIGSTOP (which nothing can catch) and SIGCONT the missed
+    # periods went out back to back (lateness 1.2 s, 18 overruns), "completed"
+    proc = subprocess.Popen([*PY, "realtime", "--sim", "exp1", "--quiet", "--duration", "3",
+                             "--out", str(tmp_path / "rt")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    _wait_for(lambda: len(_partial_rows(tmp_path)) >= 8)
+    proc.send_signal(signal.SIGSTOP)
+    _wait_for(lambda: _state(proc.pid) == "T")
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGCONT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    rows = _rows(tmp_path / "rt" / "log.csv")
+    k = next(i for i, r in enumerate(rows) if "continued" in r["events"])
+    assert max(abs(float(r["lateness_ms"])) for r in rows[k:]) < 0.5 * TE * 1e3
+    assert sum(int(r["overrun"]) for r in rows) <= 2  # the stopped period at most
+
+
+def test_a_camera_that_ends_on_a_bench_stops_the_robot_and_is_a_fault(tmp_path):
+    # the audit, before: a recorded camera of 10 frames ended after 9 periods; the loop
+    # drove 5 more periods blind on its model, then ended "completed", exit 0
+    from flatvpc.realtime.emulator import KheperaEmulator
+
+    _, x = _recorded_bench(tmp_path, 10)
+    with KheperaEmulator(x) as robot:
+        (tmp_path / "traj.csv").write_text("t,u_px,v_px\n0,300,250\n5,340,250\n")
+        res = subprocess.run([*PY, "realtime", "--camera", str(tmp_path / "frames" / "%03d.png"),
+                              "--robot", robot.port, "--intrinsics", str(tmp_path / "cam.yaml"),
+                              "--plane", str(tmp_path / "plane.yaml"),
+                              "--trajectory", str(tmp_path / "traj.csv"), "--duration", "4",
+                              "--quiet", "--out", str(tmp_path / "out")],
+                             capture_output=True, text=True, timeout=120)
+        received = list(robot.received)
+    assert res.returncode == 1, res.stderr
+    assert "stream ended or the device is gone" in res.stderr
+    rows = _rows(tmp_path / "out" / "log.csv")
+    first_missing = next(i for i, r in enumerate(rows) if r["mode"] == "stalled")
+    assert all(float(r["v_cmd_mps"]) == 0.0 == float(r["w_cmd_radps"])
+               for r in rows[first_missing:])
+    assert received[-1] == b"D,0,0\r"

@@ -94,6 +94,7 @@ class Event(StrEnum):
     MODEL_RESET = "model_reset"  # the internal model re-seeded where the marker is seen
     OVERRUN = "overrun"
     FRAME_STALL = "frame_stall"  # the period's frame did not come within its deadline
+    CONTINUED = "continued"  # a SIGCONT after a stop no handler saw (SIGSTOP): a fresh clock
     SUSPENDED = "suspended"  # Ctrl-Z: the robot was stopped and the process suspended before
 
 
@@ -341,7 +342,9 @@ class _LoopState:
     stalled_since_s: float | None = None  # wall clock when the current frame stall began
     stalled_for_s: float = 0.0  # how long the current stall has lasted (wall time)
     stalled_periods: int = 0
+    stall_ended: bool = False  # the last stalled read returned none (rather than blocking)
     resumed_from_suspend: bool = False  # the next row says so
+    continued: bool = False  # a SIGCONT came (a SIGSTOP): the next row says so
 
     def note_stall(self, sensed: _Sensed, events: list[Event]) -> None:
         """A period without its frame: an event, a safe stop when the stall begins, and its
@@ -352,6 +355,7 @@ class _LoopState:
         now = time.monotonic()
         events.append(Event.FRAME_STALL)
         self.stalled_periods += 1
+        self.stall_ended = sensed.ended
         if self.stalled_since_s is None:
             self.stalled_since_s = now - sensed.waited_s
             events.append(Event.SAFE_STOP)
@@ -383,8 +387,9 @@ class _Sensed:
     t_grab: float
     t_detect: float
     image: NDArray[np.uint8] | None = None  # the frame grabbed (None: none came)
-    stalled: bool = False  # no frame within the deadline (the read still outstanding)
+    stalled: bool = False  # no frame: none within the deadline, or the read gave none
     waited_s: float = 0.0  # wall time the read was waited for
+    ended: bool = False  # the read returned no frame (rather than blocking)
 
 
 @dataclass(frozen=True)
@@ -506,6 +511,9 @@ class RealtimeLoop:
         if state.resumed_from_suspend:
             events.append(Event.SUSPENDED)
             state.resumed_from_suspend = False
+        if state.continued:
+            events.append(Event.CONTINUED)
+            state.continued = False
         sensed = self._sense()
         state.note_marker(sensed.found, self.config.max_lost_steps, events)
         state.note_stall(sensed, events)
@@ -525,12 +533,13 @@ class RealtimeLoop:
         wall = time.monotonic()
         frame = self.grabber.grab(self.config.frame_timeout_s)
         t_grab = self.clock()
-        if isinstance(frame, Stalled):
+        if isinstance(frame, Stalled) or frame is None:
+            # no frame: the read blocked past its deadline, or returned none at once (a
+            # stream that ended, a device unplugged): the robot is stopped in both cases
             return _Sensed(False, np.full(2, np.nan), t_begin, t_grab, t_grab, None, True,
-                           time.monotonic() - wall)
-        if frame is not None:
-            check_frame_size(frame.image, self.frame_size_px)
-        det = self.detector.detect(frame.image) if frame is not None else None
+                           time.monotonic() - wall, ended=frame is None)
+        check_frame_size(frame.image, self.frame_size_px)
+        det = self.detector.detect(frame.image)
         t_detect = self.clock()
         image = None if frame is None else frame.image
         if det is None or not det.found:
@@ -652,27 +661,42 @@ class RealtimeLoop:
         state.resumed_from_suspend = True
         suspend_now()
 
-    def _suspended(self, k: int, state: _LoopState, result: LoopResult) -> float:
-        """Suspend (Ctrl-Z), and the loop's new start once resumed: a fresh clock on which
-        period ``k`` starts now, so that the missed periods are not sent in a burst."""
-        self._suspend(state)
-        result.suspensions += 1
+    def _restart(self, k: int, state: _LoopState, result: LoopResult,
+                 guard: SignalGuard) -> float | None:
+        """After Ctrl-Z (the robot stopped, then the process suspended) or after a SIGCONT
+        (a SIGSTOP, which nothing can catch, stopped the process): the loop's new start,
+        a fresh clock on which period ``k`` starts now, so that the missed periods are not
+        sent in a burst; None when neither happened."""
+        if guard.take_suspend():
+            self._suspend(state)
+            result.suspensions += 1
+            guard.take_continued()  # the SIGCONT of this very suspension
+        elif guard.take_continued():
+            state.continued = True
+        else:
+            return None
         return self.clock() - k * self.config.period_s
+
+    def _schedule(self, k: int, start: float, state: _LoopState, result: LoopResult,
+                  guard: SignalGuard) -> tuple[float, float]:
+        """Period ``k``'s clock start and deadline, slept until; a suspension before or
+        during the sleep restarts the clock (``_restart``)."""
+        period = self.config.period_s
+        restarted = self._restart(k, state, result, guard)
+        start = start if restarted is None else restarted
+        wait = start + k * period - self.clock()
+        if wait > 0:
+            self.sleep(wait)
+            restarted = self._restart(k, state, result, guard)
+            start = start if restarted is None else restarted
+        return start, start + k * period
 
     def _periods(self, writer: csv.DictWriter[str], fh: TextIO, result: LoopResult,
                  state: _LoopState, guard: SignalGuard) -> None:
         cfg = self.config
         start = self.clock()
         for k in range(cfg.steps):
-            if guard.take_suspend():  # Ctrl-Z during the last period
-                start = self._suspended(k, state, result)
-            deadline = start + k * cfg.period_s
-            wait = deadline - self.clock()
-            if wait > 0:
-                self.sleep(wait)
-                if guard.take_suspend():  # Ctrl-Z during the sleep
-                    start = self._suspended(k, state, result)
-                    deadline = start + k * cfg.period_s
+            start, deadline = self._schedule(k, start, state, result, guard)
             row = self._tick(k, deadline, state)
             writer.writerow({key: _fmt(v) for key, v in row.items()})
             fh.flush()
@@ -683,8 +707,10 @@ class RealtimeLoop:
             if self.on_period is not None:
                 self.on_period(PeriodRecord(row, *self._last))
             if state.stalled_for_s > cfg.stall_limit_s:
+                how = ("its reads returned nothing: the stream ended or the device is gone"
+                       if state.stall_ended else "its read blocked")
                 raise FrameStalledError(f"the camera sent no frame for {state.stalled_for_s:.1f} s "
-                                        f"(the stall limit is {cfg.stall_limit_s:g} s)")
+                                        f"({how}; the stall limit is {cfg.stall_limit_s:g} s)")
 
     def _end(self, result: LoopResult, exc: BaseException | None, guard: SignalGuard) -> None:
         """How the loop ended: a signal, a fault, or the last period done."""
@@ -819,7 +845,9 @@ def loop_metrics(result: LoopResult, transient_s: float = 2.0) -> dict[str, Any]
         "overrun_share": (sum(r["overrun"] for r in rows) / len(rows)) if rows else None,
         "lost_frames": int(sum(1 - r["found"] for r in rows)),
         "safe_stops": result.safe_stops,
-        "stalled_periods": int(sum(r["mode"] == Mode.STALLED.value for r in rows)),
+        # counted by event: a stall while the link is down is in the link's mode
+        "stalled_periods": int(sum(Event.FRAME_STALL.value in r["events"].split(";")
+                                   for r in rows)),
         "suspensions": result.suspensions,
         "modes": {m.value: sum(r["mode"] == m.value for r in rows) for m in Mode},
     }

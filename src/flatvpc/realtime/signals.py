@@ -11,13 +11,20 @@ or the normal end has begun the shutdown).
 The exit code of an interrupted command is the shell's ``128 + signal number``: 130 for
 SIGINT, 143 for SIGTERM, 129 for SIGHUP, 131 for SIGQUIT.
 
-Ctrl-Z (SIGTSTP) does not end a command, but a suspended process cannot command its
-robot: the last command would go on being executed. While a loop drives a robot it calls
+Every other catchable signal whose default ends the process (SIGUSR1, SIGALRM, SIGXCPU
+...: ``TERMINATING``) is handled the same way.
+
+Ctrl-Z (SIGTSTP), and SIGTTIN/SIGTTOU (a background job using its terminal), do not end a
+command, but a suspended process cannot command its robot: the last command would go on
+being executed. While a loop drives a robot it calls
 ``suspend_point()`` (``accept_suspend``): a SIGTSTP is then only recorded by the handler and
 acted on by the loop at its next safe point (between two periods), which stops the robot,
 has the stop acknowledged, and only then suspends the process (SIGSTOP, which cannot be
 caught); after SIGCONT the loop restarts its clock. Outside such a loop nothing is driven,
-and the process is suspended at once, as the shell's default would.
+and the process is suspended at once, as the shell's default would. A SIGSTOP cannot be
+caught: the robot keeps its last command while the process is stopped, but the SIGCONT
+that resumes it is seen (``take_continued``), and the loop restarts on a fresh clock
+rather than sending the missed periods in a burst.
 """
 
 from __future__ import annotations
@@ -30,9 +37,18 @@ from collections.abc import Callable, Iterator
 from types import FrameType, TracebackType
 from typing import TypeAlias
 
-#: The signals that end a command; each leads to a stop and an exit code 128 + number.
-TERMINATING: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP,
-                                           signal.SIGQUIT)
+#: The signals a user or a terminal sends to end a command (the signal matrix's).
+USER_TERMINATING: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP,
+                                                signal.SIGQUIT)
+#: Every catchable signal whose default action ends the process (Python already ignores
+#: SIGPIPE and SIGXFSZ): each leads to a stop and an exit code 128 + number, never to a
+#: process killed with the robot on its last command.
+TERMINATING: tuple[signal.Signals, ...] = USER_TERMINATING + tuple(
+    getattr(signal, name) for name in ("SIGUSR1", "SIGUSR2", "SIGALRM", "SIGVTALRM", "SIGPROF",
+                                       "SIGXCPU", "SIGPWR") if hasattr(signal, name))
+#: The signals that suspend a process (Ctrl-Z, a background job reading or writing its
+#: terminal): the robot is stopped first.
+STOPPING: tuple[signal.Signals, ...] = (signal.SIGTSTP, signal.SIGTTIN, signal.SIGTTOU)
 
 #: A signal's disposition as ``signal.signal`` returns it: a handler, SIG_DFL, SIG_IGN, or
 #: None (set outside Python).
@@ -93,6 +109,7 @@ class SignalGuard:
         self._lock = threading.Lock()
         self._loop_suspends = False  # a loop acts on SIGTSTP at its safe points
         self._suspend_pending = False
+        self._continued = False  # a SIGCONT came (after any stop, SIGSTOP included)
 
     # ------------------------------------------------------------------ state
     @property
@@ -145,6 +162,12 @@ class SignalGuard:
         pending, self._suspend_pending = self._suspend_pending, False
         return pending
 
+    def take_continued(self) -> bool:
+        """True once after each SIGCONT: the process was stopped, perhaps by a SIGSTOP that
+        no handler sees, and a loop must not send the periods it missed in a burst."""
+        continued, self._continued = self._continued, False
+        return continued
+
     def record(self, exc: BaseException) -> None:
         """Count an interruption that reached the program another way (KeyboardInterrupt)."""
         it = interruption(exc)
@@ -166,14 +189,20 @@ class SignalGuard:
         else:
             suspend_now()
 
+    def _continue_handler(self, _signum: int, _frame: FrameType | None) -> None:
+        self._continued = True
+
     def __enter__(self) -> SignalGuard:
         if threading.current_thread() is not threading.main_thread():
             return self
         for sig in TERMINATING:
             with contextlib.suppress(ValueError, OSError):
                 self._previous[sig] = signal.signal(sig, self._handler)
+        for sig in STOPPING:
+            with contextlib.suppress(ValueError, OSError):
+                self._previous[sig] = signal.signal(sig, self._suspend_handler)
         with contextlib.suppress(ValueError, OSError):
-            self._previous[signal.SIGTSTP] = signal.signal(signal.SIGTSTP, self._suspend_handler)
+            self._previous[signal.SIGCONT] = signal.signal(signal.SIGCONT, self._continue_handler)
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
