@@ -118,3 +118,128 @@ def test_a_late_second_signal_keeps_an_earlier_exit_code() -> None:
                          text=True, timeout=120)
     assert res.returncode == 2, (res.returncode, res.stderr)
     assert "Traceback" not in res.stderr and "interrupted" not in res.stderr
+
+
+# --------------------------------------------------------------------------- full disks (audit V1-V4, V7)
+def _limited(kbytes: int):
+    """A ``preexec_fn`` of ``ulimit -f KBYTES``: writes past it fail with EFBIG (Python
+    ignores SIGXFSZ), as on a full disk."""
+    import resource
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (kbytes * 1024, kbytes * 1024))
+    return limit
+
+
+def _fault_line(res: subprocess.CompletedProcess[str], *needles: str) -> None:
+    assert res.returncode == 1, (res.returncode, res.stderr)
+    assert res.stderr.count("\n") == 1 and res.stderr.startswith("flatvpc: fault: "), res.stderr
+    for needle in needles:
+        assert needle in res.stderr, res.stderr
+
+
+@pytest.mark.parametrize("command, kbytes", [
+    (["run", "exp1", "--max-steps", "400"], 20),
+    (["realtime", "--sim", "exp1", "--duration", "2", "--speedup", "20"], 5)])
+def test_a_full_disk_while_writing_the_outputs_is_a_fault_naming_the_file(
+        tmp_path, command, kbytes) -> None:
+    """Before: ``flatvpc: error: [Errno 27] File too large``, exit 2, naming nothing."""
+    out = tmp_path / "out"
+    res = subprocess.run([sys.executable, "-m", "flatvpc.cli", *command, "--quiet", "--out",
+                          str(out)], capture_output=True, text=True, timeout=120,
+                         preexec_fn=_limited(kbytes))
+    _fault_line(res, f"--out: {out}", "cannot write log.csv (File too large)",
+                "nothing was written")
+    assert list(tmp_path.iterdir()) == []  # the atomic folder discarded
+
+
+def test_a_full_campaign_folder_is_a_fault_with_its_message_kept(capsys) -> None:
+    """Before: the folder named, but exit 2 (a bad input)."""
+    import errno
+
+    from flatvpc import cli
+    from flatvpc.report.campaign.results import write_error
+
+    exc = write_error(Path("/d"), OSError(errno.EFBIG, "File too large"))
+    assert cli._failure(exc) == 1
+    assert capsys.readouterr().err == (
+        "flatvpc: fault: --out: /d: cannot write there (File too large); the runs flushed "
+        "before are kept, and the same command resumes from them\n")
+
+
+@pytest.mark.parametrize("command", [["scenario", "show", "bench"], ["scenarios"]])
+def test_a_full_standard_output_is_a_fault_naming_it(command) -> None:
+    """Before: ``flatvpc: error: [Errno 28] No space left on device``, exit 2."""
+    with open("/dev/full", "w") as full:
+        res = subprocess.run([sys.executable, "-m", "flatvpc.cli", *command], stdout=full,
+                             stderr=subprocess.PIPE, text=True, timeout=60)
+    _fault_line(res, "flatvpc: fault: cannot write to standard output (No space left on device)")
+
+
+def test_a_closed_pipe_stays_quiet() -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "flatvpc.cli", "scenario", "show", "bench"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # the reader gone before anything is written
+    assert proc.stderr.read() == b"" and proc.wait(60) in (0, 128 + signal.SIGPIPE)
+
+
+def test_an_unknown_flatvpc_compiled_is_refused_in_one_line(monkeypatch, capsys) -> None:
+    """Before: ``FLATVPC_COMPILED=banana`` ran as "on", unsaid."""
+    from flatvpc import cli
+
+    monkeypatch.setenv("FLATVPC_COMPILED", "banana")
+    assert cli.main(["scenarios"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err.count("\n") == 1
+    assert "FLATVPC_COMPILED='banana'" in captured.err and "0, false, no, off" in captured.err
+    monkeypatch.setenv("FLATVPC_COMPILED", " Off ")
+    assert cli.main(["scenarios"]) == 0
+
+
+def test_an_output_file_is_checked_where_it_will_land(tmp_path) -> None:
+    """Audit D1, D2. Before: ``new/../in.png`` was checked as spelled: ``Path.exists`` is
+    False while ``new`` is missing, so it was neither an input nor there; once ``new`` was
+    made the rename landed on the input. Now the path is judged lexically normalised and
+    with its symlinks resolved."""
+    from flatvpc.report.atomic import check_out_file
+
+    src, other = tmp_path / "in.png", tmp_path / "b.yaml"
+    src.write_bytes(b"pixels")
+    other.write_text("b: 1\n")
+    with pytest.raises(OutputError, match=r"^--out: .*new/\.\./in\.png is the input "):
+        check_out_file(tmp_path / "new" / ".." / "in.png", True, "--out", inputs=(src,))
+    with pytest.raises(OutputError, match=r"^--out: .*b\.yaml exists \(give --overwrite"):
+        check_out_file(tmp_path / "new" / "deeper" / ".." / ".." / "b.yaml", False, "--out")
+    # through a symlinked folder the kernel follows the link before the "..": realpath's way
+    (tmp_path / "sub" / "deep").mkdir(parents=True)
+    (tmp_path / "link").symlink_to(tmp_path / "sub" / "deep")
+    beside = tmp_path / "sub" / "in.png"
+    beside.write_bytes(b"pixels")
+    with pytest.raises(OutputError, match="is the input"):
+        check_out_file(tmp_path / "link" / ".." / "in.png", True, "--out", inputs=(beside,))
+    fresh = tmp_path / "new" / ".." / "c.yaml"
+    assert check_out_file(fresh, False, "--out", inputs=(src,)) == fresh
+    assert not (tmp_path / "new").exists()  # nothing is created by the check
+
+
+def test_overwrite_of_a_marked_output_replaces_only_a_file_flatvpc_wrote(tmp_path) -> None:
+    """Audit D3. Before: ``--overwrite`` replaced any regular file. With ``marked`` (the
+    calibration YAML files) only a file with flatvpc's marker line in its first lines is
+    replaced (after OpenCV's ``%YAML`` header too); other outputs (JSON) are as before."""
+    from flatvpc.report.atomic import FILE_MARKER, check_out_file
+
+    ros, ocv, photo, late = (tmp_path / n for n in ("cam.yaml", "ocv.yml", "p.png", "l.yaml"))
+    ros.write_text(f"{FILE_MARKER} calibrate-camera; --overwrite may replace this file\na: 1\n")
+    ocv.write_text(f"%YAML:1.0\n---\n{FILE_MARKER}; --overwrite may replace this file\n")
+    photo.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 64)
+    late.write_text("a: 1\nb: 2\nc: 3\n" + FILE_MARKER + "\n")  # not in its first lines
+    assert check_out_file(ros, True, "--out", marked=True) == ros
+    assert check_out_file(ocv, True, "--out", marked=True) == ocv
+    for path in (photo, late):
+        with pytest.raises(OutputError, match=r"^--out: .* exists and is not a file flatvpc "
+                                              r"wrote \(no '# written by flatvpc' line\)"):
+            check_out_file(path, True, "--out", marked=True)
+    with pytest.raises(OutputError, match=r"p\.png exists \(give --overwrite"):
+        check_out_file(photo, False, "--out", marked=True)
+    assert check_out_file(photo, True, "--json") == photo

@@ -460,9 +460,9 @@ def test_a_full_disk_names_the_output_and_leaves_nothing(tmp_path, monkeypatch, 
 
     monkeypatch.setattr(outputs, "write_figures", full)
     out = tmp_path / "o"
-    assert cli.main(["run", str(short_exp1(tmp_path, 1.0)), "--out", str(out), "--quiet"]) == 2
+    assert cli.main(["run", str(short_exp1(tmp_path, 1.0)), "--out", str(out), "--quiet"]) == 1
     err = capsys.readouterr().err
-    assert "--out" in err and str(out) in err and "No space left" in err
+    assert err.startswith("flatvpc: fault: --out") and str(out) in err and "No space left" in err
     assert [p.name for p in tmp_path.iterdir()] == ["short.toml"]
 
 

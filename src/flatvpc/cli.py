@@ -21,10 +21,10 @@ import os
 import signal
 import sys
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn, TextIO, cast
 
 from flatvpc import __version__
 from flatvpc.cli_common import UserError, default_out, load_scenario, scenario_inputs
@@ -391,19 +391,22 @@ def _calibrate_plane(args: argparse.Namespace, guard: SignalGuard) -> int:
     import cv2
     import numpy as np
 
-    from flatvpc.cli_realtime import marker_spec
+    from flatvpc.cli_realtime import check_marker_size, marker_spec
     from flatvpc.realtime.calibration import (
         calibrate_plane,
+        check_image_fits_intrinsics,
         read_image,
         read_intrinsics,
         write_plane,
     )
     from flatvpc.report.atomic import atomic_file, check_out_file
 
+    check_marker_size(args.marker_size)
     out = check_out_file(args.out, args.overwrite, "--out",
-                         inputs=(Path(args.image), Path(args.intrinsics)))
+                         inputs=(Path(args.image), Path(args.intrinsics)), marked=True)
     image = read_image(args.image)  # its size from the header first; never blocks on a FIFO
-    K, dist, _, _ = read_intrinsics(args.intrinsics)
+    K, dist, width, height = read_intrinsics(args.intrinsics)
+    check_image_fits_intrinsics(args.image, image, args.intrinsics, width, height)
     marker_spec(args)  # the dictionary and id checked, each named
     try:
         calib = calibrate_plane(image, K, dist, args.marker_size, args.dictionary,
@@ -436,7 +439,7 @@ def _calibrate_camera(args: argparse.Namespace, guard: SignalGuard) -> int:
     except ValueError as exc:
         raise UserError(f"--board: {exc}") from None
     out = check_out_file(args.out, args.overwrite, "--out",
-                         inputs=tuple(Path(p) for p in args.images))
+                         inputs=tuple(Path(p) for p in args.images), marked=True)
     # each image's size from its header first (too small, too big); never blocks on a FIFO
     images = [(name, read_image(name)) for name in args.images]
     calib = calibrate_camera(images, board)
@@ -696,8 +699,79 @@ def _one_line(exc: BaseException) -> str:
     return text if len(text) <= MESSAGE_CHARS else text[:MESSAGE_CHARS] + " ..."
 
 
-def _failure(exc: BaseException) -> int:
-    """One line and the exit code for whatever ended a command early."""
+def _is_fault(exc: BaseException) -> bool:
+    """Whether ``exc`` is the outputs' full disk (``DiskFullError``), without importing the
+    output helpers for every other error."""
+    atomic = sys.modules.get("flatvpc.report.atomic")
+    return atomic is not None and isinstance(exc, atomic.DiskFullError)
+
+
+class _WatchedStdout:
+    """``sys.stdout``, recording the ``OSError`` of its writes: a write error names no
+    file, so this is how a full standard output (``> /dev/full``) is told from another."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self.stream = stream
+        self.failed: OSError | None = None
+
+    def write(self, text: str) -> int:
+        try:
+            return self.stream.write(text)
+        except OSError as exc:
+            self.failed = exc
+            raise
+
+    def flush(self) -> None:
+        try:
+            self.stream.flush()
+        except OSError as exc:
+            self.failed = exc
+            raise
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.stream, name)
+
+
+@contextlib.contextmanager
+def _watched_stdout() -> Iterator[_WatchedStdout]:
+    """``sys.stdout`` watched (``_WatchedStdout``) while ``main`` runs, put back after."""
+    watch = _WatchedStdout(sys.stdout)
+    sys.stdout = cast(TextIO, watch)
+    try:
+        yield watch
+    finally:
+        if sys.stdout is cast(TextIO, watch):
+            sys.stdout = watch.stream
+
+
+def _quiet_stdout() -> None:
+    """Standard output to /dev/null, so that the exit's flush of what it could not write
+    is quiet (a closed pipe, a full disk)."""
+    with contextlib.suppress(OSError):
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+def _flush_stdout() -> None:
+    """Flush stdout inside ``main``, so that a full one is the one line of ``_failure``
+    (not the exit's traceback); a closed pipe (``| head``) is left to ``entry``, as before."""
+    with contextlib.suppress(BrokenPipeError):
+        sys.stdout.flush()
+
+
+def _check_environment() -> None:
+    """``FLATVPC_COMPILED`` of an unknown value is refused before the command runs: the
+    step's modules take any value but the off ones as on, so a typo would go unnoticed."""
+    if "FLATVPC_COMPILED" in os.environ:
+        from flatvpc.control.compiled import compiled_setting_problem
+
+        problem = compiled_setting_problem()
+        if problem is not None:
+            raise UserError(problem)
+
+
+def _failure(exc: BaseException, stdout_error: BaseException | None = None) -> int:
+    """One line and the exit code for whatever ended a command early (``stdout_error``:
+    the error of a write to standard output, if any)."""
     if isinstance(exc, BrokenPipeError):  # the reader of stdout went away (`| head`): quietly
         with contextlib.suppress(OSError):
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
@@ -712,6 +786,14 @@ def _failure(exc: BaseException) -> int:
         print(f'flatvpc: error: this command needs the {extra} extra: pip install "flatvpc[{extra}]"',
               file=sys.stderr)
         return 2
+    if _is_fault(exc):  # a full disk, the output folder named: a fault
+        print(f"flatvpc: fault: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    if isinstance(exc, OSError) and exc is stdout_error:
+        _quiet_stdout()
+        print(f"flatvpc: fault: cannot write to standard output ({exc.strerror or exc})",
+              file=sys.stderr)
+        return 1
     if isinstance(exc, UserError | ValueError | OSError):
         print(f"flatvpc: error: {_one_line(exc)}", file=sys.stderr)
         return 2
@@ -738,8 +820,10 @@ def _dispatch(argv: Sequence[str] | None, guard: SignalGuard) -> int:
     quiet = args.quiet_all or bool(getattr(args, "quiet", False))
     if hasattr(args, "quiet"):
         args.quiet = quiet  # flatvpc -q run ...: no progress bar either
+    _check_environment()
     with configured(args.verbose, quiet):
         code = int(args.func(args, guard))
+    _flush_stdout()
     first = guard.first
     if first is not None and code == 0:  # a signal during the shutdown
         print(f"flatvpc: interrupted by {first.name} after the outputs were complete",
@@ -752,7 +836,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code (2 for a user error)."""
     # OpenCV prints its own [ WARN ] lines (a camera that cannot be opened) before our error
     os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
-    with SignalGuard() as guard, warnings.catch_warnings():
+    with SignalGuard() as guard, warnings.catch_warnings(), _watched_stdout() as stdout:
         # numpy's overflow notes are noise on a terminal: bad values are refused by the
         # checks, and non-finite results are reported as such
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -765,7 +849,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             guard.record(exc)
             if os.environ.get("FLATVPC_DEBUG") and interruption(exc) is None:
                 raise
-            return _failure(exc)
+            return _failure(exc, stdout.failed)
 
 
 class _Epilogue:

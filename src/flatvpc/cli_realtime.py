@@ -9,13 +9,15 @@ metrics are written, and only then is the folder renamed into place.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import stat
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -39,6 +41,9 @@ FIRST_MARKER_FRAMES = 50
 FIRST_FRAME_TIMEOUT_S = 5.0
 #: The longest fault window (s) of --hide-marker and --drop-link.
 MAX_WINDOW_S = 1e6
+#: The largest --marker-size (m): a marker is printed on a sheet; a side of 1e300 m made
+#: solvePnP's pose non-finite, an error that named the image.
+MAX_MARKER_M = 10.0
 #: The default folder: ``ROOT/<scenario>-<controller>-<time>``, new for every run.
 ROOT = Path("flatvpc-realtime")
 
@@ -50,6 +55,14 @@ def _positive(name: str, value: float | None, minimum: float = 0.0, strict: bool
     if not ok:
         raise UserError(f"{name} must be a finite number {'>' if strict else '>='} {minimum:g}, "
                         f"got {value:g}")
+
+
+def check_marker_size(value: float) -> None:
+    """``--marker-size`` finite, > 0 and at most ``MAX_MARKER_M``, checked before any file
+    is read, so that the error names the option (not the image, nor ``marker_size_m``)."""
+    _positive("--marker-size", value)
+    if value > MAX_MARKER_M:
+        raise UserError(f"--marker-size must be <= {MAX_MARKER_M:g} m, got {value:g}")
 
 
 def marker_spec(args: argparse.Namespace) -> MarkerSpec:
@@ -81,7 +94,7 @@ def check_options(args: argparse.Namespace) -> None:
     _positive("--stall-limit", args.stall_limit)
     if args.stall_limit > MAX_WINDOW_S:
         raise UserError(f"--stall-limit must be <= {MAX_WINDOW_S:g} s, got {args.stall_limit:g}")
-    _positive("--marker-size", args.marker_size)
+    check_marker_size(args.marker_size)
     _positive("--marker-height", args.marker_height, strict=False)
     if not math.isfinite(args.theta0_deg):
         raise UserError(f"--theta0-deg must be finite, got {args.theta0_deg:g}")
@@ -280,8 +293,33 @@ def _first_marker(grabber: FrameGrabber[Frame], detector: Detector, guard: Signa
     raise NoStartError(f"the marker was not seen in the first {FIRST_MARKER_FRAMES} frames")
 
 
+class StopWitness:
+    """The robot's driver as the loop sees it (``send``, ``stop``), recording whether the
+    last command was a stop the robot acknowledged. A log the loop cannot write (a full
+    disk) ends its run with that error once the robot is stopped, and the loop's result,
+    which says whether the stop was acknowledged, is lost with it; this still tells."""
+
+    def __init__(self) -> None:
+        self.driver: Any = None
+        self.stopped = False  # the last command was a stop, acknowledged
+
+    def wrap(self, driver: Any) -> StopWitness:
+        self.driver = driver
+        return self
+
+    def send(self, v_mps: float, w_radps: float) -> Any:
+        self.stopped = False
+        return self.driver.send(v_mps, w_radps)
+
+    def stop(self) -> None:
+        self.stopped = False
+        self.driver.stop()
+        self.stopped = True
+
+
 def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, duration_s: float,
-               log: Path, guard: SignalGuard, status: Callable[[PeriodRecord], None]) -> Any:
+               log: Path, guard: SignalGuard, status: Callable[[PeriodRecord], None],
+               witness: StopWitness) -> Any:
     """The loop on a real bench: camera, Khepera on a serial port, calibration files."""
     from flatvpc.control.config import VPCConfig
     from flatvpc.control.controllers import make_controller
@@ -324,7 +362,8 @@ def _run_bench(args: argparse.Namespace, files: BenchFiles, info: RunInfo, durat
         xy = files.camera.back_project(first)
         controller = make_controller(config, files.camera,
                                      [xy[0], xy[1], math.radians(args.theta0_deg)])
-        return RealtimeLoop(controller, grabber, detector, driver, files.reference, loop_config,
+        return RealtimeLoop(controller, grabber, detector, witness.wrap(driver), files.reference,
+                            loop_config,
                             log, on_period=status, frame_size_px=size_px).run(guard)
     finally:
         with guard.defer():
@@ -460,6 +499,29 @@ def _figure(log: Path, info: RunInfo, out: Path, step: str | None) -> None:
         fig.savefig(out / "realtime.png", dpi=120, bbox_inches="tight", pad_inches=0.1)
 
 
+def _stop_said(bench: bool, acknowledged: bool) -> str:
+    """What a full disk's line says of the robot: a bench's stop, acknowledged or not (the
+    rig's robot is simulated: nothing)."""
+    if not bench:
+        return ""
+    return ("the robot was stopped and its stop acknowledged; " if acknowledged
+            else "THE ROBOT'S STOP WAS NOT ACKNOWLEDGED; ")
+
+
+@contextlib.contextmanager
+def _writing(out: Path, name: str, stop: Callable[[], str]) -> Iterator[None]:
+    """A full disk while ``name`` is written: one line naming ``--out`` and the file, and
+    what became of the robot (``stop()``); a fault, the folder left as it was."""
+    from flatvpc.report.atomic import DISK_FULL, disk_full
+
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno not in DISK_FULL:
+            raise
+        raise disk_full("--out", out, name, exc, f"{stop()}nothing was written") from None
+
+
 def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
     import flatvpc.realtime.rig  # noqa: F401  the extras, checked before anything is created
     from flatvpc.realtime.loop import loop_metrics
@@ -499,9 +561,12 @@ def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
             if recorder is not None:
                 recorder(record)
 
+        witness = StopWitness()
         try:
-            result = (_run_sil(args, scenario, duration, log, guard, on_period) if args.sim
-                      else _run_bench(args, files, info, duration, log, guard, on_period))
+            with _writing(out, log.name, lambda: _stop_said(not args.sim, witness.stopped)):
+                result = (_run_sil(args, scenario, duration, log, guard, on_period) if args.sim
+                          else _run_bench(args, files, info, duration, log, guard, on_period,
+                                          witness))
         except Interrupted as exc:  # before the robot was connected: nothing was ever sent
             result = interrupted_before_connecting(log, exc)
         finally:
@@ -513,10 +578,17 @@ def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
         m = {"scenario": info.scenario, "controller": info.controller, "Te_s": info.Te_s,
              "speedup": info.speedup, **loop_metrics(result, info.transient_s),
              "recording_errors": failures, "provenance": provenance(info.seed, result.step)}
-        write_json(tmp / "metrics.json", m)
+        stop = partial(_stop_said, not args.sim, result.stop_acknowledged)
+        with _writing(out, log.name, stop):  # the log's own last write, said first
+            if result.log_error is not None:
+                raise result.log_error
+        with _writing(out, "metrics.json", stop):
+            write_json(tmp / "metrics.json", m)
         if info.scenario_text is not None:
-            (tmp / "scenario.toml").write_text(info.scenario_text)
-        _figure(log, info, tmp, result.step)
+            with _writing(out, "scenario.toml", stop):
+                (tmp / "scenario.toml").write_text(info.scenario_text)
+        with _writing(out, "realtime.png", stop):
+            _figure(log, info, tmp, result.step)
     print(summary(m))
     if result.error:
         print(f"flatvpc: {result.ending.value}: {result.error}", file=sys.stderr)

@@ -374,3 +374,68 @@ def test_a_campaign_compiles_before_its_runs_and_after_its_checks(tmp_path, monk
     assert order == [] and "--out" in capsys.readouterr().err  # refused before compiling
     assert main(["campaign", "c.toml", "--out", "out", "--quiet"]) == 2
     assert order == ["compile", "runs"]
+
+
+# --------------------------------------------------------------------------- audit V5-V7
+TWO = textwrap.dedent("""\
+    import numba
+
+    @numba.njit(cache=True)
+    def one(x):
+        return x + 1.0
+
+    @numba.njit(cache=True)
+    def three(a, b, c):
+        return a + b + c
+    """)
+
+
+def test_a_data_file_holding_another_functions_code_is_removed_and_compiled_again(
+        tmp_path) -> None:
+    """Audit V5: ``sqp.solve``'s data file copied over ``step.imc_step``'s reads well, so
+    the scan found nothing and every load failed with ``TypeError: solve expected 4
+    arguments, got 10``, which ``flatvpc compile`` (no --force) never repaired."""
+    (tmp_path / "two.py").write_text(TWO)
+    spec = importlib.util.spec_from_file_location("two", tmp_path / "two.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.one(1.0) == 2.0 and module.three(1.0, 2.0, 3.0) == 6.0  # both cached
+    folder = numba_cache.cache_folder(module.three)
+    assert folder is not None
+    shutil.copy(next(folder.glob("two.one-*.nbc")), next(folder.glob("two.three-*.nbc")))
+    with pytest.raises(TypeError, match="one expected 1 argument"):  # the symptom
+        numba.njit(cache=True)(module.three.py_func)(1.0, 2.0, 3.0)
+    said: list[str] = []
+    with pytest.raises(numba_cache.CacheRepairedError):
+        numba_cache.call_repairing([(numba.njit(cache=True)(module.three.py_func),
+                                     (1.0, 2.0, 3.0))], folder, False, said.append)
+    assert len(said) == 1 and "loaded as code that fails: TypeError" in said[0]
+    assert list(folder.glob("two.three-*")) == [] and len(list(folder.glob("two.one-*"))) == 2
+    kernel = numba.njit(cache=True)(module.three.py_func)  # what the compile then does
+    numba_cache.call_repairing([(kernel, (1.0, 2.0, 3.0))], folder, True, said.append)
+    assert len(said) == 1 and kernel(1.0, 2.0, 3.0) == 6.0 and list(folder.glob("two.three-*"))
+
+
+def test_a_failure_to_compile_points_at_compile_force(monkeypatch) -> None:
+    def fails(*args: object) -> None:
+        raise TypeError("solve expected 4 arguments, got 10")
+
+    monkeypatch.setattr(numba_cache, "call_repairing", fails)
+    with pytest.raises(RuntimeError, match="got 10 \\(`flatvpc compile --force` rebuilds"):
+        compiled.compile_now(rebuild=False)
+
+
+def test_numba_cache_dir_of_a_file_and_an_unknown_flatvpc_compiled_are_said_once(
+        tmp_path, monkeypatch, capfd) -> None:
+    """Audit V6 and V7 (the Python API): numba ignored the file, jit.py took banana as on."""
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "file"))
+    monkeypatch.setenv("FLATVPC_COMPILED", f"banana-{uuid.uuid4().hex[:6]}")
+    compiled._check_environment()
+    compiled._check_environment()
+    err = capfd.readouterr().err.splitlines()
+    assert len(err) == 2, err
+    assert err[0].startswith("flatvpc: warning: FLATVPC_COMPILED='banana-") and "taken as on" in err[0]
+    assert err[1] == (f"flatvpc: warning: NUMBA_CACHE_DIR={tmp_path / 'file'} is not a folder: "
+                      "numba ignores it and caches the compiled step in its default folder")

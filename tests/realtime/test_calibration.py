@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 
 import numpy as np
@@ -271,9 +272,10 @@ def test_camera_from_files_matches_the_true_camera(tmp_path) -> None:
     ("812.5, 0, 318.25", "812.5, 5, 318.25", "camera_matrix: K has skew 5.0"),
     ("0, 0, 1]\ndistortion_model", "0, 0, 2]\ndistortion_model",
      "camera_matrix: K's last row and lower triangle must be [0, 0, 1]"),
-    ("image_width: 640", "image_width: true", "malformed intrinsics (image_width and "
-                                              "image_height must be numbers, not booleans)"),
-    ("image_width: 640", "image_width: [[[[[[[[[[]]]]]]]]]]", "malformed intrinsics"),
+    ("image_width: 640", "image_width: true", "image_width must be a whole number of pixels "
+                                              "from 1 to 65536, got True"),
+    ("image_width: 640", "image_width: [[[[[[[[[[]]]]]]]]]]", "image_width must be a whole "
+                                                              "number of pixels"),
 ])
 def test_inconsistent_intrinsics_are_refused_naming_the_file(tmp_path, old, new, needle) -> None:
     """Values that Intrinsics would refuse are refused when the file is read, with its name."""
@@ -456,7 +458,9 @@ def test_calibrate_camera_writes_a_camera_info_that_reads_back(tmp_path) -> None
 @pytest.mark.parametrize("board, needle", [
     ("chessboard:9x6", "expected chessboard:COLSxROWS:SQUARE_M"),
     ("charuco:9x6:0.025", "expected chessboard"), ("chessboard:9x9:0.025", "square board"),
-    ("chessboard:9x6:-1", "must be > 0")])
+    ("chessboard:9x6:-1", "must be > 0"),
+    # before: 1e30 accepted (RMS 44142 px, a file written), 1e-30 an internal OpenCV error
+    ("chessboard:9x6:1e30", "from 0.0001 to 10 m"), ("chessboard:9x6:1e-30", "from 0.0001")])
 def test_calibrate_camera_names_a_bad_board(board, needle, tmp_path, capsys) -> None:
     from flatvpc import cli
 
@@ -617,3 +621,226 @@ def test_read_image_refuses_a_file_opencv_cannot_decode_in_one_line(tmp_path) ->
     grey = tmp_path / "grey.png"
     cv2.imwrite(str(grey), np.zeros((480, 640), np.uint8))
     assert read_image(grey).shape == (480, 640, 3)  # grey read as BGR, as cv2.imread does
+
+
+
+# ------------------------------------------------------------ the audit: outputs, sizes, options
+#: a 640 x 480 camera 0.8 m over the floor that sees the 0.2 m marker ~300 px wide
+PLANE_INTR = Intrinsics(1250, 1250, 320, 240, 640, 480)
+BOARD = "chessboard:9x6:0.025"
+
+
+@functools.cache
+def _views():
+    """The board views of BOARD_VIEWS, rendered once for the module (the first three are
+    of distinct orientations)."""
+    return tuple(_board_views())
+
+
+def _one_error(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in err[0], err
+    return err[0]
+
+
+def _plane_inputs(tmp_path, size=(640, 480)):
+    """floor.png (PLANE_INTR's camera, the marker at the floor's origin), resized to
+    ``size``, and cam.yaml, PLANE_INTR's 640 x 480 intrinsics."""
+    image = render_marker_on_floor(Camera.from_look_at(PLANE_INTR, *POSES[0]), 0.2)
+    if size != (640, 480):
+        image = cv2.resize(image, size, interpolation=cv2.INTER_LINEAR)
+    floor, cam = tmp_path / "floor.png", tmp_path / "cam.yaml"
+    cv2.imwrite(str(floor), image)
+    write_intrinsics_opencv(cam, PLANE_INTR.K, None, 640, 480)
+    return str(floor), str(cam)
+
+
+@pytest.mark.parametrize("target, overwrite, needle", [
+    ("view0.png", False, "is the input"), ("view0.png", True, "is the input"),
+    ("other.yaml", False, "exists (give --overwrite")])
+def test_an_out_through_a_folder_not_made_yet_is_checked_where_it_lands(
+        tmp_path, capsys, target, overwrite, needle) -> None:
+    """D1. Before: ``--out newdir/../view0.png`` was checked as spelled (no such file, so
+    neither there nor an input); then newdir was made and the YAML renamed onto the input
+    image, exit 0."""
+    from flatvpc import cli
+
+    names = _written_views(tmp_path, _views()[:3])
+    (tmp_path / "other.yaml").write_text("mine: 1\n")
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    out = str(tmp_path / "newdir" / ".." / target)
+    assert cli.main(["calibrate-camera", *names, "--board", BOARD, "--out", out]
+                    + (["--overwrite"] if overwrite else [])) == 2
+    err = _one_error(capsys)
+    assert "--out" in err and needle in err, err
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # no newdir either
+
+
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_calibrate_plane_never_writes_over_its_intrinsics_through_a_new_folder(
+        tmp_path, capsys, overwrite) -> None:
+    """D2. Before: ``--out nd/../cam.yaml`` replaced the intrinsics file with the plane."""
+    from flatvpc import cli
+
+    floor, cam = _plane_inputs(tmp_path)
+    before = (tmp_path / "cam.yaml").read_bytes()
+    args = ["calibrate-plane", floor, "--intrinsics", cam, "--marker-size", "0.2",
+            "--out", str(tmp_path / "nd" / ".." / "cam.yaml")]
+    assert cli.main(args + (["--overwrite"] if overwrite else [])) == 2
+    err = _one_error(capsys)
+    assert "--out" in err and f"is the input {cam}" in err, err
+    assert (tmp_path / "cam.yaml").read_bytes() == before and not (tmp_path / "nd").exists()
+
+
+@pytest.mark.parametrize("command", ["calibrate-camera", "calibrate-plane"])
+def test_overwrite_replaces_only_a_file_flatvpc_wrote(tmp_path, capsys, command) -> None:
+    """D3. Before: ``--out photo.png --overwrite`` replaced any file (a photo, notes) with
+    the YAML. Now only a file starting with flatvpc's marker line is replaced: the command's
+    own earlier output is, the photo is not."""
+    from flatvpc import cli
+
+    if command == "calibrate-camera":
+        args = ["calibrate-camera", *_written_views(tmp_path, _views()[:3]), "--board", BOARD]
+    else:
+        floor, cam = _plane_inputs(tmp_path)
+        args = ["calibrate-plane", floor, "--intrinsics", cam, "--marker-size", "0.2"]
+    photo = tmp_path / "photo.png"
+    cv2.imwrite(str(photo), np.full((48, 64, 3), 200, np.uint8))
+    before = photo.read_bytes()
+    assert cli.main([*args, "--out", str(photo), "--overwrite"]) == 2
+    err = _one_error(capsys)
+    assert "--out" in err and "is not a file flatvpc wrote" in err, err
+    assert photo.read_bytes() == before
+    out = tmp_path / "out.yaml"
+    assert cli.main([*args, "--out", str(out)]) == 0
+    first = out.read_text()
+    assert cli.main([*args, "--out", str(out), "--overwrite"]) == 0  # its own output: replaced
+    assert out.read_text() == first and capsys.readouterr().err == ""
+
+
+def test_calibration_files_carry_the_marker_and_still_read(tmp_path) -> None:
+    """D3. The marker is a YAML comment: first in the ROS camera_info and plane files, after
+    the ``%YAML`` header (which must come first) in OpenCV's; every reader still reads them."""
+    from flatvpc.realtime.calibration import CameraCalibration, camera_info_yaml
+    from flatvpc.report.atomic import FILE_MARKER, is_flatvpc_file
+
+    ros = tmp_path / "ros.yaml"
+    ros.write_text(camera_info_yaml(CameraCalibration(K, DIST, 640, 480, 0.1, 3, 3, 3)))
+    plane = tmp_path / "plane.yaml"
+    write_plane(plane, PlaneCalibration(np.array([2.1, 0.1, 0.0]), np.array([0, 0.2, 1.0]), 0.0))
+    ocv = tmp_path / "ocv.yml"
+    write_intrinsics_opencv(ocv, K, DIST, 640, 480)
+    assert ros.read_text().startswith(f"{FILE_MARKER} calibrate-camera")
+    assert plane.read_text().startswith(f"{FILE_MARKER} calibrate-plane")
+    assert ocv.read_text().startswith("%YAML") and all(map(is_flatvpc_file, (ros, plane, ocv)))
+    import yaml
+
+    assert yaml.safe_load(ros.read_text())["image_width"] == 640  # what ROS's parser sees
+    for path in (ros, ocv):
+        K_r, d_r, w, h = read_intrinsics(path)
+        np.testing.assert_allclose(K_r, K)
+        np.testing.assert_allclose(d_r, DIST)
+        assert (w, h) == (640, 480)
+    fs = cv2.FileStorage(str(ocv), cv2.FILE_STORAGE_READ)
+    assert fs.getNode("image_width").real() == 640
+    fs.release()
+    assert read_plane(plane).tvec[2] == 1.0
+
+
+def test_an_image_of_another_size_than_the_intrinsics_is_refused(tmp_path, capsys) -> None:
+    """W1. Before: a 1280 x 960 image with 640 x 480 intrinsics gave a plane file, exit 0 (a
+    wrong pose: the principal point and focal lengths are in the calibrated size's pixels)."""
+    from flatvpc import cli
+
+    floor, cam = _plane_inputs(tmp_path, size=(1280, 960))
+    out = tmp_path / "plane.yaml"
+    assert cli.main(["calibrate-plane", floor, "--intrinsics", cam, "--marker-size", "0.2",
+                     "--out", str(out)]) == 2
+    err = _one_error(capsys)
+    assert f"{floor}: 1280x960 px, but --intrinsics {cam} is for 640x480 px" in err, err
+    assert not out.exists()
+
+
+_OCV_HEAD = ("%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\n"
+             "camera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n"
+             "   data: [ 812.5, 0., 318.25, 0., 809.75, 241.5, 0., 0., 1. ]\n"
+             "distortion_coefficients: !!opencv-matrix\n   rows: 5\n   cols: 1\n   dt: d\n"
+             "   data: [ -0.21, 0.047, 0.0012, -0.0008, 0. ]\n")
+
+
+@pytest.mark.parametrize("text, old, new, needle", [
+    # cv2.FileStorage reads a word as 1.8e308, which passed as an integer
+    ("ocv", "image_width: 640", "image_width: wide", "image_width must be a whole number"),
+    ("ocv", "image_height: 480", "image_height: 1e300", "image_height must be a whole number"),
+    ("ocv", "-0.21,", "1e9,", "distortion_coefficients: 1e+09 is no lens's"),
+    ("ros", "image_width: 640", "image_width: 1.0e+308", "image_width must be a whole number"),
+    ("ros", "[-0.21,", "[-2.0e+3,", "distortion_coefficients: -2000 is no lens's"),
+    ("ros2", "width: 640", "width: wide", "width must be a whole number of pixels"),
+    ("ros2", "- -0.21", "- 5.0e+4", "d: 50000 is no lens's distortion (at most 1000"),
+])
+def test_absurd_sizes_and_distortions_are_refused_naming_the_file_and_key(
+        tmp_path, text, old, new, needle) -> None:
+    """W2. Before: ``image_width: wide`` (OpenCV) was read as 1.797e308 and accepted, as was
+    a distortion of 1e9, which later made solvePnP "find no marker pose" naming the image."""
+    source = {"ocv": _OCV_HEAD, "ros": ROS_YAML, "ros2": ROS2_YAML}[text]
+    assert old in source
+    path = tmp_path / "cam.yaml"
+    path.write_text(source.replace(old, new, 1))
+    with pytest.raises(ValueError) as exc:
+        read_intrinsics(path)
+    assert str(exc.value).startswith(f"{path}: ") and needle in str(exc.value), exc.value
+
+
+def test_calibrate_plane_names_the_intrinsics_key_of_an_absurd_size(tmp_path, capsys) -> None:
+    """W2 through the CLI: one line naming the intrinsics file and the key, not the image."""
+    from flatvpc import cli
+
+    floor, _ = _plane_inputs(tmp_path)
+    cam = tmp_path / "wide.yaml"
+    cam.write_text(_OCV_HEAD.replace("image_width: 640", "image_width: wide"))
+    assert cli.main(["calibrate-plane", floor, "--intrinsics", str(cam), "--marker-size", "0.2",
+                     "--out", str(tmp_path / "plane.yaml")]) == 2
+    err = _one_error(capsys)
+    assert f"{cam}: image_width must be a whole number" in err and floor not in err, err
+
+
+def test_a_calibration_that_does_not_fit_its_images_is_refused_naming_them(
+        tmp_path, capsys, monkeypatch) -> None:
+    """T1. Corners 8 px off where a camera would see them (a board that is not flat, a
+    wrong board): before, RMS 10.9 px was written as intrinsics, exit 0 (the audit's 1e30 m
+    board: RMS 44,142 px). Now over MAX_RMS_PX it is refused, naming the images."""
+    from flatvpc import cli
+    from flatvpc.realtime import calibration
+
+    found = calibration.find_board
+    rng = np.random.default_rng(0)
+
+    def off(image, board):
+        corners = found(image, board)
+        return None if corners is None else (corners + rng.normal(0, 8, corners.shape)
+                                             ).astype(np.float32)
+
+    monkeypatch.setattr(calibration, "find_board", off)
+    names = _written_views(tmp_path, _views())
+    out = tmp_path / "cam.yaml"
+    assert cli.main(["calibrate-camera", *names, "--board", BOARD, "--out", str(out)]) == 2
+    err = _one_error(capsys)
+    assert "RMS reprojection error is" in err and f"over {calibration.MAX_RMS_PX:g} px" in err
+    assert f"the worst) and the {len(names) - 1} other images" in err, err
+    assert any(f"error: {name} (" in err for name in names) and not out.exists(), err
+
+
+@pytest.mark.parametrize("size, needle", [("nan", "finite number > 0, got nan"),
+                                          ("-0.2", "> 0, got -0.2"), ("0", "> 0, got 0"),
+                                          ("1e300", "<= 10 m, got 1e+300")])
+def test_calibrate_plane_names_a_bad_marker_size(tmp_path, capsys, size, needle) -> None:
+    """V8. Before: nan and -0.2 gave "floor.png: marker_size_m must be > 0", 1e300
+    "floor.png: rvec must be 3 finite numbers": the image named for an option's fault."""
+    from flatvpc import cli
+
+    floor, cam = _plane_inputs(tmp_path)
+    assert cli.main(["calibrate-plane", floor, "--intrinsics", cam, "--marker-size", size,
+                     "--out", str(tmp_path / "plane.yaml")]) == 2
+    err = _one_error(capsys)
+    assert err.startswith("flatvpc: error: --marker-size") and needle in err, err
+    assert "floor.png" not in err

@@ -264,3 +264,30 @@ def test_a_camera_that_ends_on_a_bench_stops_the_robot_and_is_a_fault(tmp_path):
     assert all(float(r["v_cmd_mps"]) == 0.0 == float(r["w_cmd_radps"])
                for r in rows[first_missing:])
     assert received[-1] == b"D,0,0\r"
+
+
+def test_a_full_disk_on_a_bench_is_a_fault_naming_the_log_and_the_acknowledged_stop(tmp_path):
+    """Audit V1: under ``ulimit -f 5`` the bench's log fills up mid-run. Before: ``flatvpc:
+    error: [Errno 27] File too large``, exit 2, nothing said of the file or of the robot."""
+    import resource
+
+    from flatvpc.realtime.emulator import KheperaEmulator
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (5 * 1024, 5 * 1024))
+
+    _, x = _recorded_bench(tmp_path, 12)
+    (tmp_path / "traj.csv").write_text("t,u_px,v_px\n0,300,250\n1,310,250\n2,320,250\n")
+    with KheperaEmulator(x) as robot:
+        res = subprocess.run([*PY, "realtime", "--camera", str(tmp_path / "frames" / "%03d.png"),
+                              "--robot", robot.port, "--intrinsics", str(tmp_path / "cam.yaml"),
+                              "--plane", str(tmp_path / "plane.yaml"), "--trajectory",
+                              str(tmp_path / "traj.csv"), "--duration", "1", "--quiet", "--out",
+                              str(tmp_path / "out")],
+                             capture_output=True, text=True, timeout=120, preexec_fn=limit)
+        received = list(robot.received)
+    assert res.returncode == 1 and res.stderr.count("\n") == 1, res.stderr
+    assert res.stderr == (f"flatvpc: fault: --out: {tmp_path / 'out'}: cannot write log.csv "
+                          "(File too large); the robot was stopped and its stop acknowledged; "
+                          "nothing was written\n")
+    assert received[-1] == b"D,0,0\r" and not (tmp_path / "out").exists()

@@ -251,6 +251,7 @@ def test_bench_rows_table_and_strict_json(tmp_path, capsys):
     assert rows[0]["ratio_best_model"] > 0
     assert all(r["ratio_best_model"] is None for r in rows[1:])
     lines = out.splitlines()
-    assert lines[0].startswith("| controller |") and lines[2].startswith("| flat | 10 | 1 |")
+    head = next(i for i, line in enumerate(lines) if line.startswith("| controller "))
+    assert lines[head + 2].replace(" ", "").startswith("|flat|10|1|")  # under its rule
     assert any("best CasADi median at Nc = 1" in line for line in lines)
     assert lines[-1] == f"wrote {path}"

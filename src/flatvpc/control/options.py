@@ -320,9 +320,13 @@ class EstimatorNoise:
     random walks per square-root second of the position (m), the heading (rad), the
     scales (1) and the bias (rad/s), and the prior's standard deviations."""
 
-    meas_px: float = 0.5
-    walk_xy_m: float = 2e-3
-    walk_theta_rad: float = 5e-3
+    # chosen on exp1 with Flat-MPC over a grid (docs/robustness.md) across a 60 ms motor
+    # lag, slip 2 %/4 %, and the perfect plant: a posture walk this large lets the
+    # correction absorb what the model does not have (the lag), where a smaller one
+    # (2-3 mm) pushed it into the scales and drifted (6-23 px rms under the lag alone)
+    meas_px: float = 0.7
+    walk_xy_m: float = 5e-3
+    walk_theta_rad: float = 2e-2
     walk_scale: float = 2e-3
     walk_bias_radps: float = 2e-3
     prior_xy_m: float = 0.01

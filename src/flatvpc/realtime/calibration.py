@@ -30,6 +30,7 @@ from flatvpc.realtime.vision import (
     marker_object_points,
     marker_pose,
 )
+from flatvpc.report.atomic import FILE_MARKER
 
 FloatArray = NDArray[np.float64]
 
@@ -43,6 +44,17 @@ MIN_IMAGE_SIDE_PX = 32
 #: Mpx): decoded as BGR and grey it takes 4 bytes a pixel, 200 MB at the limit, where a
 #: 16,000 x 16,000 PNG of a few kilobytes would take a gigabyte
 MAX_IMAGE_PIXELS = 50_000_000
+#: The widest or tallest image an intrinsics file may describe (px): above any sensor made,
+#: and far below what a float read for an integer turns into (``image_width: wide`` was
+#: read by ``cv2.FileStorage`` as 1.8e308 and accepted)
+MAX_IMAGE_SIDE_PX = 65_536
+#: The largest distortion coefficient accepted (absolute value): real lenses, the rational
+#: model's included, stay within tens; 1e9 put every corner off the image and solvePnP then
+#: "found no marker pose", an error naming the image for a fault of the intrinsics file
+MAX_DISTORTION = 1e3
+#: The first line of every calibration file flatvpc writes after any format header:
+#: ``--overwrite`` only replaces a file holding it
+WRITTEN_BY = FILE_MARKER
 
 
 def _read_bytes(path: Path, what: str) -> bytes:
@@ -116,31 +128,44 @@ def read_image(path: str | Path) -> NDArray[np.uint8]:
 
 
 # ----------------------------------------------------------------------------- intrinsics
-def _intrinsics_checked(path: Path, K: Any, dist: Any, w: Any, h: Any
+def _image_side(path: Path, key: str, value: Any) -> int:
+    """``value`` of ``key`` as a whole number of pixels in 1 .. ``MAX_IMAGE_SIDE_PX`` (an
+    integral float such as ``640.0`` too, as ``cv2.FileStorage`` reads every number), else a
+    one-line error naming the file and the key: a word, a boolean, 0, 1e308 are no size."""
+    ok = isinstance(value, int | float | np.integer | np.floating) and not isinstance(
+        value, bool | np.bool_)
+    side = float(value) if ok else float("nan")
+    if not (np.isfinite(side) and side.is_integer() and 1 <= side <= MAX_IMAGE_SIDE_PX):
+        raise ValueError(f"{path}: {key} must be a whole number of pixels from 1 to "
+                         f"{MAX_IMAGE_SIDE_PX}, got {value!r}")
+    return int(side)
+
+
+def _intrinsics_checked(path: Path, K: Any, dist: Any, w: Any, h: Any,
+                        keys: tuple[str, str, str] = ("distortion_coefficients", "image_width",
+                                                      "image_height")
                         ) -> tuple[FloatArray, FloatArray, int, int]:
     """The values read, checked as ``Intrinsics.from_matrix`` checks them; every error names
-    the file."""
+    the file (and the key: ``keys`` are the file's names of dist, width and height)."""
     try:
         K = np.asarray(K, dtype=float).reshape(3, 3)
         dist = np.asarray(dist, dtype=float).reshape(-1)
-        if isinstance(w, bool) or isinstance(h, bool):
-            raise TypeError("image_width and image_height must be numbers, not booleans")
-        wf, hf = float(w), float(h)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{path}: malformed intrinsics ({exc})") from None
+    width, height = _image_side(path, keys[1], w), _image_side(path, keys[2], h)
     if not np.isfinite(K).all() or not np.isfinite(dist).all():
         raise ValueError(f"{path}: camera_matrix and distortion_coefficients must be finite")
     if dist.size not in (0, 4, 5, 8, 12, 14):
         raise ValueError(f"{path}: distortion_coefficients has {dist.size} entries, "
                          "expected 4, 5, 8, 12 or 14")
-    if not (wf > 0 and hf > 0 and wf.is_integer() and hf.is_integer()):
-        raise ValueError(f"{path}: image_width and image_height must be positive integers, "
-                         f"got {w} and {h}")
+    if dist.size and np.abs(dist).max() > MAX_DISTORTION:
+        raise ValueError(f"{path}: {keys[0]}: {dist[np.argmax(np.abs(dist))]:g} is no lens's "
+                         f"distortion (at most {MAX_DISTORTION:g} in absolute value)")
     try:
-        Intrinsics.from_matrix(K, int(wf), int(hf))
+        Intrinsics.from_matrix(K, width, height)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{path}: camera_matrix: {exc}") from None
-    return K, dist, int(wf), int(hf)
+    return K, dist, width, height
 
 
 #: ROS distortion models of the pinhole camera with OpenCV's radial-tangential
@@ -187,7 +212,7 @@ def _read_ros(path: Path, text: str) -> tuple[FloatArray, FloatArray, int, int]:
     _check_model(path, doc.get("distortion_model"))
     if "camera_matrix" not in doc and "k" in doc:  # ROS 2 CameraInfo
         return _intrinsics_checked(path, get("k"), doc.get("d") or [], get("width"),
-                                   get("height"))
+                                   get("height"), ("d", "width", "height"))
     return _intrinsics_checked(path, get("camera_matrix", "data"),
                                get("distortion_coefficients", "data"),
                                get("image_width"), get("image_height"))
@@ -209,12 +234,15 @@ def _read_opencv_nodes(path: Path) -> list[Any]:
     try:
         if not fs.isOpened():
             raise ValueError(f"{path}: cannot be read by cv2.FileStorage")
-        values = []
+        values: list[Any] = []
         for key in ("camera_matrix", "distortion_coefficients", "image_width", "image_height"):
             node = fs.getNode(key)
             if node.empty() or node.isNone():
                 raise ValueError(f"{path}: missing key '{key}'")
-            values.append(node.mat() if key.endswith(("matrix", "coefficients")) else node.real())
+            if key.endswith(("matrix", "coefficients")):
+                values.append(node.mat())
+            else:  # node.real() of a word is 1.8e308: the word is passed on, to be refused
+                values.append(node.string() if node.isString() else node.real())
             if values[-1] is None:
                 raise ValueError(f"{path}: '{key}' is not an !!opencv-matrix")
     finally:
@@ -248,7 +276,8 @@ def write_intrinsics_opencv(path: str | Path, K: ArrayLike, dist: ArrayLike | No
     d = np.zeros(5) if dist is None else np.asarray(dist, dtype=float).reshape(-1)
     _check_dist(d)
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-    try:
+    try:  # the marker after FileStorage's %YAML header, which must come first
+        fs.writeComment(f"{WRITTEN_BY[2:]}; --overwrite may replace this file")
         fs.write("image_width", int(width_px))
         fs.write("image_height", int(height_px))
         fs.write("camera_matrix", K)
@@ -258,6 +287,19 @@ def write_intrinsics_opencv(path: str | Path, K: ArrayLike, dist: ArrayLike | No
 
 
 # ----------------------------------------------------------------------------- floor pose
+def check_image_fits_intrinsics(image: str, pixels: NDArray[Any], intrinsics: str,
+                                width_px: int, height_px: int) -> None:
+    """A ``ValueError`` naming the image and the intrinsics file when their sizes differ: the
+    principal point and focal lengths are in the pixels of the calibrated size, so a pose
+    solved from another size is wrong, with no error (1280x960 against 640x480 intrinsics
+    gave a plane file, exit 0)."""
+    h, w = pixels.shape[:2]
+    if (w, h) != (width_px, height_px):
+        raise ValueError(f"{image}: {w}x{h} px, but --intrinsics {intrinsics} is for "
+                         f"{width_px}x{height_px} px images: use an image of the calibrated "
+                         "camera at its calibrated size")
+
+
 @dataclass(frozen=True, eq=False)
 class PlaneCalibration:
     """The floor's pose in the camera frame (Rodrigues ``rvec`` (3,), ``tvec`` (3,) in m)
@@ -328,7 +370,8 @@ def write_plane(path: str | Path, calib: PlaneCalibration) -> None:
     path = check_output_file(path, "plane file")
     doc = {"rvec": [float(v) for v in calib.rvec], "tvec": [float(v) for v in calib.tvec],
            "reprojection_error_px": float(calib.reprojection_error_px)}
-    path.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
+    path.write_text(f"{WRITTEN_BY} calibrate-plane; --overwrite may replace this file\n"
+                    + yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
 
 
 def _plane_vector(path: Path, doc: dict, key: str) -> FloatArray:
@@ -381,6 +424,13 @@ def camera_from_files(intrinsics_path: str | Path, plane_path: str | Path) -> Ca
 
 
 # ----------------------------------------------------------------------------- intrinsics from images
+#: The square sides a printed chessboard can have (m): 0.1 mm to 10 m. Outside, OpenCV's
+#: calibration breaks down numerically, silently (1e30 m: an RMS error of 44,000 px, a file
+#: written) or with an internal error (1e-30 m).
+MIN_SQUARE_M = 1e-4
+MAX_SQUARE_M = 10.0
+
+
 @dataclass(frozen=True)
 class Board:
     """A chessboard of ``cols`` x ``rows`` inner corners, ``square_m`` apart."""
@@ -407,6 +457,9 @@ class Board:
                              "columns as rows (a square board's orientation is ambiguous)")
         if not (np.isfinite(square) and square > 0):
             raise ValueError(f"board {text!r}: the square side must be > 0 m")
+        if not MIN_SQUARE_M <= square <= MAX_SQUARE_M:
+            raise ValueError(f"board {text!r}: the square side must be from {MIN_SQUARE_M:g} "
+                             f"to {MAX_SQUARE_M:g} m (a side in mm or a typo?)")
         return cls(cols, rows, square)
 
     def object_points(self) -> NDArray[np.float32]:
@@ -451,6 +504,12 @@ MIN_VIEWS = 3
 #: (three copies of one view gave fx 652 for 812.5 at RMS 0.05 px; three views 2 to 7
 #: degrees apart put cy 24 px off; 13 to 21 degrees apart gave fx within 1 %).
 MIN_TILT_DEG = 10.0
+#: The largest RMS reprojection error of a calibration that is written (px). A calibration
+#: whose corners are found reprojects within a pixel (0.04 px on rendered views; real
+#: cameras 0.1 to 1 px); beyond a few pixels the model does not describe the images (a wrong
+#: board, a board that is not flat, images of different cameras or zooms) and its
+#: intrinsics would make every later measurement wrong.
+MAX_RMS_PX = 5.0
 
 
 def calibrate_camera(images: list[tuple[str, NDArray[np.uint8]]], board: Board
@@ -460,7 +519,7 @@ def calibrate_camera(images: list[tuple[str, NDArray[np.uint8]]], board: Board
     if not images:
         raise ValueError("no images given")
     h, w = images[0][1].shape[:2]
-    image_points = []
+    image_points, used = [], []
     for name, image in images:
         if image.shape[:2] != (h, w):
             raise ValueError(f"{name}: {image.shape[1]}x{image.shape[0]} px, the others are "
@@ -468,11 +527,19 @@ def calibrate_camera(images: list[tuple[str, NDArray[np.uint8]]], board: Board
         corners = find_board(image, board)
         if corners is not None:
             image_points.append(corners)
+            used.append(name)
     if len(image_points) < MIN_VIEWS:
         raise ValueError(f"the board was found in {len(image_points)} of {len(images)} images; "
                          f"at least {MIN_VIEWS} views of it are needed")
     objects = [board.object_points()] * len(image_points)
-    rms, K, dist, rvecs, _ = cv2.calibrateCamera(objects, image_points, (w, h), None, None)
+    try:
+        rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(objects, image_points, (w, h), None,
+                                                         None)
+    except cv2.error as exc:
+        detail = " ".join(str(exc).split())[-160:]
+        raise ValueError(f"cv2.calibrateCamera failed on the board's corners in "
+                         f"{', '.join(used)} ({detail})") from None
+    _check_rms(float(rms), used, _view_rms(objects, image_points, rvecs, tvecs, K, dist))
     distinct = distinct_orientations([np.asarray(r, dtype=float) for r in rvecs], MIN_TILT_DEG)
     if distinct < MIN_VIEWS:
         raise ValueError(
@@ -482,6 +549,32 @@ def calibrate_camera(images: list[tuple[str, NDArray[np.uint8]]], board: Board
             "differently in each (the same view repeated, or shifted, fixes nothing new)")
     return CameraCalibration(_f64(K), _f64(dist).reshape(-1)[:5], w, h, float(rms),
                              len(image_points), len(images), distinct)
+
+
+def _view_rms(objects: list[Any], image_points: list[Any], rvecs: Any, tvecs: Any, K: Any,
+              dist: Any) -> list[float]:
+    """Each view's RMS reprojection error (px), to name the view that fits worst."""
+    errors = []
+    for obj, corners, rvec, tvec in zip(objects, image_points, rvecs, tvecs, strict=True):
+        proj = cv2.projectPoints(obj, rvec, tvec, K, dist)[0].reshape(-1, 2)
+        errors.append(float(np.sqrt(np.mean(np.sum((proj - corners.reshape(-1, 2)) ** 2,
+                                                   axis=1)))))
+    return errors
+
+
+def _check_rms(rms: float, names: list[str], per_view: list[float]) -> None:
+    """A ``ValueError`` naming the view that fits worst (first: a long list of names would be
+    cut from the one-line message) and how many others, when the calibration's RMS
+    reprojection error is over ``MAX_RMS_PX`` (or not a number)."""
+    if np.isfinite(rms) and rms <= MAX_RMS_PX:
+        return
+    worst = int(np.nanargmax(per_view)) if np.isfinite(per_view).any() else 0
+    others = f" and the {len(names) - 1} other images" if len(names) > 1 else ""
+    raise ValueError(f"{names[worst]} ({per_view[worst]:.4g} px, the worst){others}: the "
+                     f"calibration's RMS reprojection error is {rms:.4g} px, over "
+                     f"{MAX_RMS_PX:g} px: the model does not fit them (a wrong --board, a board "
+                     "that is not flat, images of different cameras or zooms?); nothing was "
+                     "written")
 
 
 def distinct_orientations(rvecs: list[FloatArray], min_angle_deg: float) -> int:
@@ -509,4 +602,5 @@ def camera_info_yaml(calib: CameraCalibration, name: str = "camera") -> str:
            "distortion_coefficients": matrix(1, calib.dist.size, calib.dist),
            "rectification_matrix": matrix(3, 3, np.eye(3)),
            "projection_matrix": matrix(3, 4, P)}
-    return yaml.safe_dump(doc, sort_keys=False)
+    return (f"{WRITTEN_BY} calibrate-camera; --overwrite may replace this file\n"
+            + yaml.safe_dump(doc, sort_keys=False))

@@ -28,6 +28,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from flatvpc.models import unicycle
 from flatvpc.models.khepera import KheperaActuator
+from flatvpc.sim import plant as plant_model
+from flatvpc.sim.plant import PlantModel
 
 FloatArray = NDArray[np.float64]
 
@@ -98,11 +100,16 @@ class KheperaEmulator:
     refused with ``z``, as the robot's firmware bounds them. All state is guarded by a lock.
     """
 
-    def __init__(self, x0_m_rad: ArrayLike, actuator: KheperaActuator | None = None) -> None:
+    def __init__(self, x0_m_rad: ArrayLike, actuator: KheperaActuator | None = None,
+                 plant: PlantModel | None = None) -> None:
+        """``plant``: the robot off its unicycle on the floor (slip, lag, delay: a scenario's
+        ``[plant]``); its wheels are still commanded and counted as the firmware does."""
         x0 = np.asarray(x0_m_rad, dtype=float).reshape(3).copy()
         if not np.all(np.isfinite(x0)):
             raise ValueError(f"initial posture must be finite, got {x0}")
         self.actuator = actuator or KheperaActuator()
+        self.plant = plant
+        self._plant_state = plant.initial_state() if plant is not None else None
         self._lock = threading.Lock()
         self._x = x0
         self._speeds = (0, 0)  # pulses per 10 ms
@@ -204,7 +211,11 @@ class KheperaEmulator:
         if not (math.isfinite(dt_s) and dt_s >= 0):
             raise ValueError(f"dt_s must be finite and >= 0, got {dt_s}")
         with self._lock:
-            self._x = unicycle.step_exact(self._x, self._unicycle(), dt_s)
+            if self.plant is not None and self._plant_state is not None:
+                self._x, self._plant_state, _ = plant_model.advance(
+                    self.plant, self._plant_state, self._x, self._unicycle(), dt_s)
+            else:
+                self._x = unicycle.step_exact(self._x, self._unicycle(), dt_s)
             travel_m = np.array(self._speeds, dtype=float) * self.actuator.pulse_mps * dt_s
             self._counters += travel_m / POSITION_PULSE_M
             return self._x.copy()

@@ -256,6 +256,7 @@ class LoopResult:
     stalled_periods: int = 0  # periods whose frame did not come in time (a stop sent)
     suspensions: int = 0  # Ctrl-Z: times the robot was stopped and the process suspended
     read_outstanding: bool = False  # a frame read never returned (the source must not be closed)
+    log_error: OSError | None = None  # the log could not be written whole (a full disk)
     step: str | None = None  # the controller's step, "compiled" or "pure Python" (None: none ran)
 
     @property
@@ -275,12 +276,23 @@ _INT_COLUMNS = frozenset({"k", "overrun", "found"})
 
 
 def read_log(path: Path) -> list[dict[str, Any]]:
-    """``log.csv`` as dicts: ints, floats and text as the loop wrote them."""
+    """``log.csv`` as dicts: ints, floats and text as the loop wrote them. A last row cut
+    short (a full disk while it was written) is left out: its numbers are not whole."""
     with path.open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        rows = [row for row in reader if None not in row.values()]
         return [{key: (v if key in _TEXT_COLUMNS else int(v) if key in _INT_COLUMNS
                        else float(v) if v != "" else float("nan"))
-                 for key, v in row.items() if v is not None}
-                for row in csv.DictReader(fh)]
+                 for key, v in row.items()}
+                for row in rows if _whole(row)]
+
+
+def _whole(row: dict[str, str]) -> bool:
+    """A row whose integer columns parse (a row cut inside a number has fewer fields)."""
+    try:
+        return all(int(row[key]) is not None for key in _INT_COLUMNS if key in row)
+    except (KeyError, ValueError):
+        return False
 
 
 def stop_acknowledged(driver: Driver, deadline_s: float, clock: Callable[[], float] = time.monotonic,
@@ -791,8 +803,20 @@ class RealtimeLoop:
             if guard.take_suspend():  # Ctrl-Z during the last period or the final stop:
                 suspend_now()  # the robot is stopped now
             if fh is not None:
-                fh.close()
+                _close_log(fh, result)
         return result
+
+
+def _close_log(fh: TextIO, result: LoopResult) -> None:
+    """Close the log; a close that fails (a full disk flushing its last row) makes the run
+    a fault, never loses the result (the robot's stop and its acknowledgement)."""
+    try:
+        fh.close()
+    except OSError as exc:
+        result.log_error = exc
+        before = f"; {result.error}" if result.error else ""
+        result.ending = Ending.FAULT if result.ending is Ending.COMPLETED else result.ending
+        result.error = f"{result.log_path.name} could not be written ({exc}){before}"
 
 
 def _column(rows: list[dict[str, Any]], key: str) -> FloatArray:
@@ -846,7 +870,7 @@ def loop_metrics(result: LoopResult, transient_s: float = 2.0) -> dict[str, Any]
         "lost_frames": int(sum(1 - r["found"] for r in rows)),
         "safe_stops": result.safe_stops,
         # counted by event: a stall while the link is down is in the link's mode
-        "stalled_periods": int(sum(Event.FRAME_STALL.value in r["events"].split(";")
+        "stalled_periods": int(sum(Event.FRAME_STALL.value in r.get("events", "").split(";")
                                    for r in rows)),
         "suspensions": result.suspensions,
         "modes": {m.value: sum(r["mode"] == m.value for r in rows) for m in Mode},

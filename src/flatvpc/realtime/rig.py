@@ -99,7 +99,7 @@ def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float
         K = scenario.true_camera.intrinsics.K  # the detector knows the lens (calibration)
         detector = ArucoDetector(K, None, marker, floor=scenario.true_camera)
         controller = make_controller(config, scenario.model_camera, scenario.model_x0_m_rad)
-        emulator = KheperaEmulator(scenario.x0_m_rad, scenario.actuator)
+        emulator = KheperaEmulator(scenario.x0_m_rad, scenario.actuator, scenario.plant)
     with emulator:
         with guard.defer():
             driver = KheperaDriver(SerialSettings(port=emulator.port, timeout_s=0.05),

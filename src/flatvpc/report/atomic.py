@@ -31,10 +31,41 @@ MARKER = ".flatvpc-output"
 
 #: Errors of a full or read-only disk while the outputs are written.
 _FULL = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
+#: Errors of a full disk, a quota or a file-size limit (``ulimit -f``): the place was
+#: good, the disk gave out; a fault (exit 1), not a bad input.
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 
 
 class OutputError(ValueError):
     """An output place that cannot be used; one line naming the path."""
+
+
+class DiskFullError(OutputError):
+    """Outputs that could not be written to a good place (a full disk): a fault, exit 1,
+    in one line naming the option and the file; an ``OutputError`` still, so that the
+    callers that name an output's failure keep catching it."""
+
+
+def disk_full(option: str, folder: Path, name: str | None, exc: OSError,
+              then: str) -> DiskFullError:
+    """``OPTION: FOLDER: cannot write NAME (reason); THEN``: a write error names no file
+    (``exc.filename`` is None), so the caller, who knows it, names it."""
+    what = f"write {name}" if name else "write there"
+    reason = exc.strerror or type(exc).__name__
+    return DiskFullError(f"{option}: {folder}: cannot {what} ({reason}); {then}")
+
+
+def _last_written(tmp: Path, exc: OSError) -> str | None:
+    """The file a full disk stopped (relative to ``tmp``): the error's own file, else the
+    one written last (the one being written when the disk gave out); None when none."""
+    if exc.filename is not None:
+        with contextlib.suppress(ValueError):
+            return str(Path(os.fsdecode(exc.filename)).relative_to(tmp))
+    try:
+        files = [p for p in tmp.rglob("*") if p.is_file() and p.name != MARKER]
+        return str(max(files, key=lambda p: p.stat().st_mtime_ns).relative_to(tmp))
+    except (OSError, ValueError):  # no file, or one removed meanwhile
+        return None
 
 
 def _umask() -> int:
@@ -166,8 +197,11 @@ def atomic_dir(final: str | Path, overwrite: bool = False, guard: SignalGuard | 
         with guard.defer() if guard is not None else contextlib.nullcontext():
             _swap_in(tmp, final, overwrite)
     except OSError as exc:
+        name = _last_written(tmp, exc) if exc.errno in DISK_FULL else None
         shutil.rmtree(tmp, ignore_errors=True)
         _remove_created(top, final.parent)
+        if exc.errno in DISK_FULL:  # a fault: the place was good, the disk gave out
+            raise disk_full(option, final, name, exc, "nothing was written") from None
         if exc.errno in _FULL:  # the disk, not the input: name the output
             raise OutputError(f"{option}: {final}: {exc.strerror}; nothing was written") from None
         raise
@@ -177,25 +211,75 @@ def atomic_dir(final: str | Path, overwrite: bool = False, guard: SignalGuard | 
         raise
 
 
+#: The first comment of every calibration file flatvpc writes (within its first
+#: ``_FILE_MARKER_LINES`` lines: an OpenCV FileStorage file must start with its ``%YAML``
+#: header); with ``marked``, ``--overwrite`` only ever replaces a file holding it, as a folder
+#: only with ``MARKER``, so that ``--out photo.png --overwrite`` cannot destroy a photo.
+FILE_MARKER = "# written by flatvpc"
+_FILE_MARKER_LINES = 3
+
+
+def is_flatvpc_file(path: Path) -> bool:
+    """Whether ``path`` starts with the ``FILE_MARKER`` comment (any error reading: no).
+    Only a few hundred bytes are read: a huge or binary file is not read whole."""
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(512)
+    except OSError:
+        return False
+    lines = head.decode("utf-8", errors="replace").splitlines()[:_FILE_MARKER_LINES]
+    return any(line.startswith(FILE_MARKER) for line in lines)
+
+
+def _spellings(path: Path) -> set[Path]:
+    """Where ``path`` lands once written: lexically normalised (``a/missing/../x`` is
+    ``a/x`` once ``missing`` exists, which ``Path.exists`` on the given spelling cannot
+    tell) and with its symlinks resolved as the kernel does, left to right (``link/../x``
+    is beside the link's target; ``abspath`` would drop ``link/..`` first); the last
+    component unresolved too, as ``os.replace`` replaces a link, not its target."""
+    raw = os.fspath(path)
+    return {Path(os.path.normpath(os.path.abspath(raw))), Path(os.path.realpath(raw)),
+            Path(os.path.realpath(os.path.dirname(raw) or ".")) / os.path.basename(raw)}
+
+
+def _same_input(p: Path, targets: set[Path], inputs: tuple[Path, ...]) -> Path | None:
+    """The first of ``inputs`` that the output ``p`` (spelled as any of ``targets``) would
+    write over: the same path in any spelling, or the same file (a hard link)."""
+    for f in inputs:
+        if targets & _spellings(Path(f)):
+            return Path(f)
+        if Path(f).exists() and any(t.exists() and t.samefile(f) for t in targets):
+            return Path(f)
+    return None
+
+
 def check_out_file(path: str | Path, overwrite: bool, option: str,
-                   inputs: tuple[Path, ...] = ()) -> Path:
+                   inputs: tuple[Path, ...] = (), marked: bool = False) -> Path:
     """Validate an output file path before anything is computed: a regular file (never a
-    FIFO or a device), replaced only with ``overwrite``, and never one of the ``inputs``."""
+    FIFO or a device), replaced only with ``overwrite``, and never one of the ``inputs``.
+
+    The checks are made on where the file will land (``_spellings``), not on the spelling
+    given: ``--out newdir/../view1.png`` is ``view1.png`` once ``newdir`` is made.
+    ``marked``: an existing file is replaced only if flatvpc wrote it (``FILE_MARKER``)."""
     if str(path).strip() == "":
         raise OutputError(f"{option}: empty path")
     p = Path(path)
     try:
-        exists = p.exists()
-        special = exists and not p.is_file()
-        same = [f for f in inputs if exists and Path(f).exists() and p.samefile(f)]
-    except (OSError, RuntimeError) as exc:
+        targets = _spellings(p)
+        existing = [t for t in sorted(targets) if t.exists()]
+        special = [t for t in existing if not t.is_file()]
+        same = _same_input(p, targets, inputs)
+    except (OSError, RuntimeError, ValueError) as exc:
         raise OutputError(f"{option}: {p}: {getattr(exc, 'strerror', None) or exc}") from None
     if special:
         raise OutputError(f"{option}: {p} exists and is not a regular file")
-    if same:
-        raise OutputError(f"{option}: {p} is the input {same[0]}: choose another file")
-    if exists and not overwrite:
+    if same is not None:
+        raise OutputError(f"{option}: {p} is the input {same}: choose another file")
+    if existing and not overwrite:
         raise OutputError(f"{option}: {p} exists (give --overwrite to replace it)")
+    if existing and marked and not all(is_flatvpc_file(t) for t in existing):
+        raise OutputError(f"{option}: {p} exists and is not a file flatvpc wrote (no "
+                          f"'{FILE_MARKER}' line): refusing to replace it")
     if p.parent.exists() and not p.parent.is_dir():
         raise OutputError(f"{option}: {p.parent} is not a folder")
     return p

@@ -15,9 +15,17 @@ from typing import TextIO
 _NUMBER = re.compile(r"[-+]?(\d+(\.\d*)?|\.\d+)([eE][-+]?\d+)?( x \d+)?")
 
 
+def notes(markdown: str) -> list[str]:
+    """The lines of ``markdown`` that are not table rows (notes under the table)."""
+    return [line.strip() for line in markdown.strip().splitlines()
+            if line.strip() and not line.strip().startswith("|")]
+
+
 def cells(markdown: str) -> tuple[list[str], list[list[str]]]:
-    """The header and the rows of a markdown table (its ``|---|`` line skipped)."""
-    lines = [line.strip() for line in markdown.strip().splitlines() if line.strip()]
+    """The header and the rows of a markdown table (its ``|---|`` line skipped; lines that
+    are not rows, the notes under it, left out)."""
+    lines = [line.strip() for line in markdown.strip().splitlines()
+             if line.strip().startswith("|")]
     split = [[c.strip() for c in line.strip("|").split("|")] for line in lines]
     if not split:
         return [], []
@@ -44,6 +52,8 @@ def print_table(markdown: str, title: str | None = None, file: TextIO | None = N
         table.add_row(*row)
     if terminal:
         console.print(table)
+        for note in notes(markdown):
+            console.print(note)
         return
     # a pipe or a file: never wrapped at 80 columns, no padding after the lines
     plain = Console(width=10_000, no_color=True, highlight=False)
@@ -51,4 +61,5 @@ def print_table(markdown: str, title: str | None = None, file: TextIO | None = N
         plain.print(table)
     lines = [line.rstrip() for line in captured.get().splitlines() if line.strip()]
     out = file if file is not None else sys.stdout
-    out.write("".join(f"{line}\n" for line in ([title] if title else []) + lines))
+    out.write("".join(f"{line}\n" for line in ([title] if title else []) + lines
+                      + notes(markdown)))

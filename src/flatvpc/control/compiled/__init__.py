@@ -56,6 +56,39 @@ def notice(message: str) -> None:
     print(f"flatvpc: {message}", file=sys.stderr, flush=True)
 
 
+#: The values of ``FLATVPC_COMPILED`` (case and spaces aside) that turn the step off, and
+#: those that keep it on (empty: as unset); ``jit.py`` reads it.
+COMPILED_OFF = ("0", "false", "no", "off")
+COMPILED_ON = ("1", "true", "yes", "on", "")
+#: What a failure to compile or load points at: the cache rebuilt whole.
+FORCE_HINT = "`flatvpc compile --force` rebuilds numba's cache"
+
+
+def compiled_setting_problem() -> str | None:
+    """Why ``FLATVPC_COMPILED`` is refused (None: unset or a known value). ``jit.py``
+    takes every value but the off ones as on, so a typo (``banana``) would pass unsaid."""
+    value = os.environ.get("FLATVPC_COMPILED")
+    if value is None or value.strip().lower() in COMPILED_OFF + COMPILED_ON:
+        return None
+    return (f"FLATVPC_COMPILED={value!r} is not a known value (accepted: "
+            f"{', '.join(COMPILED_OFF)} to disable the compiled step; "
+            f"{', '.join(v for v in COMPILED_ON if v)} to enable it)")
+
+
+def _check_environment() -> None:
+    """One line each (once: ``cache_problem`` is cached) for a setting that numba or
+    ``jit.py`` would otherwise ignore without a word: an unknown ``FLATVPC_COMPILED``
+    (taken as on) and a ``NUMBA_CACHE_DIR`` that is not a folder (numba then caches
+    elsewhere, so the folder the user chose never fills)."""
+    problem = compiled_setting_problem()
+    if problem is not None:
+        notice(f"warning: {problem}; taken as on")
+    cache_dir = os.environ.get("NUMBA_CACHE_DIR", "")
+    if cache_dir and os.path.exists(cache_dir) and not os.path.isdir(cache_dir):
+        notice(f"warning: NUMBA_CACHE_DIR={cache_dir} is not a folder: numba ignores it and "
+               "caches the compiled step in its default folder")
+
+
 def _probe() -> None:
     """A function of this folder for ``cache_problem`` to ask numba where it would cache."""
 
@@ -70,6 +103,7 @@ def cache_problem() -> str | None:
     nothing), so that the pure-Python step runs after one line instead."""
     from flatvpc.control.compiled.jit import UNAVAILABLE
 
+    _check_environment()
     if UNAVAILABLE is not None:
         return UNAVAILABLE
     import numba
@@ -215,8 +249,10 @@ def compile_now(force: bool = False, rebuild: bool = True) -> float:
 
         if interruption(exc) is not None:  # a signal numba wrapped: no failure to report
             raise
+        first = (str(exc).splitlines() or [""])[0][:200]
+        hint = "" if force else f" ({FORCE_HINT})"
         raise RuntimeError(f"numba could not compile the control step: "
-                           f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}") from exc
+                           f"{type(exc).__name__}: {first}{hint}") from exc
     for kernel in kernels:
         kernel.disable_compile()  # one signature: a stray layout must not compile
     if folder is not None:  # a marker of an earlier failure is obsolete now

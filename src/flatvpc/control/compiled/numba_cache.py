@@ -113,12 +113,39 @@ def clear(folder: Path) -> int:
     return removed
 
 
-def describe(folder: Path, bad: Sequence[Path]) -> str:
-    """One line: which of the cache's files were unreadable (the first three named)."""
+def describe(folder: Path, bad: Sequence[Path], problem: str = "unreadable") -> str:
+    """One line: which of the cache's files were unreadable, or held code that failed
+    (``problem``; the first three named)."""
     names = ", ".join(p.name for p in bad[:3]) + (f" and {len(bad) - 3} more" if len(bad) > 3
                                                   else "")
     return (f"numba's cache of the compiled control step in {folder} was corrupt ({names} "
-            "unreadable); removed them, the step is compiled again")
+            f"{problem}); removed them, the step is compiled again")
+
+
+def _loaded_from_cache(kernel: object) -> bool:
+    """Whether ``kernel`` (a dispatcher) ran machine code read from numba's cache."""
+    try:
+        return sum(kernel.stats.cache_hits.values()) > 0  # type: ignore[attr-defined]
+    except AttributeError:  # not a dispatcher
+        return False
+
+
+def remove_loaded(kernel: object, folder: Path) -> list[Path]:
+    """Remove ``kernel``'s index and data files from ``folder`` when it ran code loaded
+    from them (they read well but hold another function's code: a data file copied over
+    another); the files removed, none when it compiled its own code."""
+    if not _loaded_from_cache(kernel):
+        return []
+    try:
+        stem = _stem(Path(kernel._cache._cache_file._index_name))  # type: ignore[attr-defined]
+    except AttributeError:
+        return []
+    files = sorted((*folder.glob(f"{stem}.nbi"), *folder.glob(f"{stem}.*.nbc")))
+    for path in files:
+        path.unlink(missing_ok=True)
+    if files:
+        (folder / FAILED_MARKER).unlink(missing_ok=True)
+    return files
 
 
 def call_repairing(calls: Sequence[tuple[Callable[..., Any], tuple[Any, ...]]],
@@ -127,19 +154,31 @@ def call_repairing(calls: Sequence[tuple[Callable[..., Any], tuple[Any, ...]]],
     """Call each ``(kernel, args)`` (a load from numba's cache, or a compilation). When one
     fails, ``folder`` is scanned: no unreadable file, the error is raised as it is; else the
     bad files are removed (``repair``), said with ``say``, and with ``rebuild`` the calls
-    are made again (the removed functions are compiled), without it ``CacheRepairedError``."""
+    are made again (the removed functions are compiled), without it ``CacheRepairedError``.
+    A cache that reads well but whose code fails in the kernel that loaded it (another
+    function's code: ``TypeError: solve expected 4 arguments``) is repaired the same way:
+    that kernel's files are removed (``remove_loaded``); compiled afresh, a genuine
+    failure then fails again and is raised as it is."""
+    failed: object = None
     try:
         for kernel, args in calls:
+            failed = kernel
             kernel(*args)
         return
-    except Exception:
-        if folder is None or not folder.is_dir():
+    except Exception as exc:
+        from flatvpc.realtime.signals import interruption
+
+        if folder is None or not folder.is_dir() or interruption(exc) is not None:
             raise
-        bad = repair(folder)
-        if not bad:  # the cache reads well: a genuine failure of numba
+        bad, problem = repair(folder), "unreadable"
+        if not bad:
+            bad = remove_loaded(failed, folder)
+            problem = f"loaded as code that fails: {type(exc).__name__}: {str(exc)[:120]}"
+        if not bad:  # the cache reads well and was not used: a genuine failure of numba
             raise
-        say(describe(folder, bad))
+        line = describe(folder, bad, problem)
+        say(line)
         if not rebuild:
-            raise CacheRepairedError(describe(folder, bad)) from None
+            raise CacheRepairedError(line) from None
     for kernel, args in calls:
         kernel(*args)

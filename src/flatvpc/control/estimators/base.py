@@ -15,6 +15,7 @@ model): each period
 
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 from typing import TYPE_CHECKING, Protocol
 
@@ -99,6 +100,7 @@ class EstimatingController:
     def step(self, y_measured_px: ArrayLike | None, reference_px: ArrayLike,
              u_applied_prev: ArrayLike | None = None, lead_s: float = 0.0,
              on_failure: FailurePolicy = FailurePolicy.APPLY_BEST) -> StepResult:
+        t0 = time.perf_counter()  # the step's time includes the estimator's
         applied = self._sent if u_applied_prev is None else np.asarray(u_applied_prev, float)
         if applied is not None:
             self.estimator.predict(applied, self.config.Te_s)
@@ -112,7 +114,7 @@ class EstimatingController:
         # within the actuator and rate bounds from the command really sent last period
         u = self.config.limits.clip(compensate(self.estimator.parameters, res.u), self._sent)
         self._sent = u
-        return replace(res, u=u)
+        return replace(res, u=u, solve_time_s=time.perf_counter() - t0)
 
 
 def _measurement(y: ArrayLike | None) -> Px2 | None:

@@ -37,6 +37,7 @@ import pyarrow.parquet as pq  # type: ignore[import-untyped]
 from flatvpc.realtime.signals import SignalGuard
 from flatvpc.report.atomic import (
     MARKER,
+    DiskFullError,
     OutputError,
     atomic_dir,
     atomic_file,
@@ -312,10 +313,12 @@ def _write_or_name(folder: Path, option: str, write: Callable[[], object]) -> No
         raise write_error(folder, exc, option) from None
 
 
-def write_error(folder: Path, exc: OSError, option: str = "--out") -> OutputError:
-    """An error writing into the campaign's folder as one line naming it (and the option)."""
+def write_error(folder: Path, exc: OSError, option: str = "--out") -> DiskFullError:
+    """An error writing into the campaign's folder as one line naming it (and the option):
+    a fault (exit 1), since the folder was checked and locked before the runs: the disk
+    gave out, the input was good."""
     reason = exc.strerror or " ".join(str(exc).split())[:200] or type(exc).__name__
-    return OutputError(f"{option}: {folder}: cannot write there ({reason}); the runs flushed "
+    return DiskFullError(f"{option}: {folder}: cannot write there ({reason}); the runs flushed "
                        "before are kept, and the same command resumes from them")
 
 
