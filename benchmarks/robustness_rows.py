@@ -44,7 +44,7 @@ def row(robot: str, plant: str, estimator: str, model: str, Te_s: float) -> str:
     sc = _scenario(robot, plant, estimator, model, Te_s)
     log = simulate(sc)
     m = metrics(log, sc.config, "exp1", model, sc.spec.transient_s)
-    dw = np.diff(log.u[int(round(5.0 / Te_s)):, 1])
+    dw = np.diff(log.u[round(5.0 / Te_s):, 1])
     return (f"{m['rms_px_after_transient']:.2f} / {m['max_px_after_transient']:.2f} | "
             f"{m['violations']['image_bounds']} | {float(np.sqrt(np.mean(dw ** 2))):.3f}")
 
