@@ -101,15 +101,21 @@ def test_a_signal_during_a_stall_is_acted_on_at_once(tmp_path):
     assert m["stalled_periods"] >= 3
 
 
+def _running_sil(tmp_path: Path) -> subprocess.Popen[str]:
+    """``realtime --sim exp1`` for 3 s, once 8 of its periods are logged."""
+    proc = subprocess.Popen([*PY, "realtime", "--sim", "exp1", "--quiet", "--duration", "3",
+                             "--out", str(tmp_path / "rt")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    _wait_for(lambda: len(_partial_rows(tmp_path)) >= 8)
+    return proc
+
+
 def _state(pid: int) -> str:
     return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
 
 
 def test_ctrl_z_stops_the_robot_then_suspends_and_fg_resumes_on_a_fresh_clock(tmp_path):
-    proc = subprocess.Popen([*PY, "realtime", "--sim", "exp1", "--quiet", "--duration", "3",
-                             "--out", str(tmp_path / "rt")], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    _wait_for(lambda: len(_partial_rows(tmp_path)) >= 8)
+    proc = _running_sil(tmp_path)
     proc.send_signal(signal.SIGTSTP)
     _wait_for(lambda: _state(proc.pid) == "T")  # suspended (SIGSTOP, after the stop)
     before = len(_partial_rows(tmp_path))
@@ -226,10 +232,7 @@ def test_a_stall_while_the_link_is_down_is_counted(tmp_path):
 def test_sigstop_then_sigcont_resumes_on_a_fresh_clock(tmp_path):
     # the audit, before: after SIGSTOP (which nothing can catch) and SIGCONT the missed
     # periods went out back to back (lateness 1.2 s, 18 overruns), "completed"
-    proc = subprocess.Popen([*PY, "realtime", "--sim", "exp1", "--quiet", "--duration", "3",
-                             "--out", str(tmp_path / "rt")], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    _wait_for(lambda: len(_partial_rows(tmp_path)) >= 8)
+    proc = _running_sil(tmp_path)
     proc.send_signal(signal.SIGSTOP)
     _wait_for(lambda: _state(proc.pid) == "T")
     time.sleep(1.0)

@@ -235,16 +235,7 @@ class IMCLoop:
         ``x0_m_rad`` is checked as by the constructor (3 finite numbers, in front of the
         camera); on an error nothing changes. This recovers from ``ModelLeftImageError``.
         """
-        x0 = _checked_posture(x0_m_rad)
-        u = _checked_pair("u_prev", u_prev)
-        if u is None:
-            raise TypeError("u_prev must be 2 numbers, got None")
-        u = self.config.limits.clip(u, None)
-        x = self._model.initial_state(x0, u)
-        try:
-            self._model.output(x)
-        except ValueError as exc:
-            raise ValueError(f"x0_m_rad: {exc}") from None
+        x, u = self._state_at(x0_m_rad, u_prev)
         self._x, self._u_prev = x, u
         self._disturbance = Disturbance(np.zeros(2), np.zeros(2))
         self._x_prev: FloatArray | None = None  # where the last command took effect
@@ -256,17 +247,26 @@ class IMCLoop:
         ``control/estimators``), with ``u_prev`` the command running now. Unlike ``reset``
         the warm start, the predictor's memory and the disturbance are kept; the next step
         must then be given no applied command (the posture already accounts for it)."""
-        x0 = _checked_posture(x_m_rad)
+        x, u = self._state_at(x_m_rad, u_prev)
+        # in place: with the compiled step, _x and _u_prev are views of its state buffer
+        self._x[...] = x
+        self._u_prev[...] = u
+        self._x_prev = None
+
+    def _state_at(self, x0_m_rad: ArrayLike, u_prev: ArrayLike) -> tuple[FloatArray, Command]:
+        """The internal model's state at the posture ``x0_m_rad`` (3 finite numbers, in front
+        of the camera) with ``u_prev`` running (within the bounds), both checked."""
+        x0 = _checked_posture(x0_m_rad)
         u = _checked_pair("u_prev", u_prev)
         if u is None:
             raise TypeError("u_prev must be 2 numbers, got None")
         u = self.config.limits.clip(u, None)
         x = self._model.initial_state(x0, u)
-        self._output(x)
-        # in place: with the compiled step, _x and _u_prev are views of its state buffer
-        self._x[...] = x
-        self._u_prev[...] = u
-        self._x_prev = None
+        try:
+            self._model.output(x)
+        except ValueError as exc:
+            raise ValueError(f"x0_m_rad: {exc}") from None
+        return x, u
 
     def _reset_memory(self) -> None:
         """Clear what the controller itself remembers between samples."""
