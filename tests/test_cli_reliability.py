@@ -243,3 +243,28 @@ def test_overwrite_of_a_marked_output_replaces_only_a_file_flatvpc_wrote(tmp_pat
     with pytest.raises(OutputError, match=r"p\.png exists \(give --overwrite"):
         check_out_file(photo, False, "--out", marked=True)
     assert check_out_file(photo, True, "--json") == photo
+
+
+def test_an_mcap_profile_without_mcap_is_refused(tmp_path):
+    # the re-audit, before: --mcap-profile ros2 without --mcap wrote nothing and said nothing
+    for command in (["run", "exp1"], ["realtime", "--sim", "exp1", "--duration", "1"]):
+        res = subprocess.run([sys.executable, "-m", "flatvpc.cli", *command, "--mcap-profile",
+                              "ros2", "--out", str(tmp_path / "o")], capture_output=True,
+                             text=True, timeout=120)
+        assert res.returncode == 2 and res.stderr.count("\n") == 1, res.stderr
+        assert "--mcap-profile ros2 needs --mcap" in res.stderr
+        assert not (tmp_path / "o").exists()
+
+
+def test_an_interrupted_compile_says_what_became_of_the_cache(monkeypatch, capsys):
+    # the re-audit, before: "stopped before the outputs were complete, nothing was written",
+    # though --force had already emptied the cache
+    from flatvpc import cli
+
+    def interrupted(**kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "_compile_step", interrupted)
+    assert cli.main(["compile", "--force"]) == 130
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "cache of the control step is incomplete" in err

@@ -27,7 +27,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn, TextIO, cast
 
 from flatvpc import __version__
-from flatvpc.cli_common import UserError, default_out, load_scenario, scenario_inputs
+from flatvpc.cli_common import (
+    UserError,
+    check_mcap_profile,
+    default_out,
+    load_scenario,
+    scenario_inputs,
+)
 from flatvpc.realtime.signals import TERMINATING, SignalGuard, interruption
 from flatvpc.report.terminal import print_table
 
@@ -142,6 +148,7 @@ def _run(args: argparse.Namespace, guard: SignalGuard) -> int:
         import av  # noqa: F401  the realtime extra (it encodes the MP4), before anything runs
     if args.mcap or args.live:
         import foxglove  # noqa: F401  the viewer extra, before anything runs
+    check_mcap_profile(args.mcap_profile, args.mcap)
     if args.mcap and args.mcap_profile == "ros2":
         import rosbags  # noqa: F401  the viewer extra too, before anything runs
     if not 0 <= args.live_port <= 65535:
@@ -356,7 +363,16 @@ def _compile(args: argparse.Namespace, guard: SignalGuard) -> int:
     """Compile the control step into numba's cache now (else the first controller built
     on this machine starts it in the background); an unreadable cache is repaired, and
     ``--force`` compiles afresh."""
-    ready = _compile_step(force=args.force, done_line=False)
+    try:
+        ready = _compile_step(force=args.force, done_line=False)
+    except BaseException as exc:  # a signal: say what became of the cache, not of outputs
+        it = interruption(exc)
+        if it is None:
+            raise
+        print(f"flatvpc: interrupted by {it.name}: numba's cache of the control step is "
+              "incomplete; 'flatvpc compile' finishes it (a run meanwhile uses the "
+              "pure-Python step and compiles it in the background)", file=sys.stderr)
+        return it.exit_code
     if ready is None:
         return 2
     how = "compiled" if ready.compiled else "loaded from its cache"

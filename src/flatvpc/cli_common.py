@@ -60,3 +60,10 @@ def default_out(root: Path, parts: tuple[str, ...], now: datetime | None = None)
     while _taken(folder):
         folder, n = root / f"{base}-{n}", n + 1
     return folder
+
+
+def check_mcap_profile(profile: str, mcap: bool) -> None:
+    """``--mcap-profile`` names the form of ``run.mcap``: without ``--mcap`` it would be
+    ignored, so another profile than the default is refused."""
+    if profile != "foxglove" and not mcap:
+        raise UserError(f"--mcap-profile {profile} needs --mcap (it is the form of run.mcap)")

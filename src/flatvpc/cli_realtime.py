@@ -21,7 +21,13 @@ from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from flatvpc.cli_common import UserError, default_out, load_scenario, scenario_inputs
+from flatvpc.cli_common import (
+    UserError,
+    check_mcap_profile,
+    default_out,
+    load_scenario,
+    scenario_inputs,
+)
 from flatvpc.realtime.signals import Interrupted, SignalGuard
 
 if TYPE_CHECKING:  # imported where used: the extras are checked first, start-up stays quick
@@ -531,6 +537,7 @@ def realtime(args: argparse.Namespace, guard: SignalGuard) -> int:
     check_options(args)
     if args.mcap or args.live:
         import foxglove  # noqa: F401  the viewer extra, before anything is created
+    check_mcap_profile(args.mcap_profile, args.mcap)
     if args.mcap and args.mcap_profile == "ros2":
         import rosbags  # noqa: F401  the viewer extra too, before anything is created
     if args.video:

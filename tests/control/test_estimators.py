@@ -122,3 +122,24 @@ def test_every_registered_model_runs_with_the_estimator(model):
     imc, est = _exp1("", model, "none", heading), _exp1("", model, "ekf", heading)
     assert est["ending"] == "completed"
     assert est["rms_px_after_transient"] <= imc["rms_px_after_transient"] + 0.5
+
+
+def test_the_gates_rejections_are_counted_as_invalid_measurements():
+    """The re-audit, before: the gate's rejections were said nowhere. A 30 % outlier rate:
+    the estimator tracks (0.39 px rms measured, the paper's IMC 5.0 px) and the rejected
+    measurements are the run's invalid ones."""
+    outliers = _exp1("", "flat", "ekf").get("invalid_measurements")
+    assert outliers == 0  # no outlier, no rejection
+    text = S.shipped_text("exp1").replace("[controller]\n", '[controller]\nestimator = "ekf"\n', 1)
+    text = text.replace("[measurement]\n", "[measurement]\noutlier_prob = 0.3\n", 1)
+    sc = S.build(tomllib.loads(text), "exp1.toml")
+    m = metrics(simulate(sc), sc.config, "exp1", "flat", sc.spec.transient_s)
+    assert 60 <= m["invalid_measurements"] <= 180  # about 30 % of 400, the gate's share
+    assert m["rms_px_after_transient"] < 1.0
+
+
+def test_estimator_noise_without_the_estimator_is_refused():
+    text = S.shipped_text("exp1").replace("[controller]\n",
+                                          "[controller]\nestimator_noise_px = 2.0\n", 1)
+    with pytest.raises(S.ScenarioError, match=r"estimator_noise_px.*ekf"):
+        S.build(tomllib.loads(text), "exp1.toml")

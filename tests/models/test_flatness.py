@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from hypothesis import assume, given
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
@@ -148,6 +148,9 @@ def rk4_extended(cam, xe, V, dt, n):
     return xe
 
 
+# 20 draws: each integrates the extended model with 1,000 RK4 steps in Python (2/3 s a
+# draw); the suite's other 60-draw properties cover the same maps
+@settings(max_examples=20)
 @given(camera_and_state(), speeds(0.15, 0.4), st.integers(0, 2**32 - 1))
 def test_brunovsky_prediction_matches_nonlinear_model_under_linearising_feedback(cs, v0, seed):
     cam, x0 = cs

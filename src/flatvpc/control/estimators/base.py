@@ -105,8 +105,8 @@ class EstimatingController:
         if applied is not None:
             self.estimator.predict(applied, self.config.Te_s)
         y = _measurement(y_measured_px)
-        if y is not None:
-            self.estimator.update(y)
+        if y is not None and not self.estimator.update(y):
+            y = None  # rejected by the gate: the step is flagged (invalid measurement)
         posture = self.estimator.posture
         self.inner.correct(posture, self.inner.last_command)  # type: ignore[attr-defined]
         y_hat = self.camera.project(posture[:2]) if y is not None else None

@@ -117,7 +117,7 @@ class EKF:
 
     def reset(self, posture: Posture) -> None:
         self.z, self.P = initial(posture), prior(self.noise)
-        self.rejected = 0
+        self.rejected = 0  # measurements the gate rejected
         self.last_nis = float("nan")
 
     def predict(self, u_sent: Command, dt_s: float) -> None:
