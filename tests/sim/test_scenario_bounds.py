@@ -44,7 +44,8 @@ def _with_everything() -> list[dict]:
     base["controller"] |= {"Q": [[1.0, 0.0], [0.0, 1.0]], "R": [0.1, 0.1], "dv_max_mps": 0.2,
                            "dw_max_radps": 2.0,
                            "image_margin_px": 5.0, "forbidden_margin_px": 5.0,
-                           "disturbance_rate_gain": 0.5, "RV": 1e-3, "estimator_noise_px": 0.5,
+                           "disturbance_rate_gain": 0.5, "RV": 1e-3, "estimator": "ekf",
+                           "estimator_noise_px": 0.5,
                            "predictor_options": {"v_start_mps": 0.01, "rest_tolerance_px": 1.0}}
     base["plant"] = {"slip_left": 0.02, "slip_right": 0.04, "radius_scale": 1.01,
                      "w_bias_radps": 0.005, "motor_lag_s": 0.06, "marker_height_m": 0.03}

@@ -393,7 +393,10 @@ class ControllerSpec(_Strict):
     def _horizons(self) -> ControllerSpec:
         if self.Nc > self.Np:
             raise ValueError(f"Nc ({self.Nc}) must not exceed Np ({self.Np})")
-        if "estimator_noise_px" in self.model_fields_set and self.estimator == "none":
+        # a value of its own without the estimator would be ignored (a file that spells
+        # out every default stays valid)
+        default = default_of(EstimatorNoise, "meas_px")
+        if self.estimator == "none" and self.estimator_noise_px != default:
             raise ValueError('estimator_noise_px is the estimator\'s: it needs estimator = "ekf"')
         build_model(self.model, self.model_settings())  # an option of another model: named
         return self
