@@ -515,7 +515,7 @@ def test_a_cold_cache_starts_one_background_compilation_and_says_so(tmp_path, st
     assert len(started) == 1 and started[0][1:4] == ["-m", "flatvpc.control.compiled", "--lock"]
     assert (tmp_path / "flatvpc-compile.lock").exists()
     err = capfd.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "compiling the fast control step in the background" in err[0]
+    assert len(err) == 1 and "being compiled in the background" in err[0]
 
 
 def test_a_compilation_under_way_is_not_started_again_but_said(tmp_path, started, capfd):
@@ -527,6 +527,17 @@ def test_a_compilation_under_way_is_not_started_again_but_said(tmp_path, started
     assert started == []
     err = capfd.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "being compiled in the background" in err[0]
+
+
+def test_the_background_compile_is_said_once_in_a_process(tmp_path, started, capfd):
+    """The demo's second experiment found the lock its first had taken: before, a second,
+    different line ("being compiled ...") followed the first ("compiling ...")."""
+    from flatvpc.control.compiled import _compile_in_background
+
+    _compile_in_background(_Kernel(tmp_path))
+    _compile_in_background(_Kernel(tmp_path))  # the lock is now this process's own
+    assert len(started) == 1
+    assert len(capfd.readouterr().err.strip().splitlines()) == 1
 
 
 def test_a_stale_lock_is_taken_over_and_a_failed_compilation_is_said_not_retried(

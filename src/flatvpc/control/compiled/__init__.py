@@ -180,17 +180,21 @@ def _compile_in_background(kernel: object) -> None:
         return
     try:
         _take_lock(lock)
-    except FileExistsError:  # another process compiles it
-        notice("the fast control step is being compiled in the background (once per "
-               "machine); until it is ready, controllers run the pure-Python step")
+    except FileExistsError:  # another process (or this one, for an earlier controller)
+        notice(BACKGROUND_NOTICE)  # the same line: said once in a process
         return
     except OSError as exc:
         notice(f"cannot compile the control step in the background ({exc})")
         return
     subprocess.Popen(_child_command(lock), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                      stderr=subprocess.DEVNULL, start_new_session=True)
-    notice("compiling the fast control step in the background (once per machine, a few "
-           "minutes); until it is ready, controllers run the pure-Python step")
+    notice(BACKGROUND_NOTICE)
+
+
+#: What a controller says when the compiled step is being compiled in the background.
+BACKGROUND_NOTICE = ("the fast control step is being compiled in the background (once per "
+                     "machine, a few minutes); until it is ready, controllers run the "
+                     "pure-Python step")
 
 
 def sample_arguments() -> tuple[tuple[Any, ...], tuple[Any, ...]]:
