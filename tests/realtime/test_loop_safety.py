@@ -185,3 +185,26 @@ def test_a_model_that_left_the_image_is_reseeded_from_the_measurement(tmp_path):
 def test_loop_settings_are_checked_by_type_and_range(kwargs, error, name):
     with pytest.raises(error, match=name):
         LoopConfig(**kwargs)
+
+
+def test_a_signal_that_lands_in_a_finalizer_is_raised_again_where_the_program_is(capfd):
+    """fr5 (a fresh clone's suite): SIGINT landed in llvmlite's ``__del__`` while ``run``
+    loaded the compiled step; Python printed "Exception ignored ... Traceback" and the
+    command went on. The guard now delivers it again, outside the finalizer."""
+    import os
+    import signal
+
+    from flatvpc.realtime.signals import Interrupted, SignalGuard
+
+    class Finalized:
+        def __del__(self) -> None:
+            os.kill(os.getpid(), signal.SIGINT)  # its handler runs here, in the finalizer
+
+    with SignalGuard() as guard, pytest.raises(Interrupted):
+        thing = Finalized()
+        del thing
+        import time
+
+        time.sleep(5.0)  # the re-delivered signal interrupts this sleep
+    assert guard.received == ("SIGINT",)
+    assert "Exception ignored" not in capfd.readouterr().err

@@ -32,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import sys
 import threading
 from collections.abc import Callable, Iterator
 from types import FrameType, TracebackType
@@ -46,6 +47,8 @@ USER_TERMINATING: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, s
 TERMINATING: tuple[signal.Signals, ...] = USER_TERMINATING + tuple(
     getattr(signal, name) for name in ("SIGUSR1", "SIGUSR2", "SIGALRM", "SIGVTALRM", "SIGPROF",
                                        "SIGXCPU", "SIGPWR") if hasattr(signal, name))
+#: The delay before a signal swallowed by a finalizer is delivered again (s).
+REDELIVER_S = 0.01
 #: The signals that suspend a process (Ctrl-Z, a background job reading or writing its
 #: terminal): the robot is stopped first.
 STOPPING: tuple[signal.Signals, ...] = (signal.SIGTSTP, signal.SIGTTIN, signal.SIGTTOU)
@@ -110,6 +113,7 @@ class SignalGuard:
         self._loop_suspends = False  # a loop acts on SIGTSTP at its safe points
         self._suspend_pending = False
         self._continued = False  # a SIGCONT came (after any stop, SIGSTOP included)
+        self._unraisable: Callable[[sys.UnraisableHookArgs], object] | None = None
 
     # ------------------------------------------------------------------ state
     @property
@@ -192,6 +196,26 @@ class SignalGuard:
     def _continue_handler(self, _signum: int, _frame: FrameType | None) -> None:
         self._continued = True
 
+    def _unraisable_hook(self, args: sys.UnraisableHookArgs) -> None:
+        """A signal whose ``Interrupted`` was raised inside a finalizer (a ``__del__``: numba's
+        and llvmlite's objects have them) cannot propagate: Python would print "Exception
+        ignored ... Traceback" and the command would go on. It is delivered again instead,
+        to be raised where the program is, once."""
+        it = interruption(args.exc_value) if args.exc_value is not None else None
+        if it is None or not isinstance(args.exc_value, Interrupted):
+            if self._unraisable is not None:
+                self._unraisable(args)
+            return
+        with self._lock:
+            if self._received and self._received[-1] == it.signum:
+                self._received.pop()  # counted again when it comes back
+            self._holding = False
+        # from another thread, a moment later: the handler must run after this hook has
+        # returned (a handler that raised inside the hook would be ignored again)
+        timer = threading.Timer(REDELIVER_S, os.kill, (os.getpid(), it.signum))
+        timer.daemon = True
+        timer.start()
+
     def __enter__(self) -> SignalGuard:
         if threading.current_thread() is not threading.main_thread():
             return self
@@ -203,6 +227,7 @@ class SignalGuard:
                 self._previous[sig] = signal.signal(sig, self._suspend_handler)
         with contextlib.suppress(ValueError, OSError):
             self._previous[signal.SIGCONT] = signal.signal(signal.SIGCONT, self._continue_handler)
+        self._unraisable, sys.unraisablehook = sys.unraisablehook, self._unraisable_hook
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -211,6 +236,8 @@ class SignalGuard:
             with contextlib.suppress(ValueError, OSError, TypeError):
                 signal.signal(sig, handler)
         self._previous.clear()
+        if self._unraisable is not None:
+            sys.unraisablehook, self._unraisable = self._unraisable, None
 
 
 def suspend_now() -> None:
