@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from flatvpc.control import (
@@ -87,6 +87,9 @@ def _same_result(a: StepResult, b: StepResult) -> None:
 def test_apply_best_applies_the_best_iterates_first_command_clipped(model, target, u_prev):
     ref = np.tile(target, (10, 1))
     best = _best_iterate(model, u_prev, ref)
+    # a running command pinned at a corner of the bounds may already be the optimum there
+    # (seen: u_prev = (0.5, 4.0) towards (40, 223) px): then no policy applies
+    assume(best.status is not SolveStatus.CONVERGED)
     assert best.status in NOT_CONVERGED and best.iterations == 1
     ctrl = _controller(model, u_prev)
     res = ctrl.step(Y0, ref, on_failure=FailurePolicy.APPLY_BEST)
@@ -109,6 +112,7 @@ def test_hold_applies_the_running_command(model, target, u_prev):
     ref = np.tile(target, (10, 1))
     ctrl = _controller(model, u_prev)
     res = ctrl.step(Y0, ref, on_failure=FailurePolicy.HOLD)
+    assume(res.solver_status is not SolveStatus.CONVERGED)  # as above: no policy applies
     assert res.status is StepStatus.NOT_CONVERGED and res.solver_status in NOT_CONVERGED
     assert np.array_equal(res.u, u_prev)  # within every bound already
     assert np.array_equal(ctrl.last_command, u_prev)
