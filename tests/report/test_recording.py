@@ -59,19 +59,6 @@ def test_realtime_live_serves_on_localhost_and_says_where(tmp_path, capsys):
     assert int(lines[0].split("ws://127.0.0.1:")[1].split()[0]) > 0
 
 
-def test_a_live_port_in_use_is_one_line_naming_the_option(tmp_path, capsys):
-    import foxglove
-
-    busy = foxglove.start_server(host="127.0.0.1", port=0, context=foxglove.Context())
-    try:
-        assert cli.main(["run", "exp1", "--live", "--live-port", str(busy.port), "--out",
-                         str(tmp_path / "o"), "--quiet"]) == 2
-    finally:
-        busy.stop()
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--live-port: cannot serve on 127.0.0.1:" in err[0]
-
-
 def test_a_busy_live_port_fails_before_the_run_is_simulated(tmp_path, capsys, monkeypatch):
     # issue 23 case 14, before: the run was simulated and written, then the port refused
     import foxglove
@@ -87,7 +74,9 @@ def test_a_busy_live_port_fails_before_the_run_is_simulated(tmp_path, capsys, mo
     finally:
         busy.stop()
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--live-port" in err[0], err
+    # one line naming the option, and nothing simulated or written (this test also stands
+    # for the earlier one that checked the line alone)
+    assert len(err) == 1 and "--live-port: cannot serve on 127.0.0.1:" in err[0], err
     assert simulated == [] and not (tmp_path / "o").exists()
 
 
