@@ -40,7 +40,7 @@ def _with_everything() -> list[dict]:
     base["actuator"] = {"khepera": True, "wheel_base_m": 0.052, "pulse_mps": 0.008,
                         "wheel_max_mps": 1.0}
     base["measurement"] = {"noise_px": 0.3, "outlier_prob": 0.01, "outlier_px": 30.0,
-                           "dropout_prob": 0.01}
+                           "dropout_prob": 0.01, "marker_height_m": 0.03}
     base["controller"] |= {"Q": [[1.0, 0.0], [0.0, 1.0]], "R": [0.1, 0.1], "dv_max_mps": 0.2,
                            "dw_max_radps": 2.0,
                            "image_margin_px": 5.0, "forbidden_margin_px": 5.0,
@@ -71,7 +71,10 @@ def _with_everything() -> list[dict]:
         data["reference"] = ref
         data["duration_s"] = 5.0
         out.append(data)
-    return out
+    seconds = copy.deepcopy(out[0])  # the horizon in seconds instead of samples
+    del seconds["controller"]["Np"]
+    seconds["controller"]["Tp_s"] = 1.0
+    return [*out, seconds]
 
 
 def _float_paths(node: Any, path: tuple = ()) -> Iterator[tuple]:

@@ -4,6 +4,7 @@ IMC loop. Each part is a frozen, checked dataclass (``options.py``, ``predictors
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from flatvpc.control.options import (
@@ -44,3 +45,18 @@ class VPCConfig:
     @property
     def Te_s(self) -> float:
         return self.horizon.Te_s
+
+
+def horizon_warning(Tp_s: float, w_max_radps: float) -> str | None:
+    """A one-line warning when the prediction horizon ``Tp_s`` (Np Te) is shorter than the
+    time the robot needs to turn around at its largest turn rate (pi / w_max): over such a
+    horizon, driving backwards towards a target behind the robot always predicts a smaller
+    error than turning, so the controller reverses and stays reversed (measured: exp1 at
+    Te = 0.02 s with Np = 10 drives backwards; with Tp = 0.5 s or more it drives forwards).
+    None when the horizon is long enough."""
+    turn_s = math.pi / w_max_radps
+    if Tp_s >= turn_s:
+        return None
+    return (f"the prediction horizon Np Te = {Tp_s:.3g} s is shorter than the {turn_s:.3g} s "
+            f"the robot needs to turn around at w_max = {w_max_radps:g} rad/s: it may drive "
+            f"backwards; set a longer horizon (Tp_s = {math.ceil(turn_s * 10) / 10:g})")

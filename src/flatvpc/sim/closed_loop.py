@@ -98,7 +98,7 @@ def run_closed_loop(controller: Controller, process: Process | Camera,
         if not depth > MIN_DEPTH_M:  # nothing can be measured or drawn from behind the camera
             ended = _behind_the_camera(process, k * Te, k)
             break
-        y = process.measurement.measure(process.marker_image_px(y_true), rng)
+        y = process.detect(process.measurement.measure(process.marker_image_px(y_true), rng))
         res = controller.step(y, ref[1:], executed)
         cols["x"][k] = process.x
         ue = process.advance(res.u)

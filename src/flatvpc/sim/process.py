@@ -70,6 +70,32 @@ def _two_floats(name: str, value: ArrayLike, shape: tuple[int, ...] | None = Non
     return a, b
 
 
+@dataclass(frozen=True)
+class FloorDetector:
+    """What the detector does with a marker ``height_m`` above the floor: its image point,
+    back-projected on the plane z = h through ``camera`` (the calibration the detector has,
+    i.e. the controller's model camera), gives the point above the axle's floor point,
+    which eq. (2) projects: the image point of the floor point, free of the parallax (as
+    far as the calibration is right)."""
+
+    camera: Camera
+    height_m: float
+
+    def __post_init__(self) -> None:
+        check_instance("camera", self.camera, Camera)
+        object.__setattr__(self, "height_m", check_real("height_m", self.height_m, 0.0, 0.5))
+
+    def floor_px(self, marker_px: FloatArray) -> FloatArray:
+        """The floor point's image point for the marker's (NaN stays NaN: not detected)."""
+        if self.height_m == 0.0 or not bool(np.all(np.isfinite(marker_px))):
+            return marker_px
+        raised = plant_model.marker_camera(self.camera, self.height_m)
+        p = raised.back_project(marker_px, check=False)
+        if not bool(np.all(np.isfinite(p))):
+            return np.full(2, np.nan)  # above the plane's horizon: nothing on the floor
+        return self.camera.project(p, check=False)
+
+
 class Process:
     """The true robot and camera; ``advance`` integrates eq. (1) exactly over Te, or, with a
     ``plant`` off the unicycle (slip, lag, delay, ...), through ``sim/plant.py``."""
@@ -77,8 +103,10 @@ class Process:
     def __init__(self, camera: Camera, x0_m_rad: ArrayLike, Te_s: float,
                  actuator: KheperaActuator | None = None,
                  measurement: MeasurementModel | None = None, delay_steps: int = 0,
-                 plant: PlantModel | None = None) -> None:
+                 plant: PlantModel | None = None,
+                 detector: FloorDetector | None = None) -> None:
         self.camera: Camera = check_instance("camera", camera, Camera)
+        self.detector = check_instance("detector", detector, FloorDetector, allow_none=True)
         self.x = check_array("x0_m_rad", x0_m_rad, size=3)
         try:
             camera.project(self.x[:2])
@@ -106,7 +134,12 @@ class Process:
     def measure(self, rng: np.random.Generator) -> FloatArray:
         """The measured image point (noise, outliers, dropouts drawn from ``rng``) of the
         marker (the axle's floor point when it is on the floor)."""
-        return self.measurement.measure(self.marker_image_px(self.image_px), rng)
+        return self.detect(self.measurement.measure(self.marker_image_px(self.image_px), rng))
+
+    def detect(self, marker_px: FloatArray) -> FloatArray:
+        """What the detector reports for the marker's measured image point: the floor
+        point's, when it is told the marker's height (``FloorDetector``)."""
+        return marker_px if self.detector is None else self.detector.floor_px(marker_px)
 
     def marker_image_px(self, floor_image_px: FloatArray) -> FloatArray:
         """The marker's true image point, given the axle floor point's (the same when the

@@ -19,6 +19,6 @@ def simulate(scenario: Scenario, seed: int | None = None,
     controller = make_controller(scenario.config, scenario.model_camera, scenario.model_x0_m_rad)
     process = Process(scenario.true_camera, scenario.x0_m_rad, scenario.config.Te_s,
                       scenario.actuator, scenario.measurement, scenario.delay_steps,
-                      scenario.plant)
+                      scenario.plant, scenario.detector)
     return run_closed_loop(controller, process, None,
                            scenario.reference, scenario.steps, rng, on_step)

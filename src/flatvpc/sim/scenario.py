@@ -6,6 +6,7 @@ that names the file and the key. The shipped scenarios live in ``flatvpc/scenari
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import tomllib
@@ -28,7 +29,7 @@ from pydantic import (
     model_validator,
 )
 
-from flatvpc.control.config import VPCConfig
+from flatvpc.control.config import VPCConfig, horizon_warning
 from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse, ForbiddenArea
 from flatvpc.control.options import (
     MAX_NP,
@@ -54,7 +55,7 @@ from flatvpc.models.checks import check_int
 from flatvpc.models.khepera import KheperaActuator
 from flatvpc.sim import references as refs
 from flatvpc.sim.plant import PlantModel
-from flatvpc.sim.process import MeasurementModel
+from flatvpc.sim.process import FloorDetector, MeasurementModel
 
 T = TypeVar("T")
 
@@ -112,6 +113,7 @@ MIN_INPUT, MAX_V_MPS, MAX_W_RADPS = 1e-6, 100.0, 1e3
 #: bounded by ``max_steps * Te_s``.
 MAX_TE_S = 60.0
 MAX_TIME_S = 1e7
+_LOG = logging.getLogger("flatvpc.scenario")
 #: Khepera actuator: wheel base 1 mm to 10 m, pulse 1e-6 to 1 m/s, wheel speed <= 100 m/s.
 WHEEL_BASE_M = (1e-3, 10.0)
 PULSE_MPS = (1e-6, 1.0)
@@ -208,6 +210,10 @@ class MeasurementSpec(_Strict):
     outlier_px: float = Field(30.0, ge=0, le=MAX_OUTLIER_PX)
     dropout_prob: float = Field(0.0, ge=0, le=1)
     delay_steps: int = Field(0, ge=0, le=1)
+    #: the marker's height above the floor the detector is told (m): it then reports the
+    #: floor point's image point (``sim.process.FloorDetector``); the true height is
+    #: ``[plant] marker_height_m``
+    marker_height_m: float = Field(0.0, ge=0, le=0.5)
 
 
 class PlantSpec(_Strict):
@@ -350,6 +356,8 @@ class ControllerSpec(_Strict):
 
     model: str = default_of(VPCConfig, "model").name
     Np: int = Field(default_of(Horizon, "Np"), ge=1, le=MAX_NP)
+    #: the prediction horizon in seconds instead of samples: Np = round(Tp_s / Te_s)
+    Tp_s: float | None = Field(None, gt=0, le=MAX_TIME_S)
     Nc: int = Field(default_of(Horizon, "Nc"), ge=1)
     Te_s: float = Field(default_of(Horizon, "Te_s"), ge=MIN_TE_S, le=MAX_TE_S)
     Q: Annotated[list[PairW], Field(min_length=2, max_length=2)] | None = None
@@ -388,6 +396,24 @@ class ControllerSpec(_Strict):
         if name not in model_names():
             raise ValueError(f"unknown model '{name}' (known: {', '.join(model_names())})")
         return name
+
+    @model_validator(mode="before")
+    @classmethod
+    def _samples_of_Tp(cls, data: Any) -> Any:
+        """``Tp_s`` gives Np (both set: refused, as they could disagree)."""
+        if not isinstance(data, dict) or data.get("Tp_s") is None:
+            return data
+        if "Np" in data:
+            raise ValueError("give the horizon as Np or as Tp_s, not both")
+        Tp, Te = data["Tp_s"], data.get("Te_s", default_of(Horizon, "Te_s"))
+        numbers = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (Tp, Te))
+        if not (numbers and Te > 0 and math.isfinite(Tp / Te)):
+            return data  # the fields' own checks name what is wrong
+        Np = max(1, round(Tp / Te))
+        if Np > MAX_NP:
+            raise ValueError(f"Tp_s = {Tp} s is {Np} samples of Te_s = {Te} s, more than "
+                             f"{MAX_NP}")
+        return {**data, "Np": Np}
 
     @model_validator(mode="after")
     def _horizons(self) -> ControllerSpec:
@@ -445,6 +471,13 @@ class Scenario:
     delay_steps: int
     forbidden: tuple[ForbiddenArea, ...]  # the true areas (the controller may plan with margins)
     plant: PlantModel | None = None  # the robot off its unicycle (None: it executes exactly)
+
+    @property
+    def detector(self) -> FloorDetector | None:
+        """The detector's correction of the marker's parallax, through the model camera
+        (None: it is told the marker is on the floor)."""
+        h = self.spec.measurement.marker_height_m
+        return FloorDetector(self.model_camera, h) if h > 0.0 else None
 
     @property
     def steps(self) -> int:
@@ -693,6 +726,10 @@ def build(data: dict, source: str, base: Path | None = None, *,
             forbidden.append(_forbidden(area))
     with _stage(source, "controller"):
         config = _config(spec.controller, model_cam, tuple(forbidden))
+    c = spec.controller
+    too_short = horizon_warning(c.Np * c.Te_s, c.w_max_radps)
+    if too_short is not None:
+        _LOG.warning("%s: controller: %s", source, too_short)
     _check_start_clear(spec, source, true_cam, x0, tuple(forbidden), config)
     a = spec.actuator
     actuator = (KheperaActuator(a.wheel_base_m, a.pulse_mps, a.wheel_max_mps) if a.khepera else None)
