@@ -505,3 +505,13 @@ def test_a_realtime_run_whose_periods_overran_is_flagged_degraded(tmp_path):
     assert m["ending"] == "completed" and m["overruns"] > 0
     assert m["degraded"][0].startswith(f"{m['overruns']} of {m['steps']} periods overran")
     assert f"completed, DEGRADED ({m['overruns']} of {m['steps']} periods overran" in res.stdout
+
+
+@pytest.mark.parametrize(("command", "height"), [
+    (["calibrate-plane", "floor.png", "--intrinsics", "cam.yaml", "--marker-size", "0.2",
+      "--out", "plane.yaml"], "0.6"),
+    (["realtime", "--sim", "exp1", "--duration", "1"], "nan")])
+def test_a_bad_marker_height_names_the_option(tmp_path, command, height):
+    res = flatvpc(*command, "--marker-height", height, cwd=tmp_path)
+    one_line(res, 2, "--marker-height must be")
+    assert not (tmp_path / "plane.yaml").exists()

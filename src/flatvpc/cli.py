@@ -407,7 +407,7 @@ def _calibrate_plane(args: argparse.Namespace, guard: SignalGuard) -> int:
     import cv2
     import numpy as np
 
-    from flatvpc.cli_realtime import check_marker_size, marker_spec
+    from flatvpc.cli_realtime import check_marker_height, check_marker_size, marker_spec
     from flatvpc.realtime.calibration import (
         calibrate_plane,
         check_image_fits_intrinsics,
@@ -418,6 +418,7 @@ def _calibrate_plane(args: argparse.Namespace, guard: SignalGuard) -> int:
     from flatvpc.report.atomic import atomic_file, check_out_file
 
     check_marker_size(args.marker_size)
+    check_marker_height(args.marker_height)
     out = check_out_file(args.out, args.overwrite, "--out",
                          inputs=(Path(args.image), Path(args.intrinsics)), marked=True)
     image = read_image(args.image)  # its size from the header first; never blocks on a FIFO
@@ -426,7 +427,7 @@ def _calibrate_plane(args: argparse.Namespace, guard: SignalGuard) -> int:
     marker_spec(args)  # the dictionary and id checked, each named
     try:
         calib = calibrate_plane(image, K, dist, args.marker_size, args.dictionary,
-                                marker_id=args.marker_id)
+                                marker_id=args.marker_id, marker_height_m=args.marker_height)
     except ValueError as exc:
         raise UserError(f"{args.image}: {exc}") from None
     with atomic_file(out, "--out") as tmp:
@@ -434,7 +435,7 @@ def _calibrate_plane(args: argparse.Namespace, guard: SignalGuard) -> int:
     R = cv2.Rodrigues(np.asarray(calib.rvec, float))[0]
     centre = -R.T @ np.asarray(calib.tvec, float).reshape(3)
     print(f"floor pose from marker {args.marker_id}: camera centre {np.round(centre, 4).tolist()} m "
-          f"in the marker frame; reprojection error {calib.reprojection_error_px:.3f} px")
+          f"in the floor frame; reprojection error {calib.reprojection_error_px:.3f} px")
     print(f"wrote {out}")
     return 0
 
@@ -634,6 +635,8 @@ def _tool_commands(sub: _Commands) -> None:
     cp.add_argument("image")
     cp.add_argument("--intrinsics", required=True, help="ROS camera_info or OpenCV YAML")
     cp.add_argument("--marker-size", type=float, required=True, help="marker side (m)")
+    cp.add_argument("--marker-height", type=float, default=0.0,
+                    help="the marker above the floor, lying flat (m; 0: on the floor)")
     _marker_options(cp)
     cp.add_argument("--out", required=True, help="plane YAML to write")
     _overwrite(cp)

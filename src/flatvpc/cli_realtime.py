@@ -71,6 +71,16 @@ def check_marker_size(value: float) -> None:
         raise UserError(f"--marker-size must be <= {MAX_MARKER_M:g} m, got {value:g}")
 
 
+def check_marker_height(value: float) -> None:
+    """``--marker-height`` finite, >= 0 and at most ``MAX_MARKER_HEIGHT_M``, named."""
+    from flatvpc.realtime.vision import check_marker_height_m
+
+    try:
+        check_marker_height_m(value, "--marker-height")
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+
+
 def marker_spec(args: argparse.Namespace) -> MarkerSpec:
     """The marker of ``--dictionary``, ``--marker-id`` (and, where given, ``--marker-size``
     and ``--marker-height``); a bad one is a one-line error naming the option."""
@@ -101,7 +111,7 @@ def check_options(args: argparse.Namespace) -> None:
     if args.stall_limit > MAX_WINDOW_S:
         raise UserError(f"--stall-limit must be <= {MAX_WINDOW_S:g} s, got {args.stall_limit:g}")
     check_marker_size(args.marker_size)
-    _positive("--marker-height", args.marker_height, strict=False)
+    check_marker_height(args.marker_height)
     if not math.isfinite(args.theta0_deg):
         raise UserError(f"--theta0-deg must be finite, got {args.theta0_deg:g}")
     if args.max_lost_steps < 0:

@@ -203,6 +203,24 @@ def test_calibrate_plane_recovers_the_camera_pose() -> None:
         assert calib.reprojection_error_px < 0.2
 
 
+def test_calibrate_plane_from_a_marker_above_the_floor() -> None:
+    """A marker 10 cm above the floor (on a block, on the robot): with its height the floor
+    frame is the one below it (camera centre within 1 mm, as from the floor); without it,
+    the floor found is the marker's plane: the camera's height 100 mm short."""
+    truth = Camera.from_look_at(CALIB_INTR, *POSES[1])
+    image = render_marker_on_floor(truth, 0.2, height_m=0.1)
+    calib = calibrate_plane(image, CALIB_INTR.K, None, 0.2, marker_height_m=0.1)
+    assert 1e3 * np.linalg.norm(calib.camera_center_m - truth.center_m) < 1.0
+    np.testing.assert_allclose(calib.R_plane_to_cam, truth.R_plane_to_cam, atol=2e-3)
+    assert calib.reprojection_error_px < 0.2
+    on_marker = calibrate_plane(image, CALIB_INTR.K, None, 0.2)
+    short_mm = 1e3 * (truth.center_m[2] - on_marker.camera_center_m[2])
+    assert short_mm == pytest.approx(100.0, abs=1.0)
+    np.testing.assert_allclose(on_marker.rvec, calib.rvec)  # the same rotation
+    with pytest.raises(ValueError, match=r"marker_height_m must be >= 0 and <= 0\.5"):
+        calibrate_plane(image, CALIB_INTR.K, None, 0.2, marker_height_m=0.6)
+
+
 @pytest.mark.parametrize("dictionary", ["DICT_APRILTAG_36h11", "DICT_6X6_250"])
 def test_calibrate_plane_with_another_dictionary(dictionary) -> None:
     """Any dictionary OpenCV ships, AprilTag's included: the same pose."""

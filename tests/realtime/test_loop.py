@@ -232,3 +232,99 @@ def test_an_error_caused_by_a_signal_counts_as_the_interruption():
         assert interruption(exc) is None  # "from None": not caused by it
     assert interruption(ValueError("x")) is None
 
+
+
+# ----------------------------------------------------------------------------- heading
+@dataclass
+class HeadingDetection:
+    uv_px: np.ndarray | None
+    found: bool
+    heading_rad: float | None
+
+
+class HeadingWorld(World):
+    """A detector that also measures the heading (``vision.Detection.heading_rad``)."""
+
+    def detect(self, image: np.ndarray) -> HeadingDetection:
+        if self.k in self.hide:
+            return HeadingDetection(None, False, 1.0)  # a heading with no detection: unused
+        return HeadingDetection(CAM.project(image[:2]), True, float(image[2]))
+
+
+class Wrapped:
+    """A controller around the VPC that records what ``step`` is given; with ``estimator``
+    set it is an estimating one and accepts ``heading_rad``."""
+
+    def __init__(self, estimator: object | None = None) -> None:
+        self.inner = VisualPredictiveController(VPCConfig(model=FlatModel()), CAM, X0)
+        self.config, self.camera = self.inner.config, self.inner.camera
+        if estimator is not None:
+            self.estimator = estimator
+        self.headings: list[float | None] = []
+
+    @property
+    def model_state(self) -> np.ndarray:
+        return self.inner.model_state
+
+    @property
+    def last_command(self) -> np.ndarray:
+        return self.inner.last_command
+
+    def reset(self, x0_m_rad, u_prev=(0.0, 0.0)) -> None:
+        self.inner.reset(x0_m_rad, u_prev)
+
+    def step(self, y, ref, u_applied_prev=None, lead_s=0.0, **kw):
+        if not hasattr(self, "estimator"):
+            assert not kw, f"a controller without an estimator was given {kw}"
+        self.headings.append(kw.get("heading_rad"))
+        return self.inner.step(y, ref, u_applied_prev, lead_s)
+
+
+def run_with(tmp_path, world: World, controller, steps: int = 30):
+    clock = FakeClock()
+    ref = floor_circle(CAM, (0.0, 0.5), 0.3, 0.15, start_rad=0.0)
+    loop = RealtimeLoop(controller, world, world, world, ref,
+                        LoopConfig(Te_s=0.1, duration_s=steps * 0.1), tmp_path / "log.csv",
+                        world_tick=world.tick, clock=clock, sleep=clock.sleep)
+    return loop.run()
+
+
+def test_the_measured_heading_goes_to_an_estimating_controller_only(tmp_path):
+    world = HeadingWorld(hide=range(10, 13))
+    estimating = Wrapped(estimator=object())
+    assert run_with(tmp_path, world, estimating).ending is Ending.COMPLETED
+    assert len(estimating.headings) == 30
+    assert estimating.headings[10:13] == [None] * 3  # not found: no heading
+    seen = [h for k, h in enumerate(estimating.headings) if k not in range(10, 13)]
+    assert all(isinstance(h, float) for h in seen)
+    plain = Wrapped()  # raises if given any keyword beyond lead_s
+    assert run_with(tmp_path, HeadingWorld(), plain).ending is Ending.COMPLETED
+    assert plain.headings == [None] * 30
+    # a detector without heading_rad (the fakes above): an estimating controller gets none
+    other = Wrapped(estimator=object())
+    assert run_with(tmp_path, World(), other).ending is Ending.COMPLETED
+    assert other.headings == [None] * 30
+
+
+def test_detected_heading_is_a_finite_float_or_none():
+    from flatvpc.realtime.loop import detected_heading, takes_heading
+
+    assert detected_heading(np.float64(0.5)) == 0.5 and detected_heading(1) == 1.0
+    for bad in (None, float("nan"), float("inf"), True, "0.5", np.array([0.1, 0.2]), 1j):
+        assert detected_heading(bad) is None
+    assert takes_heading(Wrapped(estimator=object())) and not takes_heading(Wrapped())
+
+
+def test_an_estimating_controller_takes_the_heading_keyword(tmp_path):
+    """The real ``EstimatingController`` once its ``step`` takes ``heading_rad``."""
+    import inspect
+
+    from flatvpc.control.estimators import EstimatingController
+    from flatvpc.control.estimators.ekf import EKF
+
+    if "heading_rad" not in inspect.signature(EstimatingController.step).parameters:
+        pytest.skip("EstimatingController.step takes no heading_rad yet")
+    inner = VisualPredictiveController(VPCConfig(model=FlatModel()), CAM, X0)
+    controller = EstimatingController(inner, EKF(CAM, X0))
+    result = run_with(tmp_path, HeadingWorld(), controller)
+    assert result.ending is Ending.COMPLETED and result.error is None

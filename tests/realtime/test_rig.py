@@ -5,6 +5,7 @@ realtime and calibrate-plane commands."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import subprocess
 import sys
@@ -16,8 +17,9 @@ import pytest
 from flatvpc.models.camera import Camera, Intrinsics
 from flatvpc.realtime.calibration import read_plane, write_intrinsics_opencv
 from flatvpc.realtime.loop import Ending, Mode, loop_metrics
-from flatvpc.realtime.rig import Faults, run_sil
-from flatvpc.realtime.vision import render_marker_on_floor
+from flatvpc.realtime.rig import Faults, run_sil, world_marker
+from flatvpc.realtime.vision import MarkerSpec, render_marker_on_floor
+from flatvpc.sim.plant import PlantModel
 from flatvpc.sim.scenario import load
 
 
@@ -49,6 +51,25 @@ def test_sil_runs_a_baseline_controller_through_the_same_loop(exp1, tmp_path, mo
     m = loop_metrics(result, exp1.spec.transient_s)
     assert m["lost_frames"] == 0 and m["modes"]["tracking"] == 60
     assert m["max_px_after_transient"] < 5.0
+
+
+def test_sil_sees_the_plants_marker_height_and_the_detector_compensates_it(exp1, tmp_path):
+    """``[plant] marker_height_m`` draws the world's marker 5 cm up: a detector given the
+    same height sees the axle point (under a pixel), one given 0 the marker's own image point
+    (the parallax of ``flatvpc run``: 14 px on exp1's camera)."""
+    plant = PlantModel(marker_height_m=0.05, wheel_base_m=exp1.actuator.wheel_base_m)
+    raised = dataclasses.replace(exp1, plant=plant)
+    errors = {}
+    for h in (0.05, 0.0):
+        marker = MarkerSpec(size_m=0.05, height_m=h)
+        result = run_sil(raised, tmp_path / f"log{h}.csv", duration_s=1.5, speedup=5.0,
+                         marker=marker)
+        assert result.ending is Ending.COMPLETED
+        errors[h] = loop_metrics(result, 0.0)["detection_error_px_max"]
+    assert errors[0.05] < 1.0
+    assert errors[0.0] > 10.0
+    assert world_marker(raised, MarkerSpec(height_m=0.03)).height_m == 0.05
+    assert world_marker(exp1, MarkerSpec(height_m=0.03)).height_m == 0.03  # no [plant]: as given
 
 
 def test_sil_fault_run_stops_safely_recovers_and_logs_every_period(exp1, tmp_path):

@@ -212,3 +212,36 @@ def test_the_figures_leave_matplotlibs_backend_and_pyplot_alone(tmp_path):
     assert names == ["commands.png", "cost.png", "floor_path.png", "image_plane.png",
                      "pixel_error.png", "solve_time.png"]
     assert all((tmp_path / n).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for n in names)
+
+
+def test_the_matrix_metrics_on_a_constructed_log():
+    """rms and max after the transient, exits, forbidden steps, the change of w after 5 s and
+    the mean v, each known by construction."""
+    from flatvpc.report.metrics import dw_rms_radps, mean_v_mps
+
+    n = 80  # 8 s at 0.1 s
+    t = np.arange(n) * 0.1
+    w = np.where(np.arange(n) % 2 == 0, 0.3, 0.1)   # w alternates: |dw| = 0.2 every period
+    v = np.where(t < 2.0, -0.2, 0.1)                 # backwards in the transient, forwards after
+    u = np.column_stack((v, w))
+    ref = np.column_stack((np.full(n, 320.0), np.full(n, 400.0)))
+    p = ref.copy()
+    p[t >= 2.0 - 1e-9, 0] += 3.0                     # 3 px off after the transient
+    p[40, 0] += 4.0                                  # one step 7 px off
+    p[50] = [700.0, 400.0]                           # one step outside the image (640 px)
+    p[60] = [320.0, 150.0]                           # one step inside the disc
+    log = make_log(u, p, reference_px=ref)
+    m = metrics(log, config(du_min=None, du_max=None), "t", "flat", 2.0)
+    # after 2 s: 57 steps 3 px off, one 7 px, one 380 px (the exit), one 250 px (the disc)
+    assert m["rms_px_after_transient"] == pytest.approx(
+        math.sqrt((57 * 9.0 + 49.0 + 380.0 ** 2 + 250.0 ** 2) / 60))
+    assert m["max_px_after_transient"] == pytest.approx(380.0)
+    assert m["violations"]["image_bounds"] == 1 and m["violations"]["forbidden"] == 1
+    assert m["dw_rms_radps"] == pytest.approx(0.2)
+    assert m["mean_v_mps"] == pytest.approx(0.1)
+    assert dw_rms_radps(log, after_s=7.8) == pytest.approx(0.2)  # k = 78, 79: one change
+    assert math.isnan(dw_rms_radps(log, after_s=7.9))            # one command: no change
+    assert mean_v_mps(log, 0.0) == pytest.approx((20 * -0.2 + 60 * 0.1) / 80)
+    assert math.isnan(mean_v_mps(log, 9.0))
+    back = json.loads(json.dumps(m, allow_nan=False, default=str))  # finite: strict JSON
+    assert back["dw_rms_radps"] == pytest.approx(0.2)

@@ -4,6 +4,11 @@ The floor frame is the frame of a square ArUco marker lying on the floor, facing
 centre is the floor origin, its ``x`` axis (towards the printed marker's right) the floor's
 ``x``, ``z`` up. ``calibrate_plane`` gives the floor's pose as ``cv2.solvePnP`` returns it
 (``p_cam = R(rvec) p_floor + tvec``), the convention of ``flatvpc.models.camera``.
+
+A marker ``h`` above the floor (on the robot, on a block), flat and facing up: the floor
+frame is then the marker's moved down by ``h``, its origin the floor point below the
+marker's centre (``p_marker = p_floor - h e_z``, so ``tvec_floor = tvec - h R e_z``); the
+same ``marker_height_m`` as the detector's (``vision.MarkerSpec.height_m``).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from flatvpc.realtime.vision import (
     _check_K,
     _f64,
     aruco_detector,
+    check_marker_height_m,
     find_marker,
     marker_object_points,
     marker_pose,
@@ -333,18 +339,21 @@ class PlaneCalibration:
 
 def calibrate_plane(image: NDArray[Any] | str | Path, K: ArrayLike, dist: ArrayLike | None,
                     marker_size_m: float, dictionary: str = "DICT_4X4_50",
-                    marker_id: int = 0) -> PlaneCalibration:
+                    marker_id: int = 0, marker_height_m: float = 0.0) -> PlaneCalibration:
     """The floor's pose from one image of a marker (black square side ``marker_size_m``)
-    lying on the floor: its corners (ArUco detection, sub-pixel refinement), then
-    ``cv2.solvePnP`` IPPE_SQUARE and ``cv2.solvePnPRefineLM`` with ``K`` and ``dist``.
+    lying flat, facing up, ``marker_height_m`` above the floor (0: on it): its corners
+    (ArUco detection, sub-pixel refinement), then ``cv2.solvePnP`` IPPE_SQUARE and
+    ``cv2.solvePnPRefineLM`` with ``K`` and ``dist``, then the marker's frame moved down
+    to the floor (``floor_from_marker_pose``).
 
-    The floor frame is the marker's (see the module docstring); ``image`` is an array
-    (BGR or grey) or an image file.
+    The floor frame is the marker's, on the floor (see the module docstring); ``image`` is
+    an array (BGR or grey) or an image file. The reprojection error is the marker's.
     """
     K = _check_K(K)
     d = _check_dist(dist)
     if not (np.isfinite(marker_size_m) and marker_size_m > 0):
         raise ValueError(f"marker_size_m must be > 0, got {marker_size_m}")
+    marker_height_m = check_marker_height_m(marker_height_m)
     name = "the image"
     if isinstance(image, str | Path):
         name = str(image)
@@ -361,7 +370,18 @@ def calibrate_plane(image: NDArray[Any] | str | Path, K: ArrayLike, dist: ArrayL
     rvec, tvec = marker_pose(corners, marker_size_m, K, d)
     proj = cv2.projectPoints(marker_object_points(marker_size_m), rvec, tvec, K, d)[0]
     err = float(np.sqrt(np.mean(np.sum((proj.reshape(4, 2) - corners) ** 2, axis=1))))
-    return PlaneCalibration(rvec, tvec, err)
+    return PlaneCalibration(rvec, floor_from_marker_pose(rvec, tvec, marker_height_m), err)
+
+
+def floor_from_marker_pose(rvec: ArrayLike, tvec_m: ArrayLike, marker_height_m: float
+                           ) -> FloatArray:
+    """The floor's ``tvec`` (3,) from a marker's pose ``(rvec, tvec)`` (marker frame ->
+    camera frame) when the marker lies flat ``marker_height_m`` above the floor: the floor
+    frame is the marker's moved by ``-h e_z``, so ``p_cam = R (p_floor - h e_z) + t`` and
+    ``tvec_floor = t - h R e_z`` (the rotation is the same)."""
+    R = _f64(cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3))[0])
+    t_floor: FloatArray = np.asarray(tvec_m, dtype=np.float64).reshape(3) - marker_height_m * R[:, 2]
+    return t_floor
 
 
 def write_plane(path: str | Path, calib: PlaneCalibration) -> None:

@@ -110,13 +110,31 @@ class FrameLike(Protocol):
 
 class DetectionLike(Protocol):
     """What a detector found in a frame (``vision.Detection``): ``uv_px`` is given when
-    ``found``."""
+    ``found``. A detection may also carry ``heading_rad`` (the robot's heading on the floor,
+    the posture's theta; None: not measured), read with ``getattr``: detectors without it
+    still fit."""
 
     @property
     def found(self) -> bool: ...
 
     @property
     def uv_px(self) -> Px2 | None: ...
+
+
+def detected_heading(heading_rad: object) -> float | None:
+    """A detection's heading as a finite float (rad), or None (not measured, not a finite
+    number: a detector's heading is optional information, never a fault)."""
+    number = int | float | np.floating | np.integer
+    if isinstance(heading_rad, bool) or not isinstance(heading_rad, number):
+        return None
+    h = float(heading_rad)
+    return h if np.isfinite(h) else None
+
+
+def takes_heading(controller: object) -> bool:
+    """Whether the loop gives ``controller.step`` the measured heading (``heading_rad=``):
+    an estimating controller, one with an ``estimator`` (``EstimatingController``)."""
+    return getattr(controller, "estimator", None) is not None
 
 
 class Source(Protocol):
@@ -402,6 +420,7 @@ class _Sensed:
     stalled: bool = False  # no frame: none within the deadline, or the read gave none
     waited_s: float = 0.0  # wall time the read was waited for
     ended: bool = False  # the read returned no frame (rather than blocking)
+    heading_rad: float | None = None  # the detection's heading (None: none measured)
 
 
 @dataclass(frozen=True)
@@ -500,19 +519,31 @@ class RealtimeLoop:
 
     # ------------------------------------------------------------------ one period
     def _control(self, uv: Px2 | None, ref_h: PxN2, u_robot: Command, lead: float,
-                 events: list[Event]) -> StepResult:
-        """The controller step; an internal model that left the image (behind the camera) is
-        re-seeded where the marker is seen, with its last heading. Without a detection
+                 events: list[Event], heading_rad: float | None = None) -> StepResult:
+        """The controller step; a measured heading goes to an estimating controller (one
+        with an ``estimator``) as ``heading_rad``, other controllers are called without it.
+        An internal model that left the image (behind the camera) is re-seeded where the
+        marker is seen, with the measured heading, else its last one. Without a detection
         there is nothing to re-seed from: the error ends the run (and the robot is stopped)."""
         try:
-            return self.controller.step(uv, ref_h, u_robot, lead_s=lead)
+            return self._step(uv, ref_h, u_robot, lead, heading_rad)
         except ModelLeftImageError:
             if uv is None:
                 raise
         xy = self.controller.camera.back_project(uv)
-        self.controller.reset([xy[0], xy[1], self.controller.model_state[2]], u_robot)
+        theta = self.controller.model_state[2] if heading_rad is None else heading_rad
+        self.controller.reset([xy[0], xy[1], theta], u_robot)
         events.append(Event.MODEL_RESET)
-        return self.controller.step(uv, ref_h, None, lead_s=lead)
+        return self._step(uv, ref_h, None, lead, heading_rad)
+
+    def _step(self, uv: Px2 | None, ref_h: PxN2, u_robot: Command | None, lead: float,
+              heading_rad: float | None) -> StepResult:
+        """``controller.step``, with ``heading_rad=`` only for an estimating controller
+        given a heading (``takes_heading``)."""
+        if heading_rad is not None and takes_heading(self.controller):
+            step: Callable[..., StepResult] = self.controller.step
+            return step(uv, ref_h, u_robot, lead_s=lead, heading_rad=heading_rad)
+        return self.controller.step(uv, ref_h, u_robot, lead_s=lead)
 
     def _tick(self, k: int, deadline: float, state: _LoopState) -> LogRow:
         """One period: the world moves (software in the loop), then sense, plan, act, log."""
@@ -556,7 +587,8 @@ class RealtimeLoop:
         image = None if frame is None else frame.image
         if det is None or not det.found:
             return _Sensed(False, np.full(2, np.nan), t_begin, t_grab, t_detect, image)
-        return _Sensed(True, self._detected_point(det.uv_px), t_begin, t_grab, t_detect, image)
+        return _Sensed(True, self._detected_point(det.uv_px), t_begin, t_grab, t_detect, image,
+                       heading_rad=detected_heading(getattr(det, "heading_rad", None)))
 
     def _detected_point(self, uv_px: object) -> Px2:
         """A detection's image point, checked here so that a broken detector is named (not
@@ -582,7 +614,8 @@ class RealtimeLoop:
         Np = self.controller.config.horizon.Np
         ref_h = self.reference(t + lead + cfg.Te_s * np.arange(1, Np + 1))
         uv = sensed.uv_px if sensed.found else None
-        return self._control(uv, ref_h, state.u_robot, lead, events)
+        heading = sensed.heading_rad if sensed.found else None
+        return self._control(uv, ref_h, state.u_robot, lead, events, heading)
 
     def _act(self, k: int, result: StepResult, found: bool, state: _LoopState,
              events: list[Event]) -> _Acted:

@@ -9,6 +9,12 @@ except the physics and the optics.
 
 Faults for tests: the marker hidden over a time window, the serial link dropped over
 another (in simulated seconds).
+
+The marker's height: the world's marker is drawn at the scenario's ``[plant]
+marker_height_m`` when it sets one (> 0), as ``flatvpc run`` measures it (parallax), else at
+the detector's ``MarkerSpec.height_m``. The detector compensates the height it is given
+(``run_sil``'s ``marker``, ``realtime --marker-height``): the same height, no parallax left;
+``--marker-height 0``, the image point of the marker itself, as in ``flatvpc run``.
 """
 
 from __future__ import annotations
@@ -70,6 +76,19 @@ class SyntheticSource:
         pass
 
 
+#: The rig's marker when the caller gives none (its height: the world's, see ``world_marker``).
+DEFAULT_MARKER = MarkerSpec(size_m=0.05, height_m=0.03, offset_m=(0.0, 0.0))
+
+
+def world_marker(scenario: Scenario, marker: MarkerSpec) -> MarkerSpec:
+    """The marker as the world has it: ``marker`` at the scenario's ``[plant]
+    marker_height_m`` when that is set (> 0), else ``marker`` itself."""
+    plant = scenario.plant
+    if plant is None or plant.marker_height_m == 0.0:
+        return marker
+    return replace(marker, height_m=plant.marker_height_m)
+
+
 def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float = 1.0,
             Te_s: float | None = None, faults: Faults = Faults(), max_lost_steps: int = 5,
             marker: MarkerSpec | None = None, noise_std: float = 2.0,
@@ -81,6 +100,9 @@ def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float
 
     ``guard``: the caller's signal guard; signals during the start-up are deferred to the
     loop, which then stops the robot at once (the stop is acknowledged like any other).
+    ``marker``: the detector's marker (its height is the one compensated); the world draws
+    it at the ``[plant]`` marker height if the scenario sets one (``world_marker``). Without
+    it, the detector is given the world's marker (no parallax left).
     """
     if guard is None:
         with SignalGuard() as own:
@@ -93,9 +115,10 @@ def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float
         loop_cfg = LoopConfig(Te_s=config.Te_s, duration_s=duration_s, speedup=speedup,
                               max_lost_steps=max_lost_steps, compensate_delay=compensate_delay,
                               stall_limit_s=stall_limit_s)
-        marker = marker or MarkerSpec(size_m=0.05, height_m=0.03, offset_m=(0.0, 0.0))
+        seen = world_marker(scenario, marker or DEFAULT_MARKER)
+        marker = marker or seen
         rng = rng if rng is not None else np.random.default_rng(scenario.spec.seed)
-        renderer = SyntheticRenderer(scenario.true_camera, marker, noise_std=noise_std, rng=rng)
+        renderer = SyntheticRenderer(scenario.true_camera, seen, noise_std=noise_std, rng=rng)
         K = scenario.true_camera.intrinsics.K  # the detector knows the lens (calibration)
         detector = ArucoDetector(K, None, marker, floor=scenario.true_camera)
         controller = make_controller(config, scenario.model_camera, scenario.model_x0_m_rad)

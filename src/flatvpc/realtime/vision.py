@@ -11,7 +11,17 @@ Frames follow ``flatvpc.models.camera``: floor ``z = 0``, ``z`` up; OpenCV camer
 ``p_cam = R_plane_to_cam p + T``. Marker frame: ``x`` along the robot's heading, ``y`` to
 its left, ``z`` up; ArUco corner order (top-left, top-right, bottom-right, bottom-left of
 the printed marker) is ``(-s/2, s/2), (s/2, s/2), (s/2, -s/2), (-s/2, -s/2)`` in it, the
-order ``cv2.SOLVEPNP_IPPE_SQUARE`` expects.
+order ``cv2.SOLVEPNP_IPPE_SQUARE`` expects. So the printed marker is mounted with its top
+edge towards the robot's left and its left-to-right direction (top-left -> top-right
+corner) along the robot's forward axis: the robot's heading ``theta`` (the posture's, eq.
+1, in the floor frame) is the angle of the marker's ``x`` axis from the floor's ``x``.
+
+Marker height: a marker ``h`` above the floor is seen through the plane ``z = h``. A pixel
+of it, back-projected onto that plane (the inverse of eq. 2 on the plane ``z = h``: the
+floor camera moved by ``h`` along the floor's normal, ``T_h = T + h R e_z``), gives the
+point above the floor point, which eq. 2 then projects (``floor_uv_px``). Without it the
+image point is the marker's, off the floor point's by the parallax (about ``h f / depth``
+times the off-axis angle: several pixels at 3 cm).
 """
 
 from __future__ import annotations
@@ -135,6 +145,25 @@ def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
     return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
 
 
+#: The highest marker above the floor (m): the plant's ``[plant] marker_height_m`` bound.
+MAX_MARKER_HEIGHT_M = 0.5
+
+
+def check_marker_height_m(value: float, name: str = "marker_height_m") -> float:
+    """``value`` as a float if finite and in ``[0, MAX_MARKER_HEIGHT_M]`` m, else a
+    ``ValueError`` naming ``name`` (the option or key it came from)."""
+    if isinstance(value, str | bool | bytes):
+        raise ValueError(f"{name} must be a number of metres, got {value!r}")
+    try:
+        h = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number of metres, got {value!r}") from None
+    if not (np.isfinite(h) and 0.0 <= h <= MAX_MARKER_HEIGHT_M):
+        raise ValueError(f"{name} must be >= 0 and <= {MAX_MARKER_HEIGHT_M:g} m (finite), "
+                         f"got {value!r}")
+    return h
+
+
 def _check_marker_id(dictionary: str, marker_id: int) -> None:
     n = aruco_dictionary(dictionary).bytesList.shape[0]
     if not (isinstance(marker_id, int | np.integer) and 0 <= marker_id < n):
@@ -158,8 +187,8 @@ class MarkerSpec:
         _check_marker_id(self.dictionary, self.marker_id)
         if not (np.isfinite(self.size_m) and self.size_m > 0):
             raise ValueError(f"marker size_m must be > 0, got {self.size_m}")
-        if not (np.isfinite(self.height_m) and self.height_m >= 0):
-            raise ValueError(f"marker height_m must be >= 0, got {self.height_m}")
+        object.__setattr__(self, "height_m",
+                           check_marker_height_m(self.height_m, "marker height_m"))
         off = np.asarray(self.offset_m, dtype=float)
         if off.shape != (2,) or not np.isfinite(off).all():
             raise ValueError(f"marker offset_m must be two finite numbers, got {self.offset_m}")
@@ -496,20 +525,24 @@ class SyntheticRenderer:
 def render_marker_on_floor(camera: Camera, size_m: float, pose_m_rad: ArrayLike = (0.0, 0.0, 0.0),
                            dictionary: str = "DICT_4X4_50", marker_id: int = 0,
                            dist_coeffs: ArrayLike | None = None, background: int = 128,
-                           supersample: int = 4) -> Image:
+                           supersample: int = 4, height_m: float = 0.0) -> Image:
     """The (H, W, 3) uint8 image of only a marker (black square of side ``size_m``, with a
-    one-bit white quiet zone) lying on the floor, facing up, its centre at ``(x, y)`` and its
-    ``x`` axis at ``yaw`` (``pose_m_rad``), over a uniform ``background`` grey.
+    one-bit white quiet zone) lying flat, facing up, ``height_m`` above the floor, its centre
+    above ``(x, y)`` and its ``x`` axis at ``yaw`` (``pose_m_rad``), over a uniform
+    ``background`` grey.
 
-    With pose ``(0, 0, 0)`` the marker frame is the floor frame (plane calibration).
+    With pose ``(0, 0, 0)`` and height 0 the marker frame is the floor frame (plane
+    calibration).
     """
     if not (np.isfinite(size_m) and size_m > 0):
         raise ValueError(f"marker size_m must be > 0, got {size_m}")
+    height_m = check_marker_height_m(height_m, "height_m")
     x, y, yaw = (float(a) for a in np.asarray(pose_m_rad, dtype=float).reshape(3))
     intr = camera.intrinsics
     lens = _Lens(intr.K, _check_dist(dist_coeffs), intr.width_px, intr.height_px)
     cells = aruco_dictionary(dictionary).markerSize + 2
-    corners = _marker_corners_floor(np.array([x, y, 0.0]), yaw, 0.5 * size_m * (cells + 2) / cells)
+    corners = _marker_corners_floor(np.array([x, y, height_m]), yaw,
+                                    0.5 * size_m * (cells + 2) / cells)
     corners_cam = corners @ camera.R_plane_to_cam.T + camera.T_plane_to_cam_m
     if np.any(corners_cam[:, 2] <= 1e-6):
         raise ValueError("the marker is behind the camera")
@@ -565,6 +598,10 @@ class Detection:
     found: bool
     detect_s: float  # time the detection took (s)
     corners_px: PxN2 | None = None  # (4, 2) marker corners as detected (distorted image)
+    # the robot's heading on the floor (rad, in (-pi, pi]; the posture's theta, eq. 1, in the
+    # floor frame of the detector's floor pose): None when not found, not measured (no
+    # floor pose) or degenerate (the corners on the marker's plane are not its square)
+    heading_rad: float | None = None
 
 
 def aruco_detector(dictionary: str) -> cv2.aruco.ArucoDetector:
@@ -612,6 +649,73 @@ def marker_pose(corners_px: FloatArray, size_m: float, K: FloatArray,
     return _f64(rvec).reshape(3), _f64(tvec).reshape(3)
 
 
+def back_project_to_plane(ideal_px: ArrayLike, K: FloatArray, R_plane_to_cam: FloatArray,
+                          T_plane_to_cam_m: FloatArray, plane_height_m: float
+                          ) -> FloatArray | None:
+    """Floor-frame points (N, 3) on the plane ``z = plane_height_m`` seen at the ideal
+    pinhole pixels ``ideal_px`` (N, 2): eq. (2) inverted on that plane (each pixel's ray
+    ``R^T K^-1 (u, v, 1)`` from the camera centre ``-R^T T`` met with the plane). None when
+    a ray misses the plane (parallel to it, or meeting it behind the camera)."""
+    uv = np.asarray(ideal_px, dtype=np.float64).reshape(-1, 2)
+    rays = np.column_stack((uv, np.ones(len(uv)))) @ np.linalg.inv(K).T @ R_plane_to_cam
+    centre = -R_plane_to_cam.T @ T_plane_to_cam_m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (plane_height_m - centre[2]) / rays[:, 2]
+    if not (np.all(np.isfinite(s)) and np.all(s > 0)):
+        return None
+    points: FloatArray = centre + s[:, None] * rays
+    return points
+
+
+def floor_uv_px(marker_uv_px: ArrayLike, K: FloatArray, R_plane_to_cam: FloatArray,
+                T_plane_to_cam_m: FloatArray, marker_height_m: float) -> Px2 | None:
+    """The ideal pinhole pixel (eq. 2) of the floor point below the point seen at
+    ``marker_uv_px`` (ideal pixels) on the plane ``z = marker_height_m``: the parallax of
+    a marker above the floor removed. The pixel itself when the height is 0; None when
+    its ray misses that plane or the floor point is behind the camera."""
+    uv = np.asarray(marker_uv_px, dtype=np.float64).reshape(2)
+    if marker_height_m == 0.0:
+        return uv.copy()
+    p = back_project_to_plane(uv, K, R_plane_to_cam, T_plane_to_cam_m, marker_height_m)
+    if p is None:
+        return None
+    q = K @ (R_plane_to_cam @ np.array([p[0, 0], p[0, 1], 0.0]) + T_plane_to_cam_m)
+    if q[2] <= 1e-9:
+        return None
+    floor_px: Px2 = q[:2] / q[2]
+    return floor_px
+
+
+#: The similarity fit of the corners on the marker's plane onto the marker's square is
+#: degenerate (no heading) outside these scales, or beyond this residual (share of the
+#: half diagonal): collapsed corners, a mirrored order, a quadrilateral that is no square.
+SQUARE_SCALE_RANGE = (0.5, 2.0)
+SQUARE_MAX_RESIDUAL = 0.3
+
+
+def square_on_plane(corners_xy_m: ArrayLike, size_m: float) -> tuple[FloatArray, float, bool]:
+    """The centre (2,) and yaw (rad, in (-pi, pi]) of a square of side ``size_m`` from its
+    corners ``corners_xy_m`` (4, 2) on its plane, in ArUco order, and whether the fit is
+    sound.
+
+    Least squares over the rotations (the corners as complex numbers ``p_i``, the model's
+    ``m_i``, centred): ``rho = sum (p_i - mean p) conj(m_i)``, yaw ``= arg rho``; its scale
+    ``|rho| / sum |m_i|^2`` is 1 and the residual 0 for an exact square of that size.
+    """
+    xy = np.asarray(corners_xy_m, dtype=np.float64).reshape(4, 2)
+    h = 0.5 * size_m
+    model = np.array([-h + 1j * h, h + 1j * h, h - 1j * h, -h - 1j * h])
+    pc = xy[:, 0] + 1j * xy[:, 1]
+    mid = pc.mean()
+    rho = complex(np.sum((pc - mid) * np.conj(model)))
+    energy = float(np.sum(np.abs(model) ** 2))
+    scale = abs(rho) / energy
+    residual = np.sqrt(np.mean(np.abs(pc - mid - model * rho / energy) ** 2)) / (np.sqrt(2) * h)
+    lo, hi = SQUARE_SCALE_RANGE
+    ok = bool(np.isfinite(residual) and lo <= scale <= hi and residual <= SQUARE_MAX_RESIDUAL)
+    return np.array([mid.real, mid.imag]), float(np.angle(rho)), ok
+
+
 class ArucoDetector:
     """The robot's image point from its ArUco marker.
 
@@ -627,9 +731,13 @@ class ArucoDetector:
     With ``floor`` (a ``Camera`` from the plane calibration: only its ``R_plane_to_cam``
     and ``T_plane_to_cam_m`` are used, ``K`` stays the detector's) the marker is known to lie
     in the plane ``z = height_m``: the undistorted corner rays meet that plane at the
-    corners' 3-D positions, whose mean is the marker centre and whose least-squares
-    rotation onto the marker model is the heading. No ambiguity, no depth from the marker's
-    apparent size; the axle middle is the centre minus the rotated offset, on the floor.
+    corners' 3-D positions (``back_project_to_plane``), whose mean is the marker centre and
+    whose least-squares rotation onto the marker model is the heading (``square_on_plane``;
+    ``Detection.heading_rad``, the robot's posture theta in the floor frame: the marker's
+    ``x`` is the robot's forward axis). No ambiguity, no depth from the marker's apparent
+    size; the axle middle is the centre minus the rotated offset, on the floor, projected by
+    eq. (2): the parallax of the marker's height is removed. Without ``floor`` there is no
+    floor frame: ``heading_rad`` is None.
     """
 
     def __init__(self, K: ArrayLike, dist: ArrayLike | None, marker: MarkerSpec,
@@ -643,19 +751,32 @@ class ArucoDetector:
         self.floor = floor
         self._detector = aruco_detector(marker.dictionary)
         self._axle = marker.axle_in_marker_m
-        h = 0.5 * marker.size_m  # the corners as complex numbers x + i y, marker frame
-        self._model = np.array([-h + 1j * h, h + 1j * h, h - 1j * h, -h - 1j * h])
 
     def detect(self, image: Image) -> Detection:
         t0 = time.perf_counter()
         corners = find_marker(self._detector, image, self.marker.marker_id, self.upscale)
         if corners is None:
             return Detection(None, False, time.perf_counter() - t0, None)
-        p = self._axle_pnp(corners) if self.floor is None else self._axle_floor(corners)
-        if p is None or p[2] <= 1e-9:
-            return Detection(None, False, time.perf_counter() - t0, corners)
+        uv_px, heading = self.locate(corners)
+        return Detection(uv_px, uv_px is not None, time.perf_counter() - t0, corners,
+                         heading if uv_px is not None else None)
+
+    def locate(self, corners_px: ArrayLike) -> tuple[Px2 | None, float | None]:
+        """The axle middle's ideal pinhole pixel (eq. 2) and the robot's heading (rad, None
+        without ``floor`` or when degenerate) from the marker's corners (4, 2) as detected
+        (distorted image, ArUco order); (None, None) when the axle point cannot be had (a
+        corner ray misses the marker's plane, the point is behind the camera)."""
+        corners = np.asarray(corners_px, dtype=np.float64).reshape(4, 2)
+        heading: float | None = None
+        if self.floor is None:
+            p: FloatArray | None = self._axle_pnp(corners)
+        else:
+            p, heading = self._axle_floor(corners)
+        if p is None or not np.all(np.isfinite(p)) or p[2] <= 1e-9:
+            return None, None
         q = self.K @ p
-        return Detection(q[:2] / q[2], True, time.perf_counter() - t0, corners)
+        uv_px: Px2 = q[:2] / q[2]
+        return uv_px, heading
 
     def _axle_pnp(self, corners: FloatArray) -> FloatArray:
         """The axle middle on the floor in the camera frame (3,), from the marker's pose."""
@@ -663,25 +784,23 @@ class ArucoDetector:
         axle: FloatArray = _f64(cv2.Rodrigues(rvec)[0]) @ self._axle + tvec
         return axle
 
-    def _axle_floor(self, corners: FloatArray) -> FloatArray | None:
-        """The axle middle on the floor in the camera frame (3,), from the corner rays met
-        with the marker's plane; None if a ray misses it."""
+    def _axle_floor(self, corners: FloatArray) -> tuple[FloatArray | None, float | None]:
+        """The axle middle on the floor in the camera frame (3,) and the robot's heading
+        (rad; None when the fit is degenerate), from the corner rays met with the marker's
+        plane; (None, None) if a ray misses it."""
         assert self.floor is not None
         R, T = self.floor.R_plane_to_cam, self.floor.T_plane_to_cam_m
-        n = cv2.undistortPoints(corners.reshape(4, 1, 2), self.K, self.dist,
-                                criteria=UNDISTORT_CRITERIA).reshape(4, 2)
-        rays = np.column_stack((n, np.ones(4))) @ R  # R^T (x, y, 1), floor frame
-        centre = -R.T @ T
-        s = (self.marker.height_m - centre[2]) / rays[:, 2]
-        if np.any(s <= 0):
-            return None
-        xy = centre[:2] + s[:, None] * rays[:, :2]
-        pc = xy[:, 0] + 1j * xy[:, 1]
-        mid = pc.mean()
-        rot = np.sum((pc - mid) * np.conj(self._model))
-        axle = mid + complex(self._axle[0], self._axle[1]) * rot / abs(rot)
-        p_cam: FloatArray = R @ np.array([axle.real, axle.imag, 0.0]) + T
-        return p_cam
+        ideal = _f64(cv2.undistortPoints(corners.reshape(4, 1, 2), self.K, self.dist, P=self.K,
+                                         criteria=UNDISTORT_CRITERIA)).reshape(4, 2)
+        on_plane = back_project_to_plane(ideal, self.K, R, T, self.marker.height_m)
+        if on_plane is None:
+            return None, None
+        centre, yaw, ok = square_on_plane(on_plane[:, :2], self.marker.size_m)
+        c, s = np.cos(yaw), np.sin(yaw)
+        ox, oy = self._axle[0], self._axle[1]
+        axle = centre + np.array([c * ox - s * oy, s * ox + c * oy])
+        p_cam: FloatArray = R @ np.array([axle[0], axle[1], 0.0]) + T
+        return p_cam, (yaw if ok else None)
 
 
 class BlobDetector:
@@ -690,14 +809,22 @@ class BlobDetector:
     Pixels whose HSV (OpenCV ranges: H in [0, 180), S, V in [0, 255]) lie in
     ``[hsv_low, hsv_high]`` form the blob (a hue range with ``low > high`` wraps around red);
     the centroid of the largest contour of at least ``min_area_px`` is undistorted with
-    ``cv2.undistortPoints(P=K)``. Assumes the blob lies on the floor above the axle middle:
-    no height correction.
+    ``cv2.undistortPoints(P=K)``. The blob is above the axle middle: on the floor, or
+    ``marker_height_m`` above it, where ``floor`` (the plane calibration's ``Camera``)
+    removes the parallax (``floor_uv_px``: the centroid back-projected on the plane
+    ``z = h``, the floor point below it projected by eq. 2).
     """
 
     def __init__(self, K: ArrayLike, dist: ArrayLike | None, hsv_low: Sequence[int],
-                 hsv_high: Sequence[int], min_area_px: float = 30) -> None:
+                 hsv_high: Sequence[int], min_area_px: float = 30,
+                 floor: Camera | None = None, marker_height_m: float = 0.0) -> None:
         self.K = _check_K(K)
         self.dist = _check_dist(dist)
+        self.marker_height_m = check_marker_height_m(marker_height_m)
+        if self.marker_height_m > 0 and floor is None:
+            raise ValueError("a blob above the floor (marker_height_m > 0) needs the floor's "
+                             "pose (floor)")
+        self.floor = floor
         lo, hi = np.asarray(hsv_low, dtype=int), np.asarray(hsv_high, dtype=int)
         if lo.shape != (3,) or hi.shape != (3,):
             raise ValueError("hsv_low and hsv_high need three values (H, S, V)")
@@ -727,5 +854,10 @@ class BlobDetector:
         if self.dist is not None:
             uv = cv2.undistortPoints(uv.reshape(1, 1, 2), self.K, self.dist, P=self.K,
                                      criteria=UNDISTORT_CRITERIA)
-        return Detection(np.asarray(uv, dtype=float).reshape(2), True,
-                         time.perf_counter() - t0, None)
+        uv_px: Px2 | None = np.asarray(uv, dtype=float).reshape(2)
+        if self.floor is not None and uv_px is not None:
+            uv_px = floor_uv_px(uv_px, self.K, self.floor.R_plane_to_cam,
+                                self.floor.T_plane_to_cam_m, self.marker_height_m)
+        if uv_px is None:
+            return Detection(None, False, time.perf_counter() - t0, None)
+        return Detection(uv_px, True, time.perf_counter() - t0, None)

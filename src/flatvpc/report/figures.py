@@ -10,6 +10,7 @@ into a forbidden area, marked, stay in sight); the legends sit outside the data.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -215,6 +216,59 @@ def table1_figure(rows: list[dict[str, Any]], title: str = "Table 1") -> Figure:
     axes[1].set_xticks(x, sims)
     axes[0].set_title(title)
     axes[0].legend(**LEGEND_OUTSIDE)
+    return fig
+
+
+#: the robustness figure: the smallest value a log axis shows (0 px is drawn there)
+ROBUSTNESS_FLOOR_PX = 1e-2
+#: the robustness figure's look of each estimator: (colour, marker, legend's name)
+ROBUSTNESS_STYLE = {"none": (RED, "o", "paper's IMC"), "ekf": (BLUE, "s", "estimator (EKF)")}
+
+
+def robustness_figure(series: Sequence[Any], rows: Sequence[str], title: str,
+                      headline: str, ylabel: str = "rms image error after the transient (px)",
+                      target_px: float | None = 1.0) -> Figure:
+    """The plant-mismatch matrix in one figure: a panel per controller, the rows along x,
+    per estimator a marker at the headline cell (``headline``: which reference and period)
+    and a bar over the range of every reference and period, on a log axis; a dashed line at
+    ``target_px``. ``series``: ``report.campaign.matrix.FigureSeries``."""
+    controllers = list(dict.fromkeys(s.controller for s in series))
+    cols = 2 if len(controllers) > 1 else 1
+    nrows = (len(controllers) + cols - 1) // cols
+    fig = Figure(figsize=(6.2 * cols, 3.6 * nrows + 1.6))
+    FigureCanvasAgg(fig)
+    axes = np.atleast_1d(fig.subplots(nrows, cols, sharey=True, squeeze=False)).ravel()
+    x = np.arange(len(rows))
+    estimators = list(dict.fromkeys(s.estimator for s in series))
+    for ax, ctrl in zip(axes, controllers, strict=False):
+        for i, est in enumerate(estimators):
+            mine = [s for s in series if s.controller == ctrl and s.estimator == est]
+            if not mine:
+                continue
+            s = mine[0]
+            color, marker, name = ROBUSTNESS_STYLE.get(est, (GREY, "^", est))
+            shift = 0.18 * (i - (len(estimators) - 1) / 2)
+            floor = ROBUSTNESS_FLOOR_PX
+            low = np.maximum(np.asarray(s.low, float), floor)
+            high = np.maximum(np.asarray(s.high, float), floor)
+            ok = np.isfinite(low) & np.isfinite(high)
+            ax.vlines(x[ok] + shift, low[ok], high[ok], color=color, alpha=0.45, lw=2.5)
+            value = np.maximum(np.asarray(s.value, float), floor)
+            ax.plot(x + shift, value, marker, color=color, ms=5, ls="none", label=name)
+        if target_px is not None:
+            ax.axhline(target_px, color="0.3", ls="--", lw=1, label=f"{target_px:g} px")
+        ax.set_yscale("log")
+        ax.set_title(ctrl, fontsize=10)
+        ax.set_xticks(x, rows, rotation=60, ha="right", fontsize=7)
+        ax.grid(True, axis="y", alpha=0.3, which="both")
+    for ax in axes[len(controllers):]:
+        ax.set_visible(False)
+    for ax in axes[::cols]:
+        ax.set_ylabel(ylabel, fontsize=8)
+    axes[0].legend(fontsize=8, loc="upper left")
+    fig.suptitle(f"{title}\nmarker: {headline}; bar: the range over every reference and "
+                 "period", fontsize=10)
+    fig.tight_layout()
     return fig
 
 

@@ -17,6 +17,9 @@ from flatvpc.sim.closed_loop import ClosedLoopLog
 
 #: Reference points closer than this to a forbidden area are "near the obstacle".
 OBSTACLE_MARGIN_PX = 30.0
+#: ``dw_rms_radps`` is measured on the commands from this time on (s): past the start, where
+#: a large turn is expected, it tells a smooth loop from one that chatters.
+DW_AFTER_S = 5.0
 
 
 def _stats(x: np.ndarray) -> dict[str, float]:
@@ -60,6 +63,20 @@ def violations(log: ClosedLoopLog, config: VPCConfig, tol_forbidden_px: float,
             "forbidden": int(forb.sum())}
 
 
+def dw_rms_radps(log: ClosedLoopLog, after_s: float = DW_AFTER_S) -> float:
+    """The rms change of the commanded w from one period to the next (rad/s), over the
+    commands from ``after_s`` on (NaN with fewer than two of them)."""
+    w = log.u[log.t_s >= after_s - 1e-9, 1]
+    return _rms(np.diff(w)) if w.size >= 2 else float("nan")
+
+
+def mean_v_mps(log: ClosedLoopLog, transient_s: float) -> float:
+    """The mean commanded v after the transient (m/s): negative when the robot drives
+    backwards most of the time (NaN without a command after it)."""
+    v = log.u[log.t_s >= transient_s - 1e-9, 0]
+    return float(np.mean(v)) if v.size else float("nan")
+
+
 def metrics(log: ClosedLoopLog, config: VPCConfig, scenario: str, controller: str,
             transient_s: float, noise_px: float = 0.0,
             forbidden: tuple[ForbiddenArea, ...] | None = None) -> dict[str, Any]:
@@ -88,6 +105,8 @@ def metrics(log: ClosedLoopLog, config: VPCConfig, scenario: str, controller: st
         "model_rms_px_after_transient": _rms(em[after]),
         "model_max_px_after_transient": float(em[after].max()) if after.any() else float("nan"),
         "violations": violations(log, config, tol_f, forbidden),
+        "dw_rms_radps": dw_rms_radps(log),
+        "mean_v_mps": mean_v_mps(log, transient_s),
         "forbidden_tolerance_px": tol_f,
         "infeasible_steps": sum(r.status is StepStatus.INFEASIBLE for r in log.results),
         "not_converged_steps": sum(r.solver_status is not SolveStatus.CONVERGED for r in log.results),

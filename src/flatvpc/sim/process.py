@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flatvpc.models import unicycle
-from flatvpc.models.camera import Camera
+from flatvpc.models.camera import MIN_DEPTH_M, Camera
 from flatvpc.models.checks import check_array, check_instance, check_int, check_real
 from flatvpc.models.khepera import KheperaActuator
 from flatvpc.sim import plant as plant_model
@@ -146,7 +146,10 @@ class Process:
         marker is on the floor)."""
         if self.marker_camera is self.camera:
             return floor_image_px
-        return self.marker_camera.project(self.x[:2])
+        uv, depth = self.marker_camera.image_and_depth(self.x[:2])
+        # a marker at or behind the camera's plane is not seen (the run then ends on the
+        # floor point's own check, as without the height)
+        return uv if depth > MIN_DEPTH_M and bool(np.all(np.isfinite(uv))) else np.full(2, np.nan)
 
     def advance(self, u_sent: ArrayLike) -> FloatArray:
         """Apply the command sent at k over [k, k+1); returns what the robot executed."""

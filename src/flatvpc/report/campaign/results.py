@@ -1,7 +1,8 @@
 """A campaign's folder and ``results.parquet``: one row per finished run.
 
 The columns come in a fixed order: the identity columns (``run_id``, ``index``, ``draw``,
-``controller``, ``seed``), the varied values (``Campaign.value_columns``: the vary keys,
+``controller``, ``seed``), the case names (one column per case group, ``row``), the
+varied values (``Campaign.value_columns``: the vary keys,
 then the grid keys, list-valued ones split into ``key_0``, ``key_1``...), every metric
 of ``metrics.json`` flattened with ``_`` (``METRIC_COLUMNS``, always present, null where a
 run has none; a metric unknown here follows, by name), then ``step`` (the control step
@@ -63,6 +64,7 @@ METRIC_COLUMNS: tuple[tuple[str, str], ...] = (
     ("model_rms_px_after_transient", "float"), ("model_max_px_after_transient", "float"),
     ("violations_actuator", "int"), ("violations_rate", "int"),
     ("violations_image_bounds", "int"), ("violations_forbidden", "int"),
+    ("dw_rms_radps", "float"), ("mean_v_mps", "float"),
     ("forbidden_tolerance_px", "float"), ("infeasible_steps", "int"),
     ("not_converged_steps", "int"), ("invalid_measurements", "int"), ("solve_ms_mean", "float"),
     ("solve_ms_median", "float"), ("solve_ms_p95", "float"), ("solve_ms_max", "float"),
@@ -70,6 +72,9 @@ METRIC_COLUMNS: tuple[tuple[str, str], ...] = (
     ("max_px_away_from_obstacles", "float"), ("rms_px_away_from_obstacles", "float"),
     ("min_clearance_px", "float"),
 )
+#: Metric columns added since results were first written: a folder without them resumes,
+#: its earlier rows null there.
+ADDED_METRICS = ("dw_rms_radps", "mean_v_mps")
 #: Columns measured on the wall clock: never the same twice (left out of comparisons).
 TIMING_PREFIXES = ("wall_s", "solve_ms_")
 #: Columns of the machine a run ran on, not of the campaign (left out of comparisons): the
@@ -116,6 +121,7 @@ def schema(campaign: Campaign) -> Any:
     fields = [pa.field("run_id", pa.string()), pa.field("index", pa.int64()),
               pa.field("draw", pa.int64()), pa.field("controller", pa.string()),
               pa.field("seed", pa.int64())]
+    fields += [pa.field(group, pa.string()) for group in campaign.case_columns]
     for i, entry in enumerate(campaign.entries):
         t = _value_type(campaign, i)
         fields += [pa.field(c, t) for c in entry.columns]
@@ -124,6 +130,9 @@ def schema(campaign: Campaign) -> Any:
                pa.field("error", pa.string()), pa.field("wall_s", pa.float64())]
     names = [f.name for f in fields]
     twice = sorted({n for n in names if names.count(n) > 1})
+    if twice and twice[0] in campaign.case_columns:  # a case group named as a metric
+        raise CampaignError(f"{campaign.name}: case group '{twice[0]}' is the name of a metric's "
+                            "results column: name the group otherwise")
     if twice:  # two keys of one snake_case name (a.b_c and a_b.c): one line, never a mix
         raise CampaignError(f"{campaign.name}: results column {twice[0]} would hold two "
                             "keys (dots become _): vary one of them only")
@@ -376,6 +385,10 @@ class ResultsStore:
             raise CampaignError(f"{self.path}: holds the results of another campaign (or of this one, "
                                 f"changed): {hint}")
         expected = schema(self.campaign)
+        for name in ADDED_METRICS:  # written before these metrics existed: null there
+            if name not in table.column_names:
+                table = table.append_column(pa.field(name, pa.float64()),
+                                            pa.nulls(table.num_rows, pa.float64()))
         for f in expected:  # a column missing or of another type: the file was not ours
             if f.name not in table.column_names:
                 raise CampaignError(f"{self.path}: no column {f.name}: {hint}")

@@ -3,9 +3,10 @@
 
 Determinism: draw ``d`` takes its values from a numpy Generator seeded with
 ``SeedSequence([campaign.seed, d])``, so the draws do not depend on how many there are, nor
-on which worker makes them. The runs are the draws crossed with the grid, crossed with the
-controllers, indexed in that order (``index = (d * G + g) * C + c``): raising ``samples``
-only adds runs at the end. A run's seed derives from the campaign's seed and the run's
+on which worker makes them. The runs are the draws crossed with the cases (one of each
+group), crossed with the grid, crossed with the controllers, indexed in that order
+(``index = ((d * K + k) * G + g) * C + c``): raising ``samples`` only adds runs at the
+end. A run's seed derives from the campaign's seed and the run's
 index through its scenario (``index // C``): the controllers compared on one drawn
 scenario see the same noise (a paired comparison).
 """
@@ -17,12 +18,12 @@ import math
 import time
 import warnings
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from flatvpc.report.campaign.spec import UNSET, Campaign, assign, column_name
+from flatvpc.report.campaign.spec import UNSET, Campaign, CaseSpec, assign, column_name, flatten
 from flatvpc.report.metrics import metrics
 from flatvpc.sim import scenario as S
 from flatvpc.sim.runner import simulate
@@ -45,7 +46,9 @@ class RunSpec:
     planned; ``draw``: the Monte-Carlo draw; ``values``: dotted key -> the value set (None
     where ``"unset"``; a list for a list-valued key); ``scenario``: the scenario's TOML data
     (values set, ``controller.model`` and ``seed`` set); ``source``: the base scenario's
-    name, for the messages.
+    name, for the messages; ``cases``: case group -> the name of the run's case;
+    ``error``: why the run's data could not be made (a case's key that the data cannot
+    hold), None for a run that can be built.
     """
 
     run_id: str
@@ -56,6 +59,8 @@ class RunSpec:
     values: dict[str, Any]
     scenario: dict[str, Any]
     source: str
+    cases: dict[str, str] = field(default_factory=dict)
+    error: str | None = None
 
 
 def run_seed(campaign_seed: int, scenario_index: int) -> int:
@@ -101,8 +106,39 @@ def _grid_point(campaign: Campaign, g: int) -> tuple[Any, ...]:
     return tuple(reversed(point))
 
 
-def _points(campaign: Campaign) -> int:
+def _grid_points(campaign: Campaign) -> int:
     return math.prod(len(g.values) for g in campaign.spec.grid)
+
+
+def _case_points(campaign: Campaign) -> int:
+    return math.prod(len(c) for c in campaign.groups.values())
+
+
+def _points(campaign: Campaign) -> int:
+    """Scenarios per draw: the case points times the grid points."""
+    return _case_points(campaign) * _grid_points(campaign)
+
+
+def _case_point(campaign: Campaign, k: int) -> tuple[CaseSpec, ...]:
+    """The cases of case point ``k``, one per group in order (the last group fastest)."""
+    point: list[CaseSpec] = []
+    for cases in reversed(campaign.groups.values()):
+        k, i = divmod(k, len(cases))
+        point.append(cases[i])
+    return tuple(reversed(point))
+
+
+def case_indices(campaign: Campaign) -> list[int]:
+    """For every case, the index of the first run that has it (draw 0, the other groups at
+    their first case, the first grid point and controller): what the load builds so that
+    every case is built once."""
+    out: list[int] = []
+    stride = _grid_points(campaign) * len(campaign.controllers)
+    groups = list(campaign.groups.values())
+    for j, cases in enumerate(groups):
+        inner = math.prod(len(c) for c in groups[j + 1:])
+        out += [i * inner * stride for i in range(len(cases))]
+    return sorted(set(out))
 
 
 def _runs_of(campaign: Campaign, draw: int, drawn: dict[str, Any], g: int,
@@ -110,22 +146,43 @@ def _runs_of(campaign: Campaign, draw: int, drawn: dict[str, Any], g: int,
     """The runs of draw ``draw`` (its values ``drawn``) at grid point ``g``, for the
     controllers of those positions."""
     grid = campaign.spec.grid
-    point = _grid_point(campaign, g)
+    k, grid_index = divmod(g, _grid_points(campaign))
+    cases = _case_point(campaign, k)
+    point = _grid_point(campaign, grid_index)
     widths = {e.key: e.width for e in campaign.entries}
     names = campaign.controllers
     values = {**drawn, **{spec.key: v for spec, v in zip(grid, point, strict=True)}}
     scenario_index = draw * _points(campaign) + g
     seed = run_seed(campaign.seed, scenario_index)
     recorded = {k: _recorded(v, widths[k]) for k, v in values.items()}
+    names_of_cases = {case.group: case.name for case in cases}
     for c in controllers:
         controller = names[c]
         data = copy.deepcopy(campaign.templates[controller])
+        error = _apply_cases(data, cases, campaign.spec.cases)
         for key, value in values.items():
             assign(data, key, copy.deepcopy(value))
         data["seed"] = seed
         index = scenario_index * len(names) + c
         yield RunSpec(f"{index:06d}-{controller}", index, draw, controller, seed,
-                      copy.deepcopy(recorded), data, campaign.base_source)
+                      copy.deepcopy(recorded), data, campaign.base_source, dict(names_of_cases),
+                      error)
+
+
+def _apply_cases(data: dict[str, Any], cases: tuple[CaseSpec, ...],
+                 listed: list[CaseSpec]) -> str | None:
+    """Set the cases' keys in a run's data, in group order; returns why one could not be
+    set (a list element past the end of its list, a key inside a value) as
+    ``"case.I.set.KEY: message"`` (``I``: its place in ``listed``), None if all were."""
+    for case in cases:
+        for key, value in flatten(case.overrides).items():
+            try:
+                assign(data, key, copy.deepcopy(value))
+            except KeyError:
+                return (f"case.{listed.index(case)}.set.{key}: case '{case.name}' (group "
+                        f"'{case.group}') cannot be set in the base scenario (no such table "
+                        "or list element)")
+    return None
 
 
 def iter_plan(campaign: Campaign) -> Iterator[RunSpec]:
@@ -189,7 +246,7 @@ def _one_line(text: object) -> str:
 def identity(run: RunSpec) -> dict[str, Any]:
     """The identity and varied-value columns of a run's row."""
     return {"run_id": run.run_id, "index": run.index, "draw": run.draw,
-            "controller": run.controller, "seed": run.seed, **_columns(run.values)}
+            "controller": run.controller, "seed": run.seed, **run.cases, **_columns(run.values)}
 
 
 def failed_row(run: RunSpec, error: object, wall_s: float = 0.0) -> dict[str, Any]:
@@ -207,6 +264,8 @@ def execute(run: RunSpec) -> dict[str, Any]:
     the run ended early, or ``failed``: it could not run), ``error`` (None or one line) and
     ``wall_s``. Never raises for a bad run (interruptions still propagate)."""
     t0 = time.perf_counter()
+    if run.error is not None:
+        return failed_row(run, run.error)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)

@@ -28,6 +28,28 @@ and a full-factorial grid (``[[grid]]``)::
     key = "controller.disturbance_rate_gain"
     values = ["unset", 0.2]
 
+Named cases (``[[case]]``): bundles of settings with a name, the rows of a matrix. The
+cases of one ``group`` are alternatives; the groups are crossed with each other (in the
+order they first appear, the last fastest), with the grid and with the draws::
+
+    [[case]]
+    group = "row"                  # optional: "case"; the results column of the names
+    name = "slip 2 %/4 %"
+    description = "wheels that slip"  # optional, free text
+    [case.set]                     # dotted keys, as [set]; "unset" removes a key
+    plant.slip_left = 0.02
+    plant.slip_right = 0.04
+
+    [[case]]
+    group = "row"
+    name = "perfect plant"         # an empty set: the base as it is
+
+A case's ``set`` is applied after ``[set]`` (it may change a key ``[set]`` sets) and
+before the draws and the grid, whose keys it must not touch; two groups must not set
+related keys either (their order would decide). Every run's row holds the name of its case
+of each group, in a column named after the group (``row``), which must be snake_case and
+no other column's name. Every case is built at load within the first run that has it.
+
 A key is any scenario key, dotted (a list element by its index: ``forbidden.0.radius_px``).
 ``uniform`` and ``normal`` take one ``[a, b]`` for a scalar key, or for every component of
 a list-valued key alike, or one ``[a, b]`` per component (``[[-0.1, 0.1], [0.0, 0.3]]``).
@@ -86,7 +108,10 @@ if TYPE_CHECKING:
 UNSET = "unset"
 #: Largest campaign file read (bytes).
 MAX_CAMPAIGN_BYTES = 1024 * 1024
-#: Most Monte-Carlo draws, grid values per key, entries, controllers, and runs in all.
+#: Most Monte-Carlo draws, grid values per key, entries, controllers, and runs in all;
+#: most cases, and characters of a case's name.
+MAX_CASES = 1000
+MAX_CASE_NAME_CHARS = 80
 MAX_SAMPLES = 1_000_000
 MAX_VALUES = 10_000
 MAX_ENTRIES = 100
@@ -105,6 +130,12 @@ PLAN_FORMAT = 1
 VALIDATE_ALL = 1000
 
 Key = Annotated[str, Field(pattern=KEY_PATTERN, max_length=256)]
+#: A case group: the name of its results column (snake_case).
+GROUP_PATTERN = r"^[a-z][a-z0-9_]*$"
+Group = Annotated[str, Field(pattern=GROUP_PATTERN, max_length=64)]
+#: The results columns a case group cannot be named after (identity and status columns).
+RESERVED_COLUMNS = ("run_id", "index", "draw", "controller", "seed", "step", "status", "error",
+                    "wall_s")
 
 
 class CampaignError(ValueError):
@@ -239,6 +270,28 @@ class GridSpec(_Strict):
         return check_values(value)
 
 
+class CaseSpec(_Strict):
+    """A named case: ``group`` (default ``"case"``), ``name`` (unique in its group), an
+    optional ``description`` and ``set``, dotted overrides (``"unset"`` removes a key)."""
+
+    group: Group = "case"
+    name: str = Field(min_length=1, max_length=MAX_CASE_NAME_CHARS, pattern=r"^[^\x00-\x1f]*$")
+    description: str = Field("", max_length=DESCRIPTION_CHARS)
+    overrides: dict[str, Any] = Field(default_factory=dict, alias="set")
+
+    @field_validator("overrides")
+    @classmethod
+    def _set_keys(cls, table: dict[str, Any]) -> dict[str, Any]:
+        for key in flatten(table):
+            if not re.match(KEY_PATTERN, key):
+                raise ValueError(f"'{key}' is not a dotted scenario key")
+        return table
+
+    def set_keys(self) -> list[str]:
+        """The dotted keys the case sets."""
+        return list(flatten(self.overrides))
+
+
 def flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     """A nested TOML table as dotted keys -> leaf values (a leaf is anything but a table)."""
     out: dict[str, Any] = {}
@@ -263,6 +316,7 @@ class CampaignSpec(_Strict):
     overrides: dict[str, Any] = Field(default_factory=dict, alias="set")
     vary: list[VarySpec] = Field(default_factory=list, max_length=MAX_ENTRIES)
     grid: list[GridSpec] = Field(default_factory=list, max_length=MAX_ENTRIES)
+    cases: list[CaseSpec] = Field(default_factory=list, alias="case", max_length=MAX_CASES)
 
     @field_validator("controllers")
     @classmethod
@@ -296,11 +350,55 @@ class CampaignSpec(_Strict):
                 if key == other or key.startswith(other + ".") or other.startswith(key + "."):
                     raise ValueError(f"{label}: '{key}' is also set by {where}")
             seen[key] = label
-        runs = self.samples * math.prod(len(g.values) for g in self.grid) * len(self.controllers)
+        self._check_cases(seen)
+        runs = (self.samples * math.prod(len(g.values) for g in self.grid)
+                * math.prod(len(c) for c in self.groups().values()) * len(self.controllers))
         if runs > MAX_RUNS:
-            raise ValueError(f"samples: {runs} runs (samples x grid values x controllers) exceeds "
-                             f"the limit of {MAX_RUNS}")
+            raise ValueError(f"samples: {runs} runs (samples x cases x grid values x controllers) "
+                             f"exceeds the limit of {MAX_RUNS}")
         return self
+
+    def _check_cases(self, seen: dict[str, str]) -> None:
+        """Case names unique per group, groups named as no other column, case keys clear of
+        the draws', the grid's and the other groups'."""
+        columns = {column_name(key) for label, key in self.entries()
+                   if not label.startswith("set.")}
+        names: set[tuple[str, str]] = set()
+        by_group: dict[str, dict[str, str]] = {}
+        varied = {k: v for k, v in seen.items() if not v.startswith("set.")}
+        for i, case in enumerate(self.cases):
+            if (case.group, case.name) in names:
+                raise ValueError(f"case.{i}.name: '{case.name}' is listed twice in group "
+                                 f"'{case.group}'")
+            names.add((case.group, case.name))
+            g = case.group
+            if g in RESERVED_COLUMNS or any(
+                    g == c or (g.startswith(c + "_") and g[len(c) + 1:].isdigit()) for c in columns):
+                raise ValueError(f"case.{i}.group: '{case.group}' is the name of another results "
+                                 "column")
+            for key in case.set_keys():
+                label = f"case.{i}.set.{key}"
+                for reserved, why in RESERVED.items():
+                    if _related(key, reserved):
+                        raise ValueError(f"{label}: '{key}' cannot be set by a campaign ({why})")
+                for other, where in varied.items():
+                    if _related(key, other):
+                        raise ValueError(f"{label}: '{key}' is also set by {where}")
+                for group, keys in by_group.items():
+                    if group == case.group:
+                        continue
+                    for other, where in keys.items():
+                        if _related(key, other):
+                            raise ValueError(f"{label}: '{key}' is also set by {where} (group "
+                                             f"'{group}')")
+                by_group.setdefault(case.group, {}).setdefault(key, label)
+
+    def groups(self) -> dict[str, tuple[CaseSpec, ...]]:
+        """The case groups in the order they first appear -> their cases, in file order."""
+        out: dict[str, list[CaseSpec]] = {}
+        for case in self.cases:
+            out.setdefault(case.group, []).append(case)
+        return {g: tuple(c) for g, c in out.items()}
 
     def entries(self) -> Iterator[tuple[str, str]]:
         """(label, key) of every key the campaign sets: ``set.K``, ``vary.i.key``,
@@ -404,10 +502,20 @@ class Campaign:
         return tuple(c for e in self.entries for c in e.columns)
 
     @property
+    def groups(self) -> dict[str, tuple[CaseSpec, ...]]:
+        """The case groups -> their cases (``CampaignSpec.groups``)."""
+        return self.spec.groups()
+
+    @property
+    def case_columns(self) -> tuple[str, ...]:
+        """The results columns of the case names: one per group, in order."""
+        return tuple(self.groups)
+
+    @property
     def runs(self) -> int:
         """How many runs the campaign plans."""
         return (self.samples * math.prod(len(g.values) for g in self.spec.grid)
-                * len(self.controllers))
+                * math.prod(len(c) for c in self.groups.values()) * len(self.controllers))
 
     def with_samples(self, samples: int) -> Campaign:
         """The same campaign with ``samples`` draws (``--samples``), every run validated."""
@@ -424,7 +532,8 @@ class Campaign:
         """The campaign as plain data (``campaign.json``): the spec, the base, the hash."""
         return {"name": self.name, "spec_hash": self.spec_hash, "source": self.source,
                 "base": self.base_source, "runs": self.runs, "controllers": list(self.controllers),
-                "value_columns": list(self.value_columns), "input_digests": self.input_digests,
+                "value_columns": list(self.value_columns),
+                "case_columns": list(self.case_columns), "input_digests": self.input_digests,
                 "campaign": self.spec.model_dump(mode="json", by_alias=True)}
 
 
@@ -484,9 +593,13 @@ def _format(exc: ValidationError, source: str) -> str:
     loc, msg, kind = S.validation_message(exc)
     if kind == "value_error":
         # a validator of a table that names the key itself: "vary.0.key: ..."
-        named = re.match(r"^((?:set|vary|grid|controllers)\.[\w.]+|samples): (.*)$", msg)
+        named = re.match(r"^((?:set|vary|grid|case|controllers)\.[\w.]+|samples): (.*)$", msg)
         if named and (loc == "(top level)" or named.group(1).startswith(f"{loc}.")):
             loc, msg = named.group(1), named.group(2)
+    elif kind == "string_pattern_mismatch" and re.match(r"^case\.\d+\.group$", loc):
+        msg = "must be snake_case (lower-case letters, digits and '_', a letter first)"
+    elif kind == "string_pattern_mismatch" and re.match(r"^case\.\d+\.name$", loc):
+        msg = "must be one line of printable text"
     elif kind == "string_pattern_mismatch" and loc != "name":
         msg = "must be a dotted scenario key (names and indices joined by '.')"
     elif kind == "extra_forbidden":
@@ -497,8 +610,10 @@ def _format(exc: ValidationError, source: str) -> str:
 def _takes(loc: str) -> str:
     """The keys the table of ``loc`` takes (the hint of an unknown key)."""
     parts = loc.split(".")
-    if len(parts) == 3 and parts[0] in ("vary", "grid"):
-        model: type[BaseModel] = VarySpec if parts[0] == "vary" else GridSpec
+    if len(parts) == 3 and parts[0] in ("vary", "grid", "case"):
+        models: dict[str, type[BaseModel]] = {"vary": VarySpec, "grid": GridSpec,
+                                              "case": CaseSpec}
+        model = models[parts[0]]
         what = f"a {parts[0]} entry"
     elif len(parts) == 1:
         model, what = CampaignSpec, "a campaign"
@@ -665,10 +780,10 @@ def spec_hash(spec: CampaignSpec, base_data: dict[str, Any],
     the base scenario's data, the digests of the files the runs read, and the plan's
     format (a sha256, hex)."""
     no_text = {"__all__": {"description"}}
+    exclude: dict[str, Any] = {"samples": True, "description": True, "vary": no_text,
+                               "grid": no_text, "cases": no_text if spec.cases else True}
     data = {"plan_format": PLAN_FORMAT, "flatvpc": __version__, "base": base_data,
-            "campaign": spec.model_dump(mode="json", by_alias=True,
-                                        exclude={"samples": True, "description": True,
-                                                 "vary": no_text, "grid": no_text})}
+            "campaign": spec.model_dump(mode="json", by_alias=True, exclude=exclude)}
     if input_digests:  # absent for a campaign that reads no file: its hash is as it was
         data["inputs"] = dict(input_digests)
     text = json.dumps(data, sort_keys=True, default=str, allow_nan=True)
@@ -689,6 +804,10 @@ def reference_files(spec: CampaignSpec, templates: Mapping[str, dict[str, Any]])
         if entry.key == "reference.file":
             values = entry.choice if isinstance(entry, VarySpec) else entry.values
             names += [v for v in values or [] if isinstance(v, str) and v != UNSET]
+    for case in spec.cases:
+        value = flatten(case.overrides).get("reference.file")
+        if isinstance(value, str) and value != UNSET:
+            names.append(value)
     return list(dict.fromkeys(Path(n).absolute() for n in names))
 
 
@@ -759,10 +878,13 @@ def validate_runs(campaign: Campaign) -> None:
     """Build the planned runs' scenarios once (a sample of ``VALIDATE_ALL`` of them past
     that many runs: see the module's notes); the first bad one is a ``CampaignError``
     naming the campaign key that set the offending value."""
-    from flatvpc.report.campaign.runs import run_at
+    from flatvpc.report.campaign.runs import case_indices, run_at
 
-    for index in validation_sample(campaign.runs):
+    for index in sorted({*case_indices(campaign), *validation_sample(campaign.runs)}):
         run = run_at(campaign, index)
+        if run.error is not None:  # "case.i.set.KEY: message"
+            label, _, message = run.error.partition(": ")
+            raise _error(campaign.source, label, f"run {run.run_id}: {message}")
         try:
             S.build(run.scenario, run.source)
         except S.ScenarioError as exc:
@@ -779,6 +901,13 @@ def _show(value: Any) -> str:
 
 def _run_error(campaign: Campaign, run: RunSpec, exc: S.ScenarioError) -> CampaignError:
     key, message = _scenario_key(exc, run.source)
+    for i, case in enumerate(campaign.spec.cases):
+        if run.cases.get(case.group) != case.name:
+            continue
+        for k in case.set_keys():
+            if _related(k, key):
+                return _error(campaign.source, f"case.{i}.set.{k}", f"run {run.run_id} (case "
+                              f"'{case.name}'): {key}: {message}")
     culprits = [e for e in campaign.entries if _related(e.key, key)]
     shown = culprits or list(campaign.entries)
     label = shown[0].label if shown else "base"

@@ -14,7 +14,7 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -259,8 +259,8 @@ def _slug(text: str) -> str:
 
 
 def summary_markdown(cols: _Columns, n: int, campaign: Campaign,
-                     figures: Sequence[Path] = ()) -> str:
-    """The text of ``summary.md``."""
+                     figures: Sequence[Path] = (), matrix: Path | None = None) -> str:
+    """The text of ``summary.md`` (``matrix``: the matrix's file, linked, if written)."""
     controllers = _controllers(cols, n, campaign)
     kinds = violation_kinds(cols)
     ctrl = cols.text("controller", n)
@@ -276,6 +276,24 @@ def summary_markdown(cols: _Columns, n: int, campaign: Campaign,
              "left the view, the controller stopped it), a *failed* run raised an error and has "
              "no metrics. Violations and non-converged steps are summed over all runs.", "",
              "## Per controller", "", *_table(stats, kinds), ""]
+    for group, cases in campaign.groups.items():
+        names = cols.text(group, n)
+        rows_g: list[ControllerStats] = []
+        case_text: list[str] = []
+        for c in controllers:
+            for case in cases:
+                mask = (ctrl == c) & (names == case.name)
+                if mask.any():
+                    rows_g.append(controller_stats(cols, n, c, mask))
+                    case_text.append(case.name)
+        if rows_g:
+            lines += [f"## Per controller and `{group}`", "",
+                      *_table(rows_g, kinds, first=[(f"`{group}`", case_text)]), ""]
+    if matrix is not None:
+        lines += ["## The matrix", "",
+                  f"Per row, controller, period and reference, with the targets: "
+                  f"[{matrix.name}]({matrix.name}), drawn in [figures/{ROBUSTNESS_FIGURE}]"
+                  f"(figures/{ROBUSTNESS_FIGURE}).", ""]
     for entry in campaign.entries:
         if entry.law != "grid":
             continue
@@ -512,13 +530,55 @@ def write_figures(cols: _Columns, n: int, campaign: Campaign, folder: Path) -> l
     return written
 
 
+#: A campaign with a case group of this name has its matrix written (``matrix``).
+MATRIX_GROUP = "row"
+MATRIX_FILE = "matrix.md"
+ROBUSTNESS_FIGURE = "robustness.png"
+
+
+def write_matrix(rows: list[dict[str, Any]], cases: list[dict[str, Any]], markdown: Path,
+                 figure: Path | None, title: str) -> tuple[Path, Path | None]:
+    """Write the plant-mismatch matrix of results ``rows`` (``matrix.md``) and its figure
+    (``figure``, None: none); ``cases``: the campaign's ``[[case]]`` tables. Returns what
+    was written."""
+    from flatvpc.report.campaign import matrix as M
+
+    infos = M.rows_of(cases)
+    cells = M.cells_of(rows)
+    judged = M.judge(cells, infos)
+    write_file_atomic(markdown, M.matrix_markdown(judged, f"{title}: the plant-mismatch matrix"))
+    if figure is None or not cells:
+        return markdown, None
+    from flatvpc.report.figures import robustness_figure
+
+    names = [r.name for r in infos if any(c.row == r.name for c in cells)]
+    te = 0.1 if any(abs(c.Te_s - 0.1) < 1e-9 for c in cells) else cells[0].Te_s
+    reference = (M.EXP1_REFERENCE if any(c.reference == M.EXP1_REFERENCE for c in cells)
+                 else cells[0].reference)
+    fig = robustness_figure(M.figure_series(cells, names, reference, te), names,
+                            f"{title}: rms image error after the transient per row",
+                            f"{reference}, Te {te:g} s")
+    figure.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_file(figure) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    return markdown, figure
+
+
 def write_summary(table: pa.Table, campaign: Campaign, out: Path) -> Path:
-    """Write ``out/summary.md`` and ``out/figures/``; returns the summary's path."""
+    """Write ``out/summary.md`` and ``out/figures/`` (and, for a campaign with a ``row``
+    case group, ``out/matrix.md`` and ``out/figures/robustness.png``); returns the
+    summary's path."""
     out = Path(out)
     cols = _Columns.of(table)
     n = table.num_rows
     figures = write_figures(cols, n, campaign, out / "figures") if n else []
+    matrix: Path | None = None
+    if MATRIX_GROUP in campaign.case_columns:
+        cases = [c.model_dump(mode="json", by_alias=True) for c in campaign.spec.cases]
+        matrix, _ = write_matrix(table.to_pylist(), cases, out / MATRIX_FILE,
+                                 out / "figures" / ROBUSTNESS_FIGURE if n else None,
+                                 campaign.name)
     path = out / "summary.md"
-    write_file_atomic(path, summary_markdown(cols, n, campaign, figures))
+    write_file_atomic(path, summary_markdown(cols, n, campaign, figures, matrix))
     return path
 
