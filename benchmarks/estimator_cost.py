@@ -5,7 +5,10 @@
 exp1 (Flat-MPC, Np = 10, Nc = 1, and NL-MPC) closed on its own process, once with the
 paper's IMC and once with the EKF (``[controller] estimator``), compiled and pure Python;
 the blocks alternate, and each block's median step is kept. Prints the median of those
-medians and the ratio EKF / IMC for each.
+medians, the ratio EKF / IMC and the estimator's cost (EKF - IMC) for each.
+
+The compiled kernels (the step's and the EKF's) are loaded, or compiled, first
+(``compile_foreground``), and each run's step is checked to be the one its line names.
 """
 
 from __future__ import annotations
@@ -16,6 +19,8 @@ from dataclasses import replace
 
 import numpy as np
 
+from flatvpc.control.compiled import compile_foreground
+from flatvpc.control.controllers import STEP_COMPILED, STEP_PYTHON
 from flatvpc.control.options import EstimatorKind
 from flatvpc.sim.runner import simulate
 from flatvpc.sim.scenario import Scenario, load_shipped
@@ -31,6 +36,9 @@ def _variant(sc: Scenario, estimator: EstimatorKind, compiled: bool, steps: int)
 
 def _median_step_ms(sc: Scenario) -> float:
     log = simulate(sc)
+    expected = STEP_COMPILED if sc.config.solver.compiled else STEP_PYTHON
+    if log.step != expected:  # e.g. the compiled step fell back to Python
+        raise SystemExit(f"the run's step is {log.step!r}, not {expected!r}")
     return float(np.median(log.solve_ms))
 
 
@@ -39,6 +47,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--steps", type=int, default=300)
     args = parser.parse_args()
+    compile_foreground()
     base = load_shipped("exp1")
     for model in ("flat", "nonlinear"):
         for compiled in (True, False):
@@ -54,7 +63,8 @@ def main() -> None:
             imc, est = (statistics.median(times[k]) for k in pair)
             step = "compiled" if compiled else "pure Python"
             print(f"{model:9s} {step:11s} IMC {imc:.4f} ms, EKF {est:.4f} ms, "
-                  f"ratio {est / imc:.2f} (median of {args.repeats} interleaved blocks)")
+                  f"ratio {est / imc:.2f}, EKF cost {1e3 * (est - imc):.1f} us "
+                  f"(median of {args.repeats} interleaved blocks)", flush=True)
 
 
 if __name__ == "__main__":

@@ -451,12 +451,13 @@ def _same_step(a, b, whole: bool = False) -> None:
         return
     assert (a.status, a.solver_status, a.iterations) == (b.status, b.solver_status,
                                                          b.iterations)
-    np.testing.assert_allclose(a.u, b.u, rtol=TOL, atol=TOL)
-    # the later moves of a converged solve are fixed only to the solver's tolerance (1e-6
-    # on theta): over 400 random loops one step had the same command (to 5e-17) but
-    # predictions 5e-6 px and a cost 1.4e-7 apart; the whole loops' runs are compared
-    # to 10 tol_step there, as converged pairs above
+    # the moves of a converged solve are fixed only to the solver's tolerance (1e-6 on
+    # theta): over 400 random loops one step had the same command (to 5e-17) but
+    # predictions 5e-6 px and a cost 1.4e-7 apart, and one (seed 43890762) commands 5e-7
+    # apart where a soft image row was active by 4e-9 px in one and not in the other; the
+    # whole loops' runs are compared to 10 tol_step there, as converged pairs above
     tol = 10 * 1e-6 if whole else TOL
+    np.testing.assert_allclose(a.u, b.u, rtol=tol, atol=tol)
     np.testing.assert_allclose(a.predicted_uv_px, b.predicted_uv_px, rtol=tol, atol=tol)
     for x, y in ((a.cost, b.cost), (a.max_violation, b.max_violation),
                  (a.soft_violation_px, b.soft_violation_px)):

@@ -318,7 +318,8 @@ class EstimatorKind(Enum):
 class EstimatorNoise:
     """The estimator's noise model: the measurement's standard deviation (px, per axis),
     random walks per square-root second of the position (m), the heading (rad), the
-    scales (1) and the bias (rad/s), and the prior's standard deviations."""
+    scales (1) and the bias (rad/s), the prior's standard deviations, and the standard
+    deviation of a measured floor heading (rad, ``Detection.heading_rad``)."""
 
     # chosen on exp1 with Flat-MPC over a grid (docs/robustness.md) across a 60 ms motor
     # lag, slip 2 %/4 %, and the perfect plant: a posture walk this large lets the
@@ -333,6 +334,7 @@ class EstimatorNoise:
     prior_theta_rad: float = math.radians(10.0)
     prior_scale: float = 0.05
     prior_bias_radps: float = 0.05
+    heading_rad: float = 0.05
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -201,8 +201,10 @@ class SignalGuard:
         and llvmlite's objects have them) cannot propagate: Python would print "Exception
         ignored ... Traceback" and the command would go on. It is delivered again instead,
         to be raised where the program is, once."""
+        # an error a signal caused inside the finalizer (its cause or context is the
+        # ``Interrupted``: llvmlite's close() failing half-way) is that signal too
         it = interruption(args.exc_value) if args.exc_value is not None else None
-        if it is None or not isinstance(args.exc_value, Interrupted):
+        if it is None:
             if self._unraisable is not None:
                 self._unraisable(args)
             return

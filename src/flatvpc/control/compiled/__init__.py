@@ -8,7 +8,10 @@ cover (a caller's own term, a registered model, the SLSQP reference, another QP 
 The controller then runs the pure-Python step, which stays the reference: both give the
 same solution (``tests/control/test_compiled.py``).
 
-numba compiles the kernel once per machine and caches it in a per-user folder that every
+The kernels (``kernels()``) are the step's two and the estimator's two
+(``control/estimators/ekf_kernels.py``), compiled, cached and checked together.
+
+numba compiles the kernels once per machine and caches them in a per-user folder that every
 venv finds (``shared_cache``; loading it takes about a second). Until the cache exists, a
 controller does not wait for the compiler: the first build starts it in a background
 process (``python -m flatvpc.control.compiled``, one at a time per machine) and runs the
@@ -197,11 +200,22 @@ BACKGROUND_NOTICE = ("the fast control step is being compiled in the background 
                      "pure-Python step")
 
 
-def sample_arguments() -> tuple[tuple[Any, ...], tuple[Any, ...]]:
-    """Arguments of ``step.solve_step`` and ``step.imc_step`` of the types every
-    controller passes (a flat, Np = 10, Nc = 1 problem on zeros): calling each once
-    compiles its one signature."""
+def kernels() -> tuple[Any, ...]:
+    """The compiled functions called from Python, in ``sample_arguments``' order:
+    ``step.solve_step``, ``step.imc_step`` and the estimator's ``ekf_kernels.ekf_period``
+    and ``ekf_kernels.sent_command`` (cached in the same folder: ``ekf_kernels``)."""
+    from flatvpc.control.compiled import step
+    from flatvpc.control.estimators import ekf_kernels
+
+    return step.solve_step, step.imc_step, ekf_kernels.ekf_period, ekf_kernels.sent_command
+
+
+def sample_arguments() -> tuple[tuple[Any, ...], ...]:
+    """Arguments of ``kernels()`` of the types every controller passes (a flat, Np = 10,
+    Nc = 1 problem on zeros; the EKF's period): calling each once compiles its one
+    signature."""
     from flatvpc.control.compiled import layout
+    from flatvpc.control.estimators import ekf_kernels
 
     Np, z, K = 10, np.zeros((10, 2)), np.zeros((11, 1))
     f = [np.eye(3), K, K, np.ones(Np), np.zeros((2, 2)), np.zeros(18), np.zeros((3, 2, 2)),
@@ -216,7 +230,7 @@ def sample_arguments() -> tuple[tuple[Any, ...], tuple[Any, ...]]:
     state = np.zeros(step_state_size(1))
     imc = (sf, si, state, z, np.full(2, np.nan), np.zeros(2), False, 0.0, 0,
            np.zeros(13 + 2 * Np))
-    return solve, imc
+    return solve, imc, *ekf_kernels.sample_arguments()
 
 
 def step_state_size(Nc: int) -> int:
@@ -237,14 +251,14 @@ def compile_now(force: bool = False, rebuild: bool = True) -> float:
         raise RuntimeError(f"the compiled control step is unavailable: {unavailable}")
     from flatvpc.control.compiled import numba_cache, step
 
-    kernels: tuple[Any, Any] = (step.solve_step, step.imc_step)
+    compiled = kernels()
     folder = numba_cache.cache_folder(step.imc_step)
     if force and folder is not None and folder.is_dir():
         notice(f"removed {numba_cache.clear(folder)} files of numba's cache in {folder}; compiling "
                "the control step afresh (a few minutes)")
     t0 = time.perf_counter()
     try:
-        numba_cache.call_repairing(list(zip(kernels, sample_arguments(), strict=True)), folder,
+        numba_cache.call_repairing(list(zip(compiled, sample_arguments(), strict=True)), folder,
                              rebuild, notice)
     except numba_cache.CacheRepairedError:
         raise
@@ -257,7 +271,7 @@ def compile_now(force: bool = False, rebuild: bool = True) -> float:
         hint = "" if force else f" ({FORCE_HINT})"
         raise RuntimeError(f"numba could not compile the control step: "
                            f"{type(exc).__name__}: {first}{hint}") from exc
-    for kernel in kernels:
+    for kernel in compiled:
         kernel.disable_compile()  # one signature: a stray layout must not compile
     if folder is not None:  # a marker of an earlier failure is obsolete now
         (folder / numba_cache.FAILED_MARKER).unlink(missing_ok=True)
@@ -274,10 +288,8 @@ class Readiness(NamedTuple):
 
 
 def _all_cached() -> bool:
-    """Whether the cache holds both kernels for these sources (reads their indexes)."""
-    from flatvpc.control.compiled import step
-
-    return _cached(step.imc_step) and _cached(step.solve_step)
+    """Whether the cache holds every kernel for these sources (reads their indexes)."""
+    return all(_cached(kernel) for kernel in kernels())
 
 
 def compile_foreground(say: Callable[[str], None] = notice, *, force: bool = False,
@@ -431,9 +443,9 @@ class CompiledStep:
     def _ready(self) -> bool:
         """Whether the kernels are loaded, or cached and now loaded (about a second);
         otherwise their compilation is started in the background."""
-        if self._step.signatures and self._solve.signatures:
+        if all(kernel.signatures for kernel in kernels()):
             return True
-        if not (_cached(self._step) and _cached(self._solve)):
+        if not _all_cached():
             _compile_in_background(self._step)
             return False
         from flatvpc.control.compiled.numba_cache import CacheRepairedError

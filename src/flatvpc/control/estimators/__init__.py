@@ -9,7 +9,9 @@ controller plans from the corrected posture (``EstimatingController``).
 
 One interface (``base.Estimator``), one file per variant:
 
-* ``ekf.py``: an extended Kalman filter on (x, y, theta, s_v, s_w, b_w);
+* ``ekf.py``: an extended Kalman filter on (x, y, theta, s_v, s_w, b_w), its arithmetic
+  in ``ekf_kernels.py`` (compiled with the control step; the same code is the
+  pure-Python path); the image point and, optionally, the floor heading are measured;
 * none: the paper's IMC (``IMCOptions(estimator=EstimatorKind.NONE)``).
 
 The choice is ``VPCConfig.imc.estimator`` (``[controller] estimator`` in a scenario).

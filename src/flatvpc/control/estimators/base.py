@@ -3,25 +3,32 @@
 ``EstimatingController`` wraps any ``Controller`` (NL-MPC, Flat-MPC, a baseline, a user's
 model): each period
 
-1. the estimator's time update with the command the robot acknowledged last period;
-2. its measurement update with the image point (a missing one is skipped);
-3. the inner controller's internal model is set to the estimated posture
+1. the estimator's period (``Estimator.period``, one call): its time update with the
+   command the robot acknowledged last period, its measurement update with the image
+   point (a missing one is skipped) and, when the vision gives one, the floor heading;
+2. the inner controller's internal model is set to the estimated posture
    (``IMCLoop.correct``: its warm start kept), and it is given the image point that
    posture predicts, so that its disturbance is zero and the image noise is filtered out;
-4. the inner controller's command is the one the unicycle should execute; the robot is
+3. the inner controller's command is the one the unicycle should execute; the robot is
    sent the command that gives it under the estimated scales and bias (``compensate``),
    within the actuator bounds.
+
+With the inner controller's compiled step the estimator's period runs compiled too
+(``ekf_kernels``), and the internal model is set without ``correct``'s checks, which the
+kernel has done (a finite posture in front of the camera).
 """
 
 from __future__ import annotations
 
+import math
+import numbers
 import time
-from dataclasses import replace
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
 
+from flatvpc.control.estimators import ekf_kernels as kernels
 from flatvpc.control.estimators.ekf import EKF
 from flatvpc.control.options import EstimatorKind, IMCOptions
 from flatvpc.control.vpc import FailurePolicy, StepResult
@@ -32,11 +39,6 @@ if TYPE_CHECKING:
     from flatvpc.control.config import VPCConfig
     from flatvpc.control.controllers import Controller
 
-#: The smallest scale the compensation divides by (a robot that executes less than a
-#: fifth of its command is broken, not miscalibrated).
-MIN_SCALE = 0.2
-
-
 class Estimator(Protocol):
     """What ``EstimatingController`` needs of an estimator."""
 
@@ -44,7 +46,14 @@ class Estimator(Protocol):
 
     def predict(self, u_sent: Command, dt_s: float) -> None: ...
 
-    def update(self, y_px: Px2) -> bool: ...
+    def update(self, y_px: Px2 | None, heading_rad: float | None = None) -> bool: ...
+
+    def period(self, u_sent: Command | None, dt_s: float, y_px: Px2 | None,
+               heading_rad: float | None, compiled: bool = False) -> FloatArray:
+        """``predict`` (unless ``u_sent`` is None) then ``update`` (what is measured) in
+        one call; the results laid out as ``ekf_kernels.O_*``. ``compiled``: the inner
+        controller runs its compiled step (the estimator may then run compiled too)."""
+        ...
 
     @property
     def posture(self) -> Posture: ...
@@ -63,10 +72,9 @@ def build_estimator(options: IMCOptions, camera: Camera,
     return EKF(camera, np.asarray(posture, dtype=np.float64), options.noise)
 
 
-def compensate(parameters: FloatArray, u: Command) -> Command:
-    """The command that makes a robot of these scales and bias execute ``u``."""
-    s_v, s_w, b_w = parameters.tolist()
-    return np.array([u[0] / max(s_v, MIN_SCALE), (u[1] - b_w) / max(s_w, MIN_SCALE)])
+#: ``ekf_kernels.compensate`` as Python: the command that makes a robot of these scales
+#: and bias execute ``u`` (the reference of the compiled ``sent_command``).
+compensate = kernels.python_twin(kernels.compensate)
 
 
 class EstimatingController:
@@ -78,6 +86,12 @@ class EstimatingController:
         self.config: VPCConfig = inner.config
         self.camera: Camera = inner.camera
         self._sent: Command | None = None  # the command sent last period (None: none yet)
+        limits = self.config.limits
+        self._bounds = kernels.bounds_of(limits.du_min, limits.du_max, limits.u_min,
+                                         limits.u_max)
+        # the compiled kernels are loaded with the inner controller's compiled step
+        self._loaded = all(getattr(k, "signatures", None)
+                           for k in (kernels.ekf_period, kernels.sent_command))
 
     @property
     def model_state(self) -> Posture:
@@ -99,28 +113,91 @@ class EstimatingController:
 
     def step(self, y_measured_px: ArrayLike | None, reference_px: ArrayLike,
              u_applied_prev: ArrayLike | None = None, lead_s: float = 0.0,
-             on_failure: FailurePolicy = FailurePolicy.APPLY_BEST) -> StepResult:
+             on_failure: FailurePolicy = FailurePolicy.APPLY_BEST,
+             heading_rad: float | None = None) -> StepResult:
+        """``Controller.step``, the internal model corrected first; ``heading_rad``: the
+        robot's floor heading measured with the image point (None or NaN: none)."""
         t0 = time.perf_counter()  # the step's time includes the estimator's
-        applied = self._sent if u_applied_prev is None else np.asarray(u_applied_prev, float)
-        if applied is not None:
-            self.estimator.predict(applied, self.config.Te_s)
+        applied = self._sent if u_applied_prev is None else _command(u_applied_prev)
         y = _measurement(y_measured_px)
-        if y is not None and not self.estimator.update(y):
+        compiled = self._loaded and self.compiled is not None
+        out = self.estimator.period(applied, self.config.Te_s, y, _heading(heading_rad),
+                                    compiled)
+        if y is not None and out[kernels.O_IMAGE] != kernels.ACCEPTED:
             y = None  # rejected by the gate: the step is flagged (invalid measurement)
-        posture = self.estimator.posture
-        self.inner.correct(posture, self.inner.last_command)  # type: ignore[attr-defined]
-        y_hat = self.camera.project(posture[:2]) if y is not None else None
+        posture = out[kernels.O_POSTURE:kernels.O_POSTURE + 3]
+        if compiled and out[kernels.O_IN_FRONT] == 1.0:
+            _set_posture(self.inner, posture)
+        else:  # checked (a posture behind the camera raises, as the inner step would)
+            self.inner.correct(posture.copy(), self.inner.last_command)  # type: ignore[attr-defined]
+        y_hat = out[kernels.O_IMAGE_PX:kernels.O_IMAGE_PX + 2] if y is not None else None
         res = self.inner.step(y_hat, reference_px, None, lead_s, on_failure)
         # within the actuator and rate bounds from the command really sent last period
-        u = self.config.limits.clip(compensate(self.estimator.parameters, res.u), self._sent)
+        parameters = out[kernels.O_PARAMETERS:kernels.O_PARAMETERS + 3]
+        u = self._command_sent(parameters, res.u, compiled)
         self._sent = u
-        return replace(res, u=u, solve_time_s=time.perf_counter() - t0)
+        return _with_command(res, u, time.perf_counter() - t0)
+
+    def _command_sent(self, parameters: FloatArray, u: Command, compiled: bool) -> Command:
+        """The inner command ``u`` compensated (``compensate``) within the bounds from the
+        command sent last period (``Limits.clip``; compiled: ``sent_command``)."""
+        if compiled:
+            try:
+                return kernels.sent_command(parameters, u, self._bounds,
+                                            _NAN2 if self._sent is None else self._sent)
+            except TypeError:  # an array of another layout: the reference below
+                pass
+        return self.config.limits.clip(compensate(parameters, u), self._sent)
+
+
+def _with_command(res: StepResult, u: Command, solve_time_s: float) -> StepResult:
+    """``dataclasses.replace(res, u=u, solve_time_s=...)`` in place, 20x cheaper: ``res``
+    is the inner step's new result, which nothing else holds (set as the frozen class's
+    ``__init__`` sets its fields)."""
+    object.__setattr__(res, "u", u)
+    object.__setattr__(res, "solve_time_s", solve_time_s)
+    return res
+
+
+_NAN2 = np.full(2, np.nan)  # no command sent yet
+
+
+def _set_posture(inner: Controller, posture: Posture) -> None:
+    """``IMCLoop.correct`` without its checks, for a controller with the compiled step
+    (its internal model's state is the posture, a view of the step's state buffer; the
+    running command is kept): the estimator checked the posture already."""
+    inner._x[...] = posture  # type: ignore[attr-defined]
+    inner._x_prev = None  # type: ignore[attr-defined]
+
+
+def _command(u: ArrayLike) -> Command:
+    """The applied command as a float array (2,) (the caller's own when it is one: the
+    estimator does not keep it)."""
+    if type(u) is np.ndarray and u.dtype == np.float64 and u.shape == (2,):
+        return u
+    arr = np.array(u, dtype=np.float64).reshape(-1)
+    if arr.shape != (2,):
+        raise ValueError(f"u_applied_prev must be 2 numbers, got shape {np.shape(u)}")
+    return arr
+
+
+def _heading(heading_rad: float | None) -> float | None:
+    """The measured heading as a float, or None (not measured: None or not finite)."""
+    if heading_rad is None:
+        return None
+    if type(heading_rad) is not float:
+        if isinstance(heading_rad, bool) or not isinstance(heading_rad, numbers.Real):
+            raise TypeError(f"heading_rad must be a number or None, got {heading_rad!r}")
+        heading_rad = float(heading_rad)
+    return heading_rad if math.isfinite(heading_rad) else None
 
 
 def _measurement(y: ArrayLike | None) -> Px2 | None:
     """The measurement as 2 finite numbers, or None (not detected: None or NaN)."""
     if y is None:
         return None
+    if type(y) is np.ndarray and y.dtype == np.float64 and y.shape == (2,):
+        return y if math.isfinite(y[0]) and math.isfinite(y[1]) else None  # the hot path
     try:
         arr = np.asarray(y, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):

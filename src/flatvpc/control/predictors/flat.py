@@ -66,16 +66,17 @@ class FlatModel:
     the alternating accelerations ``V_0 - 2 V_1 + V_2`` move the sampled image points by a
     fraction of a pixel while they move the commands a lot, so the cost is nearly flat
     along them and only curved actuator rows pin the optimum (Gauss-Newton then cycles).
-    The default 1e-3 is the smallest of the measured weights that leaves no instance of
-    the optimality sweep short of SLSQP (``docs/solver.md``) and changes the tracking cost
-    by well under 1 % (a V step of 100 px/s^2 costs 10 px^2).
+    The default 1e-4 leaves no instance of the optimality sweep short of SLSQP and, of the
+    weights measured in closed loop across the plant-mismatch rows at Nc = 2-5, best
+    balances tracking against the commands' activity under noise (``docs/solver.md``,
+    "Choosing the V smoothing across the mismatch matrix").
     ``v_start_mps``: the creeping speed that initialises the flat state at rest;
     ``rest_tolerance_px``: at rest and within this of the target, the robot stays at rest.
     """
 
     name: ClassVar[str] = "flat"
     flat_tail: FlatTail = FlatTail.REFERENCE_VELOCITY
-    RV: float = 1e-3
+    RV: float = 1e-4
     v_start_mps: float = 0.01
     rest_tolerance_px: float = 1.0
 
