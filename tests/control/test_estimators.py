@@ -15,6 +15,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from flatvpc.control.compiled.jit import UNAVAILABLE
+from flatvpc.control.compiled.twin import python_twin
 from flatvpc.control.controllers import make_controller
 from flatvpc.control.estimators import base, ekf
 from flatvpc.control.estimators import ekf_kernels as K
@@ -30,9 +31,9 @@ CAM = Camera.from_look_at(Intrinsics(800, 800, 320, 240), [0.0, -1.2, 1.5], [0.0
 HC = np.array(CAM.H)
 TE = 0.1
 # the kernels' Python code (what the pure-Python path runs)
-transition, observation = K.python_twin(K.transition), K.python_twin(K.observation)
-executed, wrap_pi = K.python_twin(K.executed), K.python_twin(K.wrap_pi)
-period, sent_command = K.python_twin(K.ekf_period), K.python_twin(K.sent_command)
+transition, observation = python_twin(K.transition), python_twin(K.observation)
+executed, wrap_pi = python_twin(K.executed), python_twin(K.wrap_pi)
+period, sent_command = python_twin(K.ekf_period), python_twin(K.sent_command)
 needs_numba = pytest.mark.skipif(UNAVAILABLE is not None or not K._COMPILABLE,
                                  reason="the compiled kernels need numba")
 
@@ -79,7 +80,7 @@ def test_the_kernels_scalar_helpers_are_the_packages():
     assert K._MIN_DEPTH_M == camera.MIN_DEPTH_M
     assert K._SINC_SERIES_BELOW == unicycle._SINC_SERIES_BELOW
     a = np.array([0.0, 1e-9, -5e-4, 1e-3, 0.3, -2.0])
-    sinc, dsinc = K.python_twin(K.sinc), K.python_twin(K.dsinc)
+    sinc, dsinc = python_twin(K.sinc), python_twin(K.dsinc)
     assert np.allclose([sinc(x) for x in a], unicycle.sinc(a), rtol=1e-15, atol=0)
     assert np.allclose([dsinc(x) for x in a], unicycle.dsinc(a), rtol=1e-15, atol=1e-20)
 
@@ -177,7 +178,7 @@ def _nees_nis(rng: np.random.Generator, noise: EstimatorNoise, meas_px: float,
                                                      TE),
                                  z_true[3:])) + rng.multivariate_normal(np.zeros(6), walk)
         y = CAM.project(z_true[:2]) + rng.normal(0.0, meas_px, 2)
-        filt.period(u, TE, y, None, compiled=True)  # the compiled kernel where it is loaded
+        filt.period(u, TE, y, None, compiled=K.loaded())  # the compiled kernel where loaded
         e = z_true - filt.z
         nees.append(float(e @ np.linalg.solve(filt.P, e)))
         nis.append(filt.last_nis)

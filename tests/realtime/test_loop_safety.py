@@ -208,3 +208,28 @@ def test_a_signal_that_lands_in_a_finalizer_is_raised_again_where_the_program_is
         time.sleep(5.0)  # the re-delivered signal interrupts this sleep
     assert guard.received == ("SIGINT",)
     assert "Exception ignored" not in capfd.readouterr().err
+
+
+def test_an_error_a_signal_caused_in_a_finalizer_is_that_signal(capfd):
+    """Once in a loaded suite: SIGTERM landed in llvmlite's ``__del__`` whose ``close()``
+    then failed, so the finalizer's error was not the ``Interrupted`` itself but one caused
+    by it; Python printed its traceback. It is delivered again as the signal."""
+    import os
+    import signal
+    import time
+
+    from flatvpc.realtime.signals import Interrupted, SignalGuard
+
+    class Finalized:
+        def __del__(self) -> None:
+            try:
+                os.kill(os.getpid(), signal.SIGTERM)  # its handler raises here
+            except Interrupted as exc:
+                raise RuntimeError("close() failed half-way") from exc
+
+    with SignalGuard() as guard, pytest.raises(Interrupted):
+        thing = Finalized()
+        del thing
+        time.sleep(5.0)  # the re-delivered signal interrupts this sleep
+    assert guard.received == ("SIGTERM",)
+    assert "Exception ignored" not in capfd.readouterr().err

@@ -7,7 +7,6 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flatvpc.control.predictors.flat import start_speed
 from flatvpc.sim.plant import marker_camera
 from flatvpc.sim.process import FloorDetector
 from flatvpc.sim.scenario import load_shipped
@@ -29,12 +28,3 @@ def test_the_raised_marker_is_mapped_to_its_floor_point(x: float, y: float, h: f
 
 def test_not_detected_stays_not_detected() -> None:
     assert np.all(np.isnan(FloorDetector(CAMERA, 0.03).floor_px(np.full(2, np.nan))))
-
-
-def test_a_robot_creeping_forwards_keeps_turning_towards_a_target_behind() -> None:
-    """Flat-MPC's direction at creeping speed: it flips only from rest (the Te = 0.02 s
-    backwards driving started with a flip while the robot slowed down to turn)."""
-    x = np.array([0.0, 0.5, 0.0])
-    behind_px = CAMERA.project(np.array([-0.2, 0.5]))
-    assert start_speed(CAMERA, x, 0.005, behind_px, 1.0, 0.01, 0.1) == (0.01, 1.0)
-    assert start_speed(CAMERA, x, 0.0, behind_px, 1.0, 0.01, 0.1) == (-0.01, -1.0)

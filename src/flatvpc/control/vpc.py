@@ -409,6 +409,18 @@ class VisualPredictiveController(IMCLoop):
             self._state = self.compiled.new_state(self._x, self._u_prev)
             self._x, self._u_prev = self._state[0:3], self._state[3:5]
 
+    def correct_posture(self, x_m_rad: FloatArray) -> None:
+        """``correct`` to a posture an estimator has checked already (3 finite numbers, in
+        front of the camera: ``estimators.ekf_kernels.ekf_period`` does), the running
+        command kept. With the compiled step, whose internal model's state is the posture
+        itself, it is set in place without ``correct``'s checks (they cost about 35 us, half
+        the compiled step); otherwise it is ``correct``."""
+        if self.compiled is None:
+            self.correct(x_m_rad, self._u_prev)
+            return
+        self._x[...] = x_m_rad
+        self._x_prev = None
+
     # ------------------------------------------------------------------ phases 2-4
     def _solve(self, sample: IMCSample, prediction: Prediction) -> SolveOutcome | None:
         """The sample's problem and the solver's outcome (None when it could not start)."""

@@ -7,7 +7,7 @@ Randomness comes only from the ``numpy.random.Generator`` passed in.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -80,17 +80,18 @@ class FloorDetector:
 
     camera: Camera
     height_m: float
+    raised: Camera = field(init=False, repr=False)  # the camera of the plane z = h
 
     def __post_init__(self) -> None:
         check_instance("camera", self.camera, Camera)
         object.__setattr__(self, "height_m", check_real("height_m", self.height_m, 0.0, 0.5))
+        object.__setattr__(self, "raised", plant_model.marker_camera(self.camera, self.height_m))
 
     def floor_px(self, marker_px: FloatArray) -> FloatArray:
         """The floor point's image point for the marker's (NaN stays NaN: not detected)."""
         if self.height_m == 0.0 or not bool(np.all(np.isfinite(marker_px))):
             return marker_px
-        raised = plant_model.marker_camera(self.camera, self.height_m)
-        p = raised.back_project(marker_px, check=False)
+        p = self.raised.back_project(marker_px, check=False)
         if not bool(np.all(np.isfinite(p))):
             return np.full(2, np.nan)  # above the plane's horizon: nothing on the floor
         return self.camera.project(p, check=False)

@@ -28,7 +28,7 @@ from numba.core.caching import CacheImpl, UserProvidedCacheLocator, _CacheLocato
 
 #: Modules of a kernel folder that hold no compiled code: editing them keeps the cache.
 NOT_COMPILED = frozenset({"__init__.py", "__main__.py", "numba_cache.py", "pack.py",
-                          "shared_cache.py"})
+                          "shared_cache.py", "twin.py"})
 
 #: Registered sources folders (real paths) -> (their cache folder, their sources' hash).
 _FOLDERS: dict[str, tuple[Path, str]] = {}
@@ -68,6 +68,16 @@ def register(sources: Path, version: str) -> Path:
         at = classes.index(UserProvidedCacheLocator) + 1 if UserProvidedCacheLocator in classes else 0
         classes.insert(at, SharedLocator)
     return folder
+
+
+def register_beside(module: Path, kernels: Path) -> None:
+    """Cache the functions of ``module``'s folder in the cache folder of the registered
+    ``kernels`` folder (``register``), stamped with the hash of both sources: one folder
+    for ``flatvpc compile --force``, the repair and the lock, and editing either compiles
+    them again. Call it before the functions are decorated."""
+    folder, digest = _FOLDERS[os.path.realpath(kernels)]
+    stamp = hashlib.sha256(digest.encode() + module.read_bytes()).hexdigest()
+    _FOLDERS[os.path.realpath(module.parent)] = (folder, stamp)
 
 
 class SharedLocator(_CacheLocator):

@@ -194,8 +194,7 @@ def _flat_base(sf: FloatArray, si: IntArray, s: Sample,
     if not at_rest:  # flat.start_speed
         v0, direction = v_run, (1.0 if v_run > 0 else -1.0)
     else:
-        if (v_run * direction <= 0.0
-                and _target_ahead(sf, si, s.x_start, s.target) * direction < -v_start * Te):
+        if _target_ahead(sf, si, s.x_start, s.target) * direction < -v_start * Te:
             direction = -direction
         v0 = v_start * direction
     zb, dzb = np.empty((Np + 1, 2)), np.empty((Np + 1, 2))

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
+from flatvpc.control.compiled.twin import python_twin
 from flatvpc.control.estimators import ekf_kernels as kernels
 from flatvpc.control.estimators.ekf import EKF
 from flatvpc.control.options import EstimatorKind, IMCOptions
@@ -73,8 +74,10 @@ def build_estimator(options: IMCOptions, camera: Camera,
 
 
 #: ``ekf_kernels.compensate`` as Python: the command that makes a robot of these scales
-#: and bias execute ``u`` (the reference of the compiled ``sent_command``).
-compensate = kernels.python_twin(kernels.compensate)
+#: and bias execute ``u``.
+compensate = python_twin(kernels.compensate)
+#: ``ekf_kernels.sent_command`` as Python: the same code as the compiled one.
+_sent_command = python_twin(kernels.sent_command)
 
 
 class EstimatingController:
@@ -86,12 +89,12 @@ class EstimatingController:
         self.config: VPCConfig = inner.config
         self.camera: Camera = inner.camera
         self._sent: Command | None = None  # the command sent last period (None: none yet)
+        # whether the filter's compiled kernels are loaded (with the inner controller's
+        # compiled step; once loaded they stay so, and asking numba costs 7 us)
+        self._kernels_loaded = False
         limits = self.config.limits
         self._bounds = kernels.bounds_of(limits.du_min, limits.du_max, limits.u_min,
                                          limits.u_max)
-        # the compiled kernels are loaded with the inner controller's compiled step
-        self._loaded = all(getattr(k, "signatures", None)
-                           for k in (kernels.ekf_period, kernels.sent_command))
 
     @property
     def model_state(self) -> Posture:
@@ -120,14 +123,14 @@ class EstimatingController:
         t0 = time.perf_counter()  # the step's time includes the estimator's
         applied = self._sent if u_applied_prev is None else _command(u_applied_prev)
         y = _measurement(y_measured_px)
-        compiled = self._loaded and self.compiled is not None
+        compiled = self.compiled is not None and (self._kernels_loaded or self._load())
         out = self.estimator.period(applied, self.config.Te_s, y, _heading(heading_rad),
                                     compiled)
         if y is not None and out[kernels.O_IMAGE] != kernels.ACCEPTED:
             y = None  # rejected by the gate: the step is flagged (invalid measurement)
         posture = out[kernels.O_POSTURE:kernels.O_POSTURE + 3]
         if compiled and out[kernels.O_IN_FRONT] == 1.0:
-            _set_posture(self.inner, posture)
+            self.inner.correct_posture(posture)  # type: ignore[attr-defined]
         else:  # checked (a posture behind the camera raises, as the inner step would)
             self.inner.correct(posture.copy(), self.inner.last_command)  # type: ignore[attr-defined]
         y_hat = out[kernels.O_IMAGE_PX:kernels.O_IMAGE_PX + 2] if y is not None else None
@@ -138,16 +141,23 @@ class EstimatingController:
         self._sent = u
         return _with_command(res, u, time.perf_counter() - t0)
 
+    def _load(self) -> bool:
+        """Whether the compiled kernels are loaded now (remembered once they are)."""
+        self._kernels_loaded = kernels.loaded()
+        return self._kernels_loaded
+
     def _command_sent(self, parameters: FloatArray, u: Command, compiled: bool) -> Command:
         """The inner command ``u`` compensated (``compensate``) within the bounds from the
-        command sent last period (``Limits.clip``; compiled: ``sent_command``)."""
+        command sent last period (``Limits.clip``): ``sent_command``, compiled or its
+        Python twin."""
+        u = np.asarray(u, dtype=np.float64)  # a baseline's command may be a sequence
+        prev = _NAN2 if self._sent is None else self._sent
         if compiled:
             try:
-                return kernels.sent_command(parameters, u, self._bounds,
-                                            _NAN2 if self._sent is None else self._sent)
-            except TypeError:  # an array of another layout: the reference below
+                return kernels.sent_command(parameters, u, self._bounds, prev)
+            except TypeError:  # an array of another layout: the same code as Python
                 pass
-        return self.config.limits.clip(compensate(parameters, u), self._sent)
+        return _sent_command(parameters, u, self._bounds, prev)
 
 
 def _with_command(res: StepResult, u: Command, solve_time_s: float) -> StepResult:
@@ -160,14 +170,6 @@ def _with_command(res: StepResult, u: Command, solve_time_s: float) -> StepResul
 
 
 _NAN2 = np.full(2, np.nan)  # no command sent yet
-
-
-def _set_posture(inner: Controller, posture: Posture) -> None:
-    """``IMCLoop.correct`` without its checks, for a controller with the compiled step
-    (its internal model's state is the posture, a view of the step's state buffer; the
-    running command is kept): the estimator checked the posture already."""
-    inner._x[...] = posture  # type: ignore[attr-defined]
-    inner._x_prev = None  # type: ignore[attr-defined]
 
 
 def _command(u: ArrayLike) -> Command:

@@ -15,7 +15,7 @@ of either kind is what makes the paper's IMC drift.
   the heading) is rejected (an outlier, a false detection), and counted.
 
 The arithmetic is ``ekf_kernels``: small functions compiled with the control step, whose
-Python code is also the pure-Python path (``ekf_kernels.python_twin``); this module keeps
+Python code is also the pure-Python path (``compiled.twin.python_twin``); this module keeps
 the filter's state between periods and calls one of them per period (``EKF.period``).
 
 Without a heading measurement the heading is observable only through motion: from rest
@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from flatvpc.control.compiled.twin import python_twin
 from flatvpc.control.estimators import ekf_kernels as kernels
 from flatvpc.control.estimators.ekf_kernels import (
     ABSENT,
@@ -81,18 +82,6 @@ def initial(posture: Posture) -> FloatArray:
     return np.array([*np.asarray(posture, dtype=np.float64), 1.0, 1.0, 0.0])
 
 
-_loaded = False  # whether the compiled kernel is loaded (then it stays so in the process)
-
-
-def _compiled_kernel() -> Callable[..., None] | None:
-    """``ekf_kernels.ekf_period`` compiled, when it is loaded (``compiled.compile_now``,
-    with the control step's kernels), else None."""
-    global _loaded
-    if not _loaded:
-        _loaded = bool(getattr(kernels.ekf_period, "signatures", None))
-    return kernels.ekf_period if _loaded else None
-
-
 class EKF:
     """The filter's state between periods (``Estimator``)."""
 
@@ -105,7 +94,7 @@ class EKF:
         self._meas_var_px2 = self.noise.meas_px ** 2
         self._heading_var_rad2 = self.noise.heading_rad ** 2
         self._out = np.zeros(kernels.OUT_SIZE)
-        self._python: Callable[..., None] = kernels.python_twin(kernels.ekf_period)
+        self._python: Callable[..., None] = python_twin(kernels.ekf_period)
         self.reset(posture)
 
     def reset(self, posture: Posture) -> None:
@@ -120,18 +109,19 @@ class EKF:
         """One period: the time update over ``dt_s`` with ``u_sent`` (None: none sent
         yet), the update with the image point ``y_px`` and the heading (None or not
         finite: not measured). Returns the kernel's output buffer (``ekf_kernels.O_*``;
-        overwritten by the next period). ``compiled``: with the compiled kernel where it
-        is loaded; else (and by default) its Python twin, the same code."""
+        overwritten by the next period). ``compiled``: with the compiled kernel, which the
+        caller has found loaded (``ekf_kernels.loaded``); else (and by default) its Python
+        twin, the same code."""
         out = self._out
         args: tuple[Any, ...] = (
             self.z, self.P, self._walk_var, self._meas_var_px2, self._heading_var_rad2,
             self._H, _NAN2 if u_sent is None else u_sent, dt_s,
             _NAN2 if y_px is None else y_px, math.nan if heading_rad is None else heading_rad,
             out)
-        kernel = _compiled_kernel() if compiled else None
-        if kernel is None:
+        if not compiled:
             self._python(*args)
         else:
+            kernel: Callable[..., None] = kernels.ekf_period
             try:
                 kernel(*args)
             except TypeError:  # an argument of another type (int, strided): never compile

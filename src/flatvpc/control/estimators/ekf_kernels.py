@@ -1,7 +1,7 @@
 """The EKF's arithmetic (``ekf.py``), written once as small functions on arrays.
 
 Each function is compiled by numba (``compiled.jit.njit``) with the control step, and the
-same code is the pure-Python path: ``python_twin(fn)`` is ``fn.py_func`` with every
+same code is the pure-Python path: ``compiled.twin.python_twin(fn)`` is ``fn.py_func`` with every
 compiled function it calls replaced by that function's own ``py_func`` (recursively), so
 Python never waits for the compiler and no hand-kept copy of the filter exists.
 
@@ -30,10 +30,7 @@ Python functions).
 
 from __future__ import annotations
 
-import hashlib
 import math
-import os
-import types
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
@@ -67,22 +64,14 @@ _SINC_SERIES_BELOW = 1e-3  # models.unicycle._SINC_SERIES_BELOW
 _MIN_DEPTH_M = 1e-9  # models.camera.MIN_DEPTH_M
 
 
-def _share_the_steps_cache() -> None:
-    """Cache this folder's compiled functions beside the control step's kernels (one
-    folder for ``flatvpc compile --force``, the repair of an unreadable cache and the
-    "all cached" checks), stamped with this file's and the step's sources' hash."""
-    from flatvpc.control.compiled import jit, shared_cache
-
-    step_folder, step_digest = shared_cache._FOLDERS[os.path.realpath(Path(jit.__file__).parent)]
-    here = Path(__file__)
-    digest = hashlib.sha256(step_digest.encode() + here.read_bytes()).hexdigest()
-    shared_cache._FOLDERS[os.path.realpath(here.parent)] = (step_folder, digest)
-
-
 if _COMPILABLE:
+    from flatvpc.control.compiled import jit, shared_cache
     from flatvpc.control.compiled.jit import njit as _njit
 
-    _share_the_steps_cache()  # before any function is decorated
+    # cached beside the control step's kernels (one folder for ``flatvpc compile --force``,
+    # the repair of an unreadable cache and the "all cached" checks); before any function
+    # is decorated
+    shared_cache.register_beside(Path(__file__), Path(jit.__file__).parent)
 
 
 def njit(fn: Fn) -> Fn:
@@ -361,6 +350,13 @@ def sent_command(parameters: FloatArray, u: Command, bounds: FloatArray,
     return c
 
 
+def loaded() -> bool:
+    """Whether ``ekf_period`` and ``sent_command`` are compiled and loaded
+    (``compiled.compile_now`` loads them with the control step's kernels)."""
+    return bool(getattr(ekf_period, "signatures", None)) and bool(
+        getattr(sent_command, "signatures", None))
+
+
 def sample_arguments() -> tuple[tuple[Any, ...], tuple[Any, ...]]:
     """Arguments of ``ekf_period`` and ``sent_command`` of the types ``ekf.EKF`` and
     ``EstimatingController`` pass: calling each once compiles its one signature
@@ -378,39 +374,3 @@ def bounds_of(du_min: FloatArray | None, du_max: FloatArray | None, u_min: Float
     rows = [(du_min, -np.inf), (du_max, np.inf), (u_min, -np.inf), (u_max, np.inf)]
     return np.array([np.full(2, inf) if b is None else np.asarray(b, dtype=np.float64)
                      for b, inf in rows])
-
-
-# ----------------------------------------------------------------------------- Python
-_TWINS: dict[types.FunctionType, types.FunctionType] = {}
-_TWIN_GLOBALS: dict[int, dict[str, Any]] = {}
-
-
-def python_twin(fn: Fn) -> Fn:
-    """``fn`` run by Python: its own code (``py_func``, the function numba compiles) with
-    every compiled function it calls replaced by that one's twin, so that calling it never
-    compiles; ``fn`` itself where ``njit`` left it a Python function."""
-    py = getattr(fn, "py_func", None)
-    return _twin(py) if isinstance(py, types.FunctionType) else fn  # type: ignore[return-value]
-
-
-def _twin(py: types.FunctionType) -> types.FunctionType:
-    twin = _TWINS.get(py)
-    if twin is None:
-        twin = types.FunctionType(py.__code__, _twin_globals(py.__globals__), py.__name__,
-                                  py.__defaults__, py.__closure__)
-        twin.__doc__, twin.__qualname__ = py.__doc__, py.__qualname__
-        _TWINS[py] = twin
-    return twin
-
-
-def _twin_globals(module_globals: dict[str, Any]) -> dict[str, Any]:
-    """A copy of a module's globals whose compiled functions are their Python twins."""
-    twin = _TWIN_GLOBALS.get(id(module_globals))
-    if twin is None:
-        twin = _TWIN_GLOBALS[id(module_globals)] = dict(module_globals)
-        for name, value in module_globals.items():
-            py = None if isinstance(value, types.ModuleType) else getattr(value, "py_func", None)
-            if isinstance(py, types.FunctionType):
-                twin[name] = _twin(py)
-    return twin
-

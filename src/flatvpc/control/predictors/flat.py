@@ -105,15 +105,11 @@ def start_speed(camera: Camera, x: Posture, v0_mps: float, target_px: Px2, direc
                 v_start_mps: float, Te_s: float) -> tuple[float, float]:
     """The speed that initialises the flat velocity and the direction of motion: the
     running speed ``v0_mps``, or at rest ``+-v_start_mps`` towards the target (eq. 17 is
-    singular at v = 0). The direction flips only when the robot is not creeping in it any
-    more and the target is more than one period of creeping behind, so that measurement
-    noise cannot flip it back and forth, and a robot that slows down to turn towards a
-    target behind it turns on (it would otherwise reverse, and stay reversed: exp1 at
-    Te = 0.02 s with a rate penalty did)."""
+    singular at v = 0). The direction flips only when the target is more than one period
+    of creeping behind, so that measurement noise cannot flip it back and forth."""
     if abs(v0_mps) >= v_start_mps:
         return v0_mps, (1.0 if v0_mps > 0 else -1.0)
-    if (v0_mps * direction <= 0.0
-            and target_ahead_m(camera, x, target_px) * direction < -v_start_mps * Te_s):
+    if target_ahead_m(camera, x, target_px) * direction < -v_start_mps * Te_s:
         direction = -direction
     return v_start_mps * direction, direction
 
