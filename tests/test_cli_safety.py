@@ -515,3 +515,13 @@ def test_a_bad_marker_height_names_the_option(tmp_path, command, height):
     res = flatvpc(*command, "--marker-height", height, cwd=tmp_path)
     one_line(res, 2, "--marker-height must be")
     assert not (tmp_path / "plane.yaml").exists()
+
+
+def test_a_horizon_in_seconds_that_te_makes_too_long_names_te(tmp_path):
+    data = dict(S.load_shipped("exp1").spec.model_dump(exclude_none=True))
+    data["duration_s"] = 1.0
+    del data["controller"]["Np"]
+    data["controller"]["Tp_s"] = 2.1  # 21 samples of 0.1 s, 210 of 0.01 s
+    (tmp_path / "s.toml").write_text(dumps(data))
+    res = flatvpc("realtime", "--sim", "s.toml", "--te", "0.01", cwd=tmp_path)
+    one_line(res, 2, "--te 0.01: the horizon Tp_s = 2.1 s is 210 samples of 0.01 s")

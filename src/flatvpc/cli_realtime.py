@@ -32,6 +32,7 @@ from flatvpc.realtime.signals import Interrupted, SignalGuard
 
 if TYPE_CHECKING:  # imported where used: the extras are checked first, start-up stays quick
     from flatvpc.control.config import VPCConfig
+    from flatvpc.control.options import Horizon
     from flatvpc.models.camera import Camera
     from flatvpc.realtime.grabber import FrameGrabber
     from flatvpc.realtime.loop import Detector, LogRow, LoopResult, PeriodRecord
@@ -94,7 +95,7 @@ def marker_spec(args: argparse.Namespace) -> MarkerSpec:
         spec = MarkerSpec(args.dictionary, args.marker_id)
     except ValueError as exc:
         raise UserError(f"--marker-id: {exc}") from None
-    if getattr(args, "marker_height", None) is None:  # calibrate-plane: no marker height
+    if getattr(args, "marker_height", None) is None:  # a command without --marker-height
         return spec
     return MarkerSpec(args.dictionary, args.marker_id, args.marker_size, args.marker_height)
 
@@ -184,10 +185,22 @@ def _sil(args: argparse.Namespace) -> tuple[Scenario, RunInfo, float]:
               "simulated by the software-in-the-loop rig (use --hide-marker for lost frames)",
               file=sys.stderr)
     Te_s = args.te or scenario.config.Te_s
+    _horizon_at(scenario, Te_s)  # the horizon at --te, checked before the rig starts
     duration = args.duration if args.duration is not None else scenario.spec.duration_s
     info = RunInfo(scenario.spec.name, scenario.config.model.name, Te_s, args.speedup,
                    scenario.spec.transient_s, scenario.spec.seed, text)
     return scenario, info, duration
+
+
+def _horizon_at(scenario: Scenario, Te_s: float) -> Horizon:
+    """The scenario's horizon at the period ``--te`` gives (``control.config.horizon_at``);
+    one that cannot be is a one-line error naming ``--te``."""
+    from flatvpc.control.config import horizon_at
+
+    try:
+        return horizon_at(scenario.config.horizon, Te_s, scenario.spec.controller.Tp_s)
+    except ValueError as exc:
+        raise UserError(f"--te {Te_s:g}: {exc}") from None
 
 
 def _run_sil(args: argparse.Namespace, scenario: Scenario, duration_s: float, log: Path,
@@ -269,7 +282,7 @@ def _bench_scenario(args: argparse.Namespace, camera: Camera, K: FloatArray,
     if limits.image_bounds is not None:
         margin = float(limits.image_bounds.u_min_px)  # the scenario's margin, on this image
         limits = replace(limits, image_bounds=ImageBounds.image(i.width_px, i.height_px, margin))
-    config = replace(sc.config, limits=limits, horizon=replace(sc.config.horizon, Te_s=Te_s))
+    config = replace(sc.config, limits=limits, horizon=_horizon_at(sc, Te_s))
     duration = args.duration if args.duration is not None else sc.spec.duration_s
     check_reference_in_image(reference, camera, duration + config.horizon.Np * Te_s,
                              str(args.scenario))

@@ -316,15 +316,26 @@ def test_detected_heading_is_a_finite_float_or_none():
 
 
 def test_an_estimating_controller_takes_the_heading_keyword(tmp_path):
-    """The real ``EstimatingController`` once its ``step`` takes ``heading_rad``."""
-    import inspect
-
+    """The real ``EstimatingController``: the measured headings reach its filter, which
+    corrects a 20 deg heading error with them (the first period already: the robot starts
+    at rest, where the image point alone says nothing of the heading)."""
     from flatvpc.control.estimators import EstimatingController
     from flatvpc.control.estimators.ekf import EKF
 
-    if "heading_rad" not in inspect.signature(EstimatingController.step).parameters:
-        pytest.skip("EstimatingController.step takes no heading_rad yet")
-    inner = VisualPredictiveController(VPCConfig(model=FlatModel()), CAM, X0)
-    controller = EstimatingController(inner, EKF(CAM, X0))
-    result = run_with(tmp_path, HeadingWorld(), controller)
+    wrong = X0 + np.array([0.0, 0.0, np.radians(20.0)])
+    inner = VisualPredictiveController(VPCConfig(model=FlatModel()), CAM, wrong)
+    controller = EstimatingController(inner, EKF(CAM, wrong))
+    errors_deg: list[float] = []
+    world = HeadingWorld()
+    period = controller.estimator.period
+
+    def spy(u, dt_s, y, heading_rad, compiled=False):
+        out = period(u, dt_s, y, heading_rad, compiled)
+        assert heading_rad is not None  # every detection here measures one
+        errors_deg.append(abs(np.degrees(controller.estimator.z[2] - world.x[2])))
+        return out
+
+    controller.estimator.period = spy  # type: ignore[method-assign]
+    result = run_with(tmp_path, world, controller)
     assert result.ending is Ending.COMPLETED and result.error is None
+    assert len(errors_deg) == 30 and errors_deg[0] < 2.0 and max(errors_deg) < 2.0

@@ -233,3 +233,39 @@ def test_an_error_a_signal_caused_in_a_finalizer_is_that_signal(capfd):
         time.sleep(5.0)  # the re-delivered signal interrupts this sleep
     assert guard.received == ("SIGTERM",)
     assert "Exception ignored" not in capfd.readouterr().err
+
+
+def test_a_finalizer_error_during_a_signals_shutdown_does_not_bring_it_back():
+    """An unrelated error raised in a finalizer while the ``Interrupted`` is being handled
+    has it as its implicit context: that signal is not lost, and must not be delivered a
+    second time in the middle of the shutdown it started."""
+    import gc
+    import os
+    import signal
+    import sys
+    import threading
+
+    from flatvpc.realtime.signals import Interrupted, SignalGuard
+
+    class Failing:
+        def __del__(self) -> None:
+            raise RuntimeError("unrelated")
+
+    seen: list[BaseException | None] = []
+    previous, sys.unraisablehook = sys.unraisablehook, lambda args: seen.append(args.exc_value)
+    try:
+        with SignalGuard() as guard:
+            try:
+                os.kill(os.getpid(), signal.SIGTERM)
+                signal.sigtimedwait([], 0)  # a bytecode boundary: the handler has run
+            except Interrupted:
+                thing = Failing()
+                del thing
+                gc.collect()
+                # a re-delivery would come from a timer thread 10 ms later: none started
+                assert not [t for t in threading.enumerate() if isinstance(t, threading.Timer)]
+    finally:
+        sys.unraisablehook = previous
+    assert guard.received == ("SIGTERM",)
+    # left to the hook that was there before (Python's own prints it)
+    assert len(seen) == 1 and isinstance(seen[0], RuntimeError)

@@ -212,3 +212,19 @@ def test_a_bad_marker_height_is_refused_naming_it(bad) -> None:
     with pytest.raises(ValueError, match="marker height_m must be"):
         MarkerSpec(height_m=bad)
     assert check_marker_height_m(0.5) == 0.5 and check_marker_height_m(0) == 0.0
+
+
+def test_a_degenerate_fit_with_an_offset_axle_is_not_found() -> None:
+    """The axle offset is turned by the fit's yaw: a degenerate fit would place it up to
+    twice the offset off, so the marker counts as not found (on the axle: still found)."""
+    x = in_view_posture(320, 330, -2.0)
+    corners = marker_corners_px(CAM, x, 0.03)
+    mirrored = corners[::-1]
+    offset = ArucoDetector(K, None, MarkerSpec(size_m=SIZE_M, height_m=0.03,
+                                               offset_m=(0.02, 0.0)), floor=CAM)
+    assert offset.locate(mirrored) == (None, None)
+    assert offset.locate(corners)[0] is not None
+    centred = ArucoDetector(K, None, MarkerSpec(size_m=SIZE_M, height_m=0.03,
+                                                offset_m=(0.0, 0.0)), floor=CAM)
+    uv, heading = centred.locate(mirrored)
+    assert uv is not None and heading is None

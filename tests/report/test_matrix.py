@@ -67,7 +67,22 @@ def test_a_kinematic_row_is_judged_against_its_own_perfect_plant():
     # another period's, reference's or estimator's perfect plant is not its own
     other = row("perfect plant", rms=5.0, mx=9.0, estimator="none")
     assert verdicts([other, row("slip", rms=2.0, mx=4.0)])[("slip", "flat", 0.1, "ekf")] == \
-        "no (rms <= 1.00, max <= 3.00)"
+        "no (rms <= 1.00, max <= 3.00, own perfect plant measured)"
+    # without its own perfect plant a cell within the floors is not judged met either
+    alone = verdicts([row("slip", rms=0.9, mx=2.9)])[("slip", "flat", 0.1, "ekf")]
+    assert alone == "no (own perfect plant measured)"
+    failed_perfect = row("perfect plant", rms=math.nan, mx=math.nan, status="failed")
+    assert verdicts([failed_perfect, row("slip", rms=0.9, mx=2.9)])[
+        ("slip", "flat", 0.1, "ekf")] == "no (own perfect plant measured)"
+    # a failed run (no metrics, no Te_s) still takes its period from its period case
+    failed = {**row("lag", Te_s=None, status="failed"), "period": "Te 0.02 s"}
+    for key in ("rms_px_after_transient", "max_px_after_transient", "dw_rms_radps",
+                "mean_v_mps"):
+        failed[key] = None
+    cases = [*CASES, {"group": "period", "name": "Te 0.02 s",
+                      "set": {"controller": {"Te_s": 0.02}}}]
+    judged = M.judge(M.cells_of([failed], M.periods_of(cases)), M.rows_of(cases))
+    assert judged[0].cell.Te_s == 0.02 and judged[0].verdict.startswith("no (mean v > 0")
     faulted = row("slip", rms=0.1, mx=0.2, status="fault")
     assert verdicts([small, faulted])[("slip", "flat", 0.1, "ekf")] == "no (completed)"
 

@@ -222,6 +222,7 @@ def test_the_matrix_metrics_on_a_constructed_log():
     n = 80  # 8 s at 0.1 s
     t = np.arange(n) * 0.1
     w = np.where(np.arange(n) % 2 == 0, 0.3, 0.1)   # w alternates: |dw| = 0.2 every period
+    w[:50] = np.where(np.arange(50) % 2 == 0, 3.0, -3.0)  # before 5 s: |dw| = 6 (cut off)
     v = np.where(t < 2.0, -0.2, 0.1)                 # backwards in the transient, forwards after
     u = np.column_stack((v, w))
     ref = np.column_stack((np.full(n, 320.0), np.full(n, 400.0)))

@@ -28,3 +28,13 @@ def test_the_raised_marker_is_mapped_to_its_floor_point(x: float, y: float, h: f
 
 def test_not_detected_stays_not_detected() -> None:
     assert np.all(np.isnan(FloorDetector(CAMERA, 0.03).floor_px(np.full(2, np.nan))))
+
+
+def test_a_pixel_above_the_raised_planes_horizon_is_no_floor_point() -> None:
+    """Before: back-projected anyway, it gave a finite, mirrored pixel ((320, -2106.7) px
+    for (320, -2000) px at 5 cm on exp1's camera)."""
+    detector = FloorDetector(CAMERA, 0.05)
+    a, b, c = detector.raised.horizon_line
+    assert not a * 320.0 + b * -2000.0 + c > 0  # the pixel is above that horizon
+    assert np.all(np.isnan(detector.floor_px(np.array([320.0, -2000.0]))))
+    assert np.all(np.isfinite(detector.floor_px(np.array([320.0, 300.0]))))

@@ -13,7 +13,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flatvpc.control.config import horizon_warning
+from flatvpc.control.config import horizon_at, horizon_warning
+from flatvpc.control.controllers import make_controller
+from flatvpc.control.options import Horizon
 from flatvpc.sim import scenario as S
 from flatvpc.sim.runner import simulate
 
@@ -50,15 +52,37 @@ def test_the_warning_says_when_the_horizon_cannot_cover_a_turn(w_max: float, Tp_
         assert "\n" not in msg and "backwards" in msg
 
 
+def _controller_of(data: dict[str, object], name: str) -> None:
+    sc = S.build(data, name)
+    make_controller(sc.config, sc.model_camera, sc.model_x0_m_rad)
+
+
 def test_a_short_horizon_is_warned_once_in_one_line(caplog: pytest.LogCaptureFixture) -> None:
+    """Warned where the controller is built, for the horizon it really runs (the bench's
+    ``--te`` changes the scenario's)."""
     with caplog.at_level(logging.WARNING, logger="flatvpc"):
-        S.build(_exp1("Np = 10", 0.02), "short")
+        _controller_of(_exp1("Np = 10", 0.02), "short")
     lines = [r.getMessage() for r in caplog.records]
     assert len(lines) == 1 and "0.2 s is shorter than the 0.785 s" in lines[0]
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="flatvpc"):
-        S.build(_exp1("Tp_s = 1.0", 0.02), "long")
+        _controller_of(_exp1("Tp_s = 1.0", 0.02), "long")
     assert not caplog.records
+
+
+@given(Np=st.integers(1, 40), Nc=st.integers(1, 40), Te_s=st.sampled_from([0.1, 0.05]),
+       new_Te_s=st.sampled_from([0.01, 0.02, 0.1, 0.2]))
+def test_another_period_keeps_a_horizon_in_seconds_and_one_in_samples(
+        Np: int, Nc: int, Te_s: float, new_Te_s: float) -> None:
+    horizon = Horizon(Np, min(Nc, Np), Te_s)
+    assert horizon_at(horizon, new_Te_s) == Horizon(Np, min(Nc, Np), new_Te_s)
+    if round(Np * Te_s / new_Te_s) > 200:
+        with pytest.raises(ValueError, match=r"Tp_s = .* s is \d+ samples of .* more than 200"):
+            horizon_at(horizon, new_Te_s, Np * Te_s)
+        return
+    seconds = horizon_at(horizon, new_Te_s, Np * Te_s)
+    assert seconds.Te_s == new_Te_s and abs(seconds.Np * new_Te_s - Np * Te_s) <= new_Te_s
+    assert seconds.Nc == min(horizon.Nc, seconds.Np)
 
 
 @pytest.mark.parametrize("model", ["flat", "nonlinear"])

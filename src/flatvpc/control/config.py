@@ -8,6 +8,7 @@ import math
 from dataclasses import dataclass, field
 
 from flatvpc.control.options import (
+    MAX_NP,
     CostWeights,
     Horizon,
     IMCOptions,
@@ -45,6 +46,18 @@ class VPCConfig:
     @property
     def Te_s(self) -> float:
         return self.horizon.Te_s
+
+
+def horizon_at(horizon: Horizon, Te_s: float, Tp_s: float | None = None) -> Horizon:
+    """``horizon`` at the period ``Te_s`` (``realtime --te``): a horizon given in seconds
+    (``Tp_s``, a scenario's ``[controller] Tp_s``) keeps its duration, Np = round(Tp_s /
+    Te_s); one given in samples keeps its Np. ``ValueError`` when that is more samples than
+    ``MAX_NP``."""
+    Np = horizon.Np if Tp_s is None else max(1, round(Tp_s / Te_s))
+    if Np > MAX_NP:
+        raise ValueError(f"the horizon Tp_s = {Tp_s:g} s is {Np} samples of {Te_s:g} s, more "
+                         f"than {MAX_NP}")
+    return Horizon(Np, min(horizon.Nc, Np), Te_s)
 
 
 def horizon_warning(Tp_s: float, w_max_radps: float) -> str | None:

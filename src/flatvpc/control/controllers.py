@@ -16,16 +16,19 @@ controller through it. Importing this module registers the baselines' names.
 
 from __future__ import annotations
 
+import logging
 from typing import ClassVar, Protocol, runtime_checkable
 
 from numpy.typing import ArrayLike
 
 import flatvpc.control.baselines  # noqa: F401  (registers "ibvs" and "flat_feedback")
-from flatvpc.control.config import VPCConfig
+from flatvpc.control.config import VPCConfig, horizon_warning
 from flatvpc.control.vpc import FailurePolicy, StepResult, VisualPredictiveController
 from flatvpc.models.camera import Camera
 from flatvpc.models.checks import check_instance
 from flatvpc.types import Command, Posture
+
+_LOG = logging.getLogger("flatvpc.control")
 
 
 class Controller(Protocol):
@@ -74,6 +77,7 @@ def make_controller(config: VPCConfig, camera: Camera, x0_m_rad: ArrayLike,
     """The controller that ``config.model`` selects (see the module docstring), with its
     internal model at the posture ``x0_m_rad`` and ``u_prev`` the command running now."""
     check_instance("config", config, VPCConfig)
+    _warn_if_short(config)
     inner: Controller
     if isinstance(config.model, ControllerSpec):
         inner = config.model.build_controller(config, camera, x0_m_rad, u_prev)
@@ -83,6 +87,17 @@ def make_controller(config: VPCConfig, camera: Camera, x0_m_rad: ArrayLike,
 
     estimator = build_estimator(config.imc, camera, inner.model_state)
     return inner if estimator is None else EstimatingController(inner, estimator)
+
+
+def _warn_if_short(config: VPCConfig) -> None:
+    """The one-line warning of a horizon the robot cannot turn around in
+    (``config.horizon_warning``), for the horizon the controller really runs."""
+    u_max = config.limits.u_max
+    if u_max is None:
+        return
+    too_short = horizon_warning(config.horizon.Np * config.Te_s, float(u_max[1]))
+    if too_short is not None:
+        _LOG.warning("controller: %s", too_short)
 
 
 __all__ = ["Controller", "ControllerSpec", "make_controller"]

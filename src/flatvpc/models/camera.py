@@ -33,6 +33,8 @@ _Image2 = Callable[[FloatArray, ArrayLike], tuple[FloatArray, FloatArray, FloatA
 _ORTHONORMAL_TOL = 1e-6
 #: Smallest accepted camera height above the floor and depth of a floor point (m).
 MIN_DEPTH_M = 1e-9
+#: The highest marker above the floor (m) the package accepts (detector, plant, scenario).
+MAX_MARKER_HEIGHT_M = 0.5
 
 
 def _finite(name: str, value: ArrayLike, shape: tuple[Any, ...] | None = None, *,
@@ -238,6 +240,15 @@ class Camera:
         """The same pose with other intrinsics (e.g. a miscalibrated model)."""
         check_instance("intrinsics", intrinsics, Intrinsics)
         return Camera(intrinsics, self.R_plane_to_cam, self.T_plane_to_cam_m)
+
+    def raised(self, height_m: float) -> Camera:
+        """The camera as it sees points ``height_m`` above the floor: the plane z = h of
+        the floor frame (z up, towards the camera) is this camera's floor
+        (``T_h = T + h R e_z``)."""
+        if height_m == 0.0:
+            return self
+        T = self.T_plane_to_cam_m + height_m * self.R_plane_to_cam[:, 2]
+        return Camera.from_pose(self.intrinsics, self.R_plane_to_cam, T)
 
     def depth_m(self, xy_m: ArrayLike) -> FloatArray:
         """Depth ``z_c`` (eq. 11) of floor points (..., 2) in the camera frame."""

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from flatvpc.control.config import VPCConfig
+from flatvpc.control.config import VPCConfig, horizon_at
 from flatvpc.control.controllers import Controller, make_controller
 from flatvpc.realtime.drivers import KheperaDriver, SerialSettings
 from flatvpc.realtime.emulator import KheperaEmulator
@@ -111,7 +111,8 @@ def run_sil(scenario: Scenario, out_log: Path, duration_s: float, speedup: float
                            stall_limit_s)
     with guard.defer():
         config = scenario.config if Te_s is None else replace(
-            scenario.config, horizon=replace(scenario.config.horizon, Te_s=Te_s))
+            scenario.config, horizon=horizon_at(scenario.config.horizon, Te_s,
+                                                scenario.spec.controller.Tp_s))
         loop_cfg = LoopConfig(Te_s=config.Te_s, duration_s=duration_s, speedup=speedup,
                               max_lost_steps=max_lost_steps, compensate_delay=compensate_delay,
                               stall_limit_s=stall_limit_s)

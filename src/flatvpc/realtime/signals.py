@@ -202,9 +202,11 @@ class SignalGuard:
         ignored ... Traceback" and the command would go on. It is delivered again instead,
         to be raised where the program is, once."""
         # an error a signal caused inside the finalizer (its cause or context is the
-        # ``Interrupted``: llvmlite's close() failing half-way) is that signal too
+        # ``Interrupted``: llvmlite's close() failing half-way) is that signal too; but not
+        # the signal being handled now, which Python sets as the context of any error
+        # raised meanwhile (the shutdown it started must not get it a second time)
         it = interruption(args.exc_value) if args.exc_value is not None else None
-        if it is None:
+        if it is None or it is sys.exc_info()[1]:
             if self._unraisable is not None:
                 self._unraisable(args)
             return

@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import ndtri
 
-from flatvpc.models.camera import Camera
+from flatvpc.models.camera import MAX_MARKER_HEIGHT_M, Camera
 from flatvpc.types import FloatArray, Px2, PxN2
 
 if TYPE_CHECKING:
@@ -143,10 +143,6 @@ def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
     if not (isinstance(name, str) and name.startswith("DICT_") and hasattr(cv2.aruco, name)):
         raise ValueError(f"unknown ArUco dictionary {name!r} (e.g. 'DICT_4X4_50')")
     return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
-
-
-#: The highest marker above the floor (m): the plant's ``[plant] marker_height_m`` bound.
-MAX_MARKER_HEIGHT_M = 0.5
 
 
 def check_marker_height_m(value: float, name: str = "marker_height_m") -> float:
@@ -796,8 +792,13 @@ class ArucoDetector:
         if on_plane is None:
             return None, None
         centre, yaw, ok = square_on_plane(on_plane[:, :2], self.marker.size_m)
-        c, s = np.cos(yaw), np.sin(yaw)
         ox, oy = self._axle[0], self._axle[1]
+        if not ok and (ox != 0.0 or oy != 0.0):
+            # the axle is offset from the marker along a yaw that the corners do not give
+            # (a mirrored order, a wrong marker size): its point would be off by up to
+            # twice the offset, so the marker is not found rather than found wrong
+            return None, None
+        c, s = np.cos(yaw), np.sin(yaw)
         axle = centre + np.array([c * ox - s * oy, s * ox + c * oy])
         p_cam: FloatArray = R @ np.array([axle[0], axle[1], 0.0]) + T
         return p_cam, (yaw if ok else None)

@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flatvpc.control.controllers import Controller, step_kind
-from flatvpc.control.vpc import StepResult
+from flatvpc.control.vpc import ModelLeftImageError, StepResult
 from flatvpc.models.camera import MIN_DEPTH_M, Camera
 from flatvpc.models.checks import check_instance, check_int
 from flatvpc.sim.process import Process
@@ -98,8 +98,12 @@ def run_closed_loop(controller: Controller, process: Process | Camera,
         if not depth > MIN_DEPTH_M:  # nothing can be measured or drawn from behind the camera
             ended = _behind_the_camera(process, k * Te, k)
             break
-        y = process.detect(process.measurement.measure(process.marker_image_px(y_true), rng))
-        res = controller.step(y, ref[1:], executed)
+        y = process.observe(y_true, rng)
+        try:
+            res = controller.step(y, ref[1:], executed)
+        except ModelLeftImageError as exc:  # nothing to predict from: the run ends there
+            ended = f"the controller stopped at t = {k * Te:.2f} s (step {k}): {exc}"
+            break
         cols["x"][k] = process.x
         ue = process.advance(res.u)
         for key, row in (("ref", ref[0]), ("proc", y_true), ("meas", y),

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flatvpc.models import unicycle
-from flatvpc.models.camera import Camera
+from flatvpc.models.camera import MAX_MARKER_HEIGHT_M, Camera
 from flatvpc.models.checks import check_int, check_real
 from flatvpc.types import Command, FloatArray, Posture
 
@@ -51,7 +51,7 @@ class PlantModel:
         for name in ("slip_left", "slip_right"):
             object.__setattr__(self, name, check_real(name, getattr(self, name), 0.0, 0.5))
         checks = (("radius_scale", 0.5, 1.5), ("w_bias_radps", -1.0, 1.0),
-                  ("motor_lag_s", 0.0, 1.0), ("marker_height_m", 0.0, 0.5),
+                  ("motor_lag_s", 0.0, 1.0), ("marker_height_m", 0.0, MAX_MARKER_HEIGHT_M),
                   ("wheel_base_m", 1e-3, 2.0))
         for name, lo, hi in checks:
             object.__setattr__(self, name, check_real(name, getattr(self, name), lo, hi))
@@ -130,9 +130,5 @@ def advance(plant: PlantModel, state: PlantState, x: Posture, u_sent: Command, T
 
 
 def marker_camera(camera: Camera, height_m: float) -> Camera:
-    """The camera as it sees points ``height_m`` above the floor: the plane z = h of the
-    floor frame (z up, towards the camera) is the floor of this camera."""
-    if height_m == 0.0:
-        return camera
-    T = camera.T_plane_to_cam_m + height_m * camera.R_plane_to_cam[:, 2]
-    return Camera.from_pose(camera.intrinsics, camera.R_plane_to_cam, T)
+    """The camera as it sees points ``height_m`` above the floor (``Camera.raised``)."""
+    return camera.raised(height_m)

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from flatvpc.models import unicycle
-from flatvpc.models.camera import MIN_DEPTH_M, Camera
+from flatvpc.models.camera import MAX_MARKER_HEIGHT_M, MIN_DEPTH_M, Camera
 from flatvpc.models.checks import check_array, check_instance, check_int, check_real
 from flatvpc.models.khepera import KheperaActuator
 from flatvpc.sim import plant as plant_model
@@ -84,16 +84,18 @@ class FloorDetector:
 
     def __post_init__(self) -> None:
         check_instance("camera", self.camera, Camera)
-        object.__setattr__(self, "height_m", check_real("height_m", self.height_m, 0.0, 0.5))
-        object.__setattr__(self, "raised", plant_model.marker_camera(self.camera, self.height_m))
+        object.__setattr__(self, "height_m", check_real("height_m", self.height_m, 0.0,
+                                                        MAX_MARKER_HEIGHT_M))
+        object.__setattr__(self, "raised", self.camera.raised(self.height_m))
 
     def floor_px(self, marker_px: FloatArray) -> FloatArray:
         """The floor point's image point for the marker's (NaN stays NaN: not detected)."""
         if self.height_m == 0.0 or not bool(np.all(np.isfinite(marker_px))):
             return marker_px
+        a, b, c = self.raised.horizon_line
+        if not a * marker_px[0] + b * marker_px[1] + c > 0:
+            return np.full(2, np.nan)  # on or above the plane's horizon: no point of it
         p = self.raised.back_project(marker_px, check=False)
-        if not bool(np.all(np.isfinite(p))):
-            return np.full(2, np.nan)  # above the plane's horizon: nothing on the floor
         return self.camera.project(p, check=False)
 
 
@@ -135,7 +137,18 @@ class Process:
     def measure(self, rng: np.random.Generator) -> FloatArray:
         """The measured image point (noise, outliers, dropouts drawn from ``rng``) of the
         marker (the axle's floor point when it is on the floor)."""
-        return self.detect(self.measurement.measure(self.marker_image_px(self.image_px), rng))
+        return self.observe(self.image_px, rng)
+
+    def observe(self, floor_image_px: FloatArray, rng: np.random.Generator) -> FloatArray:
+        """What the detector reports, given the axle floor point's true image point: the
+        marker's image point measured (noise, outliers, dropouts) and corrected for its
+        height (``detect``); NaN when the marker is not seen (at or behind the camera's
+        plane), the same variates drawn, so that runs stay aligned."""
+        marker_px = self.marker_image_px(floor_image_px)
+        if bool(np.all(np.isfinite(marker_px))):
+            return self.detect(self.measurement.measure(marker_px, rng))
+        self.measurement.measure(floor_image_px, rng)
+        return marker_px
 
     def detect(self, marker_px: FloatArray) -> FloatArray:
         """What the detector reports for the marker's measured image point: the floor

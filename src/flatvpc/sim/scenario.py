@@ -6,7 +6,6 @@ that names the file and the key. The shipped scenarios live in ``flatvpc/scenari
 
 from __future__ import annotations
 
-import logging
 import math
 import os
 import tomllib
@@ -29,7 +28,7 @@ from pydantic import (
     model_validator,
 )
 
-from flatvpc.control.config import VPCConfig, horizon_warning
+from flatvpc.control.config import VPCConfig
 from flatvpc.control.forbidden import Circle, ConvexPolygon, Ellipse, ForbiddenArea
 from flatvpc.control.options import (
     MAX_NP,
@@ -50,7 +49,7 @@ from flatvpc.control.options import (
 from flatvpc.control.predictors import build_model, model_names
 from flatvpc.control.qp import QPSolverKind
 from flatvpc.files import read_bytes_bounded
-from flatvpc.models.camera import Camera, Intrinsics
+from flatvpc.models.camera import MAX_MARKER_HEIGHT_M, Camera, Intrinsics
 from flatvpc.models.checks import check_int
 from flatvpc.models.khepera import KheperaActuator
 from flatvpc.sim import references as refs
@@ -113,7 +112,6 @@ MIN_INPUT, MAX_V_MPS, MAX_W_RADPS = 1e-6, 100.0, 1e3
 #: bounded by ``max_steps * Te_s``.
 MAX_TE_S = 60.0
 MAX_TIME_S = 1e7
-_LOG = logging.getLogger("flatvpc.scenario")
 #: Khepera actuator: wheel base 1 mm to 10 m, pulse 1e-6 to 1 m/s, wheel speed <= 100 m/s.
 WHEEL_BASE_M = (1e-3, 10.0)
 PULSE_MPS = (1e-6, 1.0)
@@ -213,7 +211,7 @@ class MeasurementSpec(_Strict):
     #: the marker's height above the floor the detector is told (m): it then reports the
     #: floor point's image point (``sim.process.FloorDetector``); the true height is
     #: ``[plant] marker_height_m``
-    marker_height_m: float = Field(0.0, ge=0, le=0.5)
+    marker_height_m: float = Field(0.0, ge=0, le=MAX_MARKER_HEIGHT_M)
 
 
 class PlantSpec(_Strict):
@@ -228,7 +226,7 @@ class PlantSpec(_Strict):
     w_bias_radps: float = Field(0.0, ge=-1.0, le=1.0)
     motor_lag_s: float = Field(0.0, ge=0, le=1.0)
     delay_steps: int = Field(0, ge=0, le=5)
-    marker_height_m: float = Field(0.0, ge=0, le=0.5)
+    marker_height_m: float = Field(0.0, ge=0, le=MAX_MARKER_HEIGHT_M)
 
 
 class ReferenceSpec(_Strict):
@@ -726,10 +724,6 @@ def build(data: dict, source: str, base: Path | None = None, *,
             forbidden.append(_forbidden(area))
     with _stage(source, "controller"):
         config = _config(spec.controller, model_cam, tuple(forbidden))
-    c = spec.controller
-    too_short = horizon_warning(c.Np * c.Te_s, c.w_max_radps)
-    if too_short is not None:
-        _LOG.warning("%s: controller: %s", source, too_short)
     _check_start_clear(spec, source, true_cam, x0, tuple(forbidden), config)
     a = spec.actuator
     actuator = (KheperaActuator(a.wheel_base_m, a.pulse_mps, a.wheel_max_mps) if a.khepera else None)

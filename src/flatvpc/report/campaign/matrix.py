@@ -32,12 +32,14 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from flatvpc.report.campaign.spec import flatten
+
 #: The results columns the matrix reads (besides the case groups and the estimator).
 RMS, MAX = "rms_px_after_transient", "max_px_after_transient"
 EXITS, FORBIDDEN = "violations_image_bounds", "violations_forbidden"
 DW, MEAN_V = "dw_rms_radps", "mean_v_mps"
 #: The case groups and the grid column the matrix is made of.
-ROW, REFERENCE = "row", "reference"
+ROW, REFERENCE, PERIOD = "row", "reference", "period"
 ESTIMATOR = "controller_estimator"
 #: The estimators, as the grid names them, and as the tables title them.
 ESTIMATORS = {"none": "the paper's IMC (estimator none)", "ekf": "the estimator (ekf)"}
@@ -59,16 +61,6 @@ NOISE_PX, NOISE_TE_S, NOISE_DW_RADPS, NOISE_RMS_PX = 0.3, 0.1, 0.12, 0.5
 FAST_TE_S, FAST_DW_RADPS = 0.02, 0.5
 #: Two periods are one when they differ by less than this (s).
 TE_TOLERANCE_S = 1e-9
-
-
-def _flat(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in table.items():
-        if isinstance(v, dict) and v:
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
 
 
 def row_kind(keys: Mapping[str, Any]) -> str:
@@ -100,7 +92,7 @@ def rows_of(cases: Iterable[Mapping[str, Any]], group: str = ROW) -> list[RowInf
     for case in cases:
         if case.get("group", "case") != group:
             continue
-        keys = _flat(case.get("set") or {})
+        keys = flatten(case.get("set") or {})
         out.append(RowInfo(str(case["name"]), row_kind(keys), keys))
     return out
 
@@ -134,14 +126,25 @@ def _number(value: Any) -> float:
     return float(value)
 
 
-def cells_of(rows: Iterable[Mapping[str, Any]]) -> list[Cell]:
+def periods_of(cases: Iterable[Mapping[str, Any]], group: str = PERIOD) -> dict[str, float]:
+    """The period (s) each case of ``group`` sets (``controller.Te_s``), by case name."""
+    return {str(c["name"]): _number(flatten(c.get("set") or {}).get("controller.Te_s"))
+            for c in cases if c.get("group", "case") == group}
+
+
+def cells_of(rows: Iterable[Mapping[str, Any]],
+             periods: Mapping[str, float] | None = None) -> list[Cell]:
     """The matrix's cells from results rows (a campaign without the estimator grid is
-    all ``none``)."""
+    all ``none``). A run's period is its metric's, else its period case's (``periods``,
+    ``periods_of``: a failed run has no metrics, and must still meet its own targets)."""
     out = []
     for r in rows:
+        Te_s = _number(r.get("Te_s"))
+        if not math.isfinite(Te_s) and periods:
+            Te_s = periods.get(str(r.get(PERIOD)), math.nan)
         out.append(Cell(
             row=str(r.get(ROW) or ""), controller=str(r.get("controller") or ""),
-            Te_s=_number(r.get("Te_s")), reference=str(r.get(REFERENCE) or ""),
+            Te_s=Te_s, reference=str(r.get(REFERENCE) or ""),
             estimator=str(r.get(ESTIMATOR) or "none"), completed=r.get("status") == "completed",
             rms_px=_number(r.get(RMS)), max_px=_number(r.get(MAX)), exits=_number(r.get(EXITS)),
             forbidden=_number(r.get(FORBIDDEN)), dw_rms_radps=_number(r.get(DW)),
@@ -168,23 +171,25 @@ def _same_te(a: float, b: float) -> bool:
 def targets(cell: Cell, info: RowInfo | None, perfect: Cell | None,
             exp1_reference: str = EXP1_REFERENCE) -> list[Check]:
     """The targets that apply to ``cell`` (none: an empty list), each judged;
-    ``perfect``: its own perfect plant's cell (None: not run, a relative target then
-    fails)."""
+    ``perfect``: its own perfect plant's cell (None: not run; a relative target then
+    fails, as it cannot be judged)."""
     if cell.controller not in TARGET_CONTROLLERS or cell.estimator != TARGET_ESTIMATOR \
             or info is None:
         return []
     out: list[Check] = []
     own_rms = perfect.rms_px if perfect is not None and perfect.completed else math.nan
     own_max = perfect.max_px if perfect is not None and perfect.completed else math.nan
+    own = Check("own perfect plant measured", math.isfinite(own_rms) and math.isfinite(own_max))
     if info.kind == "kinematic":
         rms_bound = max(KINEMATIC_RMS_PX, KINEMATIC_FACTOR * own_rms)
         max_bound = max(KINEMATIC_MAX_PX, KINEMATIC_FACTOR * own_max)
         out += [Check(f"rms <= {rms_bound:.2f}", _le(cell.rms_px, rms_bound)),
                 Check(f"max <= {max_bound:.2f}", _le(cell.max_px, max_bound)),
-                Check("0 exits", cell.exits == 0), Check("0 forbidden", cell.forbidden == 0)]
+                Check("0 exits", cell.exits == 0), Check("0 forbidden", cell.forbidden == 0),
+                own]
     elif info.kind == "combined":
         rms_bound = max(COMBINED_RMS_PX, COMBINED_FACTOR * own_rms)
-        out.append(Check(f"rms <= {rms_bound:.2f}", _le(cell.rms_px, rms_bound)))
+        out += [Check(f"rms <= {rms_bound:.2f}", _le(cell.rms_px, rms_bound)), own]
     elif info.kind == "intrinsics":
         out.append(Check(f"max <= {INTRINSICS_MAX_PX:g}", _le(cell.max_px, INTRINSICS_MAX_PX)))
     elif (info.kind == "noise" and cell.reference == exp1_reference
@@ -231,8 +236,7 @@ def judge(cells: Sequence[Cell], rows: Sequence[RowInfo],
     row_order = {name: i for i, name in enumerate(_order((c.row for c in cells),
                                                          [r.name for r in rows]))}
     ctrl_order = {n: i for i, n in enumerate(_order((c.controller for c in cells),
-                                                    ["flat", "nonlinear", "ibvs",
-                                                     "flat_feedback"]))}
+                                                    list(CONTROLLER_NAMES)))}
     ref_order = {n: i for i, n in enumerate(dict.fromkeys(c.reference for c in cells))}
     ordered = sorted(cells, key=lambda c: (row_order[c.row], ctrl_order[c.controller],
                                            -c.Te_s if math.isfinite(c.Te_s) else 0.0,
@@ -241,11 +245,13 @@ def judge(cells: Sequence[Cell], rows: Sequence[RowInfo],
             for c in ordered]
 
 
-def _fmt(x: float, spec: str) -> str:
+def fmt_number(x: float, spec: str = ".2f") -> str:
+    """``x`` formatted, or ``n/a`` (not measured)."""
     return "n/a" if not math.isfinite(x) else format(x, spec)
 
 
-def _count(x: float) -> str:
+def fmt_count(x: float) -> str:
+    """A count, or ``n/a`` (not measured)."""
     return "n/a" if not math.isfinite(x) else str(round(x))
 
 
@@ -264,9 +270,9 @@ def matrix_table(judged: Sequence[Judged], estimator: str, with_targets: bool) -
         c = j.cell
         if c.estimator != estimator:
             continue
-        cells = [c.row, CONTROLLER_NAMES.get(c.controller, c.controller), _fmt(c.Te_s, "g"),
-                 c.reference, _fmt(c.rms_px, ".2f"), _fmt(c.max_px, ".2f"), _count(c.exits),
-                 _count(c.forbidden), _fmt(c.dw_rms_radps, ".3f"), _fmt(c.mean_v_mps, ".3f"),
+        cells = [c.row, CONTROLLER_NAMES.get(c.controller, c.controller), fmt_number(c.Te_s, "g"),
+                 c.reference, fmt_number(c.rms_px, ".2f"), fmt_number(c.max_px, ".2f"), fmt_count(c.exits),
+                 fmt_count(c.forbidden), fmt_number(c.dw_rms_radps, ".3f"), fmt_number(c.mean_v_mps, ".3f"),
                  "completed" if c.completed else "**not completed**"]
         if with_targets:
             cells.append(j.verdict or "—")

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from flatvpc.report.atomic import atomic_file, write_file_atomic
+from flatvpc.report.campaign.matrix import fmt_count, fmt_number
 
 if TYPE_CHECKING:
     import pyarrow as pa  # type: ignore[import-untyped]
@@ -224,14 +225,6 @@ def _controllers(cols: _Columns, n: int, campaign: Campaign) -> list[str]:
 # Markdown
 
 
-def _fmt(x: float, fmt: str = ".2f") -> str:
-    return "n/a" if not math.isfinite(x) else format(x, fmt)
-
-
-def _count(x: float) -> str:
-    return "n/a" if not math.isfinite(x) else str(round(x))
-
-
 def _rate(s: ControllerStats) -> str:
     if not s.completed:
         return "n/a (0 completed)"
@@ -247,9 +240,9 @@ def _table(stats: Sequence[ControllerStats], kinds: Sequence[str],
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     for i, s in enumerate(stats):
         cells = [vals[i] for _, vals in first] + [
-            f"`{s.controller}`", str(s.runs), _rate(s), _fmt(s.median_px), _fmt(s.p90_px),
-            _fmt(s.max_px), *[_count(s.violations.get(k, math.nan)) for k in kinds],
-            _count(s.not_converged_steps), str(s.faults), str(s.failed)]
+            f"`{s.controller}`", str(s.runs), _rate(s), fmt_number(s.median_px), fmt_number(s.p90_px),
+            fmt_number(s.max_px), *[fmt_count(s.violations.get(k, math.nan)) for k in kinds],
+            fmt_count(s.not_converged_steps), str(s.faults), str(s.failed)]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -544,7 +537,7 @@ def write_matrix(rows: list[dict[str, Any]], cases: list[dict[str, Any]], markdo
     from flatvpc.report.campaign import matrix as M
 
     infos = M.rows_of(cases)
-    cells = M.cells_of(rows)
+    cells = M.cells_of(rows, M.periods_of(cases))
     judged = M.judge(cells, infos)
     write_file_atomic(markdown, M.matrix_markdown(judged, f"{title}: the plant-mismatch matrix"))
     if figure is None or not cells:
